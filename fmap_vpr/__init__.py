@@ -1,0 +1,13 @@
+"""fmap_vpr: visual place recognition with Feature Map Filtering (Hausler et al., ACRA 2018).
+
+The core library is ROS-free; ``fmap_vpr.ros`` holds the thin ROS 2 node adapters.
+"""
+
+__version__ = '0.1.0'
+
+from fmap_vpr.calibration import CalibrationResult, calibrate  # noqa: E402
+from fmap_vpr.matching import Matcher, match  # noqa: E402
+from fmap_vpr.pooling import flatten_descriptors, pool5  # noqa: E402
+
+__all__ = ['CalibrationResult', 'Matcher', 'calibrate', 'flatten_descriptors', 'match',
+           'pool5', '__version__']

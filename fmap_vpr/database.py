@@ -1,0 +1,128 @@
+"""Reference database: pooled descriptors of ALL maps of a layer for every reference image.
+
+Stored as one ``.npz`` file (written atomically) so that any mask can be applied later.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
+from fmap_vpr.fileio import atomic_path
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class ReferenceDatabase:
+    """Per reference image: pooled descriptors (N, C, 5), stamp, index and position."""
+
+    descriptors: np.ndarray
+    metadata: dict
+    stamps: np.ndarray | None = None
+    indices: np.ndarray | None = None
+    positions: np.ndarray | None = None
+    frame_id: str = 'route'
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        """Check shapes and fill defaults."""
+        self.descriptors = np.ascontiguousarray(self.descriptors, dtype=np.float32)
+        if self.descriptors.ndim != 3 or self.descriptors.shape[2] != 5:
+            raise FmapVprError(
+                f'descriptors must be (N, C, 5), got {self.descriptors.shape}')
+        n = len(self)
+        self.stamps = (np.zeros(n) if self.stamps is None
+                       else np.asarray(self.stamps, dtype=np.float64))
+        self.indices = (np.arange(n) if self.indices is None
+                        else np.asarray(self.indices, dtype=np.int64))
+        if self.positions is not None:
+            self.positions = np.asarray(self.positions, dtype=np.float64)
+            if self.positions.shape[1] == 2:
+                self.positions = np.column_stack([self.positions, np.zeros(n)])
+            if self.positions.shape != (n, 3):
+                raise FmapVprError(f'positions must be (N, 3), got {self.positions.shape}')
+        if self.stamps.shape != (n,) or self.indices.shape != (n,):
+            raise FmapVprError('stamps and indices must have one entry per reference')
+
+    def __len__(self) -> int:
+        """Return the number of references."""
+        return int(self.descriptors.shape[0])
+
+    @property
+    def num_maps(self) -> int:
+        """Return the number of feature maps C of the layer."""
+        return int(self.descriptors.shape[1])
+
+    @property
+    def backbone(self) -> str:
+        """Return the backbone name the database was built with."""
+        return str(self.metadata.get('backbone', ''))
+
+    @property
+    def layer(self) -> str:
+        """Return the layer name the database was built with."""
+        return str(self.metadata.get('layer', ''))
+
+    @property
+    def has_positions(self) -> bool:
+        """Return True when every reference has a known position."""
+        return self.positions is not None and bool(np.isfinite(self.positions).all())
+
+    def save(self, path) -> Path:
+        """Write the database atomically to ``path`` (.npz)."""
+        path = Path(path)
+        arrays = {
+            'descriptors': self.descriptors,
+            'stamps': self.stamps,
+            'indices': self.indices,
+            'metadata': np.array(json.dumps({
+                'format_version': FORMAT_VERSION, 'frame_id': self.frame_id,
+                'extra': self.extra, **self.metadata})),
+        }
+        if self.positions is not None:
+            arrays['positions'] = self.positions
+        with atomic_path(path, suffix='.npz') as tmp:
+            with open(tmp, 'wb') as f:
+                np.savez(f, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path, backbone: str | None = None, layer: str | None = None
+             ) -> ReferenceDatabase:
+        """Read a database; if ``backbone``/``layer`` are given, check they match."""
+        path = Path(path)
+        if not path.is_file():
+            raise FmapVprError(f'reference database {path} does not exist')
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z['metadata']))
+                db = cls(z['descriptors'], {}, z['stamps'], z['indices'],
+                         z['positions'] if 'positions' in z.files else None)
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+            raise FmapVprError(f'{path} is not a reference database: {exc}') from None
+        db.frame_id = meta.pop('frame_id', 'route')
+        db.extra = meta.pop('extra', {})
+        if meta.get('format_version') != FORMAT_VERSION:
+            raise FmapVprError(f'{path}: unsupported database format '
+                               f'{meta.get("format_version")!r}')
+        db.metadata = meta
+        db.check(backbone, layer)
+        return db
+
+    def check(self, backbone: str | None = None, layer: str | None = None,
+              num_maps: int | None = None) -> None:
+        """Raise :class:`DatabaseMismatchError` if the DB was built otherwise."""
+        for what, want, have in (('backbone', backbone, self.backbone),
+                                 ('layer', layer, self.layer)):
+            if want is not None and want != have:
+                raise DatabaseMismatchError(
+                    f'reference database was built with {what} {have!r}, not {want!r}')
+        if num_maps is not None and num_maps != self.num_maps:
+            raise DatabaseMismatchError(
+                f'reference database has {self.num_maps} maps per image, not {num_maps}')

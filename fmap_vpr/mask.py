@@ -1,0 +1,108 @@
+"""The feature-map mask: which maps of a layer calibration kept, and its file format."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from fmap_vpr.errors import FmapVprError
+from fmap_vpr.fileio import write_text_atomic
+
+
+@dataclass
+class FeatureMask:
+    """Kept map indices of one backbone layer, with how calibration got them."""
+
+    backbone: str
+    layer: str
+    num_maps: int
+    kept: np.ndarray
+    removal_counts: np.ndarray | None = None
+    params: dict = field(default_factory=dict)
+    pair_stamps: list = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        """Normalise and check the kept indices."""
+        self.kept = np.unique(np.asarray(self.kept, dtype=np.int64))
+        if self.num_maps < 1:
+            raise FmapVprError(f'mask has no maps (num_maps={self.num_maps})')
+        if self.kept.size == 0:
+            raise FmapVprError('mask keeps no map')
+        if self.kept[0] < 0 or self.kept[-1] >= self.num_maps:
+            raise FmapVprError(f'mask indices out of range 0..{self.num_maps - 1}')
+        if self.removal_counts is not None:
+            self.removal_counts = np.asarray(self.removal_counts, dtype=np.int64)
+
+    @property
+    def label(self) -> str:
+        """Return ``"<backbone>/<layer>"``, the label used on the mask topic."""
+        return f'{self.backbone}/{self.layer}'
+
+    def as_bool(self) -> np.ndarray:
+        """Return a (num_maps,) boolean array, True for kept maps."""
+        flags = np.zeros(self.num_maps, dtype=bool)
+        flags[self.kept] = True
+        return flags
+
+    @classmethod
+    def from_flags(cls, backbone: str, layer: str, flags, **kwargs) -> FeatureMask:
+        """Build a mask from a 0/1 sequence of length num_maps."""
+        flags = np.asarray(flags).astype(bool)
+        return cls(backbone, layer, int(flags.size), np.flatnonzero(flags), **kwargs)
+
+    @classmethod
+    def all_maps(cls, backbone: str, layer: str, num_maps: int) -> FeatureMask:
+        """Return the mask that keeps every map."""
+        return cls(backbone, layer, num_maps, np.arange(num_maps))
+
+    def to_dict(self) -> dict:
+        """Return a JSON/YAML-serialisable dict."""
+        return {
+            'backbone': self.backbone,
+            'layer': self.layer,
+            'num_maps': int(self.num_maps),
+            'kept': [int(i) for i in self.kept],
+            'removal_counts': (None if self.removal_counts is None
+                               else [int(c) for c in self.removal_counts]),
+            'params': self.params,
+            'pair_stamps': [float(s) for s in self.pair_stamps],
+        }
+
+    def save(self, path) -> Path:
+        """Write the mask atomically as YAML (.yaml/.yml) or JSON (anything else)."""
+        path = Path(path)
+        data = self.to_dict()
+        if path.suffix.lower() in ('.yaml', '.yml'):
+            text = yaml.safe_dump(data, sort_keys=False)
+        else:
+            text = json.dumps(data, indent=1)
+        write_text_atomic(path, text)
+        return path
+
+    @classmethod
+    def load(cls, path) -> FeatureMask:
+        """Read a mask file written by :meth:`save`."""
+        path = Path(path)
+        try:
+            text = path.read_text(encoding='utf-8')
+        except OSError as exc:
+            raise FmapVprError(f'cannot read mask file {path}: {exc.strerror}') from None
+        try:
+            data = yaml.safe_load(text)  # YAML is a superset of JSON
+            return cls(data['backbone'], data['layer'], int(data['num_maps']),
+                       np.asarray(data['kept'], dtype=np.int64),
+                       data.get('removal_counts'), data.get('params') or {},
+                       data.get('pair_stamps') or [])
+        except (yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
+            raise FmapVprError(f'{path} is not a feature-mask file: {exc}') from None
+
+    def check_compatible(self, backbone: str, layer: str, num_maps: int) -> None:
+        """Raise if this mask was made for another backbone, layer or map count."""
+        if (self.backbone, self.layer, self.num_maps) != (backbone, layer, num_maps):
+            raise FmapVprError(
+                f'mask is for {self.label} with {self.num_maps} maps, '
+                f'but {backbone}/{layer} has {num_maps} maps')

@@ -1,0 +1,181 @@
+"""Single-frame matching: cosine distance, SeqSLAM-style normalisation and quality ratio.
+
+Section 3 of the method. ``match`` is the plain per-call form; ``Matcher`` prepares the
+references once (unit-norm float32 matrix) and is the fast path the nodes use. Both give the
+same ``(best_index, quality)``; smaller quality means a more confident match.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+OBS_THRESHOLD = 0.1
+FLOOR = 0.001
+_EPS = 1e-12
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One candidate place: reference index, cosine similarity and quality ratio."""
+
+    index: int
+    similarity: float
+    quality: float
+
+
+def normalise_distances(d: np.ndarray, obs_threshold: float = OBS_THRESHOLD) -> np.ndarray:
+    """Map cosine distances to scores O in [0.001, 0.999], 0.999 for the best.
+
+    ``O = (max(d) - d) / (max(d) - min(d)) - 0.001``; scores below ``obs_threshold`` become
+    0.001 (reference implementation). If all distances are equal every score is 0.999.
+    """
+    d = np.asarray(d, dtype=np.float64)
+    lo, hi = d.min(), d.max()
+    if hi - lo <= 0:
+        return np.full(d.shape, 1.0 - FLOOR)
+    o = (hi - d) / (hi - lo) - FLOOR
+    o[o < obs_threshold] = FLOOR
+    return o
+
+
+def quality_at(o: np.ndarray, best: int, window: int) -> float:
+    """Quality of candidate ``best``: log(O[best]) / log(max O outside best +- window).
+
+    When no reference lies outside the window the competitor is the floor score 0.001.
+    """
+    n = o.shape[0]
+    lo, hi = max(0, best - window), min(n, best + window + 1)
+    outside = max(o[:lo].max(initial=FLOOR), o[hi:].max(initial=FLOOR))
+    return float(np.log(o[best]) / np.log(outside))
+
+
+def cosine_distances(query: np.ndarray, references: np.ndarray) -> np.ndarray:
+    """Return 1 - cosine similarity between one query (D,) and references (N, D)."""
+    q = np.asarray(query, dtype=np.float64)
+    r = np.asarray(references, dtype=np.float64)
+    sims = r @ q / (np.maximum(np.linalg.norm(r, axis=1), _EPS)
+                    * max(np.linalg.norm(q), _EPS))
+    return 1.0 - sims
+
+
+def match(query_descriptor, reference_descriptors, window: int,
+          obs_threshold: float = OBS_THRESHOLD) -> tuple[int, float]:
+    """Match one flattened query descriptor (D,) against references (N, D).
+
+    Returns ``(best_index, quality)``; quality <= threshold means the match is accepted.
+    """
+    d = cosine_distances(query_descriptor, reference_descriptors)
+    o = normalise_distances(d, obs_threshold)
+    best = int(np.argmax(o))
+    return best, quality_at(o, best, int(window))
+
+
+def _check_window(window: int) -> int:
+    window = int(window)
+    if window < 0:
+        raise ValueError(f'window must be >= 0, got {window}')
+    return window
+
+
+class Matcher:
+    """Prepared reference set for repeated matching (the fast path)."""
+
+    def __init__(self, reference_descriptors, window: int,
+                 obs_threshold: float = OBS_THRESHOLD) -> None:
+        """Store unit-norm float32 references (N, D) once."""
+        refs = np.asarray(reference_descriptors, dtype=np.float32)
+        if refs.ndim != 2 or refs.shape[0] < 1:
+            raise ValueError(f'reference descriptors must be (N, D) with N >= 1, '
+                             f'got {refs.shape}')
+        norms = np.linalg.norm(refs, axis=1, keepdims=True)
+        self._refs = np.ascontiguousarray(refs / np.maximum(norms, _EPS))
+        self.window = _check_window(window)
+        self.obs_threshold = float(obs_threshold)
+
+    def __len__(self) -> int:
+        """Return the number of references."""
+        return self._refs.shape[0]
+
+    @property
+    def dim(self) -> int:
+        """Return the descriptor length D."""
+        return self._refs.shape[1]
+
+    def similarities(self, query_descriptor) -> np.ndarray:
+        """Return cosine similarities (N,) of one query to every reference."""
+        return self._prepare(query_descriptor)[1]
+
+    def scores(self, query_descriptor) -> np.ndarray:
+        """Return the normalised scores O (N,) of one query (0.999 = best)."""
+        return normalise_distances(1.0 - self.similarities(query_descriptor),
+                                   self.obs_threshold)
+
+    def _prepare(self, query_descriptor) -> tuple[np.ndarray, np.ndarray]:
+        q = np.asarray(query_descriptor, dtype=np.float64).ravel()
+        if q.shape[0] != self.dim:
+            raise ValueError(f'query has {q.shape[0]} values, references have {self.dim}')
+        q = q / max(float(np.linalg.norm(q)), _EPS)
+        return q, self._refs @ q.astype(np.float32)
+
+    def _quality(self, q64: np.ndarray, sims: np.ndarray, idx: int, s_min: float) -> float:
+        """Quality of reference ``idx``; the few similarities it needs are exact (float64).
+
+        O is a decreasing function of d = 1 - s, so only the candidate, the least similar
+        reference and the most similar one outside the window need normalising.
+        """
+        lo, hi = max(0, idx - self.window), min(sims.shape[0], idx + self.window + 1)
+        outside = np.concatenate([sims[:lo], sims[hi:]])
+        s_idx = float(self._refs[idx].astype(np.float64) @ q64)
+        s_max = float(self._refs[int(np.argmax(sims))].astype(np.float64) @ q64)
+        if s_max - s_min <= 0:
+            return 1.0
+        o_idx = (s_idx - s_min) / (s_max - s_min) - FLOOR
+        o_idx = o_idx if o_idx >= self.obs_threshold else FLOOR
+        o_out = FLOOR
+        if outside.size:
+            j = int(np.argmax(outside))
+            j = j if j < lo else j + (hi - lo)
+            s_out = float(self._refs[j].astype(np.float64) @ q64)
+            o_out = (s_out - s_min) / (s_max - s_min) - FLOOR
+            o_out = o_out if o_out >= self.obs_threshold else FLOOR
+        return float(np.log(o_idx) / np.log(o_out))
+
+    def match(self, query_descriptor) -> tuple[int, float]:
+        """Return ``(best_index, quality)`` for one flattened query descriptor."""
+        q64, sims = self._prepare(query_descriptor)
+        best = int(np.argmax(sims))
+        s_min = float(self._refs[int(np.argmin(sims))].astype(np.float64) @ q64)
+        return best, self._quality(q64, sims, best, s_min)
+
+    def candidates(self, query_descriptor, top_k: int = 5) -> list[Candidate]:
+        """Return the ``top_k`` best references, best first, each with its own quality.
+
+        A candidate's quality is its score's log ratio to the best score outside its own
+        window; candidate 0 equals :meth:`match`.
+        """
+        q64, sims = self._prepare(query_descriptor)
+        s_min = float(self._refs[int(np.argmin(sims))].astype(np.float64) @ q64)
+        k = max(1, min(int(top_k), sims.shape[0]))
+        top = np.argpartition(-sims, k - 1)[:k] if k < sims.shape[0] else np.arange(k)
+        top = top[np.lexsort((top, -sims[top]))]
+        return [Candidate(int(i), float(sims[i]), self._quality(q64, sims, int(i), s_min))
+                for i in top]
+
+    def match_batch(self, query_descriptors) -> tuple[np.ndarray, np.ndarray]:
+        """Match (M, D) queries; returns best indices (M,) and qualities (M,)."""
+        queries = np.asarray(query_descriptors, dtype=np.float32)
+        out_best = np.empty(queries.shape[0], dtype=np.int64)
+        out_q = np.empty(queries.shape[0], dtype=np.float64)
+        for i, q in enumerate(queries):
+            out_best[i], out_q[i] = self.match(q)
+        return out_best, out_q
+
+    def topk_batch(self, query_descriptors, k: int) -> np.ndarray:
+        """Return (M, k) indices of the k most similar references per query, best first."""
+        queries = np.asarray(query_descriptors, dtype=np.float32)
+        norms = np.maximum(np.linalg.norm(queries, axis=1, keepdims=True), _EPS)
+        sims = (queries / norms) @ self._refs.T
+        k = min(int(k), sims.shape[1])
+        return np.argsort(-sims, axis=1, kind='stable')[:, :k]

@@ -1,0 +1,132 @@
+"""The method assembled over a reference database: calibration and recognition.
+
+These are the functions that the offline CLI and the ROS nodes share, so both produce the
+same masks and the same matches for the same input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fmap_vpr.calibration import calibrate
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.errors import FmapVprError
+from fmap_vpr.mask import FeatureMask
+from fmap_vpr.matching import Matcher
+from fmap_vpr.pooling import flatten_descriptors
+from fmap_vpr.triplets import draw_negatives, nearest_references
+
+MIN_CALIBRATION_PAIRS = 2
+
+
+def nearest_reference(positions, db: ReferenceDatabase) -> np.ndarray:
+    """Return the index of the nearest DB reference for each position (T, 3)."""
+    if not db.has_positions:
+        raise FmapVprError('the reference database has no positions')
+    p = np.asarray(positions, dtype=np.float64)
+    if p.ndim == 1:
+        p = p[None]
+    if p.shape[1] == 2:
+        p = np.column_stack([p, np.zeros(len(p))])
+    return nearest_references(p, db.positions)
+
+
+def calibrate_against_database(query_pooled, true_indices, db: ReferenceDatabase, *,
+                               seed: int = 0, delta: float = 0.1,
+                               delta_mode: str = 'absolute', exclusion: int | None = None,
+                               exclusion_m: float | None = None, num_negatives: int = 1,
+                               negative_candidates=None, stop_rule: str = 'reference',
+                               vote_rule: str = 'max_remaining', vote_fraction: float = 0.66,
+                               pair_stamps=None) -> FeatureMask:
+    """Calibrate a mask from query frames (T, C, 5) and their true DB references (T,).
+
+    Negatives are drawn (seeded) from the DB outside each true reference's neighbourhood:
+    ``exclusion`` reference indices (default: 10% of the DB, at least 1) and, when given and
+    the DB has positions, ``exclusion_m`` metres.
+    """
+    q = np.asarray(query_pooled, dtype=np.float32)
+    true_indices = np.asarray(true_indices, dtype=np.int64)
+    if q.ndim != 3 or q.shape[1:] != db.descriptors.shape[1:]:
+        raise FmapVprError(f'calibration descriptors {q.shape} do not fit the database '
+                           f'(N, {db.num_maps}, 5)')
+    if q.shape[0] < MIN_CALIBRATION_PAIRS:
+        raise FmapVprError(f'too few calibration frames: {q.shape[0]} '
+                           f'(need at least {MIN_CALIBRATION_PAIRS})')
+    if true_indices.shape != (q.shape[0],):
+        raise FmapVprError('need one true reference index per calibration frame')
+    if exclusion is None:
+        exclusion = max(1, len(db) // 10)
+    neg = draw_negatives(true_indices, len(db), exclusion, seed=seed,
+                         num_negatives=num_negatives, candidates=negative_candidates,
+                         reference_positions=db.positions if db.has_positions else None,
+                         exclusion_m=exclusion_m)
+    result = calibrate(q, db.descriptors[true_indices], db.descriptors[neg], delta,
+                       delta_mode=delta_mode, stop_rule=stop_rule, vote_rule=vote_rule,
+                       vote_fraction=vote_fraction)
+    params = dict(result.params, seed=int(seed), exclusion=int(exclusion),
+                  exclusion_m=exclusion_m, true_indices=[int(i) for i in true_indices],
+                  negative_indices=np.asarray(neg).tolist())
+    stamps = [] if pair_stamps is None else [float(s) for s in pair_stamps]
+    return FeatureMask(db.backbone, db.layer, db.num_maps, result.kept,
+                       result.removal_counts, params, stamps)
+
+
+@dataclass(frozen=True)
+class PlaceCandidate:
+    """A candidate place for one query frame."""
+
+    index: int
+    similarity: float
+    quality: float
+    accepted: bool
+    position: tuple[float, float, float] | None
+
+
+class PlaceRecognizer:
+    """Matches pooled query descriptors against a DB, with a swappable feature mask."""
+
+    def __init__(self, db: ReferenceDatabase, window: int, mask: FeatureMask | None = None,
+                 top_k: int = 5, threshold: float = 0.1) -> None:
+        """Prepare the matcher for ``db`` with ``mask`` (None = all maps)."""
+        self.db = db
+        self.window = int(window)
+        self.top_k = int(top_k)
+        self.threshold = float(threshold)
+        self.mask: FeatureMask | None = None
+        self._matcher: Matcher | None = None
+        self.set_mask(mask)
+
+    @property
+    def kept(self) -> np.ndarray:
+        """Return the indices of the maps in use."""
+        return (np.arange(self.db.num_maps) if self.mask is None else self.mask.kept)
+
+    def set_mask(self, mask: FeatureMask | None) -> None:
+        """Use ``mask`` from now on; if it does not fit, raise and keep the old one."""
+        if mask is not None:
+            mask.check_compatible(self.db.backbone, self.db.layer, self.db.num_maps)
+        kept = np.arange(self.db.num_maps) if mask is None else mask.kept
+        self._matcher = Matcher(flatten_descriptors(self.db.descriptors, kept), self.window)
+        self.mask = mask
+
+    def describe_query(self, pooled) -> np.ndarray:
+        """Flatten one (C, 5) pooled query with the current mask."""
+        pooled = np.asarray(pooled)
+        if pooled.shape != self.db.descriptors.shape[1:]:
+            raise FmapVprError(f'query descriptor {pooled.shape} does not fit the DB '
+                               f'({self.db.num_maps}, 5)')
+        return flatten_descriptors(pooled, self.kept)
+
+    def match(self, pooled) -> tuple[int, float]:
+        """Return ``(best_index, quality)`` for one pooled query (C, 5)."""
+        return self._matcher.match(self.describe_query(pooled))
+
+    def recognise(self, pooled) -> list[PlaceCandidate]:
+        """Return the top-K candidate places, best first."""
+        cands = self._matcher.candidates(self.describe_query(pooled), self.top_k)
+        pos = self.db.positions if self.db.has_positions else None
+        return [PlaceCandidate(c.index, c.similarity, c.quality, c.quality <= self.threshold,
+                               None if pos is None else tuple(float(v) for v in pos[c.index]))
+                for c in cands]

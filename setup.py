@@ -1,0 +1,33 @@
+"""Setup for the fmap_vpr ament_python package."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'fmap_vpr'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml') + glob('config/*.xml')),
+    ],
+    package_data={package_name: ['data/*.xml', 'data/*.yaml']},
+    install_requires=['setuptools', 'numpy', 'torch', 'opencv-python-headless', 'pyyaml'],
+    zip_safe=True,
+    maintainer='fmap_vpr developers',
+    maintainer_email='fmap-vpr@example.org',
+    description='Visual place recognition with Feature Map Filtering (ACRA 2018) for ROS 2.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'fmap-vpr = fmap_vpr.cli:main',
+            'calibration_node = fmap_vpr.ros.calibration_node:main',
+            'recognition_node = fmap_vpr.ros.recognition_node:main',
+        ],
+    },
+)

@@ -1,0 +1,85 @@
+import json
+
+import numpy as np
+import pytest
+
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
+from fmap_vpr.mask import FeatureMask
+
+
+def make_db(n=6, c=8, positions=True):
+    rng = np.random.default_rng(0)
+    return ReferenceDatabase(rng.random((n, c, 5)), {'backbone': 'mobilenet_v2',
+                                                     'layer': 'features.7'},
+                             stamps=np.arange(n) * 0.1, indices=np.arange(n) + 100,
+                             positions=rng.random((n, 3)) if positions else None)
+
+
+def test_database_round_trip(tmp_path):
+    db = make_db()
+    db.save(tmp_path / 'db.npz')
+    back = ReferenceDatabase.load(tmp_path / 'db.npz', 'mobilenet_v2', 'features.7')
+    np.testing.assert_array_equal(back.descriptors, db.descriptors)
+    np.testing.assert_array_equal(back.indices, db.indices)
+    np.testing.assert_allclose(back.positions, db.positions)
+    assert back.has_positions and back.num_maps == 8 and back.frame_id == 'route'
+    assert not list(tmp_path.glob('.*tmp'))  # no temp file left behind
+
+
+def test_database_checks(tmp_path):
+    make_db(positions=False).save(tmp_path / 'db.npz')
+    with pytest.raises(DatabaseMismatchError, match='layer'):
+        ReferenceDatabase.load(tmp_path / 'db.npz', layer='features.11.conv.0')
+    with pytest.raises(DatabaseMismatchError, match='backbone'):
+        ReferenceDatabase.load(tmp_path / 'db.npz', backbone='alexnet')
+    with pytest.raises(FmapVprError, match='does not exist'):
+        ReferenceDatabase.load(tmp_path / 'nope.npz')
+    (tmp_path / 'junk.npz').write_bytes(b'not a zip')
+    with pytest.raises(FmapVprError, match='not a reference database'):
+        ReferenceDatabase.load(tmp_path / 'junk.npz')
+    assert not ReferenceDatabase.load(tmp_path / 'db.npz').has_positions
+
+
+def test_failed_save_keeps_old_file(tmp_path, monkeypatch):
+    db = make_db()
+    path = db.save(tmp_path / 'db.npz')
+    before = path.read_bytes()
+
+    def boom(*args, **kwargs):
+        raise OSError('disk full')
+    monkeypatch.setattr(np, 'savez', boom)
+    with pytest.raises(OSError):
+        db.save(path)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['db.npz']
+
+
+@pytest.mark.parametrize('suffix', ['.yaml', '.json'])
+def test_mask_round_trip(tmp_path, suffix):
+    mask = FeatureMask('mobilenet_v2', 'features.7', 10, [7, 1, 3],
+                       removal_counts=np.arange(10), params={'delta': 0.1},
+                       pair_stamps=[1.5, 2.5])
+    mask.save(tmp_path / f'mask{suffix}')
+    back = FeatureMask.load(tmp_path / f'mask{suffix}')
+    assert back.kept.tolist() == [1, 3, 7]
+    assert back.as_bool().tolist() == [i in (1, 3, 7) for i in range(10)]
+    assert back.label == 'mobilenet_v2/features.7'
+    assert back.removal_counts.tolist() == list(range(10))
+    assert back.params == {'delta': 0.1} and back.pair_stamps == [1.5, 2.5]
+    if suffix == '.json':
+        assert json.loads((tmp_path / 'mask.json').read_text())['kept'] == [1, 3, 7]
+
+
+def test_mask_errors(tmp_path):
+    with pytest.raises(FmapVprError):
+        FeatureMask('b', 'l', 4, [4])
+    with pytest.raises(FmapVprError):
+        FeatureMask('b', 'l', 4, [])
+    m = FeatureMask.from_flags('b', 'l', [0, 1, 1, 0])
+    assert m.kept.tolist() == [1, 2]
+    with pytest.raises(FmapVprError, match='has 5 maps'):
+        m.check_compatible('b', 'l', 5)
+    (tmp_path / 'bad.yaml').write_text('just: text\n')
+    with pytest.raises(FmapVprError, match='not a feature-mask'):
+        FeatureMask.load(tmp_path / 'bad.yaml')

@@ -6,6 +6,7 @@ import argparse
 import importlib
 import json
 import sys
+
 import numpy as np
 
 from fmap_vpr.errors import FmapVprError

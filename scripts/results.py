@@ -36,8 +36,8 @@ DATASETS = {
                             'corridor/ground_truth.csv'),
 }
 LAYERS = {
-    'mobilenet_v2': ['features.4', 'features.7', 'features.11.conv.0', 'features.14'],
-    'efficientnet_lite0': None,  # the four conv aliases of the registry
+    'mobilenet_v2': None,
+    'efficientnet_lite0': None,
 }
 SCALE_FREE_DELTA = 1.0
 
@@ -47,7 +47,7 @@ def layers_for(backbone: str) -> list[str]:
     if LAYERS.get(backbone):
         return LAYERS[backbone]
     spec = get_spec(backbone)
-    aliases = [a for a in ('conv2', 'conv3', 'conv4', 'conv5') if a in spec.aliases]
+    aliases = [a for a in ('conv2', 'conv3', 'conv4', 'conv5') if a in spec.aliases]  # as the paper
     return [spec.aliases[a] for a in aliases]
 
 

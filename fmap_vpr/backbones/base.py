@@ -1,0 +1,63 @@
+"""Common base of the torch backbones: truncated forward pass along a module path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from fmap_vpr.backbones.registry import BackboneSpec
+from fmap_vpr.errors import FmapVprError
+
+
+def run_path(module: nn.Module, x: torch.Tensor, parts: list[str]) -> torch.Tensor:
+    """Run ``module`` on ``x`` but stop at the submodule ``parts`` (a split module path).
+
+    Sequential containers run their children up to the named one and recurse into it;
+    other modules must implement ``run_to(x, parts)``. Nothing after the tap is computed.
+    """
+    if not parts:
+        return module(x)
+    if isinstance(module, nn.Sequential):
+        index = int(parts[0])
+        for i in range(index):
+            x = module[i](x)
+        return run_path(module[index], x, parts[1:])
+    run_to = getattr(module, 'run_to', None)
+    if run_to is None:
+        raise FmapVprError(f'cannot tap inside {type(module).__name__} at {".".join(parts)}')
+    return run_to(x, parts)
+
+
+class Backbone(nn.Module):
+    """A feature extractor network that can stop at a named layer."""
+
+    spec: BackboneSpec
+
+    def __init__(self, spec: BackboneSpec | None = None) -> None:
+        super().__init__()
+        if spec is not None:
+            self.spec = spec
+        self.has_classifier = self.spec.has_classifier
+        self.weights_path: Path | None = None
+
+    def forward_to(self, x: torch.Tensor, layer: str) -> torch.Tensor:
+        """Activations of canonical ``layer`` for the normalised input batch ``x``."""
+        if layer not in self.spec.layers:
+            raise FmapVprError(f'{self.spec.name} has no layer {layer!r}')
+        return run_path(self, x, layer.split('.'))
+
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        """Full forward pass to the classifier output."""
+        raise NotImplementedError
+
+    def classify(self, x: torch.Tensor) -> torch.Tensor:
+        """Classifier outputs for the normalised batch ``x`` (FmapVprError without a head)."""
+        if not self.has_classifier:
+            raise FmapVprError(f'{self.spec.name}: these weights have no classifier head')
+        return self.logits(x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Compute :meth:`logits`."""
+        return self.logits(x)

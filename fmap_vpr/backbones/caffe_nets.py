@@ -1,0 +1,163 @@
+"""Named Caffe backbones: HybridNet, AMOSNet (Chen et al. 2017) and BVLC AlexNet.
+
+Their weights are user files converted with :func:`fmap_vpr.backbones.caffe_import.
+convert_caffe` (``fmap-vpr convert-caffe``); the converted file carries its own prototxt,
+which defines the network. On load the tapped layers and their channel counts are
+checked against this registry. The built-in prototxts below are only used to build
+randomly initialised networks of the right shape (tests, timing): the BVLC AlexNet one is
+the standard deploy net, the HybridNet/AMOSNet one a reconstruction (CaffeNet conv1-5 plus
+conv6, 384/384/256/256 maps for conv3..conv6).
+
+Preprocessing (Caffe): BGR, 0..255, minus the per-channel mean stored in the converted
+file (``--mean``), or the ImageNet BGR mean (104, 117, 123) when none was given; 227x227.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from fmap_vpr.backbones.base import Backbone
+from fmap_vpr.backbones.caffe_import import CaffeNet
+from fmap_vpr.backbones.registry import CAFFE_NORM, BackboneSpec, register
+from fmap_vpr.errors import FmapVprError, WeightsError
+
+
+def _conv(name: str, bottom: str, num: int, kernel: int, stride: int = 1, pad: int = 0,
+          group: int = 1) -> str:
+    return (f'layer {{ name: "{name}" type: "Convolution" bottom: "{bottom}" top: "{name}"\n'
+            f'  convolution_param {{ num_output: {num} kernel_size: {kernel} stride: {stride}'
+            f' pad: {pad} group: {group} }} }}\n')
+
+
+def _simple(name: str, ltype: str, bottom: str, top: str, params: str = '') -> str:
+    return (f'layer {{ name: "{name}" type: "{ltype}" bottom: "{bottom}" top: "{top}" '
+            f'{params} }}\n')
+
+
+def _lrn(name: str, blob: str) -> str:
+    return _simple(name, 'LRN', blob, name,
+                   'lrn_param { local_size: 5 alpha: 0.0001 beta: 0.75 }')
+
+
+def _pool(name: str, blob: str) -> str:
+    return _simple(name, 'Pooling', blob, name,
+                   'pooling_param { pool: MAX kernel_size: 3 stride: 2 }')
+
+
+def _fc(name: str, bottom: str, num: int) -> str:
+    return (f'layer {{ name: "{name}" type: "InnerProduct" bottom: "{bottom}" top: "{name}"'
+            f' inner_product_param {{ num_output: {num} }} }}\n')
+
+
+def _header(name: str) -> str:
+    return (f'name: "{name}"\nlayer {{ name: "data" type: "Input" top: "data"\n'
+            '  input_param { shape { dim: 1 dim: 3 dim: 227 dim: 227 } } }\n')
+
+
+def _relu(i, blob):
+    return _simple(f'relu{i}', 'ReLU', blob, blob)
+
+
+BVLC_ALEXNET_PROTOTXT = (
+    _header('AlexNet')
+    + _conv('conv1', 'data', 96, 11, 4) + _relu(1, 'conv1') + _lrn('norm1', 'conv1')
+    + _pool('pool1', 'norm1')
+    + _conv('conv2', 'pool1', 256, 5, pad=2, group=2) + _relu(2, 'conv2')
+    + _lrn('norm2', 'conv2') + _pool('pool2', 'norm2')
+    + _conv('conv3', 'pool2', 384, 3, pad=1) + _relu(3, 'conv3')
+    + _conv('conv4', 'conv3', 384, 3, pad=1, group=2) + _relu(4, 'conv4')
+    + _conv('conv5', 'conv4', 256, 3, pad=1, group=2) + _relu(5, 'conv5')
+    + _pool('pool5', 'conv5')
+    + _fc('fc6', 'pool5', 4096) + _relu(6, 'fc6') + _simple('drop6', 'Dropout', 'fc6', 'fc6')
+    + _fc('fc7', 'fc6', 4096) + _relu(7, 'fc7') + _simple('drop7', 'Dropout', 'fc7', 'fc7')
+    + _fc('fc8', 'fc7', 1000) + _simple('prob', 'Softmax', 'fc8', 'prob'))
+
+HYBRIDNET_PROTOTXT = (
+    _header('HybridNet')
+    + _conv('conv1', 'data', 96, 11, 4) + _relu(1, 'conv1') + _pool('pool1', 'conv1')
+    + _lrn('norm1', 'pool1')
+    + _conv('conv2', 'norm1', 256, 5, pad=2, group=2) + _relu(2, 'conv2')
+    + _pool('pool2', 'conv2') + _lrn('norm2', 'pool2')
+    + _conv('conv3', 'norm2', 384, 3, pad=1) + _relu(3, 'conv3')
+    + _conv('conv4', 'conv3', 384, 3, pad=1, group=2) + _relu(4, 'conv4')
+    + _conv('conv5', 'conv4', 256, 3, pad=1, group=2) + _relu(5, 'conv5')
+    + _conv('conv6', 'conv5', 256, 3, pad=1, group=2) + _relu(6, 'conv6')
+    + _pool('pool6', 'conv6')
+    + _fc('fc7_new', 'pool6', 4096) + _relu(7, 'fc7_new')
+    + _simple('drop7', 'Dropout', 'fc7_new', 'fc7_new')
+    + _fc('fc8_new', 'fc7_new', 2543) + _simple('prob', 'Softmax', 'fc8_new', 'prob'))
+
+_HYBRID_LAYERS = {'relu3': 384, 'relu4': 384, 'relu5': 256, 'relu6': 256}
+_HYBRID_ALIASES = {'conv3': 'relu3', 'conv4': 'relu4', 'conv5': 'relu5', 'conv6': 'relu6'}
+# Canonical tap -> candidates in the converted network: a layer name, else a blob name
+# (the blob's last writer, i.e. after its in-place ReLU, as Caffe/MATLAB report it).
+_HYBRID_TAPS = {f'relu{i}': (f'relu{i}', f'blob:conv{i}') for i in range(3, 7)}
+
+_CONVERT_HINT = ('convert the Caffe model with `fmap-vpr convert-caffe --prototxt '
+                 'deploy.prototxt --caffemodel MODEL.caffemodel --out {name}.pt` and pass '
+                 'weights={name}.pt (or put {name}.pt in $FMAP_VPR_WEIGHTS_DIR)')
+
+for _name, _cite in (('hybridnet', 'HybridNet (Chen et al. 2017, places + ImageNet)'),
+                     ('amosnet', 'AMOSNet (Chen et al. 2017, SPED places)')):
+    register(BackboneSpec(
+        name=_name, input_size=(227, 227), layers=dict(_HYBRID_LAYERS),
+        aliases=dict(_HYBRID_ALIASES), default_layer='relu3', normalisation=CAFFE_NORM,
+        weights=f'{_cite}: user-supplied Caffe model, ' + _CONVERT_HINT.format(name=_name),
+        family='caffe',
+        notes='Taps are conv3..conv6 after their ReLU (relu3..relu6), as the reference.',
+        extra={'taps': dict(_HYBRID_TAPS), 'prototxt': HYBRIDNET_PROTOTXT}))
+
+register(BackboneSpec(
+    name='bvlc_alexnet', input_size=(227, 227),
+    layers={'conv1': 96, 'relu1': 96, 'conv2': 256, 'relu2': 256, 'conv3': 384,
+            'relu3': 384, 'conv4': 384, 'relu4': 384, 'conv5': 256, 'relu5': 256},
+    aliases={}, default_layer='conv2', normalisation=CAFFE_NORM,
+    weights='BVLC Caffe AlexNet (bvlc_alexnet.caffemodel), '
+            + _CONVERT_HINT.format(name='bvlc_alexnet'),
+    family='caffe',
+    notes='The paper\'s AlexNet (MATLAB alexnet). convN = before ReLU, reluN = after. '
+          'Reference taps: conv2 (before ReLU), relu3, relu4, relu5.',
+    extra={'taps': {n: (n,) for n in ('conv1', 'relu1', 'conv2', 'relu2', 'conv3',
+                                      'relu3', 'conv4', 'relu4', 'conv5', 'relu5')},
+           'prototxt': BVLC_ALEXNET_PROTOTXT}))
+
+
+class CaffeBackbone(Backbone):
+    """A named backbone backed by an imported Caffe network."""
+
+    def __init__(self, spec: BackboneSpec, net: CaffeNet, source: str = 'network') -> None:
+        super().__init__(spec)
+        self.net = net
+        self.taps: dict[str, str] = {}
+        problems = []
+        for layer, channels in spec.layers.items():
+            found = None
+            for candidate in spec.extra['taps'][layer]:
+                try:
+                    found = net.resolve_tap(candidate)
+                    break
+                except FmapVprError:
+                    continue
+            if found is None:
+                problems.append(f'no layer {" or ".join(spec.extra["taps"][layer])} '
+                                f'(for {layer})')
+                continue
+            shape = net.output_shape(found)
+            if len(shape) != 3 or shape[0] != channels:
+                problems.append(f'{layer} ({found}) has {shape[0]} channels, '
+                                f'{spec.name} needs {channels}')
+                continue
+            self.taps[layer] = found
+        if problems:
+            raise WeightsError(f'{source} is not a {spec.name} network: ' + '; '.join(problems))
+        self.mean_bgr = getattr(net, 'mean_bgr', None)
+
+    def forward_to(self, x: torch.Tensor, layer: str) -> torch.Tensor:
+        """Activations of canonical ``layer``; the network stops there."""
+        if layer not in self.taps:
+            raise FmapVprError(f'{self.spec.name} has no layer {layer!r}')
+        return self.net(x, stop=self.taps[layer])
+
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        """Output of the last layer (probabilities if the prototxt ends in Softmax)."""
+        return self.net(x)

@@ -1,0 +1,14 @@
+"""Dataset to rosbag2 converters, a bag reader and an in-process bag player.
+
+Public API: :func:`read_bag_frames`, :class:`Frame`, :func:`bag_info`, :class:`BagPlayer`
+(import it from :mod:`fmap_vpr.bags.player`; it needs rclpy), :func:`convert` with
+:class:`ConvertOptions` and the dataset sources in :mod:`fmap_vpr.bags.sources`,
+:mod:`fmap_vpr.bags.robotcar` and :mod:`fmap_vpr.bags.stlucia`.
+"""
+
+from fmap_vpr.bags.convert import ConvertOptions, ConvertStats, convert
+from fmap_vpr.bags.reader import BagError, Frame, bag_info, read_bag_frames
+from fmap_vpr.bags.sources import Selection
+
+__all__ = ['BagError', 'ConvertOptions', 'ConvertStats', 'Frame', 'Selection', 'bag_info',
+           'convert', 'read_bag_frames']

@@ -1,0 +1,199 @@
+"""Convert a dataset :class:`~fmap_vpr.bags.sources.Source` into a rosbag2 bag (streaming).
+
+Topics: images on ``/camera/image_raw`` (``sensor_msgs/Image`` rgb8) or, compressed,
+``/camera/image_raw/compressed`` (``sensor_msgs/CompressedImage``); ``/gps/fix``
+(``sensor_msgs/NavSatFix``) when the dataset has GPS; ``/ground_truth/pose``
+(``geometry_msgs/PoseStamped``) in frame ``route`` (x = frame index) or ``map`` (local metres).
+Every message's bag time equals its header stamp. Memory stays constant: one image at a time.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from fmap_vpr.bags import messages as m
+from fmap_vpr.bags.sources import GpsFix, Selection, Source, SourceFrame
+from fmap_vpr.bags.writer import BagWriter
+from fmap_vpr.errors import FmapVprError
+
+IMAGE_FORMATS = ('raw', 'jpeg', 'png')
+
+
+@dataclass
+class ConvertOptions:
+    """How to write the bag (see ``fmap-vpr convert --help``)."""
+
+    storage: str = 'mcap'
+    image_format: str = 'raw'
+    jpeg_quality: int = 90
+    image_topic: str | None = None
+    selection: Selection = field(default_factory=Selection)
+    crop: tuple[int, int, int, int] | None = None
+    resize: tuple[int, int] | None = None
+    compress: bool = False
+    overwrite: bool = False
+    progress: bool = True
+
+
+@dataclass
+class ConvertStats:
+    """What a conversion wrote."""
+
+    path: Path
+    frames: int = 0
+    gps: int = 0
+    poses: int = 0
+    seconds: float = 0.0
+    bytes: int = 0
+    topics: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def fps(self) -> float:
+        """Frames converted per second of wall time."""
+        return self.frames / self.seconds if self.seconds > 0 else math.inf
+
+
+def parse_crop(text: str) -> tuple[int, int, int, int]:
+    """Parse ``X,Y,W,H`` (pixels of the source image)."""
+    try:
+        x, y, w, h = (int(v) for v in text.split(','))
+    except ValueError:
+        raise FmapVprError(f'--crop expects X,Y,W,H in pixels, got {text!r}') from None
+    if x < 0 or y < 0 or w <= 0 or h <= 0:
+        raise FmapVprError(f'--crop {text!r}: need x, y >= 0 and w, h > 0')
+    return x, y, w, h
+
+
+def parse_resize(text: str) -> tuple[int, int]:
+    """Parse ``WxH`` (output pixels)."""
+    try:
+        w, h = (int(v) for v in text.lower().split('x'))
+    except ValueError:
+        raise FmapVprError(f'--resize expects WIDTHxHEIGHT, got {text!r}') from None
+    if w <= 0 or h <= 0:
+        raise FmapVprError(f'--resize {text!r}: width and height must be positive')
+    return w, h
+
+
+def process_image(rgb: np.ndarray, crop: tuple[int, int, int, int] | None,
+                  resize: tuple[int, int] | None) -> np.ndarray:
+    """Crop (``x, y, w, h``) then resize (``w, h``, area interpolation when shrinking)."""
+    if crop is not None:
+        x, y, w, h = crop
+        if x + w > rgb.shape[1] or y + h > rgb.shape[0]:
+            raise FmapVprError(f'--crop {crop} exceeds the {rgb.shape[1]}x{rgb.shape[0]} image')
+        rgb = rgb[y:y + h, x:x + w]
+    if resize is not None and (rgb.shape[1], rgb.shape[0]) != tuple(resize):
+        shrink = resize[0] * resize[1] < rgb.shape[0] * rgb.shape[1]
+        rgb = cv2.resize(rgb, resize, interpolation=cv2.INTER_AREA if shrink
+                         else cv2.INTER_LINEAR)
+    return np.ascontiguousarray(rgb)
+
+
+def _selected_count(n: int, sel: Selection) -> int:
+    stop = n if sel.end is None else min(n, sel.end)
+    return len(range(sel.start, stop, sel.skip))
+
+
+def _span(source: Source, sel: Selection) -> tuple[int, int]:
+    """First and last stamp of the selected frames (loaders are not called)."""
+    stamps = [f.stamp_ns for f in source.frames(sel)]
+    if not stamps:
+        raise FmapVprError(f'no frames selected from {source.path}')
+    return stamps[0], stamps[-1]
+
+
+def _events(source: Source, sel: Selection) -> Iterator[tuple[int, int, SourceFrame | GpsFix]]:
+    """Frames and separate GPS fixes merged in stamp order (frames first on ties)."""
+    frames = ((f.stamp_ns, 0, f) for f in source.frames(sel))
+    if not source.has_gps or type(source).gps_fixes is Source.gps_fixes:
+        yield from frames
+        return
+    t0, t1 = _span(source, sel)
+    yield from heapq.merge(frames, ((g.stamp_ns, 1, g) for g in source.gps_fixes(t0, t1)),
+                           key=lambda e: (e[0], e[1]))
+
+
+def convert(source: Source, out: str | os.PathLike, options: ConvertOptions | None = None
+            ) -> ConvertStats:
+    """Write ``source`` to the bag folder ``out``; returns counts, wall time and size."""
+    opts = options or ConvertOptions()
+    if opts.image_format not in IMAGE_FORMATS:
+        raise FmapVprError(f'unknown image format {opts.image_format!r} '
+                           f'(one of {", ".join(IMAGE_FORMATS)})')
+    out = Path(out)
+    compressed = opts.image_format != 'raw'
+    image_topic = opts.image_topic or (m.COMPRESSED_TOPIC if compressed else m.IMAGE_TOPIC)
+    image_type = m.COMPRESSED_IMAGE if compressed else m.IMAGE
+    stats = ConvertStats(out)
+    t_start = time.perf_counter()
+    total = _selected_count(len(source), opts.selection)
+    with BagWriter(out, storage=opts.storage, compress=opts.compress,
+                   overwrite=opts.overwrite) as bag:
+        stats.topics[image_topic] = image_type
+        bag.add_topic(image_topic, image_type)
+        if source.has_gps:
+            stats.topics[m.GPS_TOPIC] = m.NAVSAT_FIX
+            bag.add_topic(m.GPS_TOPIC, m.NAVSAT_FIX)
+        if source.has_pose:
+            stats.topics[m.POSE_TOPIC] = m.POSE_STAMPED
+            bag.add_topic(m.POSE_TOPIC, m.POSE_STAMPED)
+        custom = {'kind': source.kind, 'source': str(source.path),
+                  'pose_frame': source.pose_frame, **source.custom,
+                  'options': json.dumps({k: v for k, v in asdict(opts).items()
+                                         if k not in ('overwrite', 'progress')})}
+        for key, value in custom.items():
+            bag.set_custom_data(f'fmap_vpr.{key}', str(value))
+        last = -1
+        with tqdm(total=total, unit='frame', desc=f'convert {source.kind}',
+                  disable=not opts.progress) as bar:
+            for stamp, _, item in _events(source, opts.selection):
+                if stamp <= last and isinstance(item, SourceFrame):
+                    raise FmapVprError(f'frame {item.index} of {source.path}: timestamps are '
+                                       'not increasing')
+                last = max(last, stamp)
+                if isinstance(item, GpsFix):
+                    bag.write(m.GPS_TOPIC, stamp, m.navsat_msg(
+                        item.lat, item.lon, item.alt, stamp, sigma=item.sigma))
+                    stats.gps += 1
+                    continue
+                _write_frame(bag, item, image_topic, source, opts, stats)
+                bar.update(1)
+        if stats.frames == 0:
+            raise FmapVprError(f'no frames selected from {source.path} '
+                               f'({len(source)} in the sequence)')
+    stats.seconds = time.perf_counter() - t_start
+    stats.bytes = sum(p.stat().st_size for p in out.iterdir() if p.is_file())
+    return stats
+
+
+def _write_frame(bag: BagWriter, frame: SourceFrame, image_topic: str, source: Source,
+                 opts: ConvertOptions, stats: ConvertStats) -> None:
+    stamp = frame.stamp_ns
+    rgb = process_image(frame.load(), opts.crop, opts.resize)
+    if opts.image_format == 'raw':
+        data = m.image_msg(rgb, stamp)
+    else:
+        data = m.compressed_image_msg(rgb, stamp, opts.image_format, opts.jpeg_quality)
+    bag.write(image_topic, stamp, data)
+    stats.frames += 1
+    if frame.navsat is not None:
+        lat, lon, alt = frame.navsat
+        bag.write(m.GPS_TOPIC, stamp, m.navsat_msg(lat, lon, alt, stamp))
+        stats.gps += 1
+    if frame.position is not None and source.has_pose:
+        kwargs = {'orientation': frame.orientation} if frame.orientation is not None else {}
+        bag.write(m.POSE_TOPIC, stamp, m.pose_msg(frame.position, stamp, source.pose_frame,
+                                                  **kwargs))
+        stats.poses += 1

@@ -1,0 +1,324 @@
+"""Dataset sources: what a converter reads, one lazily loaded frame at a time.
+
+A :class:`Source` yields :class:`SourceFrame` items in sequence order, each with its index in
+the *full* sequence (so two conditions of a frame-aligned set line up whatever ``--start`` or
+``--skip`` selects), a stamp, an image loader and optional ground truth. Image folders
+(``nordland``, ``gardens-point``, ``folder``) live here; RobotCar and St Lucia have their own
+modules.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fmap_vpr.bags.geo import enu_from_latlon
+from fmap_vpr.bags.messages import MAP_FRAME, ROUTE_FRAME
+from fmap_vpr.errors import FmapVprError
+
+#: Base of synthetic stamps (s): 2001-09-09T01:46:40Z, clearly not a real recording time.
+SYNTHETIC_EPOCH_S = 1_000_000_000
+IMAGE_SUFFIXES = ('.png', '.jpg', '.jpeg', '.ppm', '.bmp', '.tif', '.tiff')
+
+
+@dataclass
+class SourceFrame:
+    """One frame of a dataset; ``load()`` returns it as RGB uint8 HxWx3."""
+
+    index: int
+    stamp_ns: int
+    load: Callable[[], np.ndarray]
+    position: tuple[float, float, float] | None = None
+    orientation: tuple[float, float, float, float] | None = None
+    navsat: tuple[float, float, float] | None = None
+
+
+@dataclass
+class GpsFix:
+    """A GPS fix of a separate GPS stream (its own timing, not one per frame)."""
+
+    stamp_ns: int
+    lat: float
+    lon: float
+    alt: float
+    sigma: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which frames to convert: ``start <= index < end`` and every ``skip``-th from start."""
+
+    start: int = 0
+    end: int | None = None
+    skip: int = 1
+
+    def __post_init__(self) -> None:
+        """Validate the bounds."""
+        if self.start < 0 or self.skip < 1 or (self.end is not None and self.end <= self.start):
+            raise FmapVprError(f'bad frame selection start={self.start} end={self.end} '
+                               f'skip={self.skip} (need 0 <= start < end, skip >= 1)')
+
+    def keep(self, index: int) -> bool:
+        """Whether frame ``index`` is selected."""
+        return (index >= self.start and (self.end is None or index < self.end)
+                and (index - self.start) % self.skip == 0)
+
+    def past_end(self, index: int) -> bool:
+        """Whether no frame at or after ``index`` can be selected."""
+        return self.end is not None and index >= self.end
+
+
+@dataclass
+class Source:
+    """Base of all dataset sources."""
+
+    kind: str
+    path: Path
+    pose_frame: str = ROUTE_FRAME
+    custom: dict[str, str] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        """Return the number of frames in the full sequence."""
+        raise NotImplementedError
+
+    def frames(self, selection: Selection) -> Iterator[SourceFrame]:
+        """Yield the selected frames in order."""
+        raise NotImplementedError
+
+    def gps_fixes(self, t0_ns: int, t1_ns: int) -> Iterator[GpsFix]:
+        """Yield the separate GPS stream's fixes with ``t0_ns <= stamp <= t1_ns`` (none here)."""
+        return iter(())
+
+    @property
+    def has_gps(self) -> bool:
+        """Whether ``/gps/fix`` is written (per-frame ``navsat`` or a separate stream)."""
+        return False
+
+    @property
+    def has_pose(self) -> bool:
+        """Whether ``/ground_truth/pose`` is written."""
+        return True
+
+
+def natural_key(name: str) -> list:
+    """Sort key comparing digit runs numerically (``img2`` before ``img10``)."""
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r'(\d+)', name)]
+
+
+def list_images(folder: Path, pattern: str | None = None) -> list[Path]:
+    """Image files of ``folder`` (optionally matching regex ``pattern``), naturally sorted."""
+    if not folder.is_dir():
+        raise FmapVprError(f'image folder {folder} does not exist')
+    rx = re.compile(pattern) if pattern else None
+    files = [p for p in folder.iterdir()
+             if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+             and (rx is None or rx.fullmatch(p.name))]
+    if not files:
+        what = f'matching {pattern!r} ' if pattern else ''
+        raise FmapVprError(f'no image files {what}in {folder}')
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """Read an image file as RGB uint8 (grey files are expanded to three channels)."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise FmapVprError(f'cannot read image {path}')
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def synthetic_stamp_ns(index: int, fps: float, epoch_s: float = SYNTHETIC_EPOCH_S) -> int:
+    """Stamp of frame ``index`` of a sequence without timestamps, at ``fps`` frames/s."""
+    if fps <= 0:
+        raise FmapVprError(f'--fps must be positive, got {fps}')
+    return int(round(epoch_s * 1e9 + index * 1e9 / fps))
+
+
+def resolve_sequence(path: Path, sequence: str | None) -> Path:
+    """Return ``path/sequence`` if a sequence is given, else ``path`` (checked)."""
+    folder = path / sequence if sequence else path
+    if not folder.is_dir():
+        raise FmapVprError(f'{folder} is not a folder')
+    return folder
+
+
+@dataclass
+class FrameAlignedFolder(Source):
+    """A sorted image folder where the n-th file is place n (pose x = n, frame ``route``)."""
+
+    files: list[Path] = field(default_factory=list)
+    fps: float = 10.0
+
+    def __len__(self) -> int:
+        """Return the number of files."""
+        return len(self.files)
+
+    def frames(self, selection: Selection) -> Iterator[SourceFrame]:
+        """Yield the selected files as frames."""
+        for index, path in enumerate(self.files):
+            if selection.past_end(index):
+                return
+            if selection.keep(index):
+                yield SourceFrame(index, synthetic_stamp_ns(index, self.fps),
+                                  lambda p=path: read_rgb(p), position=(float(index), 0.0, 0.0))
+
+
+def nordland_source(path: Path, sequence: str | None = None, fps: float = 10.0) -> Source:
+    """Nordland: a season folder of ``images-NNNNN.png`` (``path`` or ``path/sequence``)."""
+    folder = resolve_sequence(path, sequence)
+    subdirs = sorted(p.name for p in folder.iterdir() if p.is_dir())
+    files = [p for p in folder.iterdir() if re.fullmatch(r'images-\d+\.(png|jpg)', p.name)]
+    if not files:
+        hint = f' (pass --sequence, one of: {", ".join(subdirs)})' if subdirs else ''
+        raise FmapVprError(f'no Nordland frames images-NNNNN.png in {folder}{hint}')
+    files.sort(key=lambda p: natural_key(p.name))
+    return FrameAlignedFolder('nordland', folder, files=files, fps=fps,
+                              custom={'fps': str(fps), 'sequence': folder.name})
+
+
+def gardens_point_source(path: Path, sequence: str | None = None, fps: float = 1.0) -> Source:
+    """Gardens Point Walking: ``ImageNNN.jpg`` in day_left, day_right or night_right."""
+    folder = resolve_sequence(path, sequence)
+    files = [p for p in folder.iterdir() if re.fullmatch(r'Image\d+\.(jpg|png)', p.name)]
+    if not files:
+        subdirs = sorted(p.name for p in folder.iterdir() if p.is_dir())
+        hint = f' (pass --sequence, one of: {", ".join(subdirs)})' if subdirs else ''
+        raise FmapVprError(f'no Gardens Point frames ImageNNN.jpg in {folder}{hint}')
+    files.sort(key=lambda p: natural_key(p.name))
+    return FrameAlignedFolder('gardens-point', folder, files=files, fps=fps,
+                              custom={'fps': str(fps), 'sequence': folder.name})
+
+
+_COLS = {'filename': ('filename', 'file', 'image', 'name'),
+         'timestamp': ('timestamp', 'stamp', 'time', 't'),
+         'lat': ('lat', 'latitude'), 'lon': ('lon', 'lng', 'longitude'),
+         'alt': ('alt', 'altitude', 'height'), 'x': ('x',), 'y': ('y',), 'z': ('z',)}
+
+
+@dataclass
+class CsvFolder(Source):
+    """Any sorted image folder with a CSV of per-image timestamp and lat/lon or x/y."""
+
+    files: list[Path] = field(default_factory=list)
+    stamps_ns: list[int] = field(default_factory=list)
+    positions: np.ndarray | None = None
+    navsats: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        """Return the number of images."""
+        return len(self.files)
+
+    @property
+    def has_gps(self) -> bool:
+        """Whether the CSV has lat/lon."""
+        return self.navsats is not None
+
+    @property
+    def has_pose(self) -> bool:
+        """Whether the CSV has positions (lat/lon or x/y)."""
+        return self.positions is not None
+
+    def frames(self, selection: Selection) -> Iterator[SourceFrame]:
+        """Yield the selected images with their CSV row."""
+        for index, path in enumerate(self.files):
+            if selection.past_end(index):
+                return
+            if not selection.keep(index):
+                continue
+            pos = tuple(float(v) for v in self.positions[index]) if self.has_pose else None
+            nav = tuple(float(v) for v in self.navsats[index]) if self.has_gps else None
+            yield SourceFrame(index, self.stamps_ns[index], lambda p=path: read_rgb(p),
+                              position=pos, navsat=nav)
+
+
+def folder_source(path: Path, csv_path: Path | None = None, fps: float = 10.0,
+                  origin: tuple[float, float] | None = None, pattern: str | None = None
+                  ) -> Source:
+    """Any image folder (natural sort); with ``csv_path``, per-image stamps and positions.
+
+    The CSV has a header naming its columns: optional ``filename`` (else rows follow the sorted
+    images), optional ``timestamp`` (seconds), and ``lat,lon[,alt]`` or ``x,y[,z]`` (metres).
+    """
+    files = list_images(path, pattern)
+    if csv_path is None:
+        return FrameAlignedFolder('folder', path, files=files, fps=fps,
+                                  custom={'fps': str(fps)})
+    rows = _read_csv(csv_path)
+    try:
+        return _csv_source(path, files, rows, csv_path, fps, origin)
+    except ValueError as exc:
+        raise FmapVprError(f'{csv_path}: bad number ({exc})') from None
+
+
+def _csv_source(path: Path, files: list[Path], rows: dict[str, list[str]], csv_path: Path,
+                fps: float, origin: tuple[float, float] | None) -> Source:
+    """Build the CsvFolder of :func:`folder_source` (may raise ValueError on bad numbers)."""
+    if 'filename' in rows:
+        by_name = {Path(n).name: i for i, n in enumerate(rows['filename'])}
+        missing = [p.name for p in files if p.name not in by_name]
+        if missing:
+            raise FmapVprError(f'{csv_path} has no row for {len(missing)} images, e.g. '
+                               f'{missing[0]}')
+        order = [by_name[p.name] for p in files]
+    else:
+        if len(rows['_n']) != len(files):
+            raise FmapVprError(f'{csv_path} has {len(rows["_n"])} rows but {path} has '
+                               f'{len(files)} images (add a filename column to map them)')
+        order = list(range(len(files)))
+    stamps = ([int(round(float(rows['timestamp'][i]) * 1e9)) for i in order]
+              if 'timestamp' in rows else
+              [synthetic_stamp_ns(i, fps) for i in range(len(files))])
+    if any(b <= a for a, b in zip(stamps, stamps[1:])):
+        raise FmapVprError(f'timestamps in {csv_path} are not strictly increasing in image order')
+    src = CsvFolder('folder', path, files=files, stamps_ns=stamps, custom={'csv': str(csv_path)})
+    if 'lat' in rows and 'lon' in rows:
+        lat = np.array([float(rows['lat'][i]) for i in order])
+        lon = np.array([float(rows['lon'][i]) for i in order])
+        alt = (np.array([float(rows['alt'][i] or 'nan') for i in order]) if 'alt' in rows
+               else np.full(len(order), np.nan))
+        org = origin if origin is not None else (float(lat[0]), float(lon[0]))
+        src.navsats = np.stack([lat, lon, alt], axis=1)
+        alt0 = float(np.nanmin(alt)) if np.isfinite(alt).any() else 0.0
+        src.positions = enu_from_latlon(lat, lon, alt, (org[0], org[1], alt0))
+        src.pose_frame = MAP_FRAME
+        src.custom['origin'] = f'{org[0]:.8f},{org[1]:.8f},{alt0:.3f}'
+    elif 'x' in rows and 'y' in rows:
+        xyz = [[float(rows[c][i]) if c in rows else 0.0 for c in 'xyz'] for i in order]
+        src.positions = np.array(xyz, dtype=np.float64)
+        src.pose_frame = MAP_FRAME
+    elif 'timestamp' not in rows:
+        raise FmapVprError(f'{csv_path} needs timestamp, lat,lon or x,y columns')
+    else:
+        src.positions = np.array([[float(i), 0.0, 0.0] for i in range(len(files))])
+    return src
+
+
+def _read_csv(path: Path) -> dict[str, list[str]]:
+    """Columns of a CSV with a header, keyed by canonical name (see ``_COLS``)."""
+    if not path.is_file():
+        raise FmapVprError(f'CSV file {path} does not exist')
+    with open(path, newline='', encoding='utf-8') as f:
+        reader = csv.reader(f)
+        try:
+            header = [h.strip().lower() for h in next(reader)]
+        except StopIteration:
+            raise FmapVprError(f'{path} is empty') from None
+        data = [row for row in reader if row and any(c.strip() for c in row)]
+    cols: dict[str, list[str]] = {'_n': [''] * len(data)}
+    for key, names in _COLS.items():
+        for name in names:
+            if name in header:
+                j = header.index(name)
+                try:
+                    cols[key] = [row[j].strip() for row in data]
+                except IndexError:
+                    raise FmapVprError(f'{path}: a row has fewer columns than the header') \
+                        from None
+                break
+    return cols

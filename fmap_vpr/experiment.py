@@ -1,0 +1,445 @@
+"""The replay experiment: real nodes on real topics, driven by a query bag, then scored.
+
+1. Build (or reuse) the reference database from the reference bag.
+2. Calibration phase: the query bag's first frames are played to the calibration node
+   until it publishes the mask (latched, RELIABLE + TRANSIENT_LOCAL).
+3. Recognition phase: two recognition nodes, ``/baseline`` (all maps, never sees a mask)
+   and ``/filtered`` (started after the mask, so it gets it as a late joiner), receive
+   the test frames in lock-step (each frame is published once both answered, so nothing is
+   dropped) and their ``place_match`` outputs are recorded.
+4. Scoring against the positions of the query bag, and the same figures computed offline
+   (descriptors of the same frames, the same calibration pairs) to show that they agree.
+
+Nodes run in this process (one executor) or as separate processes (``processes=True``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from fmap_vpr.errors import FmapVprError
+
+EXPERIMENT_KEY = 'fmap_vpr_experiment'
+
+
+@dataclass
+class ExperimentConfig:
+    """Parameters of a replay experiment (from a ``config/*.yaml`` params file)."""
+
+    calibration: dict = field(default_factory=dict)
+    recognition: dict = field(default_factory=dict)
+    tolerance: float = 10.0
+    test_start: int | None = None
+    test_stop: int | None = None
+    calibration_rate: float = 30.0
+    answer_timeout: float = 60.0
+
+    @classmethod
+    def from_yaml(cls, path, overrides: dict | None = None) -> ExperimentConfig:
+        """Read the node sections and the ``fmap_vpr_experiment`` section of a params file."""
+        path = Path(path)
+        if not path.is_file():
+            raise FmapVprError(f'config file {path} does not exist')
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise FmapVprError(f'{path} is not valid YAML: {exc}') from None
+
+        def section(name):
+            for key in (name, f'/{name}', '/**', '**'):
+                if isinstance(data.get(key), dict) and 'ros__parameters' in data[key]:
+                    if key in (name, f'/{name}'):
+                        return dict(data[key]['ros__parameters'])
+            return dict(data.get('/**', {}).get('ros__parameters', {}))
+
+        common = dict(data.get('/**', {}).get('ros__parameters', {}))
+        exp = section(EXPERIMENT_KEY)
+        cfg = cls(calibration={**common, **section('calibration_node')},
+                  recognition={**common, **section('recognition_node')})
+        for key in ('tolerance', 'test_start', 'test_stop', 'calibration_rate',
+                    'answer_timeout'):
+            if key in exp:
+                setattr(cfg, key, exp[key])
+        for key, value in (overrides or {}).items():
+            if value is not None:
+                setattr(cfg, key, value)
+        return cfg
+
+
+# --------------------------------------------------------------------------- database
+def build_or_load_db(reference_bag, out_dir: Path, backbone: str | None, layer: str | None,
+                     weights: str | None = None, crop=(0, 0), progress: bool = True) -> Path:
+    """Build the reference DB from a bag, or reuse ``out_dir/reference_db.npz`` if current."""
+    from fmap_vpr.bagdb import describe_bag
+    from fmap_vpr.database import ReferenceDatabase
+    from fmap_vpr.extractor import FeatureExtractor
+
+    extractor = FeatureExtractor(backbone or 'mobilenet_v2', layer or None, weights=weights,
+                                 crop=tuple(crop or (0, 0)))
+    bag = Path(reference_bag)
+    stat = [(str(p), p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(bag.rglob('*') if bag.is_dir() else [bag]) if p.is_file()]
+    key = {'bag': stat, 'extractor': extractor.metadata()}
+    db_path = out_dir / 'reference_db.npz'
+    key_path = out_dir / 'reference_db.key.json'
+    if db_path.is_file() and key_path.is_file():
+        if json.loads(key_path.read_text()) == json.loads(json.dumps(key, default=str)):
+            return db_path
+    pooled, stamps, indices, positions, frame_id = describe_bag(extractor, bag,
+                                                                progress=progress)
+    ReferenceDatabase(pooled, extractor.metadata(), stamps, indices, positions,
+                      frame_id=frame_id).save(db_path)
+    key_path.write_text(json.dumps(key, default=str))
+    return db_path
+
+
+# --------------------------------------------------------------------------- ROS plumbing
+def _ros_value(value):
+    if isinstance(value, tuple):
+        return list(value)
+    return value
+
+
+def _overrides(params: dict):
+    from rclpy.parameter import Parameter
+    return [Parameter(k, value=_ros_value(v)) for k, v in params.items()
+            if v is not None and not (isinstance(v, list) and not v)]
+
+
+def _cli_params(params: dict) -> list[str]:
+    out = []
+    for k, v in params.items():
+        if v is None or (isinstance(v, list) and not v):
+            continue
+        out += ['-p', f'{k}:={yaml.safe_dump(_ros_value(v), default_flow_style=True).strip()}'
+                .replace('\n...', '')]
+    return out
+
+
+class _Recorder:
+    """Collects decoded ``place_match`` messages per image stamp (ns)."""
+
+    def __init__(self, node, topic: str) -> None:
+        from sensor_msgs.msg import PointCloud2
+
+        from fmap_vpr.ros.qos import OUTPUT_QOS
+        self.results: dict[int, list] = {}
+        self.cond = threading.Condition()
+        self.sub = node.create_subscription(PointCloud2, topic, self._on_msg, OUTPUT_QOS)
+
+    def _on_msg(self, msg) -> None:
+        from fmap_vpr.ros.place_match import decode_place_match
+        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        hyps = decode_place_match(msg)
+        with self.cond:
+            self.results[stamp] = hyps
+            self.cond.notify_all()
+
+    def wait_for(self, stamp: int, timeout: float) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: stamp in self.results, timeout)
+
+
+def _query_messages(query_bag):
+    """Return (image connection topic, [(stamp_ns, pose_or_None bytes, image bytes, type)])."""
+    from fmap_vpr.bags import messages as m
+    from fmap_vpr.bags.reader import iter_raw, open_bag
+
+    with open_bag(query_bag) as reader:
+        conns = list(reader.connections)
+        img = [c for c in conns if c.msgtype in m.IMAGE_TYPES]
+        pose = [c for c in conns if c.msgtype == m.POSE_STAMPED]
+        if not img:
+            raise FmapVprError(f'query bag {query_bag} has no image topic')
+        img_conn = next((c for c in img if c.topic == m.IMAGE_TOPIC), img[0])
+        pose_conn = next((c for c in pose if c.topic == m.POSE_TOPIC), pose[0] if pose else None)
+        wanted = [img_conn] + ([pose_conn] if pose_conn else [])
+        frames, poses = [], {}
+        for conn, _, raw in iter_raw(reader, wanted):
+            msg = m.deserialize(raw, conn.msgtype)
+            stamp = m.stamp_ns_of(msg)
+            if conn is pose_conn:
+                poses[stamp] = bytes(raw)
+            else:
+                frames.append((stamp, bytes(raw)))
+    return img_conn.msgtype, pose_conn.topic if pose_conn else None, frames, poses
+
+
+@dataclass
+class ReplayRecord:
+    """What the nodes published during a replay."""
+
+    mask_path: Path
+    test_stamps: list[int]
+    baseline: dict
+    filtered: dict
+    calibration_s: float
+    recognition_s: float
+
+
+def run_replay(query_bag, db_path: Path, cfg: ExperimentConfig, out_dir: Path,
+               processes: bool = False, log=print) -> ReplayRecord:
+    """Play the query bag through the calibration and recognition nodes; record outputs."""
+    from fmap_vpr.ros.dds import apply_shm_profile
+    apply_shm_profile()
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+    from sensor_msgs.msg import CompressedImage, Image
+    from std_msgs.msg import UInt8MultiArray
+
+    from fmap_vpr.ros.qos import MASK_QOS, POSITION_QOS, SENSOR_QOS
+
+    image_type, pose_topic, frames, poses = _query_messages(query_bag)
+    if pose_topic is None:
+        raise FmapVprError('the query bag has no geometry_msgs/PoseStamped topic '
+                           '(/ground_truth/pose): positions are needed for calibration '
+                           'and scoring')
+    compressed = image_type.endswith('CompressedImage')
+    mask_path = out_dir / 'mask.yaml'
+    if mask_path.exists():
+        mask_path.unlink()
+    calib_params = {**cfg.calibration, 'reference_db': str(db_path),
+                    'mask_file': str(mask_path), 'position_source': 'pose',
+                    'image_type': 'compressed' if compressed else 'raw'}
+    rec_params = {**cfg.recognition, 'reference_db': str(db_path), 'mask_file': '',
+                  'image_type': 'compressed' if compressed else 'raw',
+                  'top_k': max(10, int(cfg.recognition.get('top_k', 10)))}
+    num_pairs = int(calib_params.get('num_pairs', 50))
+    stride = int(calib_params.get('stride', 10))
+    skip = int(calib_params.get('skip_frames', 0))
+    calib_end = skip + num_pairs * stride
+    test_start = calib_end if cfg.test_start is None else int(cfg.test_start)
+    test_frames = frames[test_start:cfg.test_stop]
+    if len(frames) < calib_end or not test_frames:
+        raise FmapVprError(f'the query bag has {len(frames)} images: the calibration needs '
+                           f'{calib_end} and the test section starts at {test_start}')
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=[])
+    executor = MultiThreadedExecutor(num_threads=4, context=ctx)
+    nodes, procs = [], []
+    driver = rclpy.create_node('fmap_vpr_experiment', context=ctx)
+    nodes.append(driver)
+    executor.add_node(driver)
+    msg_type = CompressedImage if compressed else Image
+    img_pub = driver.create_publisher(msg_type, '/camera/image_raw', SENSOR_QOS)
+    from geometry_msgs.msg import PoseStamped
+    pose_pub = driver.create_publisher(PoseStamped, '/ground_truth/pose', POSITION_QOS)
+    mask_event = threading.Event()
+    driver.create_subscription(UInt8MultiArray, '/feature_mask',
+                               lambda msg: mask_event.set(), MASK_QOS)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    spin.start()
+
+    def start_node(kind: str, ns: str, params: dict, remaps: list[str]):
+        remap_args = sum((['-r', r] for r in remaps), [])
+        if processes:
+            cmd = [sys.executable, '-m', f'fmap_vpr.ros.{kind}', '--ros-args',
+                   '-r', f'__ns:={ns}', *remap_args, *_cli_params(params)]
+            procs.append(subprocess.Popen(cmd, env=dict(os.environ)))
+            return None
+        if kind == 'calibration_node':
+            from fmap_vpr.ros.calibration_node import CalibrationNode as cls
+        else:
+            from fmap_vpr.ros.recognition_node import RecognitionNode as cls
+        node = cls(context=ctx, namespace=ns, parameter_overrides=_overrides(params),
+                   cli_args=['--ros-args', *remap_args])
+        nodes.append(node)
+        executor.add_node(node)
+        return node
+
+    def wait_subscribers(pub, count: int, what: str, timeout: float = 120.0):
+        deadline = time.monotonic() + timeout
+        while pub.get_subscription_count() < count:
+            if time.monotonic() > deadline:
+                raise FmapVprError(f'{what} did not come up within {timeout:.0f} s')
+            if any(p.poll() is not None for p in procs):
+                raise FmapVprError(f'a node process exited early (code '
+                                   f'{[p.poll() for p in procs]})')
+            time.sleep(0.05)
+
+    try:
+        # ---- calibration phase
+        t0 = time.monotonic()
+        start_node('calibration_node', '/', calib_params,
+                   ['image:=/camera/image_raw', 'position:=/ground_truth/pose',
+                    f'{calib_params.get("position_topic", "position")}:=/ground_truth/pose',
+                    'feature_mask:=/feature_mask'])
+        wait_subscribers(img_pub, 1, 'the calibration node')
+        wait_subscribers(pose_pub, 1, 'the calibration node')
+        time.sleep(0.5)  # let discovery settle both ways before the first frame
+        period = 1.0 / cfg.calibration_rate if cfg.calibration_rate > 0 else 0.0
+        for i, (stamp, raw) in enumerate(frames):
+            if mask_event.is_set():
+                break
+            pose_raw = poses.get(stamp)
+            if pose_raw is not None:
+                pose_pub.publish(pose_raw)
+            img_pub.publish(raw)
+            if i >= calib_end + 10 * stride:
+                break
+            time.sleep(period)
+        if not mask_event.wait(cfg.answer_timeout):
+            raise FmapVprError('the calibration node published no mask: see its log')
+        deadline = time.monotonic() + 10
+        while not mask_path.is_file() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        calibration_s = time.monotonic() - t0
+        log(f'calibration: mask received after {calibration_s:.1f} s')
+
+        # ---- recognition phase
+        t1 = time.monotonic()
+        base_rec = _Recorder(driver, '/baseline/place_match')
+        filt_rec = _Recorder(driver, '/filtered/place_match')
+        start_node('recognition_node', '/baseline', {**rec_params, 'wait_for_mask': False},
+                   ['image:=/camera/image_raw', 'feature_mask:=/baseline/no_mask'])
+        start_node('recognition_node', '/filtered', {**rec_params, 'wait_for_mask': True},
+                   ['image:=/camera/image_raw', 'feature_mask:=/feature_mask'])
+        wait_subscribers(img_pub, 3 if not processes else 3, 'the recognition nodes')
+        time.sleep(0.5)
+        stamps = []
+        for stamp, raw in test_frames:
+            for _ in range(int(cfg.answer_timeout)):
+                img_pub.publish(raw)
+                if base_rec.wait_for(stamp, 1.0) and filt_rec.wait_for(stamp, 1.0):
+                    break
+            else:
+                raise FmapVprError(f'no place_match for the frame stamped {stamp} ns within '
+                                   f'{cfg.answer_timeout:.0f} s')
+            stamps.append(stamp)
+        recognition_s = time.monotonic() - t1
+        log(f'recognition: {len(stamps)} test frames in {recognition_s:.1f} s')
+        return ReplayRecord(mask_path, stamps, base_rec.results, filt_rec.results,
+                            calibration_s, recognition_s)
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
+        rclpy.shutdown(context=ctx)
+        spin.join(5)
+
+
+# --------------------------------------------------------------------------- scoring
+def _figures_from_hypotheses(results: dict, stamps: list[int], gt_rows) -> dict:
+    from fmap_vpr.metrics import summarise
+    best = np.array([results[s][0].reference_index for s in stamps])
+    quality = np.array([results[s][0].quality for s in stamps])
+    k = min(len(results[s]) for s in stamps)
+    topk = np.array([[h.reference_index for h in results[s][:k]] for s in stamps])
+    return summarise(quality, best, gt_rows, topk if k >= 10 else None)
+
+
+def run_experiment(reference_bag, query_bag, config, out_dir, processes: bool = False,
+                   overrides: dict | None = None, plot: bool = True, log=print) -> dict:
+    """Run the whole replay experiment; returns (and writes) the JSON report."""
+    from fmap_vpr.bagdb import describe_bag
+    from fmap_vpr.database import ReferenceDatabase
+    from fmap_vpr.evaluation import plot_pr_curves, score_queries
+    from fmap_vpr.extractor import FeatureExtractor
+    from fmap_vpr.fileio import write_text_atomic
+    from fmap_vpr.groundtruth import GroundTruth
+    from fmap_vpr.mask import FeatureMask
+    from fmap_vpr.pipeline import calibrate_against_database
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = ExperimentConfig.from_yaml(config, overrides)
+    rec = cfg.recognition
+    t0 = time.monotonic()
+    db_path = build_or_load_db(reference_bag, out_dir, rec.get('backbone') or None,
+                               rec.get('layer') or None, rec.get('weights') or None,
+                               rec.get('crop') or (0, 0))
+    db = ReferenceDatabase.load(db_path)
+    if not db.has_positions:
+        raise FmapVprError('the reference bag has no positions (/ground_truth/pose or GPS)')
+    log(f'reference database: {len(db)} places x {db.num_maps} maps ({db.backbone} '
+        f'{db.layer}), {time.monotonic() - t0:.1f} s')
+    record = run_replay(query_bag, db_path, cfg, out_dir, processes=processes, log=log)
+    mask = FeatureMask.load(record.mask_path)
+
+    # Ground truth and figures of the ROS run.
+    extractor = FeatureExtractor(db.backbone, db.layer, weights=rec.get('weights') or None,
+                                 crop=tuple(db.metadata.get('crop', (0, 0))))
+    q_pooled, q_stamps, _, q_pos, _ = describe_bag(extractor, query_bag, progress=False)
+    stamp_ns = np.round(q_stamps * 1e9).astype(np.int64)
+    index_of = {int(s): i for i, s in enumerate(stamp_ns)}
+    test_idx = np.array([index_of[s] for s in record.test_stamps])
+    gt = GroundTruth.from_positions(q_pos, db.positions, float(cfg.tolerance))
+    rows = gt.matrix[test_idx]
+    ros = {'baseline': _figures_from_hypotheses(record.baseline, record.test_stamps, rows),
+           'filtered': _figures_from_hypotheses(record.filtered, record.test_stamps, rows)}
+
+    # The same frames offline: same calibration pairs (by stamp), same negatives' seed.
+    pair_idx = np.array([index_of[int(round(s * 1e9))] for s in mask.pair_stamps])
+    p = cfg.calibration
+    offline_mask = calibrate_against_database(
+        q_pooled[pair_idx], np.asarray(mask.params['true_indices']), db,
+        seed=int(p.get('seed', 0)), delta=float(p.get('delta', 0.1)),
+        delta_mode=str(p.get('delta_mode', 'absolute')),
+        exclusion=int(mask.params['exclusion']), exclusion_m=mask.params.get('exclusion_m'),
+        num_negatives=int(p.get('num_negatives', 1)),
+        negative_candidates=mask.params.get('negative_candidates'))
+    window = int(rec.get('window', 20))
+    off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window)
+    off_filt = score_queries(db.descriptors, q_pooled[test_idx], rows, offline_mask.kept,
+                             window)
+    same_best = {
+        'baseline': float(np.mean(off_base.best == [record.baseline[s][0].reference_index
+                                                    for s in record.test_stamps])),
+        'filtered': float(np.mean(off_filt.best == [record.filtered[s][0].reference_index
+                                                    for s in record.test_stamps])),
+    }
+    report = {
+        'reference_bag': str(reference_bag), 'query_bag': str(query_bag),
+        'config': str(config), 'mode': 'processes' if processes else 'in-process',
+        'backbone': db.backbone, 'layer': db.layer, 'maps_total': db.num_maps,
+        'maps_kept': int(mask.kept.size), 'num_references': len(db),
+        'num_test_queries': len(record.test_stamps), 'tolerance': cfg.tolerance,
+        'window': window, 'mask_equals_offline': bool(np.array_equal(mask.kept,
+                                                                      offline_mask.kept)),
+        'baseline': ros['baseline'], 'filtered': ros['filtered'],
+        'offline': {'baseline': off_base.figures, 'filtered': off_filt.figures,
+                    'same_best_match_fraction': same_best},
+        'timing_s': {'calibration_phase': record.calibration_s,
+                     'recognition_phase': record.recognition_s},
+    }
+    write_text_atomic(out_dir / 'experiment.json', json.dumps(report, indent=1))
+    if plot:
+        plot_pr_curves({'baseline': off_base.curve, 'filtered': off_filt.curve},
+                       out_dir / 'experiment_pr.png',
+                       f'{db.backbone} {db.layer}: {mask.kept.size}/{db.num_maps} maps')
+    return report
+
+
+def format_experiment(report: dict) -> str:
+    """Format the experiment report as a table (ROS replay vs offline)."""
+    lines = [f'{report["backbone"]} {report["layer"]}: {report["maps_kept"]}/'
+             f'{report["maps_total"]} maps kept, {report["num_test_queries"]} test queries, '
+             f'{report["num_references"]} references ({report["mode"]}); mask equals '
+             f'offline calibration: {report["mask_equals_offline"]}',
+             f'{"":22s} {"max F1":>7s} {"AUC-PR":>7s} {"R@1":>6s} {"R@100%P":>8s}']
+    for name in ('baseline', 'filtered'):
+        for src, f in (('ROS replay', report[name]), ('offline', report['offline'][name])):
+            lines.append(f'{name + " " + src:22s} {f["max_f1"]:7.3f} {f["auc_pr"]:7.3f} '
+                         f'{f["recall_at_1"]:6.3f} {f["recall_at_100p"]:8.3f}')
+    same = report['offline']['same_best_match_fraction']
+    lines.append(f'same best match as offline: baseline {same["baseline"]:.3f}, '
+                 f'filtered {same["filtered"]:.3f}')
+    return '\n'.join(lines)

@@ -1,0 +1,37 @@
+"""``fmap-vpr experiment``: the replay experiment on a reference and a query bag."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_subcommands(subparsers) -> None:
+    """Register ``experiment`` on the ``fmap-vpr`` subparsers."""
+    p = subparsers.add_parser(
+        'experiment', help='replay a query bag through the nodes and score the matches',
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument('--reference-bag', required=True, help='reference traverse (rosbag2)')
+    p.add_argument('--query-bag', required=True, help='query traverse (rosbag2)')
+    p.add_argument('--config', required=True, help='params file, e.g. config/nordland.yaml')
+    p.add_argument('--out', default='out/experiment', help='output folder')
+    p.add_argument('--processes', action='store_true',
+                   help='run the nodes as separate processes (default: in this process)')
+    p.add_argument('--tolerance', type=float, default=None,
+                   help='ground-truth tolerance (metres, or frames for route-frame bags)')
+    p.add_argument('--test-start', type=int, default=None,
+                   help='first query frame scored (default: right after calibration)')
+    p.add_argument('--test-stop', type=int, default=None, help='end of the scored section')
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    """Run the experiment and print the comparison table."""
+    from fmap_vpr.experiment import format_experiment, run_experiment
+    report = run_experiment(args.reference_bag, args.query_bag, args.config, args.out,
+                            processes=args.processes,
+                            overrides={'tolerance': args.tolerance,
+                                       'test_start': args.test_start,
+                                       'test_stop': args.test_stop})
+    print(format_experiment(report))
+    print(f'report: {args.out}/experiment.json, PR curves: {args.out}/experiment_pr.png')
+    return 0

@@ -1,0 +1,178 @@
+"""Image -> pooled conv-layer descriptors (N, C, 5) with any registered backbone."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from fmap_vpr import __version__
+from fmap_vpr.backbones import get_spec, layers_table, load_backbone, resolve_layer
+from fmap_vpr.backbones.registry import Normalisation
+from fmap_vpr.backbones.weights import sha256_prefix
+from fmap_vpr.errors import FmapVprError
+from fmap_vpr.pooling import pool5
+
+DEFAULT_BACKBONE = 'mobilenet_v2'
+__all__ = ['DEFAULT_BACKBONE', 'FeatureExtractor', 'layers_table']
+
+
+def _as_image_list(images) -> list[np.ndarray]:
+    if isinstance(images, np.ndarray):
+        if images.ndim == 4:
+            return list(images)
+        if images.ndim == 3 and images.shape[-1] in (1, 3):
+            raise FmapVprError(f'got one image of shape {images.shape}, expected a sequence '
+                               'of images: use describe_one(image) or pass [image]')
+        if images.ndim == 3:
+            return list(images)  # a stack of grey images
+        raise FmapVprError(f'expected a sequence of images, got an array of shape '
+                           f'{images.shape}')
+    if isinstance(images, (str, bytes)) or not isinstance(images, Sequence):
+        try:
+            images = list(images)
+        except TypeError:
+            raise FmapVprError(f'expected a sequence of images, got {type(images).__name__}'
+                               ) from None
+    return list(images)
+
+
+def _check_image(image, index: int) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise FmapVprError(f'image {index} is a {type(image).__name__}, expected a numpy array')
+    if image.dtype != np.uint8:
+        raise FmapVprError(f'image {index} has dtype {image.dtype}, expected uint8 (0..255)')
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+        raise FmapVprError(f'image {index} has shape {image.shape}, expected HxWx3 RGB or '
+                           'HxW grey')
+    if image.shape[0] < 1 or image.shape[1] < 1:
+        raise FmapVprError(f'image {index} is empty (shape {image.shape})')
+    return image
+
+
+class FeatureExtractor:
+    """Pooled activations of one layer of one backbone (the Feature Map Filtering input).
+
+    Each image (uint8 RGB HxWx3 or grey HxW) loses ``crop = (top_px, bottom_px)`` rows, is
+    resized to the network input with Lanczos (cv2.INTER_LANCZOS4), normalised as the
+    backbone was trained, and run up to ``layer`` only; the (C, H, W) activations are
+    pooled to (C, 5) by :func:`fmap_vpr.pooling.pool5`.
+    """
+
+    def __init__(self, backbone: str = DEFAULT_BACKBONE, layer: str | None = None,
+                 weights: str | os.PathLike | None = None, crop: tuple[int, int] = (0, 0),
+                 device: str | torch.device = 'cpu', batch_size: int = 16,
+                 overlap: bool = True) -> None:
+        self.spec = get_spec(backbone)
+        self.backbone = backbone
+        self.layer = resolve_layer(backbone, layer)
+        self.num_maps = self.spec.layers[self.layer]
+        self.input_size = self.spec.input_size
+        try:
+            top, bottom = (int(v) for v in crop)
+        except (TypeError, ValueError):
+            raise FmapVprError(f'crop must be (top_px, bottom_px), got {crop!r}') from None
+        if top < 0 or bottom < 0:
+            raise FmapVprError(f'crop values must be >= 0, got {crop!r}')
+        self.crop = (top, bottom)
+        if int(batch_size) < 1:
+            raise FmapVprError(f'batch_size must be >= 1, got {batch_size}')
+        self.batch_size = int(batch_size)
+        self.overlap = bool(overlap)
+        self.last_ms_per_image: float | None = None
+        try:
+            self.device = torch.device(device)
+        except (RuntimeError, TypeError) as exc:
+            raise FmapVprError(f'bad device {device!r}: {exc}') from exc
+        self.model = load_backbone(backbone, weights, self.device)
+        self.normalisation = self._normalisation()
+        self._mean = torch.tensor(self.normalisation.mean, dtype=torch.float32,
+                                  device=self.device).view(1, 3, 1, 1)
+        self._std = torch.tensor(self.normalisation.std, dtype=torch.float32,
+                                 device=self.device).view(1, 3, 1, 1)
+
+    def _normalisation(self) -> Normalisation:
+        norm = self.spec.normalisation
+        mean = getattr(self.model, 'mean_bgr', None)
+        if mean is not None:  # the converted Caffe model carries its own mean
+            norm = Normalisation(norm.channel_order, norm.scale, tuple(mean), norm.std)
+        return norm
+
+    def preprocess(self, images) -> torch.Tensor:
+        """Crop, resize (Lanczos) and normalise images into an (N, 3, H, W) float tensor."""
+        items = _as_image_list(images)
+        if not items:
+            raise FmapVprError('no images given')
+        h, w = self.input_size
+        top, bottom = self.crop
+        batch = np.empty((len(items), h, w, 3), dtype=np.uint8)
+        for i, image in enumerate(items):
+            image = _check_image(image, i)
+            if top + bottom >= image.shape[0]:
+                raise FmapVprError(f'crop {self.crop} removes all {image.shape[0]} rows of '
+                                   f'image {i}')
+            image = image[top:image.shape[0] - bottom]
+            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_LANCZOS4)
+            if image.ndim == 2:
+                image = np.repeat(image[:, :, None], 3, axis=2)
+            batch[i] = image
+        if self.normalisation.channel_order == 'BGR':
+            batch = batch[..., ::-1]
+        x = torch.from_numpy(np.ascontiguousarray(batch)).to(self.device)
+        x = x.permute(0, 3, 1, 2).float() * self.normalisation.scale
+        return (x - self._mean) / self._std
+
+    def _batches(self, images):
+        items = _as_image_list(images)
+        if not items:
+            raise FmapVprError('no images given')
+        for start in range(0, len(items), self.batch_size):
+            yield self.preprocess(items[start:start + self.batch_size])
+
+    def activations(self, images) -> torch.Tensor:
+        """Raw (N, C, H, W) activations of the layer (on the CPU)."""
+        with torch.inference_mode():
+            return torch.cat([self.model.forward_to(x, self.layer).cpu()
+                              for x in self._batches(images)])
+
+    def describe(self, images) -> np.ndarray:
+        """Pooled descriptors, float32 array (N, C, 5)."""
+        start, out = time.perf_counter(), []
+        with torch.inference_mode():
+            for x in self._batches(images):
+                out.append(pool5(self.model.forward_to(x, self.layer), overlap=self.overlap))
+        pooled = np.concatenate(out).astype(np.float32, copy=False)
+        self.last_ms_per_image = 1000.0 * (time.perf_counter() - start) / len(pooled)
+        return pooled
+
+    def describe_one(self, image: np.ndarray) -> np.ndarray:
+        """Pooled descriptor (C, 5) of one image."""
+        return self.describe([image])[0]
+
+    def classify(self, images) -> torch.Tensor:
+        """Full-network classifier outputs (N, classes) (where the weights have a head)."""
+        with torch.inference_mode():
+            return torch.cat([self.model.classify(x).cpu() for x in self._batches(images)])
+
+    def metadata(self) -> dict:
+        """Describe what produced the descriptors (stored with databases, checked on match)."""
+        path = self.model.weights_path
+        return {
+            'backbone': self.backbone,
+            'layer': self.layer,
+            'num_maps': self.num_maps,
+            'input_size': list(self.input_size),
+            'crop': list(self.crop),
+            'resize': 'lanczos',
+            'normalisation': self.normalisation.as_dict(),
+            'weights': None if path is None else {'file': path.name,
+                                                  'sha256': sha256_prefix(path)},
+            'overlap': self.overlap,
+            'fmap_vpr_version': __version__,
+        }

@@ -1,0 +1,159 @@
+"""In-process playback into subscribers on a private rclpy Context."""
+
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import HistoryPolicy, QoSProfile
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Image
+
+from fmap_vpr.bags import BagError, ConvertOptions, convert
+from fmap_vpr.bags import messages as m
+from fmap_vpr.bags.player import BagPlayer
+from fmap_vpr.bags.sources import FrameAlignedFolder, SourceFrame
+from fmap_vpr.bags.writer import BagWriter
+
+N = 20
+T0 = 10**9
+LOSSLESS = QoSProfile(history=HistoryPolicy.KEEP_ALL)
+
+
+class _Tiny(FrameAlignedFolder):
+    def __len__(self):
+        return N
+
+    def frames(self, selection):
+        for i in range(N):
+            if selection.keep(i):
+                yield SourceFrame(i, T0 + i * 10**8,
+                                  lambda i=i: np.full((4, 6, 3), i, np.uint8), position=(i, 0, 0))
+
+
+@pytest.fixture(scope='module')
+def ros():
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('bag_player_test', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    yield node, executor
+    executor.shutdown()
+    node.destroy_node()
+    context.try_shutdown()
+
+
+@pytest.fixture(scope='module', params=['mcap', 'sqlite3'])
+def bag(request, tmp_path_factory):
+    out = tmp_path_factory.mktemp('play') / f'tiny_{request.param}'
+    convert(_Tiny('folder', out.parent), out, ConvertOptions(storage=request.param,
+                                                             progress=False))
+    return out
+
+
+class _Recorder:
+    def __init__(self, node, topics):
+        self.node = node
+        self.got = {t: [] for t in topics}
+        self.subs = [node.create_subscription(cls, t, self._cb(t), LOSSLESS)
+                     for t, cls in topics.items()]
+
+    def _cb(self, topic):
+        return lambda msg: self.got[topic].append((time.monotonic(), msg))
+
+    def close(self):
+        for sub in self.subs:
+            self.node.destroy_subscription(sub)
+
+
+def _play(executor, player, until, timeout=10.0):
+    player.start()
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not (player.done and until()):
+        executor.spin_once(timeout_sec=0.01)
+    assert player.wait_done(1.0)
+
+
+def test_play_in_order_with_timing(ros, bag):
+    node, executor = ros
+    rec = _Recorder(node, {m.IMAGE_TOPIC: Image, m.POSE_TOPIC: PoseStamped})
+    player = BagPlayer(bag, node, rate=4.0, wait_for_subscribers=5.0, qos_depth=0)
+    try:
+        _play(executor, player, lambda: len(rec.got[m.IMAGE_TOPIC]) == N
+              and len(rec.got[m.POSE_TOPIC]) == N)
+    finally:
+        player.close()
+        rec.close()
+    images = rec.got[m.IMAGE_TOPIC]
+    assert [msg.data[0] for _, msg in images] == list(range(N))
+    assert [m.stamp_ns_of(msg) for _, msg in images] == [T0 + i * 10**8 for i in range(N)]
+    assert (images[3][1].width, images[3][1].height, images[3][1].encoding) == (6, 4, 'rgb8')
+    assert [msg.pose.position.x for _, msg in rec.got[m.POSE_TOPIC]] == list(range(N))
+    span = images[-1][0] - images[0][0]
+    assert span == pytest.approx(1.9 / 4.0, abs=0.3)  # max speed would be ~0.01 s
+    assert player.published == 2 * N
+
+
+def test_max_speed_topic_filter_clock_and_window(ros, bag):
+    node, executor = ros
+    rec = _Recorder(node, {m.IMAGE_TOPIC: Image, '/clock': Clock})
+    player = BagPlayer(bag, node, rate=0, start=0.5, duration=0.5, topics=[m.IMAGE_TOPIC],
+                       clock=True, wait_for_subscribers=5.0, qos_depth=0)
+    try:
+        assert set(player.publishers) == {m.IMAGE_TOPIC}
+        _play(executor, player, lambda: len(rec.got[m.IMAGE_TOPIC]) == 5
+              and len(rec.got['/clock']) == 5)
+    finally:
+        player.close()
+        rec.close()
+    assert [msg.data[0] for _, msg in rec.got[m.IMAGE_TOPIC]] == [5, 6, 7, 8, 9]
+    clocks = [msg.clock.sec * 10**9 + msg.clock.nanosec for _, msg in rec.got['/clock']]
+    assert clocks == [T0 + i * 10**8 for i in range(5, 10)]
+
+
+def test_step_and_loop(ros, bag):
+    node, _ = ros
+    player = BagPlayer(bag, node, rate=0)
+    assert sum(1 for _ in iter(player.step, False)) == 2 * N
+    assert player.step()  # a finished pass restarts on the next call
+    player.close()
+    looping = BagPlayer(bag, node, rate=0, loop=True).start()
+    deadline = time.monotonic() + 5
+    while looping.published < 5 * N and time.monotonic() < deadline:
+        time.sleep(0.01)
+    looping.stop()
+    assert looping.done and looping.published >= 5 * N
+    looping.close()
+
+
+def test_bad_bags_error_fast(ros, bag, tmp_path):
+    node, _ = ros
+    t0 = time.monotonic()
+    with BagWriter(tmp_path / 'empty') as w:
+        w.add_topic(m.IMAGE_TOPIC, m.IMAGE)
+    with pytest.raises(BagError, match='no messages'):
+        BagPlayer(tmp_path / 'empty', node)
+    path = tmp_path / 'unknown'
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection('/weird', 'my_pkg/msg/Weird', msgdef='int32 x',
+                                     rihs01='RIHS01_' + '0' * 64)
+        writer.write(conn, 1, b'\x00\x01\x00\x00\x07\x00\x00\x00')
+    with pytest.raises(BagError, match='unknown message type'):
+        BagPlayer(path, node)
+    truncated = tmp_path / 'truncated'
+    truncated.mkdir()
+    for f in bag.iterdir():
+        data = f.read_bytes()
+        (truncated / f.name).write_bytes(data if f.suffix == '.yaml' else data[:len(data) // 2])
+    with pytest.raises(BagError):
+        BagPlayer(truncated, node)
+    with pytest.raises(BagError, match='not in the bag'):
+        BagPlayer(bag, node, topics=['/nope'])
+    with pytest.raises(BagError, match='past the end'):
+        BagPlayer(bag, node, start=100.0)
+    assert time.monotonic() - t0 < 3.0

@@ -258,7 +258,14 @@ def cmd_layers(args) -> int:
 def cmd_convert_caffe(args) -> int:
     """Convert a Caffe deploy.prototxt + .caffemodel into a torch state-dict file."""
     from fmap_vpr.backbones import convert_caffe
-    out = convert_caffe(args.prototxt, args.caffemodel, args.out)
+    mean_bgr = None
+    if args.mean_bgr:
+        try:
+            mean_bgr = [float(v) for v in args.mean_bgr.split(',')]
+        except ValueError:
+            raise FmapVprError('--mean-bgr must be B,G,R numbers, e.g. 104,117,123') from None
+    out = convert_caffe(args.prototxt, args.caffemodel, args.out, mean_file=args.mean_file,
+                        mean_bgr=mean_bgr)
     print(f'wrote {out}')
     return 0
 
@@ -325,6 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--prototxt', required=True)
     p.add_argument('--caffemodel', required=True)
     p.add_argument('--out', required=True)
+    p.add_argument('--mean-file', default=None, help='mean .binaryproto of the model')
+    p.add_argument('--mean-bgr', default=None, help='per-channel mean B,G,R')
     p.set_defaults(func=cmd_convert_caffe)
 
     p = sub.add_parser('generate-demo', help='render the embedded demo route')

@@ -275,7 +275,8 @@ def cmd_generate_demo(args) -> int:
     from fmap_vpr.synthetic import write_demo_dataset
     info = write_demo_dataset(args.out, num_places=args.num_places,
                               query_condition=args.condition, seed=args.seed)
-    print(f'wrote demo dataset to {args.out}: {info}')
+    print(f'wrote demo dataset to {args.out}: {args.num_places} places, reference by day, '
+          f'query at {args.condition} ({info.get("seconds", 0):.1f} s)')
     return 0
 
 

@@ -145,13 +145,35 @@ def make_describer(layers):
     return describe, 'fmap_vpr.extractor'
 
 
-def recall_at_1(ref: np.ndarray, qry: np.ndarray, tol: int) -> float:
+def recall_at_1(ref: np.ndarray, qry: np.ndarray, tol: int, kept=None, first: int = 0) -> float:
+    """R@1 of queries ``first..`` (query i shows reference place i), maps ``kept`` only."""
+    if kept is not None:
+        ref, qry = ref[:, kept], qry[:, kept]
     r = ref.reshape(len(ref), -1)
-    q = qry.reshape(len(qry), -1)
+    q = qry[first:].reshape(len(qry) - first, -1)
     r = r / (np.linalg.norm(r, axis=1, keepdims=True) + 1e-12)
     q = q / (np.linalg.norm(q, axis=1, keepdims=True) + 1e-12)
     best = np.argmax(q @ r.T, axis=1)
-    return float(np.mean(np.abs(best - np.arange(len(q))) <= tol))
+    return float(np.mean(np.abs(best - np.arange(first, len(qry))) <= tol))
+
+
+def filtered_recall(ref, qry, tol, n_calib, seed):
+    """Calibrate a map mask on queries 0..n_calib-1 (fmap_vpr.calibration), evaluate the rest.
+
+    Returns (R@1 all maps, R@1 kept maps, kept count) on queries n_calib.., or None when the
+    calibration module is unavailable.
+    """
+    try:
+        from fmap_vpr.calibration import calibrate
+    except ImportError:
+        return None
+    rng = np.random.default_rng(seed)
+    idx = np.arange(n_calib)
+    far = np.array([rng.choice(np.flatnonzero(np.abs(np.arange(len(ref)) - i) > 10 * tol))
+                    for i in idx])
+    res = calibrate(qry[idx], ref[idx], ref[far])
+    return (recall_at_1(ref, qry, tol, first=n_calib),
+            recall_at_1(ref, qry, tol, kept=res.kept, first=n_calib), len(res.kept))
 
 
 def main(argv=None) -> int:
@@ -164,6 +186,9 @@ def main(argv=None) -> int:
     ap.add_argument('--layers', nargs='+', default=list(DEFAULT_LAYERS))
     ap.add_argument('--conditions', nargs='+', default=['day', 'night', 'winter'])
     ap.add_argument('--threads', type=int, default=1)
+    ap.add_argument('--calibrate', type=int, default=50, metavar='N',
+                    help='also calibrate a mask on the first N queries (fmap_vpr.calibration, '
+                         'delta 0.1) and report R@1 on the rest with all / kept maps; 0: off')
     args = ap.parse_args(argv)
 
     import torch
@@ -193,6 +218,21 @@ def main(argv=None) -> int:
         for c in queries:
             row += f'{recall_at_1(d_ref[layer], d_q[c][layer], args.tolerance):>14.3f}'
         print(row)
+    if args.calibrate > 0 and n > args.calibrate + 10:
+        print(f'# feature map filtering: mask calibrated on queries 0..{args.calibrate - 1}, '
+              f'R@1 on queries {args.calibrate}..{n - 1}: all maps -> kept maps (kept/total)')
+        print(f'{"layer":<20}{"maps":>6}' + ''.join(f'{c + "->day":>22}' for c in queries))
+        for layer in args.layers:
+            row = f'{layer:<20}{d_ref[layer].shape[1]:>6}'
+            for c in queries:
+                out = filtered_recall(d_ref[layer], d_q[c][layer], args.tolerance,
+                                      args.calibrate, args.seed)
+                if out is None:
+                    print('# fmap_vpr.calibration not importable: filtering check skipped')
+                    return 0
+                cell = f'{out[0]:.3f}->{out[1]:.3f} ({out[2]})'
+                row += f'{cell:>22}'
+            print(row)
     return 0
 
 

@@ -47,7 +47,8 @@ def layers_for(backbone: str) -> list[str]:
     if LAYERS.get(backbone):
         return LAYERS[backbone]
     spec = get_spec(backbone)
-    aliases = [a for a in ('conv2', 'conv3', 'conv4', 'conv5') if a in spec.aliases]  # as the paper
+    # conv2..conv5, as the paper's layers.
+    aliases = [a for a in ('conv2', 'conv3', 'conv4', 'conv5') if a in spec.aliases]
     return [spec.aliases[a] for a in aliases]
 
 

@@ -1,0 +1,39 @@
+# fmap_vpr nodes: default parameters (generic camera, a DB built with fmap-vpr build-db).
+# Use:  ros2 run fmap_vpr recognition_node --ros-args --params-file default.yaml \
+#         -p reference_db:=/path/to/reference.npz
+# One `/**` section for both nodes (each reads the parameters it declares), so that
+# `-p name:=value` on the command line overrides any value here (a node-named section
+# would win over `-p`). mask_file is shared: calibration_node writes it,
+# recognition_node starts from it. Reference: docs/ros_nodes.md.
+/**:
+  ros__parameters:
+    reference_db: ""        # required: reference database (.npz)
+    backbone: ""            # "" = the DB's backbone (a value here is a check)
+    layer: ""               # "" = the DB's layer (name or alias; a check)
+    weights: ""             # "" = default weights lookup
+    image_type: raw         # raw (sensor_msgs/Image) | compressed (CompressedImage)
+    diagnostics_period: 1.0
+
+    # recognition_node
+    wait_for_mask: false    # false: match with all maps until a mask arrives
+    window: 20              # Rwindow of the quality ratio (references)
+    top_k: 5                # candidates per frame on place_match
+    threshold: 0.1          # accepted when quality <= threshold
+    position_sigma: 10.0    # place_pose sigma (m) at quality 0
+
+    # calibration_node
+    position_source: pose   # pose (geometry_msgs/PoseStamped) | navsat (NavSatFix)
+    position_topic: position
+    true_reference: auto    # auto | position (nearest DB position) | index (pose x)
+    sync_tolerance: 0.05    # s between an image and its position
+    num_pairs: 50
+    stride: 10              # every 10th frame (15 fps camera)
+    skip_frames: 0
+    seed: 0
+    delta: 0.1              # absolute, in activation units (paper)
+    delta_mode: absolute
+    exclusion: 20           # negatives > 20 DB rows from the true reference
+    exclusion_m: 0.0        # and > this many metres (0 = off)
+    num_negatives: 1
+    mask_file: feature_mask.yaml
+    auto_start: true

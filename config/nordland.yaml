@@ -1,0 +1,35 @@
+# Nordland (Hausler et al., ACRA 2018 settings; method.md sections 2-4).
+# Summer reference, winter query, frame-aligned: the bag converters publish
+# geometry_msgs/PoseStamped with x = frame index in the "route" frame.
+# One `/**` section for both nodes (each reads the parameters it declares), so that
+# `-p name:=value` on the command line overrides any value here (a node-named section
+# would win over `-p`). mask_file is shared: calibration_node writes it,
+# recognition_node starts from it. Reference: docs/ros_nodes.md.
+/**:
+  ros__parameters:
+    reference_db: ""
+    layer: conv3
+    image_type: raw
+    diagnostics_period: 1.0
+
+    # recognition_node
+    window: 10              # Rwindow 10 on Nordland
+    top_k: 5
+    threshold: 0.1
+    wait_for_mask: false
+
+    # calibration_node
+    position_source: pose
+    position_topic: position
+    true_reference: index   # same frame index (aligned traverses)
+    sync_tolerance: 0.05
+    num_pairs: 50
+    stride: 5               # query frames 2700:5:2945 (1-based) -> skip 2699, every 5th
+    skip_frames: 2699
+    negative_frames: [3700, 5000]  # negatives uniform from reference frames 3700..5000
+    exclusion: 10           # tolerance 10 frames
+    delta: 0.1
+    delta_mode: absolute
+    num_negatives: 1
+    seed: 0
+    mask_file: nordland_mask.yaml

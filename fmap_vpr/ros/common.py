@@ -1,0 +1,147 @@
+"""What both nodes share: parameter declaration, DB + extractor loading, stamps, main()."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from fmap_vpr.errors import FmapVprError
+
+IMAGE_TYPES = ('raw', 'compressed')
+
+_TYPE_OF = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+            float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+_UNSET_TYPES = {'int[]': Parameter.Type.INTEGER_ARRAY, 'float[]': Parameter.Type.DOUBLE_ARRAY,
+                'str[]': Parameter.Type.STRING_ARRAY}
+
+
+class StartupError(FmapVprError):
+    """The node cannot start (bad parameters, missing or incompatible database)."""
+
+
+def declare(node: Node, name: str, default, description: str, *, read_only: bool = True,
+            choices: Sequence[str] | None = None, minimum=None, maximum=None):
+    """Declare a parameter with a descriptor and return its value.
+
+    ``default`` is a bool/int/float/str, or one of ``'int[]'``, ``'float[]'``, ``'str[]'``
+    for an array parameter that is unset (None) unless given. ``choices`` and
+    ``minimum``/``maximum`` become the descriptor's constraints and are checked.
+    """
+    desc = ParameterDescriptor(description=description, read_only=read_only)
+    if isinstance(default, str) and default in _UNSET_TYPES:
+        try:
+            value = node.declare_parameter(name, _UNSET_TYPES[default], desc).value
+        except rclpy.exceptions.ParameterException as exc:
+            raise StartupError(f'parameter {name}: {exc}') from None
+        return None if value is None else list(value)
+    desc.type = _TYPE_OF[type(default)]
+    if choices:
+        desc.additional_constraints = 'one of: ' + ', '.join(choices)
+    if minimum is not None or maximum is not None:
+        if isinstance(default, int) and not isinstance(default, bool):
+            desc.integer_range = [IntegerRange(
+                from_value=int(minimum if minimum is not None else -2 ** 63),
+                to_value=int(maximum if maximum is not None else 2 ** 63 - 1), step=1)]
+        else:
+            desc.floating_point_range = [FloatingPointRange(
+                from_value=float(minimum if minimum is not None else -1e300),
+                to_value=float(maximum if maximum is not None else 1e300), step=0.0)]
+    try:
+        value = node.declare_parameter(name, default, desc).value
+    except rclpy.exceptions.ParameterException as exc:
+        raise StartupError(f'parameter {name}: {exc}') from None
+    if choices and value not in choices:
+        raise StartupError(f'parameter {name} must be one of {", ".join(choices)}, '
+                           f'got {value!r}')
+    return value
+
+
+def stamp_to_sec(stamp) -> float:
+    """Return a ``builtin_interfaces/Time`` as float seconds."""
+    return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
+
+
+def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str,
+                                weights: str, crop):
+    """Load the reference DB and the extractor it was built with; raise StartupError.
+
+    ``backbone``/``layer`` (empty = the DB's) and ``crop`` (None = the DB's) are checks: a
+    DB built otherwise is refused. The extractor is created with the DB's backbone, layer
+    and crop, and its map count must match the DB's.
+    """
+    from fmap_vpr.database import ReferenceDatabase
+
+    if not path:
+        raise StartupError('parameter reference_db is not set (path of a reference '
+                           'database built with "fmap-vpr build-db")')
+    try:
+        db = ReferenceDatabase.load(path)
+        if backbone or layer:
+            want_layer = layer or None
+            if want_layer is not None:
+                from fmap_vpr.backbones.registry import resolve_layer
+                want_layer = resolve_layer(backbone or db.backbone, want_layer)
+            db.check(backbone or None, want_layer)
+        db_crop = tuple(int(v) for v in db.metadata.get('crop', (0, 0)))
+        if crop is not None and tuple(int(v) for v in crop) != db_crop:
+            raise StartupError(f'reference database {path} was built with crop {db_crop}, '
+                               f'parameter crop is {tuple(crop)}')
+        from fmap_vpr.extractor import FeatureExtractor
+        extractor = FeatureExtractor(db.backbone, db.layer, weights=weights or None,
+                                     crop=db_crop, overlap=bool(db.metadata.get('overlap', True)),
+                                     batch_size=1)
+        db.check(extractor.backbone, extractor.layer, extractor.num_maps)
+        db_weights = (db.metadata.get('weights') or {}).get('sha256')
+        ex_weights = (extractor.metadata().get('weights') or {}).get('sha256')
+        if db_weights and ex_weights and db_weights != ex_weights:
+            raise StartupError(f'reference database {path} was built with {db.backbone} '
+                               f'weights sha256 {db_weights}, the loaded weights are '
+                               f'{ex_weights}')
+    except StartupError:
+        raise
+    except FmapVprError as exc:
+        raise StartupError(str(exc)) from None
+    node.get_logger().info(
+        f'reference database {path}: {len(db)} places x {db.num_maps} maps of '
+        f'{db.backbone}/{db.layer}, crop {db_crop}, positions '
+        f'{"in frame " + repr(db.frame_id) if db.has_positions else "none (route indices)"}')
+    return db, extractor
+
+
+def run_node(factory: Callable[[], Node], name: str, args=None) -> int:
+    """Run a node until Ctrl-C / SIGTERM; return the process exit code.
+
+    Applies the shipped Fast DDS profile first. A :class:`StartupError` (or any
+    FmapVprError) raised while constructing the node is logged as one line and gives exit
+    code 1; Ctrl-C and SIGTERM end the node cleanly with code 0.
+    """
+    from fmap_vpr.ros.dds import apply_shm_profile
+
+    apply_shm_profile()
+    node = None
+    try:
+        rclpy.init(args=args)
+        executor = SingleThreadedExecutor()
+        try:
+            node = factory()
+        except FmapVprError as exc:
+            rclpy.logging.get_logger(name).fatal(f'cannot start: {exc}')
+            return 1
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # A signal shut the context down while the node was starting: not an error.
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -1,0 +1,44 @@
+"""The ``feature_mask`` topic: a :class:`~fmap_vpr.mask.FeatureMask` as ``UInt8MultiArray``.
+
+One 0/1 entry per map of the layer (1 = kept), ``layout.dim[0].label`` is
+``"<backbone>/<layer>"`` and ``layout.dim[0].size`` the number of maps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from std_msgs.msg import MultiArrayDimension, UInt8MultiArray
+
+from fmap_vpr.errors import FmapVprError
+from fmap_vpr.mask import FeatureMask
+
+
+def mask_to_msg(mask: FeatureMask) -> UInt8MultiArray:
+    """Encode ``mask`` for the ``feature_mask`` topic."""
+    msg = UInt8MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=mask.label, size=int(mask.num_maps),
+                                          stride=int(mask.num_maps))]
+    msg.layout.data_offset = 0
+    msg.data = mask.as_bool().astype(np.uint8).tobytes()
+    return msg
+
+
+def msg_to_mask(msg: UInt8MultiArray) -> FeatureMask:
+    """Decode a ``feature_mask`` message; raise FmapVprError if it is malformed."""
+    if len(msg.layout.dim) < 1:
+        raise FmapVprError('feature mask message has no layout dimension')
+    dim = msg.layout.dim[0]
+    backbone, sep, layer = dim.label.partition('/')
+    if not sep or not backbone or not layer:
+        raise FmapVprError(f'feature mask label {dim.label!r} is not "<backbone>/<layer>"')
+    data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
+    offset = int(msg.layout.data_offset)
+    if data.size - offset != int(dim.size):
+        raise FmapVprError(f'feature mask for {dim.label} has {data.size - offset} entries '
+                           f'but its layout says {dim.size} maps')
+    flags = data[offset:]
+    if flags.size and flags.max() > 1:
+        raise FmapVprError(f'feature mask for {dim.label} has entries other than 0/1')
+    if not flags.any():
+        raise FmapVprError(f'feature mask for {dim.label} keeps no map')
+    return FeatureMask.from_flags(backbone, layer, flags.astype(bool))

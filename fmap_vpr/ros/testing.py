@@ -1,0 +1,119 @@
+"""Helpers for in-process node tests: private contexts, waiting on futures, test data.
+
+Used by ``test/test_ros_*.py``; kept in the package so that the node tests of other
+packages (the bag player) can reuse them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import Executor, SingleThreadedExecutor
+from rclpy.task import Future
+from std_msgs.msg import Header
+
+
+@contextlib.contextmanager
+def private_context(domain_id: int | None = None) -> Iterator[Context]:
+    """Yield an initialised private ``Context`` (optionally on ``domain_id``), then shut it."""
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    try:
+        yield context
+    finally:
+        context.try_shutdown()
+
+
+@contextlib.contextmanager
+def executor_with(context: Context, *nodes, executor_type=SingleThreadedExecutor
+                  ) -> Iterator[Executor]:
+    """Yield an executor of ``context`` spinning ``nodes``; destroy them afterwards."""
+    executor = executor_type(context=context)
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        yield executor
+    finally:
+        executor.shutdown(timeout_sec=5.0)
+        for node in nodes:
+            node.destroy_node()
+
+
+def spin_until(executor: Executor, condition: Callable[[], bool], timeout: float = 20.0,
+               what: str = 'condition') -> None:
+    """Spin ``executor`` until ``condition()`` holds; raise ``TimeoutError`` after ``timeout``.
+
+    Each spin waits for the next event (message, timer, worker publication), it never sleeps.
+    """
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f'timed out after {timeout:.0f} s waiting for {what}')
+        executor.spin_once(timeout_sec=0.05)
+
+
+def wait_for(executor: Executor, future: Future, timeout: float = 20.0,
+             what: str = 'a message'):
+    """Spin until ``future`` is done and return its result (``TimeoutError`` otherwise)."""
+    executor.spin_until_future_complete(future, timeout_sec=timeout)
+    if not future.done():
+        raise TimeoutError(f'timed out after {timeout:.0f} s waiting for {what}')
+    return future.result()
+
+
+class Collector:
+    """Subscription callback that stores messages and completes futures on demand."""
+
+    def __init__(self) -> None:
+        """Start empty."""
+        self.messages: list = []
+        self._waiters: list[tuple[int, Future]] = []
+
+    def __call__(self, msg) -> None:
+        """Store ``msg`` and complete the futures waiting for this many messages."""
+        self.messages.append(msg)
+        for count, future in list(self._waiters):
+            if len(self.messages) >= count and not future.done():
+                future.set_result(self.messages[count - 1])
+                self._waiters.remove((count, future))
+
+    def future(self, count: int | None = None) -> Future:
+        """Return a future for the ``count``-th message (default: the next one)."""
+        count = len(self.messages) + 1 if count is None else int(count)
+        future = Future()
+        if len(self.messages) >= count:
+            future.set_result(self.messages[count - 1])
+        else:
+            self._waiters.append((count, future))
+        return future
+
+
+def header(seconds: float, frame_id: str = 'camera') -> Header:
+    """Return a ``Header`` stamped ``seconds``."""
+    h = Header(frame_id=frame_id)
+    h.stamp.sec = int(seconds)
+    h.stamp.nanosec = int(round((seconds - int(seconds)) * 1e9))
+    return h
+
+
+def gardens_point_images(folder: Path, indices) -> list[np.ndarray]:
+    """Read Gardens Point images ``ImageNNN.jpg`` of ``folder`` as RGB arrays."""
+    from fmap_vpr.images import read_image
+    return [read_image(Path(folder) / f'Image{int(i):03d}.jpg') for i in indices]
+
+
+def describe_cached(extractor, folder: Path, indices, cache: Path) -> np.ndarray:
+    """Describe images of ``folder`` once, caching the (N, C, 5) array in ``cache`` (.npy)."""
+    cache = Path(cache)
+    if cache.is_file():
+        return np.load(cache)
+    pooled = extractor.describe(gardens_point_images(folder, indices))
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.save(cache, pooled)
+    return pooled

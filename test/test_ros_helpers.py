@@ -1,0 +1,205 @@
+"""Unit tests of the ROS helpers: image conversion, place_match codec, mask codec, sync, DDS."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+from sensor_msgs.msg import CompressedImage, Image, PointCloud2, PointField
+
+from fmap_vpr.errors import FmapVprError
+from fmap_vpr.mask import FeatureMask
+from fmap_vpr.pipeline import PlaceCandidate
+from fmap_vpr.ros import dds, qos
+from fmap_vpr.ros.image_conversion import (
+    ImageConversionError,
+    compressed_to_rgb,
+    image_to_rgb,
+    rgb_to_compressed,
+    rgb_to_image,
+)
+from fmap_vpr.ros.mask_msg import mask_to_msg, msg_to_mask
+from fmap_vpr.ros.place_match import decode_place_match, encode_place_match
+from fmap_vpr.ros.sync import StampSynchroniser
+from fmap_vpr.ros.testing import header
+
+REPO = Path(__file__).resolve().parents[1]
+RNG = np.random.default_rng(0)
+RGB = RNG.integers(0, 256, (5, 7, 3), dtype=np.uint8)
+
+
+def _image(pixels: np.ndarray, encoding: str, step_pad: int = 0, bigendian=False) -> Image:
+    h, w = pixels.shape[:2]
+    row = pixels.reshape(h, -1).view(np.uint8)
+    if step_pad:
+        row = np.hstack([row, np.zeros((h, step_pad), np.uint8)])
+    return Image(height=h, width=w, encoding=encoding, is_bigendian=int(bigendian),
+                 step=row.shape[1], data=row.tobytes())
+
+
+@pytest.mark.parametrize('encoding, pixels, expected', [
+    ('rgb8', RGB, RGB),
+    ('bgr8', RGB[:, :, ::-1], RGB),
+    ('8UC3', RGB[:, :, ::-1], RGB),
+    ('rgba8', np.dstack([RGB, np.full(RGB.shape[:2], 7, np.uint8)]), RGB),
+    ('bgra8', np.dstack([RGB[:, :, ::-1], np.full(RGB.shape[:2], 7, np.uint8)]), RGB),
+    ('mono8', RGB[:, :, 0], np.repeat(RGB[:, :, :1], 3, axis=2)),
+])
+def test_image_encodings(encoding, pixels, expected):
+    out = image_to_rgb(_image(np.ascontiguousarray(pixels), encoding))
+    assert out.dtype == np.uint8 and out.flags.c_contiguous
+    np.testing.assert_array_equal(out, expected)
+    # Row padding (step > width * bytes per pixel) is skipped.
+    np.testing.assert_array_equal(
+        image_to_rgb(_image(np.ascontiguousarray(pixels), encoding, step_pad=3)), expected)
+
+
+@pytest.mark.parametrize('bigendian', [False, True])
+def test_mono16(bigendian):
+    wide = (RGB[:, :, 0].astype(np.uint16) << 8) | 0x5A
+    pixels = wide.astype('>u2' if bigendian else '<u2')
+    out = image_to_rgb(_image(pixels, 'mono16', bigendian=bigendian))
+    np.testing.assert_array_equal(out, np.repeat(RGB[:, :, :1], 3, axis=2))
+
+
+def test_round_trip_writers():
+    for enc in ('rgb8', 'bgr8'):
+        np.testing.assert_array_equal(image_to_rgb(rgb_to_image(RGB, encoding=enc)), RGB)
+    png = compressed_to_rgb(rgb_to_compressed(RGB, fmt='png'))
+    np.testing.assert_array_equal(png, RGB)
+    assert compressed_to_rgb(rgb_to_compressed(RGB)).shape == RGB.shape
+
+
+@pytest.mark.parametrize('msg, reason', [
+    (Image(height=2, width=2, encoding='yuv422', step=4, data=bytes(8)), 'unsupported'),
+    (Image(height=0, width=0, encoding='rgb8', step=0, data=b''), 'zero-size'),
+    (Image(height=2, width=2, encoding='rgb8', step=6, data=b''), 'empty'),
+    (Image(height=2, width=2, encoding='rgb8', step=6, data=bytes(7)), 'truncated'),
+    (Image(height=2, width=2, encoding='rgb8', step=4, data=bytes(8)), 'step'),
+])
+def test_bad_images(msg, reason):
+    with pytest.raises(ImageConversionError, match=reason):
+        image_to_rgb(msg)
+
+
+def test_bad_compressed():
+    with pytest.raises(ImageConversionError, match='empty'):
+        compressed_to_rgb(CompressedImage(format='jpeg', data=b''))
+    jpeg = rgb_to_compressed(RGB)
+    with pytest.raises(ImageConversionError, match='cannot decode'):
+        compressed_to_rgb(CompressedImage(format='jpeg', data=bytes(jpeg.data[:20])))
+
+
+def test_place_match_round_trip_with_positions():
+    cands = [PlaceCandidate(3, 0.9, 0.01, True, None), PlaceCandidate(7, 0.5, 0.3, False, None)]
+    positions = np.array([[i * 1e5 + 0.125, -i * 1e6 + 0.5, 2.0] for i in range(10)])
+    msg = encode_place_match(header(12.5), cands, positions, 'map')
+    assert isinstance(msg, PointCloud2)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (12, 500000000)
+    assert msg.header.frame_id == 'map' and msg.width == 2 and msg.height == 1
+    assert [f.name for f in msg.fields] == ['x', 'y', 'z', 'reference_index', 'similarity',
+                                           'quality', 'accepted']
+    out = decode_place_match(msg)
+    assert [h.reference_index for h in out] == [3, 7]
+    assert out[0].position == tuple(positions[3])  # float64: UTM-size values are exact
+    assert out[0].accepted and not out[1].accepted
+    assert out[1].similarity == pytest.approx(0.5) and out[0].quality == pytest.approx(0.01)
+
+
+def test_place_match_without_positions_and_foreign_layout():
+    msg = encode_place_match(header(1.0), [PlaceCandidate(4, 0.7, 0.05, True, None)], None,
+                             'map')
+    assert msg.header.frame_id == 'route'
+    (h,) = decode_place_match(msg)
+    assert (h.x, h.y, h.z, h.reference_index) == (4.0, 0.0, 0.0, 4)
+    # The decoder reads fields by name: a big-endian float32 layout from another tool.
+    dt = np.dtype([('x', '>f4'), ('y', '>f4'), ('z', '>f4'), ('reference_index', '>u4'),
+                   ('similarity', '>f4'), ('quality', '>f4'), ('accepted', 'u1')])
+    pts = np.array([(1.5, 2.5, 0.0, 9, 0.25, 0.125, 1)], dtype=dt)
+    types = [PointField.FLOAT32] * 3 + [PointField.UINT32, PointField.FLOAT32,
+                                         PointField.FLOAT32, PointField.UINT8]
+    fields = [PointField(name=n, offset=dt.fields[n][1], datatype=t, count=1)
+              for n, t in zip(dt.names, types)]
+    other = PointCloud2(height=1, width=1, fields=fields, is_bigendian=True,
+                        point_step=dt.itemsize, row_step=dt.itemsize, data=pts.tobytes())
+    (h,) = decode_place_match(other)
+    assert (h.x, h.y, h.reference_index, h.similarity, h.quality, h.accepted) == (
+        1.5, 2.5, 9, 0.25, 0.125, True)
+    with pytest.raises(ValueError, match='missing'):
+        decode_place_match(PointCloud2(fields=fields[:3]))
+
+
+def test_mask_message_round_trip_and_errors():
+    mask = FeatureMask.from_flags('mobilenet_v2', 'features.11.conv.0',
+                                  np.arange(384) % 3 == 0)
+    msg = mask_to_msg(mask)
+    assert msg.layout.dim[0].label == 'mobilenet_v2/features.11.conv.0'
+    assert msg.layout.dim[0].size == 384 and len(msg.data) == 384
+    back = msg_to_mask(msg)
+    np.testing.assert_array_equal(back.kept, mask.kept)
+    assert (back.backbone, back.layer, back.num_maps) == (mask.backbone, mask.layer, 384)
+    bad = mask_to_msg(mask)
+    bad.layout.dim[0].size = 100
+    with pytest.raises(FmapVprError, match='entries'):
+        msg_to_mask(bad)
+    bad = mask_to_msg(mask)
+    bad.layout.dim[0].label = 'nolayer'
+    with pytest.raises(FmapVprError, match='label'):
+        msg_to_mask(bad)
+    bad = mask_to_msg(mask)
+    bad.data = bytes(384)
+    with pytest.raises(FmapVprError, match='keeps no map'):
+        msg_to_mask(bad)
+    bad.data = bytes([2] * 384)
+    with pytest.raises(FmapVprError, match='0/1'):
+        msg_to_mask(bad)
+
+
+def test_synchroniser_pairs_nearest_within_tolerance():
+    sync = StampSynchroniser(tolerance=0.02)
+    assert sync.add_image(1.00, 'a') == []          # no position yet: wait
+    assert sync.add_position(0.95, 'p0') == []      # still before the image: wait
+    assert sync.add_position(1.01, 'p1') == [(1.00, 'a', 1.01, 'p1')]
+    assert sync.add_position(1.10, 'p2') == []
+    assert sync.add_image(1.09, 'b') == [(1.09, 'b', 1.10, 'p2')]  # position came first
+    assert sync.add_image(1.50, 'c') == []
+    assert sync.add_position(1.60, 'p3') == []      # nearest (1.60) is 0.1 s away: unmatched
+    assert sync.stats.paired == 2 and sync.stats.unmatched == 1
+    # Equal stamps (our bag converters) pair at once, in either arrival order.
+    assert sync.add_position(2.0, 'q') == []
+    assert sync.add_image(2.0, 'd') == [(2.0, 'd', 2.0, 'q')]
+    # Bounded: the oldest undecided images go first.
+    small = StampSynchroniser(0.01, max_images=2)
+    for t in (1.0, 2.0, 3.0):
+        small.add_image(t, t)
+    assert small.stats.overflow == 1
+    assert [p[0] for p in small.add_position(5.0, 'x')] == []  # 2.0, 3.0 too far: unmatched
+    assert small.stats.unmatched == 2
+
+
+def test_qos_profiles():
+    assert qos.MASK_QOS.depth == 1
+    assert qos.MASK_QOS.reliability == ReliabilityPolicy.RELIABLE
+    assert qos.MASK_QOS.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert qos.SENSOR_QOS.reliability == ReliabilityPolicy.BEST_EFFORT
+
+
+def test_apply_shm_profile_environment():
+    env = {}
+    path = dds.apply_shm_profile(env)
+    assert path.is_file() and path.name == 'fastdds_shm.xml'
+    assert env['FASTDDS_DEFAULT_PROFILES_FILE'] == env['FASTRTPS_DEFAULT_PROFILES_FILE'] == str(
+        path)
+    user = {'FASTRTPS_DEFAULT_PROFILES_FILE': '/etc/my_profile.xml'}
+    assert dds.apply_shm_profile(user) == Path('/etc/my_profile.xml')
+    assert 'FASTDDS_DEFAULT_PROFILES_FILE' not in user  # the user's choice is left alone
+    assert os.environ is not env
+
+
+def test_shipped_profile_copies_are_identical():
+    config = (REPO / 'config' / 'fastdds_shm.xml').read_bytes()
+    assert (REPO / 'fmap_vpr' / 'data' / 'fastdds_shm.xml').read_bytes() == config
+    assert b'<segment_size>33554432</segment_size>' in config
+    assert b'<useBuiltinTransports>false</useBuiltinTransports>' in config
+    assert b'is_default_profile="true"' in config

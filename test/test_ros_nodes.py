@@ -1,0 +1,394 @@
+"""In-process tests of calibration_node and recognition_node with real Gardens Point images.
+
+Each test has its own private Context on the test session's domain id (loopback only, see
+conftest.py); nodes spin in a SingleThreadedExecutor and the tests wait on futures.
+"""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import CompressedImage, Image, PointCloud2
+from std_msgs.msg import UInt8MultiArray
+from std_srvs.srv import Trigger
+
+from fmap_vpr import cli
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.mask import FeatureMask
+from fmap_vpr.matching import Matcher
+from fmap_vpr.pipeline import PlaceRecognizer
+from fmap_vpr.pooling import flatten_descriptors
+from fmap_vpr.ros.calibration_node import CalibrationNode
+from fmap_vpr.ros.common import StartupError
+from fmap_vpr.ros.image_conversion import rgb_to_compressed, rgb_to_image
+from fmap_vpr.ros.mask_msg import mask_to_msg, msg_to_mask
+from fmap_vpr.ros.place_match import decode_place_match
+from fmap_vpr.ros.qos import MASK_QOS
+from fmap_vpr.ros.recognition_node import RecognitionNode
+from fmap_vpr.ros.testing import (
+    Collector,
+    describe_cached,
+    executor_with,
+    gardens_point_images,
+    header,
+    private_context,
+    spin_until,
+    wait_for,
+)
+
+NUM_REFERENCES = 40
+DOMAIN = int(os.environ['ROS_DOMAIN_ID'])
+
+
+@pytest.fixture(scope='session')
+def gp(shared_datasets) -> Path:
+    return shared_datasets / 'gardens_point'
+
+
+@pytest.fixture(scope='session')
+def extractor():
+    from fmap_vpr.extractor import FeatureExtractor
+    return FeatureExtractor()
+
+
+@pytest.fixture(scope='session')
+def databases(gp, extractor, tmp_path_factory):
+    """Route DB (no positions) and map DB (positions) of day_right 0..39, built once."""
+    base = tmp_path_factory.getbasetemp()
+    pooled = describe_cached(extractor, gp / 'day_right', range(NUM_REFERENCES),
+                             base / 'ros_day_right.npy')
+    route = ReferenceDatabase(pooled, extractor.metadata())
+    route.save(base / 'ros_route_db.npz')
+    positions = np.column_stack([np.arange(NUM_REFERENCES) * 2.0,
+                                 np.arange(NUM_REFERENCES) * 0.5, np.zeros(NUM_REFERENCES)])
+    mapped = ReferenceDatabase(pooled, extractor.metadata(), positions=positions,
+                               frame_id='map')
+    mapped.save(base / 'ros_map_db.npz')
+    return {'route': base / 'ros_route_db.npz', 'map': base / 'ros_map_db.npz'}
+
+
+@pytest.fixture(scope='session')
+def night(gp):
+    """Night query images 0..29 (RGB arrays)."""
+    return gardens_point_images(gp / 'night_right', range(30))
+
+
+@pytest.fixture(scope='session')
+def night_pooled(gp, extractor, tmp_path_factory):
+    return describe_cached(extractor, gp / 'night_right', range(30),
+                           tmp_path_factory.getbasetemp() / 'ros_night.npy')
+
+
+@pytest.fixture
+def context():
+    with private_context(domain_id=DOMAIN) as ctx:
+        yield ctx
+
+
+def _params(**kwargs):
+    return [Parameter(k, value=v) for k, v in kwargs.items()]
+
+
+def _mask(flags) -> FeatureMask:
+    return FeatureMask.from_flags('mobilenet_v2', 'features.11.conv.0', flags)
+
+
+def test_calibration_node_equals_offline_and_late_node_gets_latched_mask(
+        context, databases, night, gp, tmp_path):
+    mask_file = tmp_path / 'mask.yaml'
+    calib = CalibrationNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['route']), position_source='pose', num_pairs=6, stride=2,
+        exclusion=5, seed=3, mask_file=str(mask_file)))
+    feeder = Node('feeder', context=context)
+    image_pub = feeder.create_publisher(Image, 'image', qos_profile_sensor_data)
+    pose_pub = feeder.create_publisher(PoseStamped, 'position', 10)
+    masks = Collector()
+    feeder.create_subscription(UInt8MultiArray, 'feature_mask', masks, MASK_QOS)
+    with executor_with(context, calib, feeder) as ex:
+        spin_until(ex, lambda: image_pub.get_subscription_count() > 0
+                   and pose_pub.get_subscription_count() > 0, what='discovery')
+        for i in range(12):  # frames 0, 2, ..., 10 are used
+            h = header(100.0 + i / 15.0)
+            pose = PoseStamped(header=header(100.0 + i / 15.0, 'route'))
+            pose.pose.position.x = float(i)
+            pose_pub.publish(pose)
+            image_pub.publish(rgb_to_image(night[i], h))
+            # Wait until the node has seen this frame: no frame is lost to best effort.
+            spin_until(ex, lambda i=i: calib.status()['images_in'] > i, what=f'frame {i}')
+        got = msg_to_mask(wait_for(ex, masks.future(1), timeout=60, what='the mask'))
+        status = calib.status()
+        assert status['state'] == 'done' and status['pairs'] == 6
+
+        # Offline: `fmap-vpr calibrate` on the same frames (aligned: true reference = index).
+        offline_file = tmp_path / 'offline.yaml'
+        assert cli.main(['calibrate', '--db', str(databases['route']), '--query',
+                         str(gp / 'night_right'), '--calibration', '0:12:2', '--exclusion', '5',
+                         '--seed', '3', '--out', str(offline_file), '--quiet']) == 0
+        offline = FeatureMask.load(offline_file)
+        np.testing.assert_array_equal(got.kept, offline.kept)
+        assert got.num_maps == offline.num_maps == 384
+        assert 0 < got.kept.size < 384
+        written = FeatureMask.load(mask_file)
+        np.testing.assert_array_equal(written.kept, offline.kept)
+        np.testing.assert_array_equal(written.removal_counts, offline.removal_counts)
+        assert written.params['true_indices'] == [0, 2, 4, 6, 8, 10]
+        assert written.pair_stamps == pytest.approx([100.0 + i / 15.0 for i in range(0, 12, 2)])
+
+        # A recognition node started after the calibration still gets the latched mask.
+        late = RecognitionNode(context=context, parameter_overrides=_params(
+            reference_db=str(databases['route']), wait_for_mask=True))
+        ex.add_node(late)
+        spin_until(ex, lambda: late.counts()['masks_received'] == 1, what='the latched mask')
+        matches = Collector()
+        feeder.create_subscription(PointCloud2, 'place_match', matches, 10)
+        spin_until(ex, lambda: image_pub.get_subscription_count() > 1, what='discovery')
+        image_pub.publish(rgb_to_image(night[20], header(200.0)))
+        wait_for(ex, matches.future(1), what='place_match')
+        np.testing.assert_array_equal(late._recognizer.mask.kept, offline.kept)
+
+        # ~/recalibrate starts a new collection.
+        client = feeder.create_client(Trigger, '/calibration_node/recalibrate')
+        assert client.wait_for_service(timeout_sec=10)
+        response = wait_for(ex, client.call_async(Trigger.Request()), what='recalibrate')
+        assert response.success and '6 pairs' in response.message
+        assert calib.status()['state'] == 'collecting' and calib.status()['pairs'] == 0
+        ex.remove_node(late)
+        late.destroy_node()
+
+
+def test_recognition_node_equals_offline_matcher(context, databases, night, night_pooled,
+                                                 tmp_path):
+    mask = _mask(np.arange(384) % 4 != 1)
+    mask.save(tmp_path / 'mask.json')
+    node = RecognitionNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['map']), mask_file=str(tmp_path / 'mask.json'), window=5,
+        top_k=4, threshold=0.05, position_sigma=2.0))
+    client = Node('client', context=context)
+    image_pub = client.create_publisher(Image, 'image', qos_profile_sensor_data)
+    matches, poses = Collector(), Collector()
+    client.create_subscription(PointCloud2, 'place_match', matches, 10)
+    client.create_subscription(PoseWithCovarianceStamped, 'place_pose', poses, 10)
+    db = ReferenceDatabase.load(databases['map'])
+    offline = PlaceRecognizer(db, 5, mask=mask, top_k=4, threshold=0.05)
+    matcher = Matcher(flatten_descriptors(db.descriptors, mask.kept), 5)
+    accepted = 0
+    with executor_with(context, node, client) as ex:
+        spin_until(ex, lambda: image_pub.get_subscription_count() > 0, what='discovery')
+        for i in range(10, 20):
+            image_pub.publish(rgb_to_image(night[i], header(50.0 + i)))
+            msg = wait_for(ex, matches.future(i - 9), what=f'place_match {i}')
+            assert (msg.header.stamp.sec, msg.header.frame_id) == (50 + i, 'map')
+            got = decode_place_match(msg)
+            want = offline.recognise(night_pooled[i])
+            assert [h.reference_index for h in got] == [c.index for c in want]
+            assert len(got) == 4
+            for h, c in zip(got, want):
+                assert h.similarity == pytest.approx(c.similarity, rel=1e-5, abs=1e-6)
+                assert h.quality == pytest.approx(c.quality, rel=1e-4, abs=1e-6)
+                assert h.accepted == c.accepted
+                assert h.position == pytest.approx(tuple(db.positions[c.index]))
+            best, quality = matcher.match(flatten_descriptors(night_pooled[i], mask.kept))
+            assert got[0].reference_index == best
+            assert got[0].quality == pytest.approx(quality, rel=1e-4, abs=1e-6)
+            accepted += got[0].accepted
+        if accepted:
+            spin_until(ex, lambda: len(poses.messages) == accepted, what='place_pose')
+    counts = node.counts()
+    assert counts['processed'] == counts['frames_in'] == 10 and counts['dropped'] == 0
+    for pose in poses.messages:
+        assert pose.header.frame_id == 'map'
+        assert pose.pose.covariance[0] >= 2.0 ** 2
+
+
+def test_overload_processes_newest_and_counts_add_up(context, databases, night):
+    node = RecognitionNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['route']), diagnostics_period=0.2))
+    client = Node('client', context=context)
+    image_pub = client.create_publisher(Image, 'image', qos_profile_sensor_data)
+    matches = Collector()
+    client.create_subscription(PointCloud2, 'place_match', matches, 50)
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from fmap_vpr.ros.diagnostics import status_values
+    diags = Collector()
+    client.create_subscription(DiagnosticArray, '/diagnostics', diags, 10)
+    burst = 15
+    with executor_with(context, node, client) as ex:
+        spin_until(ex, lambda: image_pub.get_subscription_count() > 0, what='discovery')
+        for i in range(burst):  # faster than the CNN: each frame is in before the next
+            image_pub.publish(rgb_to_image(night[i], header(10.0 + i)))
+            spin_until(ex, lambda i=i: node.counts()['frames_in'] == i + 1, what=f'frame {i}')
+
+        def settled():
+            c = node.counts()
+            return c['processed'] + c['dropped'] == burst and len(matches.messages) == \
+                c['processed']
+        spin_until(ex, settled, timeout=60, what='the backlog')
+        counts = node.counts()
+        assert counts['dropped'] > 0 and counts['processed'] >= 1
+        assert counts['rejected'] == counts['waiting_for_mask'] == 0
+        # The newest frame is always processed, last.
+        assert matches.messages[-1].header.stamp.sec == 10 + burst - 1
+        n = len(diags.messages)
+        spin_until(ex, lambda: len(diags.messages) > n, what='diagnostics')
+        values = status_values(diags.messages[-1].status[0])
+        assert int(values['frames_in']) == burst
+        assert int(values['processed']) + int(values['dropped']) == burst
+        assert float(values['latency_p95_ms']) >= float(values['latency_mean_ms']) * 0.5
+        assert values['mask'] == 'all 384 maps'
+
+
+def test_bad_inputs_are_logged_and_node_keeps_running(context, databases, night):
+    node = RecognitionNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['route'])))
+    client = Node('client', context=context)
+    image_pub = client.create_publisher(Image, 'image', 10)
+    mask_pub = client.create_publisher(UInt8MultiArray, 'feature_mask', MASK_QOS)
+    matches = Collector()
+    client.create_subscription(PointCloud2, 'place_match', matches, 10)
+    bad_images = [
+        Image(height=2, width=2, encoding='yuv422', step=4, data=bytes(8)),
+        Image(height=0, width=0, encoding='rgb8', step=0, data=b''),
+        Image(height=4, width=4, encoding='rgb8', step=12, data=b''),
+        Image(height=4, width=4, encoding='rgb8', step=12, data=bytes(20)),
+    ]
+    with executor_with(context, node, client) as ex:
+        spin_until(ex, lambda: image_pub.get_subscription_count() > 0
+                   and mask_pub.get_subscription_count() > 0, what='discovery')
+        for k, msg in enumerate(bad_images, 1):
+            image_pub.publish(msg)
+            spin_until(ex, lambda k=k: node.counts()['rejected'] == k, what=f'rejection {k}')
+        good = _mask(np.arange(384) % 2 == 0)
+        wrong_size = FeatureMask.from_flags('mobilenet_v2', 'features.11.conv.0',
+                                            np.ones(100, bool))
+        wrong_layer = FeatureMask.from_flags('mobilenet_v2', 'features.3', np.ones(384, bool))
+        for k, m in enumerate((wrong_size, wrong_layer), 1):
+            mask_pub.publish(mask_to_msg(m))
+            spin_until(ex, lambda k=k: node.counts()['masks_rejected'] == k,
+                       what=f'mask rejection {k}')
+        assert node._recognizer.mask is None  # still all maps
+        mask_pub.publish(mask_to_msg(good))
+        spin_until(ex, lambda: node.counts()['masks_received'] == 1, what='the good mask')
+        image_pub.publish(rgb_to_image(night[3], header(3.0)))
+        wait_for(ex, matches.future(1), what='place_match after bad input')
+        np.testing.assert_array_equal(node._recognizer.mask.kept, good.kept)
+        assert node.counts()['processed'] == 1 and node.counts()['rejected'] == 4
+
+
+def test_compressed_images(context, databases, night):
+    node = RecognitionNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['route']), image_type='compressed'))
+    client = Node('client', context=context)
+    pub = client.create_publisher(CompressedImage, 'image', 10)
+    matches = Collector()
+    client.create_subscription(PointCloud2, 'place_match', matches, 10)
+    with executor_with(context, node, client) as ex:
+        spin_until(ex, lambda: pub.get_subscription_count() > 0, what='discovery')
+        jpeg = rgb_to_compressed(night[5], header(5.0))
+        pub.publish(CompressedImage(header=jpeg.header, format='jpeg',
+                                    data=bytes(jpeg.data[:100])))
+        spin_until(ex, lambda: node.counts()['rejected'] == 1, what='the corrupt JPEG')
+        pub.publish(jpeg)
+        assert decode_place_match(wait_for(ex, matches.future(1), what='place_match'))
+
+
+@pytest.mark.parametrize('overrides, message', [
+    ({'reference_db': '/nonexistent/db.npz'}, 'does not exist'),
+    ({'reference_db': ''}, 'reference_db is not set'),
+    ({'backbone': 'alexnet'}, 'backbone'),
+    ({'layer': 'features.3'}, 'layer'),
+    ({'crop': [20, 60]}, 'crop'),
+])
+def test_missing_or_incompatible_database_fails_at_startup(context, databases, overrides,
+                                                           message):
+    params = {'reference_db': str(databases['route']), **overrides}
+    with pytest.raises(StartupError, match=message):
+        RecognitionNode(context=context, parameter_overrides=_params(**params))
+    with pytest.raises(StartupError, match=message):
+        CalibrationNode(context=context, parameter_overrides=_params(**params))
+
+
+def test_incompatible_mask_file_fails_at_startup(context, databases, tmp_path):
+    FeatureMask.all_maps('mobilenet_v2', 'features.3', 24).save(tmp_path / 'm.yaml')
+    with pytest.raises(StartupError, match='mask'):
+        RecognitionNode(context=context, parameter_overrides=_params(
+            reference_db=str(databases['route']), mask_file=str(tmp_path / 'm.yaml')))
+
+
+def test_calibration_node_navsat_source_pairs_by_stamp(context, databases, night, night_pooled):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import NavSatFix
+
+    from fmap_vpr.geo import EARTH_RADIUS_M
+    from fmap_vpr.pipeline import calibrate_against_database
+    from fmap_vpr.ros.diagnostics import status_values
+    lat0, lon0 = -27.47, 153.03
+    calib = CalibrationNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['map']), position_source='navsat', position_topic='fix',
+        navsat_origin=[lat0, lon0], sync_tolerance=0.05, num_pairs=3, stride=1, exclusion=4,
+        seed=1, diagnostics_period=0.1))
+    feeder = Node('feeder', context=context)
+    image_pub = feeder.create_publisher(Image, 'image', qos_profile_sensor_data)
+    fix_pub = feeder.create_publisher(NavSatFix, 'fix', 10)
+    masks, diags = Collector(), Collector()
+    feeder.create_subscription(UInt8MultiArray, 'feature_mask', masks, MASK_QOS)
+    feeder.create_subscription(DiagnosticArray, '/diagnostics', diags, 10)
+    db = ReferenceDatabase.load(databases['map'])
+    # Query frame q is 0.4 m from reference 2 * q; its GPS fix is stamped 20 ms later.
+    # Frame 1 gets a fix 0.2 s late (outside the tolerance): it is not used.
+    frames = [0, 1, 3, 5]
+    with executor_with(context, calib, feeder) as ex:
+        spin_until(ex, lambda: image_pub.get_subscription_count() > 0
+                   and fix_pub.get_subscription_count() > 0, what='discovery')
+        bad = NavSatFix(header=header(0.5))
+        bad.status.status = -1  # no fix: ignored
+        fix_pub.publish(bad)
+        for k, q in enumerate(frames):
+            t = 10.0 + k
+            east, north = db.positions[2 * q, :2] + (0.4, 0.0)
+            fix = NavSatFix(header=header(t + (0.2 if q == 1 else 0.02), 'gps'))
+            fix.latitude = lat0 + np.degrees(north / EARTH_RADIUS_M)
+            fix.longitude = lon0 + np.degrees(east / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
+            fix.altitude = float('nan')
+            image_pub.publish(rgb_to_image(night[q], header(t)))
+            spin_until(ex, lambda k=k: calib.status()['images_in'] > k, what=f'frame {q}')
+            fix_pub.publish(fix)
+        got = msg_to_mask(wait_for(ex, masks.future(1), timeout=60, what='the mask'))
+        status = calib.status()
+        assert status['unpaired'] == 1 and status['rejected_positions'] == 1
+        spin_until(ex, lambda: diags.messages
+                   and status_values(diags.messages[-1].status[0])['state'] == 'done',
+                   what='diagnostics')
+        values = status_values(diags.messages[-1].status[0])
+        assert (values['pairs'], values['num_pairs']) == ('3', '3')
+    used = [0, 3, 5]
+    offline = calibrate_against_database(night_pooled[used], np.array([0, 6, 10]), db, seed=1,
+                                         exclusion=4)
+    np.testing.assert_array_equal(got.kept, offline.kept)
+    assert calib.mask.params['true_indices'] == [0, 6, 10]
+    assert calib.mask.pair_stamps == pytest.approx([10.0, 12.0, 13.0])
+
+
+def test_wait_for_mask_skips_frames_until_a_mask_arrives(context, databases, night):
+    node = RecognitionNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['route']), wait_for_mask=True))
+    client = Node('client', context=context)
+    image_pub = client.create_publisher(Image, 'image', 10)
+    mask_pub = client.create_publisher(UInt8MultiArray, 'feature_mask', MASK_QOS)
+    matches = Collector()
+    client.create_subscription(PointCloud2, 'place_match', matches, 10)
+    with executor_with(context, node, client) as ex:
+        spin_until(ex, lambda: image_pub.get_subscription_count() > 0
+                   and mask_pub.get_subscription_count() > 0, what='discovery')
+        image_pub.publish(rgb_to_image(night[1], header(1.0)))
+        spin_until(ex, lambda: node.counts()['waiting_for_mask'] == 1, what='a skipped frame')
+        mask_pub.publish(mask_to_msg(_mask(np.arange(384) < 200)))
+        spin_until(ex, lambda: node.counts()['masks_received'] == 1, what='the mask')
+        image_pub.publish(rgb_to_image(night[2], header(2.0)))
+        assert wait_for(ex, matches.future(1), what='place_match').header.stamp.sec == 2
+        assert node._recognizer.mask.kept.size == 200

@@ -45,8 +45,12 @@ class ExperimentConfig:
     answer_timeout: float = 60.0
 
     @classmethod
-    def from_yaml(cls, path, overrides: dict | None = None) -> ExperimentConfig:
-        """Read the node sections and the ``fmap_vpr_experiment`` section of a params file."""
+    def from_yaml(cls, path, overrides: dict | None = None,
+                  node_params: dict | None = None) -> ExperimentConfig:
+        """Read the node sections and the ``fmap_vpr_experiment`` section of a params file.
+
+        ``overrides`` replace experiment settings, ``node_params`` node parameters.
+        """
         path = Path(path)
         if not path.is_file():
             raise FmapVprError(f'config file {path} does not exist')
@@ -73,6 +77,9 @@ class ExperimentConfig:
         for key, value in (overrides or {}).items():
             if value is not None:
                 setattr(cfg, key, value)
+        for key, value in (node_params or {}).items():
+            cfg.calibration[key] = value
+            cfg.recognition[key] = value
         return cfg
 
 
@@ -337,6 +344,13 @@ def run_replay(query_bag, db_path: Path, cfg: ExperimentConfig, out_dir: Path,
 
 
 # --------------------------------------------------------------------------- scoring
+def _negative_candidates(db, frames):
+    """DB rows whose frame index lies in ``[first, last]``, as the calibration node draws."""
+    if not frames:
+        return None
+    return np.flatnonzero((db.indices >= frames[0]) & (db.indices <= frames[1]))
+
+
 def _figures_from_hypotheses(results: dict, stamps: list[int], gt_rows) -> dict:
     from fmap_vpr.metrics import summarise
     best = np.array([results[s][0].reference_index for s in stamps])
@@ -347,7 +361,8 @@ def _figures_from_hypotheses(results: dict, stamps: list[int], gt_rows) -> dict:
 
 
 def run_experiment(reference_bag, query_bag, config, out_dir, processes: bool = False,
-                   overrides: dict | None = None, plot: bool = True, log=print) -> dict:
+                   overrides: dict | None = None, node_params: dict | None = None,
+                   plot: bool = True, log=print) -> dict:
     """Run the whole replay experiment; returns (and writes) the JSON report."""
     from fmap_vpr.bagdb import describe_bag
     from fmap_vpr.database import ReferenceDatabase
@@ -360,7 +375,7 @@ def run_experiment(reference_bag, query_bag, config, out_dir, processes: bool = 
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    cfg = ExperimentConfig.from_yaml(config, overrides)
+    cfg = ExperimentConfig.from_yaml(config, overrides, node_params)
     rec = cfg.recognition
     t0 = time.monotonic()
     db_path = build_or_load_db(reference_bag, out_dir, rec.get('backbone') or None,
@@ -395,7 +410,7 @@ def run_experiment(reference_bag, query_bag, config, out_dir, processes: bool = 
         delta_mode=str(p.get('delta_mode', 'absolute')),
         exclusion=int(mask.params['exclusion']), exclusion_m=mask.params.get('exclusion_m'),
         num_negatives=int(p.get('num_negatives', 1)),
-        negative_candidates=mask.params.get('negative_candidates'))
+        negative_candidates=_negative_candidates(db, p.get('negative_frames')))
     window = int(rec.get('window', 20))
     off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window)
     off_filt = score_queries(db.descriptors, q_pooled[test_idx], rows, offline_mask.kept,

@@ -21,7 +21,26 @@ def add_subcommands(subparsers) -> None:
     p.add_argument('--test-start', type=int, default=None,
                    help='first query frame scored (default: right after calibration)')
     p.add_argument('--test-stop', type=int, default=None, help='end of the scored section')
+    p.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
+                   help='override a node parameter of the config (YAML value), repeatable')
     p.set_defaults(func=run)
+
+
+def parse_sets(items) -> dict:
+    """Parse ``NAME=VALUE`` items (values as YAML scalars/lists)."""
+    import yaml
+
+    from fmap_vpr.errors import FmapVprError
+    out = {}
+    for item in items:
+        name, sep, value = item.partition('=')
+        if not sep or not name.strip():
+            raise FmapVprError(f'--set expects NAME=VALUE, got {item!r}')
+        try:
+            out[name.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise FmapVprError(f'--set {item!r}: value is not valid YAML') from None
+    return out
 
 
 def run(args) -> int:
@@ -31,7 +50,8 @@ def run(args) -> int:
                             processes=args.processes,
                             overrides={'tolerance': args.tolerance,
                                        'test_start': args.test_start,
-                                       'test_stop': args.test_stop})
+                                       'test_stop': args.test_stop},
+                            node_params=parse_sets(args.set))
     print(format_experiment(report))
     print(f'report: {args.out}/experiment.json, PR curves: {args.out}/experiment_pr.png')
     return 0

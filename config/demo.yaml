@@ -1,0 +1,32 @@
+# The embedded demo route (fmap-vpr generate-demo): reference by day, query at night,
+# one place every 4 m, positions in metres (PoseStamped in the "map" frame).
+# Calibration on the first 50 query frames (stride 1), scored on the rest.
+/**:
+  ros__parameters:
+    reference_db: ""
+    image_type: raw
+    diagnostics_period: 1.0
+    # recognition_node
+    window: 10
+    top_k: 10
+    threshold: 0.1
+    wait_for_mask: false
+    # calibration_node
+    position_source: pose
+    position_topic: position
+    true_reference: position   # nearest reference position
+    sync_tolerance: 0.05
+    num_pairs: 50
+    stride: 1
+    skip_frames: 0
+    exclusion: 10
+    delta: 1.0
+    delta_mode: relative       # the scale-free rule (see README)
+    num_negatives: 1
+    seed: 0
+    mask_file: demo_mask.yaml
+
+# Read by `fmap-vpr experiment` only.
+fmap_vpr_experiment:
+  ros__parameters:
+    tolerance: 9.0             # metres: +-2 places

@@ -1,0 +1,69 @@
+"""The replay experiment: real nodes on real topics agree with the offline pipeline."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from fmap_vpr.cli import main
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.experiment import ExperimentConfig, run_experiment
+from fmap_vpr.mask import FeatureMask
+
+CONFIG = os.path.join(os.path.dirname(__file__), '..', 'config', 'gardens_point.yaml')
+N = 70  # frames per traverse: calibration 0..19, scored 20..69
+
+
+@pytest.fixture(scope='module')
+def gp_bags(shared_datasets, tmp_path_factory):
+    root = tmp_path_factory.mktemp('exp')
+    for seq in ('day_right', 'night_right'):
+        assert main(['convert', 'gardens-point', str(shared_datasets / 'gardens_point'),
+                     str(root / seq), '--sequence', seq, '--end', str(N), '--fps', '5',
+                     '--no-progress']) == 0
+    return root
+
+
+def test_config_sections_and_overrides():
+    cfg = ExperimentConfig.from_yaml(CONFIG, {'tolerance': 3.0}, {'num_pairs': 7})
+    assert cfg.tolerance == 3.0
+    assert cfg.calibration['num_pairs'] == 7 and cfg.recognition['window'] == 10
+    assert cfg.calibration['delta_mode'] == 'relative'
+
+
+def test_replay_experiment_agrees_with_offline(gp_bags, shared_datasets, tmp_path):
+    out = tmp_path / 'run'
+    report = run_experiment(gp_bags / 'day_right', gp_bags / 'night_right', CONFIG, out,
+                            node_params={'num_pairs': 20}, log=lambda *a: None)
+    assert report['num_test_queries'] == N - 20 and report['num_references'] == N
+    assert report['mask_equals_offline']
+    assert report['offline']['same_best_match_fraction'] == {'baseline': 1.0,
+                                                             'filtered': 1.0}
+    for part in ('baseline', 'filtered'):
+        for key in ('max_f1', 'auc_pr', 'recall_at_1', 'recall_at_100p'):
+            assert report[part][key] == pytest.approx(report['offline'][part][key])
+    assert json.loads((out / 'experiment.json').read_text())['maps_kept'] == \
+        report['maps_kept']
+
+    # Independent path: the image files themselves through the offline CLI give the same
+    # database descriptors and the same mask as the nodes fed from the bags.
+    imgs = tmp_path / 'imgs'
+    for seq in ('day_right', 'night_right'):
+        (imgs / seq).mkdir(parents=True)
+        for i in range(N):
+            os.symlink(shared_datasets / 'gardens_point' / seq / f'Image{i:03d}.jpg',
+                       imgs / seq / f'Image{i:03d}.jpg')
+    assert main(['build-db', '--images', str(imgs / 'day_right'), '--out',
+                 str(tmp_path / 'db.npz'), '--quiet']) == 0
+    folder_db = ReferenceDatabase.load(tmp_path / 'db.npz')
+    bag_db = ReferenceDatabase.load(out / 'reference_db.npz')
+    np.testing.assert_allclose(folder_db.descriptors, bag_db.descriptors, rtol=1e-5,
+                               atol=1e-6)
+    assert main(['calibrate', '--db', str(tmp_path / 'db.npz'), '--query',
+                 str(imgs / 'night_right'), '--calibration', '0:20', '--window', '10',
+                 '--scale-free', '--delta', '1.0', '--exclusion', '10', '--out',
+                 str(tmp_path / 'mask.yaml'), '--quiet']) == 0
+    offline = FeatureMask.load(tmp_path / 'mask.yaml')
+    ros = FeatureMask.load(out / 'mask.yaml')
+    np.testing.assert_array_equal(offline.kept, ros.kept)

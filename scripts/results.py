@@ -70,8 +70,10 @@ def run(out: Path, backbones, datasets, cache: Path, log=print) -> list[dict]:
                 ref_paths = list_images(SHARED / ref_dir)
                 q_paths = list_images(SHARED / q_dir)
                 t0 = time.time()
-                ref = describe_paths(extractor, ref_paths, desc=f'{name} ref', cache_dir=cache)
-                qry = describe_paths(extractor, q_paths, desc=f'{name} query', cache_dir=cache)
+                ref = describe_paths(extractor, ref_paths, desc=f'{name} ref', cache_dir=cache,
+                                     progress=sys.stderr.isatty())
+                qry = describe_paths(extractor, q_paths, desc=f'{name} query', cache_dir=cache,
+                                     progress=sys.stderr.isatty())
                 extract_s = time.time() - t0
                 idx = np.arange(len(q_paths))
                 c_idx, t_idx = idx[parse_slice(calib)], idx[parse_slice(test)]

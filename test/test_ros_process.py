@@ -129,7 +129,11 @@ def test_shipped_configs_load(config):
     declared = {'recognition_node': _declared(recognition_node),
                 'calibration_node': _declared(calibration_node)}
     data = yaml.safe_load((CONFIG / config).read_text())
-    assert list(data) == ['/**'], 'one wildcard section, so that -p overrides it'
+    # One wildcard section for the nodes, so that -p overrides it; the replay experiment's
+    # own settings may sit beside it under a name no node has.
+    assert list(data) in (['/**'], ['/**', 'fmap_vpr_experiment']), list(data)
+    for key in set(data) - {'/**'}:
+        assert key not in declared
     given = set(data['/**']['ros__parameters'])
     assert given <= declared['recognition_node'] | declared['calibration_node']
     for name in declared:

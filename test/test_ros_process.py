@@ -112,10 +112,13 @@ def test_calibration_node_sigterm_is_clean_and_mask_file_intact(small_db, tmp_pa
 
 
 def _declared(module) -> set:
-    """Parameter names a node module declares (every declaration is ``declare(self, 'x'``)."""
+    """Parameter names a node module declares, with those of ``declare_input_parameters``."""
     import inspect
     import re
-    return set(re.findall(r"declare\(self, '([a-z_]+)'", inspect.getsource(module)))
+
+    from fmap_vpr.ros import common
+    source = inspect.getsource(module) + inspect.getsource(common.declare_input_parameters)
+    return set(re.findall(r"declare\((?:self|node), '([a-z_]+)'", source))
 
 
 @pytest.mark.parametrize('config', sorted(p.name for p in CONFIG.glob('*.yaml')))

@@ -27,9 +27,9 @@ from std_srvs.srv import Trigger
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.common import (
-    IMAGE_TYPES,
     StartupError,
     declare,
+    declare_input_parameters,
     load_database_and_extractor,
     run_node,
     stamp_to_sec,
@@ -101,20 +101,7 @@ class CalibrationNode(Node):
 
     # ----------------------------------------------------------------- parameters
     def _declare_parameters(self) -> dict:
-        d = {}
-        d['reference_db'] = declare(self, 'reference_db', '',
-                                    'Reference database (.npz) built with fmap-vpr build-db')
-        d['backbone'] = declare(self, 'backbone', '',
-                                'Expected backbone of the DB; empty = use the DB\'s')
-        d['layer'] = declare(self, 'layer', '',
-                             'Expected layer (name or alias) of the DB; empty = the DB\'s')
-        d['weights'] = declare(self, 'weights', '',
-                               'Weights file for the backbone; empty = default lookup')
-        d['crop'] = declare(self, 'crop', 'int[]',
-                            'Expected [top, bottom] crop in px of the DB; unset = the DB\'s')
-        d['image_type'] = declare(self, 'image_type', 'raw',
-                                  'raw = sensor_msgs/Image, compressed = CompressedImage',
-                                  choices=IMAGE_TYPES)
+        d = declare_input_parameters(self)
         d['position_source'] = declare(self, 'position_source', 'pose',
                                        'navsat = sensor_msgs/NavSatFix, '
                                        'pose = geometry_msgs/PoseStamped',

@@ -61,6 +61,25 @@ def declare(node: Node, name: str, default, description: str, *, read_only: bool
     return value
 
 
+def declare_input_parameters(node: Node) -> dict:
+    """Declare the parameters both nodes share (database, backbone checks, image type)."""
+    d = {}
+    d['reference_db'] = declare(node, 'reference_db', '',
+                                'Reference database (.npz) built with fmap-vpr build-db')
+    d['backbone'] = declare(node, 'backbone', '',
+                            'Expected backbone of the DB; empty = use the DB\'s')
+    d['layer'] = declare(node, 'layer', '',
+                         'Expected layer (name or alias) of the DB; empty = the DB\'s')
+    d['weights'] = declare(node, 'weights', '',
+                           'Weights file for the backbone; empty = default lookup')
+    d['crop'] = declare(node, 'crop', 'int[]',
+                        'Expected [top, bottom] crop in px of the DB; unset = the DB\'s')
+    d['image_type'] = declare(node, 'image_type', 'raw',
+                              'raw = sensor_msgs/Image, compressed = CompressedImage',
+                              choices=IMAGE_TYPES)
+    return d
+
+
 def stamp_to_sec(stamp) -> float:
     """Return a ``builtin_interfaces/Time`` as float seconds."""
     return float(stamp.sec) + 1e-9 * float(stamp.nanosec)

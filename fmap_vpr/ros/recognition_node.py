@@ -29,9 +29,9 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.common import (
-    IMAGE_TYPES,
     StartupError,
     declare,
+    declare_input_parameters,
     load_database_and_extractor,
     run_node,
 )
@@ -96,25 +96,12 @@ class RecognitionNode(Node):
 
     # ----------------------------------------------------------------- parameters
     def _declare_parameters(self) -> dict:
-        d = {}
-        d['reference_db'] = declare(self, 'reference_db', '',
-                                    'Reference database (.npz) built with fmap-vpr build-db')
-        d['backbone'] = declare(self, 'backbone', '',
-                                'Expected backbone of the DB; empty = use the DB\'s')
-        d['layer'] = declare(self, 'layer', '',
-                             'Expected layer (name or alias) of the DB; empty = the DB\'s')
-        d['weights'] = declare(self, 'weights', '',
-                               'Weights file for the backbone; empty = default lookup')
-        d['crop'] = declare(self, 'crop', 'int[]',
-                            'Expected [top, bottom] crop in px of the DB; unset = the DB\'s')
+        d = declare_input_parameters(self)
         d['mask_file'] = declare(self, 'mask_file', '',
                                  'Mask file (YAML/JSON) to start from; empty = none')
         d['wait_for_mask'] = declare(self, 'wait_for_mask', False,
                                      'Until a mask arrives: true = skip frames, '
                                      'false = match with all maps')
-        d['image_type'] = declare(self, 'image_type', 'raw',
-                                  'raw = sensor_msgs/Image, compressed = CompressedImage',
-                                  choices=IMAGE_TYPES)
         d['window'] = declare(self, 'window', 20,
                               'Rwindow: references within +-window of the best are not '
                               'competitors in the quality ratio', minimum=0)

@@ -343,6 +343,31 @@ RUNNERS = {'calibration': run_calibration, 'matching': run_matching,
            'extraction': run_extraction, 'ros': run_ros, 'calibration-node': run_calibration_node}
 
 
+def write_markdown(report: dict, path: Path, args) -> None:
+    """Write the benchmark tables and the targets as a Markdown page."""
+    m = report['machine']
+    lines = ['# Benchmarks: speed and scale', '',
+             'Regenerate with `make bench` (this page: `scripts/bench.py --report '
+             'docs/benchmarks.md`). Every figure is the median of repeated runs after '
+             'warm-up, with min/max; no test asserts a timing.', '',
+             f'Machine: {m["cpu_model"]}, {m["usable_cores"]} cores, '
+             f'{m["memory_gib"]:.0f} GiB; torch {m["torch"]} ({args.threads} threads), numpy '
+             f'{m["numpy"]}; run {report["started"]} .. {report.get("finished", "")}'
+             + (' (quick)' if report['quick'] else '') + '.', '', '## Targets', '',
+             '| result | target | goal | measured |', '|---|---|---|---|']
+    for res in report['sections'].values():
+        for t in res['targets']:
+            lines.append(f'| {verdict(t["met"])} | {t["target"]} | {t["goal"]} | '
+                         f'{t["measured"]} |')
+    lines += ['', '## Tables', '']
+    for name, res in report['sections'].items():
+        lines += [f'### {name}', '', '```', res['table'].strip('\n'),
+                  f'[{res["seconds"]:.0f} s; other processes used '
+                  f'{res["other_processes_cores"]:.2f} cores]', '```', '']
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text('\n'.join(lines))
+
+
 def main(argv=None) -> int:
     """Run the selected sections; write OUT/bench.json; print the tables."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -358,6 +383,9 @@ def main(argv=None) -> int:
                         help='set OMP_WAIT_POLICY=PASSIVE (this process and the nodes): on a '
                              'machine whose cores are busy with other work, spinning OpenMP '
                              'threads can make multi-threaded torch many times slower')
+    parser.add_argument('--report', default=None,
+                        help='also write the tables and targets as Markdown (e.g. '
+                             'docs/benchmarks.md)')
     args = parser.parse_args(argv)
     if args.omp_passive:
         if 'torch' in sys.modules:
@@ -409,6 +437,9 @@ def main(argv=None) -> int:
         for t in res['targets']:
             print(f'  {verdict(t["met"]):12s} {t["target"]}: {t["goal"]} (measured '
                   f'{t["measured"]})')
+    if args.report:
+        write_markdown(report, Path(args.report), args)
+        print(f'wrote {args.report}')
     print(f'\nwrote {out / "bench.json"}' + (f'; FAILED sections: {", ".join(failed)}'
                                             if failed else ''))
     return 1 if failed else 0

@@ -67,3 +67,15 @@ def test_replay_experiment_agrees_with_offline(gp_bags, shared_datasets, tmp_pat
     offline = FeatureMask.load(tmp_path / 'mask.yaml')
     ros = FeatureMask.load(out / 'mask.yaml')
     np.testing.assert_array_equal(offline.kept, ros.kept)
+
+
+def test_replay_experiment_with_node_processes(gp_bags, tmp_path):
+    """The nodes as separate processes (topics cross processes) agree with offline too."""
+    report = run_experiment(gp_bags / 'day_right', gp_bags / 'night_right', CONFIG, tmp_path,
+                            processes=True, node_params={'num_pairs': 20}, plot=False,
+                            log=lambda *a: None)
+    assert report['mode'] == 'processes' and report['mask_equals_offline']
+    assert report['num_test_queries'] == N - 20
+    for part in ('baseline', 'filtered'):
+        assert report['offline']['same_best_match_fraction'][part] == 1.0
+        assert report[part]['max_f1'] == pytest.approx(report['offline'][part]['max_f1'])

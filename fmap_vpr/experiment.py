@@ -312,7 +312,7 @@ def run_replay(query_bag, db_path: Path, cfg: ExperimentConfig, out_dir: Path,
                    ['image:=/camera/image_raw', 'feature_mask:=/baseline/no_mask'])
         start_node('recognition_node', '/filtered', {**rec_params, 'wait_for_mask': True},
                    ['image:=/camera/image_raw', 'feature_mask:=/feature_mask'])
-        wait_subscribers(img_pub, 3 if not processes else 3, 'the recognition nodes')
+        wait_subscribers(img_pub, 3, 'the calibration and recognition nodes')
         time.sleep(0.5)
         stamps = []
         for stamp, raw in test_frames:

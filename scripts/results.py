@@ -118,6 +118,17 @@ def fixed_examples(res, gt, test_idx, limit: int = 3) -> list[tuple[int, int, in
     return out
 
 
+def cpu_model() -> str:
+    """Return the CPU model name (Linux), else the architecture."""
+    try:
+        for line in Path('/proc/cpuinfo').read_text().splitlines():
+            if line.startswith('model name'):
+                return line.split(':', 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
+
+
 def write_report(rows: list[dict], out: Path) -> None:
     import matplotlib
     matplotlib.use('Agg')
@@ -129,8 +140,8 @@ def write_report(rows: list[dict], out: Path) -> None:
     fig_dir = out / 'results'
     fig_dir.mkdir(exist_ok=True)
     lines = ['# Results: Feature Map Filtering on the shared datasets', '',
-             'Regenerate with `make results` (writes this file and `docs/results/*.png`).',
-             f'Machine: {platform.machine()}, {os.cpu_count()} CPU cores, '
+             'Regenerate with `make results` (writes this file and the figures in `docs/results/`).',
+             f'Machine: {cpu_model()}, {os.cpu_count()} CPU cores, '
              f'{platform.python_implementation()} {platform.python_version()}; '
              f'generated {time.strftime("%Y-%m-%d")}.', '',
              'Protocol: calibration on 50 query frames before the evaluated section '
@@ -140,6 +151,21 @@ def write_report(rows: list[dict], out: Path) -> None:
              f'scale-free rule with delta {SCALE_FREE_DELTA} (see README). Max F1 and '
              'AUC-PR over the exact threshold sweep.', '']
     datasets = list(dict.fromkeys(r['dataset'] for r in rows))
+    lines += ['## Summary', '',
+              '| dataset | delta | configurations | mean max F1 change | improved | '
+              'best filtered max F1 |', '|---|---|---|---|---|---|']
+    for ds in datasets:
+        for mode in ('absolute', 'relative'):
+            sel = [r for r in rows if r['dataset'] == ds and r['delta_mode'] == mode]
+            if not sel:
+                continue
+            gains = [r['filtered']['max_f1'] - r['baseline']['max_f1'] for r in sel]
+            best = max(sel, key=lambda r: r['filtered']['max_f1'])
+            lines.append(f'| {ds} | {mode} | {len(sel)} | {np.mean(gains):+.3f} | '
+                         f'{sum(g > 0 for g in gains)}/{len(sel)} | '
+                         f'{best["filtered"]["max_f1"]:.3f} ({best["backbone"]} '
+                         f'`{best["layer"]}`) |')
+    lines.append('')
     for ds in datasets:
         sel = [r for r in rows if r['dataset'] == ds]
         ref_dir, q_dir, calib, test, tol, window, gt_file = DATASETS[ds]
@@ -210,9 +236,9 @@ def write_report(rows: list[dict], out: Path) -> None:
                     ax.axis('off')
             fig.suptitle(f'{ex["backbone"]} {ex["layer"]} ({ex["delta_mode"]})', fontsize=8)
             fig.tight_layout()
-            fig.savefig(fig_dir / f'{slug}_examples.png')
+            fig.savefig(fig_dir / f'{slug}_examples.jpg', pil_kwargs={'quality': 70})
             plt.close(fig)
-            lines.append(f'![filtering fixes these matches](results/{slug}_examples.png)')
+            lines.append(f'![filtering fixes these matches](results/{slug}_examples.jpg)')
         lines.append('')
     lines += ['## What differs from the paper', '',
               '- Networks: ImageNet MobileNetV2 and EfficientNet-Lite0 (real weights from '

@@ -140,7 +140,8 @@ def write_report(rows: list[dict], out: Path) -> None:
     fig_dir = out / 'results'
     fig_dir.mkdir(exist_ok=True)
     lines = ['# Results: Feature Map Filtering on the shared datasets', '',
-             'Regenerate with `make results` (writes this file and the figures in `docs/results/`).',
+             'Regenerate with `make results` (writes this file and the figures in '
+             '`docs/results/`).',
              f'Machine: {cpu_model()}, {os.cpu_count()} CPU cores, '
              f'{platform.python_implementation()} {platform.python_version()}; '
              f'generated {time.strftime("%Y-%m-%d")}.', '',

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+import numpy as np
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -115,6 +116,10 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
                                      crop=db_crop, overlap=bool(db.metadata.get('overlap', True)),
                                      batch_size=1)
         db.check(extractor.backbone, extractor.layer, extractor.num_maps)
+        # Warm up (lazy allocations, first-call kernels) so the first camera frame is not
+        # several times slower than the rest and does not push later frames out.
+        h, w = extractor.input_size
+        extractor.describe([np.zeros((h + sum(db_crop), w, 3), dtype=np.uint8)])
         db_weights = (db.metadata.get('weights') or {}).get('sha256')
         ex_weights = (extractor.metadata().get('weights') or {}).get('sha256')
         if db_weights and ex_weights and db_weights != ex_weights:

@@ -315,8 +315,10 @@ def run_replay(query_bag, db_path: Path, cfg: ExperimentConfig, out_dir: Path,
         wait_subscribers(img_pub, 3, 'the calibration and recognition nodes')
         time.sleep(0.5)
         stamps = []
+        republished = 0
         for stamp, raw in test_frames:
-            for _ in range(int(cfg.answer_timeout)):
+            for attempt in range(int(cfg.answer_timeout)):
+                republished += attempt > 0
                 img_pub.publish(raw)
                 if base_rec.wait_for(stamp, 1.0) and filt_rec.wait_for(stamp, 1.0):
                     break
@@ -325,7 +327,8 @@ def run_replay(query_bag, db_path: Path, cfg: ExperimentConfig, out_dir: Path,
                                    f'{cfg.answer_timeout:.0f} s')
             stamps.append(stamp)
         recognition_s = time.monotonic() - t1
-        log(f'recognition: {len(stamps)} test frames in {recognition_s:.1f} s')
+        log(f'recognition: {len(stamps)} test frames in {recognition_s:.1f} s '
+            f'({republished} republished after 1 s without an answer)')
         return ReplayRecord(mask_path, stamps, base_rec.results, filt_rec.results,
                             calibration_s, recognition_s)
     finally:

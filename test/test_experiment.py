@@ -79,3 +79,17 @@ def test_replay_experiment_with_node_processes(gp_bags, tmp_path):
     for part in ('baseline', 'filtered'):
         assert report['offline']['same_best_match_fraction'][part] == 1.0
         assert report[part]['max_f1'] == pytest.approx(report['offline'][part]['max_f1'])
+
+
+def test_build_db_from_bag(gp_bags, tmp_path):
+    """`fmap-vpr build-db --bag` keeps stamps, frame indices and route positions."""
+    out = tmp_path / 'db.npz'
+    assert main(['build-db', '--bag', str(gp_bags / 'day_right'), '--out', str(out),
+                 '--quiet']) == 0
+    db = ReferenceDatabase.load(out, 'mobilenet_v2')
+    assert len(db) == N and db.frame_id == 'route' and db.has_positions
+    np.testing.assert_array_equal(db.indices, np.arange(N))
+    np.testing.assert_allclose(db.positions[:, 0], np.arange(N))  # x = frame index
+    assert np.all(np.diff(db.stamps) > 0)
+    assert main(['build-db', '--bag', str(tmp_path / 'missing'), '--out',
+                 str(tmp_path / 'x.npz'), '--quiet']) == 1

@@ -1,26 +1,44 @@
-"""Positions: latitude/longitude to a local metric frame (east, north, up)."""
+"""Positions: WGS84 latitude/longitude to a local metric frame (east, north, up)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-EARTH_RADIUS_M = 6378137.0
+EARTH_RADIUS_M = 6378137.0      # WGS84 semi-major axis
+_E2 = 6.69437999014e-3          # WGS84 first eccentricity squared
+
+
+def enu_from_latlon(lat, lon, alt, origin) -> np.ndarray:
+    """East, north, up metres of WGS84 positions relative to ``origin`` (lat, lon, alt).
+
+    Local tangent plane with the ellipsoid's meridian and prime-vertical radii at the
+    origin (equirectangular): within a few km of the origin it is accurate to centimetres,
+    well inside GPS noise, and traverses converted with the same origin share one frame.
+    """
+    lat0, lon0 = float(origin[0]), float(origin[1])
+    alt0 = float(origin[2]) if len(origin) > 2 else 0.0
+    phi = math.radians(lat0)
+    s2 = math.sin(phi) ** 2
+    r_n = EARTH_RADIUS_M / math.sqrt(1.0 - _E2 * s2)   # prime vertical radius
+    r_m = r_n * (1.0 - _E2) / (1.0 - _E2 * s2)         # meridian radius
+    lat = np.asarray(lat, dtype=np.float64)
+    dlon = (np.asarray(lon, dtype=np.float64) - lon0 + 180.0) % 360.0 - 180.0
+    east = np.radians(dlon) * r_n * math.cos(phi)
+    north = np.radians(lat - lat0) * r_m
+    up = np.nan_to_num(np.asarray(alt, dtype=np.float64) - alt0)
+    return np.stack(np.broadcast_arrays(east, north, up), axis=-1)
 
 
 def latlon_to_local(lat, lon, alt=None, origin=None) -> np.ndarray:
     """Convert degrees to local ENU metres about ``origin`` (lat0, lon0[, alt0]).
 
-    Equirectangular approximation: exact enough (< 0.1% error) over the few kilometres of
-    a VPR route. ``origin`` defaults to the first point; give the same origin to two
-    traverses so their positions are comparable.
+    ``origin`` defaults to the first point; give the same origin to two traverses so that
+    their positions are comparable.
     """
     lat = np.asarray(lat, dtype=np.float64)
-    lon = np.asarray(lon, dtype=np.float64)
     alt = np.zeros_like(lat) if alt is None else np.asarray(alt, dtype=np.float64)
     if origin is None:
-        origin = (float(lat.flat[0]), float(lon.flat[0]), float(alt.flat[0]))
-    lat0, lon0 = float(origin[0]), float(origin[1])
-    alt0 = float(origin[2]) if len(origin) > 2 else 0.0
-    east = np.radians(lon - lon0) * EARTH_RADIUS_M * np.cos(np.radians(lat0))
-    north = np.radians(lat - lat0) * EARTH_RADIUS_M
-    return np.stack([east, north, alt - alt0], axis=-1)
+        origin = (float(lat.flat[0]), float(np.asarray(lon).flat[0]), float(alt.flat[0]))
+    return enu_from_latlon(lat, lon, alt, origin)

@@ -73,8 +73,8 @@ def test_triplet_selection():
 
 
 def test_latlon_to_local_distances():
-    # 0.001 degree of latitude is ~111.3 m; of longitude at -27.5 deg ~98.7 m.
+    # WGS84 at 27.5 deg S (textbook meridian / parallel arc lengths): one degree of latitude
+    # is 110.811 km, one degree of longitude 98.812 km.
     p = latlon_to_local([-27.5, -27.501, -27.5], [153.0, 153.0, 153.001])
-    assert np.linalg.norm(p[1] - p[0]) == pytest.approx(111.32, rel=1e-3)
-    assert np.linalg.norm(p[2] - p[0]) == pytest.approx(111.32 * np.cos(np.radians(27.5)),
-                                                        rel=1e-3)
+    assert np.linalg.norm(p[1] - p[0]) == pytest.approx(110.811, rel=2e-5)
+    assert np.linalg.norm(p[2] - p[0]) == pytest.approx(98.812, rel=2e-5)

@@ -12,6 +12,7 @@
     layer: ""               # "" = the DB's layer (name or alias; a check)
     weights: ""             # "" = default weights lookup
     image_type: raw         # raw (sensor_msgs/Image) | compressed (CompressedImage)
+    num_threads: 0          # torch threads; 0 = all cores but one (a core left to DDS)
     diagnostics_period: 1.0
 
     # recognition_node

@@ -58,7 +58,8 @@ class CalibrationNode(Node):
         super().__init__(node_name, **kwargs)
         p = self._params = self._declare_parameters()
         self.db, self.extractor = load_database_and_extractor(
-            self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'])
+            self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
+            p['num_threads'])
         self._origin = self._navsat_origin(p)
         self._by_index = self._true_reference_mode(p)
         self._negative_candidates = self._negatives(p['negative_frames'])

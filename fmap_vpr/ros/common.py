@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -75,6 +76,10 @@ def declare_input_parameters(node: Node) -> dict:
                            'Weights file for the backbone; empty = default lookup')
     d['crop'] = declare(node, 'crop', 'int[]',
                         'Expected [top, bottom] crop in px of the DB; unset = the DB\'s')
+    d['num_threads'] = declare(node, 'num_threads', 0,
+                               'Torch CPU threads for the network; 0 = all cores but one '
+                               '(at least 1), leaving a core to DDS and the executor',
+                               minimum=0)
     d['image_type'] = declare(node, 'image_type', 'raw',
                               'raw = sensor_msgs/Image, compressed = CompressedImage',
                               choices=IMAGE_TYPES)
@@ -86,8 +91,23 @@ def stamp_to_sec(stamp) -> float:
     return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
 
 
+def torch_threads(requested: int) -> int:
+    """Return the torch thread count for ``requested`` (0 = all cores but one, >= 1).
+
+    On 2 cores, 2 torch threads compete with the DDS and executor threads that receive the
+    images: the node sustained 15 Hz with 2 threads and 40 Hz with 1 (``make bench``).
+    """
+    if requested > 0:
+        return int(requested)
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, cores - 1)
+
+
 def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str,
-                                weights: str, crop):
+                                weights: str, crop, num_threads: int = 0):
     """Load the reference DB and the extractor it was built with; raise StartupError.
 
     ``backbone``/``layer`` (empty = the DB's) and ``crop`` (None = the DB's) are checks: a
@@ -116,6 +136,8 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
                                      crop=db_crop, overlap=bool(db.metadata.get('overlap', True)),
                                      batch_size=1)
         db.check(extractor.backbone, extractor.layer, extractor.num_maps)
+        import torch
+        torch.set_num_threads(torch_threads(num_threads))
         # Warm up (lazy allocations, first-call kernels) so the first camera frame is not
         # several times slower than the rest and does not push later frames out.
         h, w = extractor.input_size

@@ -59,7 +59,8 @@ class RecognitionNode(Node):
         p = self._declare_parameters()
         self._params = p
         self.db, self.extractor = load_database_and_extractor(
-            self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'])
+            self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
+            p['num_threads'])
         from fmap_vpr.pipeline import PlaceRecognizer
 
         self._make_recognizer = lambda mask: PlaceRecognizer(

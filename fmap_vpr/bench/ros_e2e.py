@@ -29,6 +29,7 @@ one-slot buffer (``dropped``). CPU (% of one core) and memory of the node proces
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import re
@@ -386,7 +387,15 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
                 at_first.update(node=proc_sample(node.pid), bench=proc_sample())
             player, rec, originals = client.player(bag, rate, 0.0, n, [IMAGE_TOPIC], wait,
                                                    on_first=first)
-            player.play()
+            # The bench process holds large arrays from the earlier sections; a garbage
+            # collection pass in the middle of playback would make the player publish
+            # frames in bursts and measure the bench, not the node.
+            gc.collect()
+            gc.disable()
+            try:
+                player.play()
+            finally:
+                gc.enable()
             after_node, after_self = proc_sample(node.pid), proc_sample()
             before_node = at_first.get('node', after_node)
             before_self = at_first.get('bench', after_self)

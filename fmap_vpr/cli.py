@@ -205,7 +205,7 @@ def cmd_calibrate(args) -> int:
     db = ReferenceDatabase.load(args.db)
     args.backbone = db.backbone
     args.layer = db.layer
-    if tuple(db.metadata.get('crop', (0, 0))) != tuple(args.crop) and args.crop == (0, 0):
+    if args.crop == (0, 0):  # no --crop given: describe the queries as the DB was built
         args.crop = tuple(db.metadata.get('crop', (0, 0)))
     extractor = _extractor(args)
     db.check(extractor.backbone, extractor.layer, extractor.num_maps)

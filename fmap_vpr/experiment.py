@@ -347,13 +347,6 @@ def run_replay(query_bag, db_path: Path, cfg: ExperimentConfig, out_dir: Path,
 
 
 # --------------------------------------------------------------------------- scoring
-def _negative_candidates(db, frames):
-    """DB rows whose frame index lies in ``[first, last]``, as the calibration node draws."""
-    if not frames:
-        return None
-    return np.flatnonzero((db.indices >= frames[0]) & (db.indices <= frames[1]))
-
-
 def _figures_from_hypotheses(results: dict, stamps: list[int], gt_rows) -> dict:
     from fmap_vpr.metrics import summarise
     best = np.array([results[s][0].reference_index for s in stamps])
@@ -374,7 +367,7 @@ def run_experiment(reference_bag, query_bag, config, out_dir, processes: bool = 
     from fmap_vpr.fileio import write_text_atomic
     from fmap_vpr.groundtruth import GroundTruth
     from fmap_vpr.mask import FeatureMask
-    from fmap_vpr.pipeline import calibrate_against_database
+    from fmap_vpr.pipeline import calibrate_against_database, negative_candidates
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -413,7 +406,7 @@ def run_experiment(reference_bag, query_bag, config, out_dir, processes: bool = 
         delta_mode=str(p.get('delta_mode', 'absolute')),
         exclusion=int(mask.params['exclusion']), exclusion_m=mask.params.get('exclusion_m'),
         num_negatives=int(p.get('num_negatives', 1)),
-        negative_candidates=_negative_candidates(db, p.get('negative_frames')))
+        negative_candidates=negative_candidates(db, p.get('negative_frames') or None))
     window = int(rec.get('window', 20))
     off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window)
     off_filt = score_queries(db.descriptors, q_pooled[test_idx], rows, offline_mask.kept,

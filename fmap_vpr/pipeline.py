@@ -33,6 +33,22 @@ def nearest_reference(positions, db: ReferenceDatabase) -> np.ndarray:
     return nearest_references(p, db.positions)
 
 
+def negative_candidates(db: ReferenceDatabase, frames) -> np.ndarray | None:
+    """Return the DB rows whose frame index lies in ``[first, last]`` (None: every row).
+
+    The reference implementation draws negatives from a fixed section of the reference
+    traverse (e.g. Nordland frames 3700..5000).
+    """
+    if frames is None or len(frames) == 0:
+        return None
+    if len(frames) != 2 or frames[0] > frames[1]:
+        raise FmapVprError(f'negative frames must be [first, last], got {list(frames)}')
+    rows = np.flatnonzero((db.indices >= frames[0]) & (db.indices <= frames[1]))
+    if rows.size == 0:
+        raise FmapVprError(f'negative frames {list(frames)}: no DB frame in that range')
+    return rows
+
+
 def calibrate_against_database(query_pooled, true_indices, db: ReferenceDatabase, *,
                                seed: int = 0, delta: float = 0.1,
                                delta_mode: str = 'absolute', exclusion: int | None = None,

@@ -83,3 +83,14 @@ def test_mask_errors(tmp_path):
     (tmp_path / 'bad.yaml').write_text('just: text\n')
     with pytest.raises(FmapVprError, match='not a feature-mask'):
         FeatureMask.load(tmp_path / 'bad.yaml')
+
+
+def test_negative_candidates_by_frame_range():
+    from fmap_vpr.pipeline import negative_candidates
+    db = make_db(n=6)  # frame indices 100..105
+    assert negative_candidates(db, None) is None
+    assert negative_candidates(db, [102, 104]).tolist() == [2, 3, 4]
+    with pytest.raises(FmapVprError, match='no DB frame'):
+        negative_candidates(db, [0, 50])
+    with pytest.raises(FmapVprError, match='first, last'):
+        negative_candidates(db, [5, 1])

@@ -179,14 +179,11 @@ class CalibrationNode(Node):
         return mode == 'index'
 
     def _negatives(self, frames):
-        if frames is None:
-            return None
-        if len(frames) != 2 or frames[0] > frames[1]:
-            raise StartupError(f'negative_frames must be [first, last], got {frames}')
-        rows = np.flatnonzero((self.db.indices >= frames[0]) & (self.db.indices <= frames[1]))
-        if rows.size == 0:
-            raise StartupError(f'negative_frames {frames}: no DB frame in that range')
-        return rows
+        from fmap_vpr.pipeline import negative_candidates
+        try:
+            return negative_candidates(self.db, frames)
+        except FmapVprError as exc:
+            raise StartupError(f'parameter negative_frames: {exc}') from None
 
     # ----------------------------------------------------------------- collection
     def start_collection(self) -> None:

@@ -106,6 +106,10 @@ class CycledFolder(FrameAlignedFolder):
                                   position=(float(index % n), 0.0, 0.0))
 
 
+#: Frames per sequence of the node run with sequence matching on.
+SEQUENCE_LENGTH = 10
+
+
 def prepare_inputs(out_dir: str | Path, frames: int = BAG_FRAMES,
                    query: str | Path | None = None, reference: str | Path | None = None,
                    log: Callable = print) -> dict:
@@ -512,6 +516,7 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
                           seconds: float = PLAY_SECONDS, min_frames: int = 30,
                           warmup_frames: int = 20, domain_id: int = 44,
                           probe_steps: int = 1, torch_rates: Sequence[float] = (),
+                          sequence_rates: Sequence[float] = (),
                           startup: bool = True, stop_drop_fraction: float | None = None,
                           inputs: dict | None = None, log: Callable = print) -> dict:
     """Play the day_right bag into one ``recognition_node`` at each rate.
@@ -523,7 +528,8 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
     the highest drop-free rate and the lowest dropping one are tried. ``startup`` first
     starts a node with an empty model cache (cold) and the measured node with that cache
     (warm). ``torch_rates`` then replays those rates into a node with ``runtime:=torch``
-    (the before figures).
+    (the before figures), ``sequence_rates`` into one with sequence matching
+    (``sequence_length`` :data:`SEQUENCE_LENGTH`).
     """
     out_dir = Path(out_dir).resolve()
     inputs = inputs or prepare_inputs(out_dir, log=log)
@@ -534,7 +540,8 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
     client.watch_diagnostics()
     result: dict = {'settings': 'config/default.yaml (defaults: runtime auto, num_threads 0 '
                     '= all cores but one, all maps until a mask arrives)', 'inputs': inputs,
-                    'rates': [], 'torch_rates': [], 'seconds_per_rate': float(seconds)}
+                    'rates': [], 'torch_rates': [], 'sequence_rates': [],
+                    'seconds_per_rate': float(seconds)}
     nodes: list[NodeProcess] = []
     try:
         if startup:
@@ -582,18 +589,21 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
             row = run(probe)
             row['probe'] = True
             result['rates'].append(row)
-        if torch_rates:
+        variants = {'torch': (['runtime:=torch'], torch_rates),
+                    'sequence': ([f'sequence_length:={SEQUENCE_LENGTH}'], sequence_rates)}
+        for variant, (params, variant_rates) in variants.items():
+            if not variant_rates:
+                continue
             node.stop()
             nodes.remove(node)
             t0 = time.monotonic()
-            node = start_recognition_node(out_dir, inputs['db'], domain_id,
-                                          params=['runtime:=torch'], name='recognition_torch')
+            node = start_recognition_node(out_dir, inputs['db'], domain_id, params=params,
+                                          cache_dir=cache, name=f'recognition_{variant}')
             nodes.append(node)
-            result['torch_startup_s'] = wait_ready(node, t0)
-            stream.node, stream.name = node, 'recognition_torch'
-            _warm_up(client, bag, [stream], float(torch_rates[0]), warmup_frames, log)
-            for rate in torch_rates:
-                result['torch_rates'].append(run(float(rate)))
+            result[f'{variant}_startup_s'] = wait_ready(node, t0)
+            stream.node, stream.name = node, f'recognition_{variant}'
+            _warm_up(client, bag, [stream], float(variant_rates[0]), warmup_frames, log)
+            result[f'{variant}_rates'] = [run(float(rate)) for rate in variant_rates]
     finally:
         result['node_exit_codes'] = [n.stop() for n in nodes]
         client.close()

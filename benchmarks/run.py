@@ -59,6 +59,7 @@ from benchmarks.extraction import (  # noqa: E402
 )
 from benchmarks.ros_e2e import (  # noqa: E402
     DEFAULT_RATES,
+    SEQUENCE_LENGTH,
     TARGET_ANSWERED_PERCENT,
     TARGET_HZ,
     TARGET_P95_MS,
@@ -519,9 +520,17 @@ def run_ros(args: argparse.Namespace) -> dict:
                                 seconds=3.0 if args.quick else 10.0, domain_id=args.domain_id,
                                 probe_steps=0 if args.quick else 1,
                                 torch_rates=() if args.quick else (30.0, TARGET_HZ),
+                                sequence_rates=(30.0,) if args.quick else (30.0, TARGET_HZ),
                                 inputs=_inputs(args))
     targets = ros_targets(res)
-    lines = _rate_lines(res['rates'], auto_runtime()) + _rate_lines(res['torch_rates'], 'torch')
+    seq = {r['rate_hz']: r for r in res['sequence_rates']}.get(30.0)
+    targets.append(target(f'node with sequence matching (N = {SEQUENCE_LENGTH}) at 30 Hz: '
+                          'p95 latency', f'<= {TARGET_P95_MS:g} ms (reported)',
+                          f'{seq["latency"]["p95_ms"]:.1f} ms, {seq["answered_percent"]:.1f}% '
+                          'answered' if seq else None, 'info' if seq else None))
+    lines = (_rate_lines(res['rates'], auto_runtime())
+             + _rate_lines(res['torch_rates'], 'torch')
+             + _rate_lines(res['sequence_rates'], f'{auto_runtime()}, sequence {SEQUENCE_LENGTH}'))
     inp = res['inputs']
     w, h = inp['frame_size']
     note = (f'query bag {inp["bag"]} (gardens_point day_right, {inp["places"]} frames cycled '
@@ -533,6 +542,8 @@ def run_ros(args: argparse.Namespace) -> dict:
             + (f', {res["startup_cold_s"]:.2f} s cold' if 'startup_cold_s' in res else '')
             + (f', torch runtime {res["torch_startup_s"]:.2f} s' if 'torch_startup_s' in res
                else '')
+            + (f', with sequence matching {res["sequence_startup_s"]:.2f} s'
+               if 'sequence_startup_s' in res else '')
             + f'; idle RSS {res["node_idle"]["rss_mib"]:.0f} MiB; latency = place_match '
             'received - image handed to publish (same clock); answered + drops = published; '
             'CPU % of one core, CPU ms per answered frame')

@@ -300,12 +300,16 @@ def test_ros_e2e_smoke(ros_inputs, shm_env):
     out, inputs = ros_inputs
     res = bench_recognition_e2e(out, rates=(20,), seconds=0.25, min_frames=5, warmup_frames=2,
                                 domain_id=int(os.environ['ROS_DOMAIN_ID']), probe_steps=1,
-                                torch_rates=(20,), inputs=inputs, log=quiet)
+                                torch_rates=(20,), sequence_rates=(20,), inputs=inputs,
+                                log=quiet)
     assert res['node_exit_codes'] == [0]
     [row] = res['rates']
     _check_rate_row(row, 5)
     [torch_row] = res['torch_rates']
     _check_rate_row(torch_row, 5)
+    [sequence_row] = res['sequence_rates']
+    _check_rate_row(sequence_row, 5)
+    assert res['sequence_startup_s'] > 0
     assert res['startup_cache'] == 'warm' and 0 < res['startup_cold_s']
     assert res['startup_s'] > 0 and res['torch_startup_s'] > 0
     assert any((out / 'node_model_cache').rglob('*.xml')) == openvino_available()

@@ -1,17 +1,40 @@
-"""Small file helpers: atomic writes so that a crash never leaves a half-written file."""
+"""Small file helpers: atomic writes so that a crash never leaves a half-written file.
+
+Every writer of the package (masks, databases, JSON reports, bags, caches) writes to a
+hidden temporary beside its target (``.NAME.*.tmp``, ``.NAME.partial-*``), flushes it to disk
+and renames it over the target in one system call: a process killed at any moment (even
+SIGKILL) leaves either the previous file or the new one. A kill can leave the hidden
+temporary behind; it is never read and may be deleted.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+#: ``renameat2`` flag: swap two paths atomically (Linux >= 3.15, glibc >= 2.28).
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def fsync_path(path: str | os.PathLike) -> None:
+    """Flush a file or directory to disk (best effort on file systems without dir fsync)."""
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = '') -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it over ``path`` on success.
+    """Yield a temporary path beside ``path``; flush it and rename it over ``path`` on success.
 
     On any exception the temporary file is removed and ``path`` is left untouched.
     """
@@ -26,7 +49,9 @@ def atomic_path(path: str | os.PathLike, suffix: str = '') -> Iterator[Path]:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
+        fsync_path(tmp)
         os.replace(tmp, path)
+        fsync_path(path.parent)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -34,9 +59,36 @@ def atomic_path(path: str | os.PathLike, suffix: str = '') -> Iterator[Path]:
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (fsync, then rename)."""
+    """Write ``text`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
-        with open(tmp, 'w', encoding='utf-8') as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
+        Path(tmp).write_text(text, encoding='utf-8')
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap ``a`` and ``b`` in one system call; False where the system cannot."""
+    libc_name = ctypes.util.find_library('c')
+    if libc_name is None:
+        return False
+    libc = ctypes.CDLL(libc_name, use_errno=True)
+    renameat2 = getattr(libc, 'renameat2', None)
+    if renameat2 is None:
+        return False
+    return renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b),
+                     _RENAME_EXCHANGE) == 0
+
+
+def replace_directory(built: str | os.PathLike, target: str | os.PathLike,
+                      scratch: str | os.PathLike) -> None:
+    """Move the finished directory ``built`` to ``target``, replacing an existing one.
+
+    Where ``target`` exists the two are exchanged atomically (``renameat2``), so ``target``
+    names a complete directory at every moment; the old one ends at ``built`` for the
+    caller to remove. Without ``renameat2`` the old one is first moved into ``scratch``.
+    """
+    built, target = Path(built), Path(target)
+    if not target.exists():
+        os.replace(built, target)
+    elif not _exchange(built, target):
+        os.replace(target, Path(scratch) / '.replaced')
+        os.replace(built, target)
+    fsync_path(target.parent)

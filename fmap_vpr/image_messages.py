@@ -42,6 +42,12 @@ SUPPORTED_ENCODINGS: tuple[str, ...] = (
     *(f'bayer_{p}{bits}' for bits in (8, 16) for p in BAYER_PATTERNS), *_YUV422)
 #: Compressed formats :func:`encode_compressed` writes.
 COMPRESSED_FORMATS: tuple[str, ...] = ('jpeg', 'png')
+#: Largest image decoded (pixels): 8K UHD is 33 MP; a larger frame (or a compressed one whose
+#: header claims more, a decompression bomb) is refused before any buffer is allocated, so
+#: a bad message cannot take the node's memory.
+MAX_IMAGE_PIXELS = 50_000_000
+#: JPEG start-of-frame markers (SOF0..SOF15 but DHT, JPG and DAC), which carry the size.
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 
 
 class ImageMessageError(FmapVprError):
@@ -78,6 +84,7 @@ def raw_to_rgb(msg: Any) -> np.ndarray:
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     if h == 0 or w == 0:
         raise ImageMessageError(f'zero-size image ({w}x{h})')
+    check_image_size(w, h)
     row_bytes = w * channels * itemsize
     if step < row_bytes:
         raise ImageMessageError(f'step {step} is smaller than one row ({w} px x '
@@ -137,11 +144,52 @@ def compressed_to_rgb(data: Any, fmt: str = '') -> np.ndarray:
     buf = np.frombuffer(data, dtype=np.uint8)
     if buf.size == 0:
         raise ImageMessageError(f'empty compressed image data (format {fmt!r})')
+    size = compressed_image_size(buf.tobytes()[:65536])
+    if size is not None:
+        check_image_size(*size)
     bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
     if bgr is None or bgr.size == 0:
         raise ImageMessageError(f'cannot decode compressed image ({buf.size} B, format '
                                 f'{fmt!r}): corrupt or truncated data')
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def check_image_size(width: int, height: int) -> None:
+    """Raise :class:`ImageMessageError` if a ``width`` x ``height`` image is too large."""
+    if width * height > MAX_IMAGE_PIXELS:
+        raise ImageMessageError(f'image too large: {width}x{height} = {width * height} px '
+                                f'(at most {MAX_IMAGE_PIXELS} px are decoded)')
+
+
+def compressed_image_size(head: bytes) -> tuple[int, int] | None:
+    """Return (width, height) from a PNG or JPEG header, or None if it does not say.
+
+    ``head`` is the start of the file (a JPEG's size is in its first start-of-frame
+    segment, after the tables).
+    """
+    if head[:8] == b'\x89PNG\r\n\x1a\n' and len(head) >= 24 and head[12:16] == b'IHDR':
+        return int.from_bytes(head[16:20], 'big'), int.from_bytes(head[20:24], 'big')
+    if head[:2] != b'\xff\xd8':
+        return None
+    pos = 2
+    while pos + 4 <= len(head):
+        if head[pos] != 0xFF:
+            return None
+        marker = head[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # markers without a length
+            pos += 2
+            continue
+        length = int.from_bytes(head[pos + 2:pos + 4], 'big')
+        if marker in _JPEG_SOF:
+            if pos + 9 > len(head):
+                return None
+            return (int.from_bytes(head[pos + 7:pos + 9], 'big'),
+                    int.from_bytes(head[pos + 5:pos + 7], 'big'))
+        pos += 2 + length
+    return None
 
 
 def pack_raw(image: np.ndarray, encoding: str | None = None) -> tuple[int, int, str, int, bytes]:

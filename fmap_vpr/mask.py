@@ -25,6 +25,9 @@ from numpy.typing import ArrayLike
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.fileio import write_text_atomic
 
+#: Version of the mask file layout (a file without one is version 1).
+MASK_FORMAT_VERSION = 1
+
 
 @dataclass
 class FeatureMask:
@@ -95,6 +98,7 @@ class FeatureMask:
     def to_dict(self) -> dict:
         """Return a JSON/YAML-serialisable dict."""
         return {
+            'format_version': MASK_FORMAT_VERSION,
             'backbone': self.backbone,
             'layer': self.layer,
             'num_maps': int(self.num_maps),
@@ -126,14 +130,20 @@ class FeatureMask:
             text = path.read_text(encoding='utf-8')
         except OSError as exc:
             raise FmapVprError(f'cannot read mask file {path}: {exc.strerror}') from None
+        except UnicodeDecodeError:
+            raise FmapVprError(f'{path} is not a feature-mask file (binary data)') from None
         try:
             data = yaml.safe_load(text)  # YAML is a superset of JSON
+            version = data.get('format_version', MASK_FORMAT_VERSION)  # absent: version 1
+            if version != MASK_FORMAT_VERSION:
+                raise FmapVprError(f'{path}: unsupported feature-mask format {version!r} '
+                                   f'(this fmap_vpr reads {MASK_FORMAT_VERSION})')
             return cls(data['backbone'], data['layer'], int(data['num_maps']),
                        np.asarray(data['kept'], dtype=np.int64),
                        data.get('removal_counts'), data.get('params') or {},
                        data.get('pair_stamps') or [], data.get('extraction_layer'),
                        data.get('database_fingerprint'))
-        except (yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
+        except (yaml.YAMLError, KeyError, TypeError, ValueError, AttributeError) as exc:
             raise FmapVprError(f'{path} is not a feature-mask file: {exc}') from None
 
     def check_compatible(self, backbone: str, layer: str, num_maps: int) -> None:

@@ -133,8 +133,10 @@ class Matcher:
             raise FmapVprError(f'reference descriptors must be (N, D) with N >= 1, '
                                f'got {refs.shape}')
         check_finite(refs, 'the reference descriptors')
-        norms = np.linalg.norm(refs, axis=1, keepdims=True)
-        self._refs = np.ascontiguousarray(refs / np.maximum(norms, _EPS), dtype=store)
+        # Norms accumulated in float64: a float32 sum of squares overflows above ~1e19.
+        norms = np.sqrt(np.einsum('ij,ij->i', refs, refs, dtype=np.float64))
+        inverse = (1.0 / np.maximum(norms, _EPS)).astype(np.float32)[:, None]
+        self._refs = np.ascontiguousarray(refs * inverse, dtype=store)
         self.store = store
         self._torch_refs = torch.from_numpy(self._refs) if store == 'float16' else None
         self.window = _check_window(window)

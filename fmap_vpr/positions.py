@@ -351,11 +351,20 @@ def read_positions_csv(path: str | Path) -> PositionTable:
     if not rows:
         raise FmapVprError(f'positions file {path} has no rows')
 
-    def column(name: str) -> np.ndarray:
-        try:
-            return np.array([float(r[cols[name]]) for r in rows])
-        except (ValueError, TypeError):
-            raise FmapVprError(f'{path}: non-numeric value in column {name!r}') from None
+    def column(name: str, limit: float = math.inf) -> np.ndarray:
+        values = []
+        for line, r in enumerate(rows, 2):  # line 1 is the header
+            try:
+                value = float(r[cols[name]])
+            except (ValueError, TypeError):
+                raise FmapVprError(f'{path}:{line}: non-numeric value {r[cols[name]]!r} in '
+                                   f'column {name!r}') from None
+            if not abs(value) <= limit or not math.isfinite(value):
+                raise FmapVprError(f'{path}:{line}: {name} {value} is '
+                                   + ('not finite' if not math.isfinite(value)
+                                      else f'out of range (|{name}| <= {limit:g})'))
+            values.append(value)
+        return np.array(values)
 
     if 'x' in cols and 'y' in cols:
         z = column('z') if 'z' in cols else np.zeros(len(rows))
@@ -365,6 +374,7 @@ def read_positions_csv(path: str | Path) -> PositionTable:
     if lat_key and lon_key:
         alt_key = next((k for k in ('alt', 'altitude') if k in cols), None)
         alt = column(alt_key) if alt_key else np.zeros(len(rows))
-        return PositionTable(None, (column(lat_key), column(lon_key), alt), alt_key is not None)
+        return PositionTable(None, (column(lat_key, 90.0), column(lon_key, 180.0), alt),
+                             alt_key is not None)
     raise FmapVprError(f'{path}: need columns x,y[,z] or lat,lon[,alt]; '
                        f'found {list(cols)}')

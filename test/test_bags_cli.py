@@ -44,3 +44,26 @@ def test_cli_errors(tmp_path, shared_datasets, capsys):
         assert _run(*argv) == 1
         err = capsys.readouterr().err
         assert err.startswith('fmap-vpr: error: ') and message in err, err
+
+
+def test_convert_skips_or_refuses_an_unreadable_image(tmp_path, capsys):
+    import cv2
+    import numpy as np
+    folder = tmp_path / 'imgs'
+    folder.mkdir()
+    for i in range(5):
+        cv2.imwrite(str(folder / f'f{i}.png'), np.full((6, 8, 3), i * 40, np.uint8))
+    good = (folder / 'f2.png').read_bytes()
+    (folder / 'f2.png').write_bytes(good[:len(good) // 2])  # truncated by a full disk
+    assert _run('convert', 'folder', folder, tmp_path / 'bag', '--no-progress') == 1
+    err = capsys.readouterr().err
+    assert 'frame 2: cannot read image' in err and '--on-bad-image skip' in err
+    assert not (tmp_path / 'bag').exists()
+    assert _run('convert', 'folder', folder, tmp_path / 'bag', '--no-progress',
+                '--on-bad-image', 'skip') == 0
+    out, err = capsys.readouterr()
+    assert 'wrote' in out and '4 frames' in out
+    assert 'warning: skipped frame 2: cannot read image' in err and 'f2.png' in err
+    frames = list(read_bag_frames(tmp_path / 'bag'))
+    assert [f.source_index for f in frames] == [0, 1, 3, 4]  # the others keep their numbers
+    assert [int(f.image[0, 0, 0]) for f in frames] == [0, 40, 120, 160]

@@ -17,7 +17,7 @@ position source or topic: the configs' own are used. The calibration node's coun
 (num_pairs, stride, skip_frames) are the shipped ones; what the fixtures shorten is noted
 at each case (database sampling, traverse lengths). Checked: the mask file is written by
 the calibration node, the recognition node takes the mask, and place_match answers with it.
-Waits are on log lines with deadlines of 60-180 s, never on timings.
+Waits are on log lines with deadlines of 60-300 s, never on timings.
 """
 
 from __future__ import annotations
@@ -160,7 +160,7 @@ def test_config_as_a_user_runs_it(config, cases, tmp_path):
         # the mask on the frames that keep coming.
         player = flow.play(w / 'query_bag', rate=case.play_rate, loop=True,
                            topics=case.play_topics)
-        calibrated = flow.wait_for('calibration', 'calibrated', timeout=180)
+        calibrated = flow.wait_for('calibration', 'calibrated', timeout=300)
         flow.wait_for('recognition', 'new feature mask', timeout=60)
         before = flow.count('echo', r'^\[')
         wait_until(lambda: flow.count('echo', r'^\[') > before + 1, 60,

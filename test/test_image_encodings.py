@@ -117,3 +117,31 @@ def test_encoding_list_and_refusals():
                                    data=bytes(10)))
     with pytest.raises(ImageMessageError, match='unsupported'):
         image_message_to_rgb(Image(height=2, width=2, encoding='nv21', step=2, data=bytes(6)))
+
+
+def test_huge_images_are_refused_before_any_buffer_is_allocated():
+    from sensor_msgs.msg import CompressedImage
+
+    from fmap_vpr.image_messages import MAX_IMAGE_PIXELS, compressed_image_size, encode_compressed
+    # A header claiming 100000 x 100000 rgb8 (30 GB decoded) with 12 bytes of data.
+    huge = Image(height=100_000, width=100_000, encoding='rgb8', step=300_000, data=bytes(12))
+    with pytest.raises(ImageMessageError, match='too large: 100000x100000'):
+        image_message_to_rgb(huge)
+    # Compressed: the size comes from the header, before decoding (a decompression bomb).
+    for fmt in ('jpeg', 'png'):
+        field, data = encode_compressed(PICTURE[:, :12], fmt)
+        assert compressed_image_size(data) == (12, H)
+        assert image_message_to_rgb(CompressedImage(format=field, data=data)).shape == (H, 12, 3)
+        bomb = bytearray(data)
+        if fmt == 'png':  # IHDR width and height, big endian, at bytes 16..24
+            bomb[16:24] = (20_000).to_bytes(4, 'big') * 2
+        else:  # the first start-of-frame segment: height then width after the precision
+            sof = next(i for i in range(2, len(bomb) - 1)
+                       if bomb[i] == 0xFF and bomb[i + 1] in (0xC0, 0xC2))
+            bomb[sof + 5:sof + 9] = (20_000).to_bytes(2, 'big') * 2
+        assert compressed_image_size(bytes(bomb)) == (20_000, 20_000)
+        assert 20_000 * 20_000 > MAX_IMAGE_PIXELS
+        with pytest.raises(ImageMessageError, match='too large: 20000x20000'):
+            image_message_to_rgb(CompressedImage(format=field, data=bytes(bomb)))
+    # A header the parser does not know (GIF) is left to OpenCV and its own limit.
+    assert compressed_image_size(b'GIF89a....') is None

@@ -229,3 +229,42 @@ def test_matching_database_refuses_what_it_cannot_serve():
                                               extraction_layer='features.11'))
     with pytest.raises(DatabaseMismatchError, match='plain mask'):
         matching_database(zeroed, FeatureMask('mobilenet_v2', 'features.11', 8, [1]))
+
+
+def test_truncated_foreign_and_future_files_are_refused_with_the_reason(tmp_path, monkeypatch):
+    import fmap_vpr.database as database_module
+    path = make_db().save(tmp_path / 'db.npz')
+    whole = path.read_bytes()
+    for cut in (len(whole) // 2, len(whole) - 10, 100):
+        (tmp_path / 'cut.npz').write_bytes(whole[:cut])  # a copy cut short
+        with pytest.raises(FmapVprError, match='cut.npz is not a reference database'):
+            ReferenceDatabase.load(tmp_path / 'cut.npz')
+    np.savez(tmp_path / 'foreign.npz', weights=np.ones(3))  # someone else's .npz
+    with pytest.raises(FmapVprError, match='foreign.npz is not a reference database'):
+        ReferenceDatabase.load(tmp_path / 'foreign.npz')
+    monkeypatch.setattr(database_module, 'FORMAT_VERSION', 7)  # written by a newer fmap_vpr
+    make_db().save(tmp_path / 'future.npz')
+    monkeypatch.undo()
+    with pytest.raises(FmapVprError, match='future.npz: unsupported database format 7'):
+        ReferenceDatabase.load(tmp_path / 'future.npz')
+
+    mask = FeatureMask.from_flags('b', 'l', [0, 1, 1, 0])
+    text = mask.save(tmp_path / 'mask.json').read_text()
+    assert json.loads(text)['format_version'] == 1
+    (tmp_path / 'cut.json').write_text(text[:len(text) // 2])
+    with pytest.raises(FmapVprError, match='cut.json is not a feature-mask file'):
+        FeatureMask.load(tmp_path / 'cut.json')
+    (tmp_path / 'binary.json').write_bytes(whole[:200])  # a database given as the mask
+    with pytest.raises(FmapVprError, match='binary.json is not a feature-mask file'):
+        FeatureMask.load(tmp_path / 'binary.json')
+    (tmp_path / 'list.yaml').write_text('- 1\n- 2\n')
+    with pytest.raises(FmapVprError, match='list.yaml is not a feature-mask file'):
+        FeatureMask.load(tmp_path / 'list.yaml')
+    (tmp_path / 'future.json').write_text(text.replace('"format_version": 1',
+                                                       '"format_version": 2'))
+    with pytest.raises(FmapVprError, match='unsupported feature-mask format 2'):
+        FeatureMask.load(tmp_path / 'future.json')
+    old = json.loads(text)
+    del old['format_version']  # written before masks had a version: read as version 1
+    (tmp_path / 'old.json').write_text(json.dumps(old))
+    assert FeatureMask.load(tmp_path / 'old.json').kept.tolist() == [1, 2]

@@ -241,3 +241,48 @@ def test_managed_calibration_node(context, databases, night):
         assert second.kept.tolist() == first.kept.tolist()
         assert _transition(ex, feeder, 'deactivate') and _transition(ex, feeder, 'cleanup')
         assert not calib._configured
+
+
+def test_duplicate_frames_are_skipped_and_a_short_stream_publishes_nothing(
+        context, databases, night):
+    """A frame published twice (same stamp) is one pair; a bag that ends early says so."""
+    calib = CalibrationNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['route']), num_pairs=3, stride=1, exclusion=5,
+        stall_timeout=0.5, diagnostics_period=0.1))
+    feeder, image_pub, pose_pub, masks = _feeder(context)
+    with executor_with(context, calib, feeder) as ex:
+        _discovered(ex, image_pub, pose_pub)
+        seen = 0
+        for k, i in enumerate((4, 4, 5, 6, 6, 6)):  # frames 4 and 6 repeated by the driver
+            stamp = 100.0 + (i - 4) / 15.0
+            pose = PoseStamped(header=header(stamp, 'route'))
+            pose.pose.position.x = float(i)
+            if k == 0 or i != (4, 4, 5, 6, 6, 6)[k - 1]:
+                pose_pub.publish(pose)
+            image_pub.publish(rgb_to_image(night[i], header(stamp)))
+            seen += 1
+            spin_until(ex, lambda s=seen: calib.status()['images_in'] >= s, what=f'frame {k}')
+        pose = PoseStamped(header=header(101.0, 'route'))  # brackets the last image
+        pose.pose.position.x = 7.0
+        pose_pub.publish(pose)
+        wait_for(ex, masks.future(1), timeout=60, what='the mask of 3 distinct frames')
+        assert calib.mask.params['true_indices'] == [4, 5, 6]
+        assert calib.status()['duplicate_frames'] == 3
+
+
+
+def test_a_stream_that_ends_before_the_pairs_publishes_nothing_and_says_so(
+        context, databases, night):
+    calib = CalibrationNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['route']), num_pairs=5, stride=1, exclusion=5,
+        stall_timeout=0.5, diagnostics_period=0.1))
+    feeder, image_pub, pose_pub, masks = _feeder(context)
+    with executor_with(context, calib, feeder) as ex:
+        _discovered(ex, image_pub, pose_pub)
+        _feed(ex, calib, image_pub, pose_pub, night, range(10, 13))  # the bag ends here
+        spin_until(ex, lambda: calib.diagnostic_status()[1].startswith('stalled at 3/5'),
+                   timeout=30, what='the stall report')
+        level, message, values = calib.diagnostic_status()
+        assert level == DiagnosticStatus.WARN and values['state'] == 'collecting'
+        assert 'no image for' in message and '/image' in message, message
+        assert not masks.messages and calib.mask is None

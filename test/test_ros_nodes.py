@@ -6,6 +6,7 @@ conftest.py); nodes spin in a SingleThreadedExecutor and the tests wait on futur
 
 import re
 
+import cv2
 import numpy as np
 import pytest
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
@@ -226,7 +227,18 @@ def test_bad_inputs_are_logged_and_node_keeps_running(context, databases, night)
         image_pub.publish(rgb_to_image(night[3], header(3.0)))
         wait_for(ex, matches.future(1), what='place_match after bad input')
         np.testing.assert_array_equal(node.recognizer.mask.kept, good.kept)
-        assert node.counts()['processed'] == 1 and node.counts()['rejected'] == 4
+        # The camera changes resolution mid-run (640x360 -> 1280x720 -> 320x240): each frame
+        # is matched as the offline pipeline matches that very frame.
+        db = ReferenceDatabase.load(databases['route'])
+        offline = PlaceRecognizer(db, node.recognizer.window, mask=good)
+        for k, size in enumerate(((1280, 720), (320, 240)), 2):
+            frame = cv2.resize(night[4 + k], size, interpolation=cv2.INTER_AREA)
+            image_pub.publish(rgb_to_image(frame, header(3.0 + k)))
+            got = decode_place_match(wait_for(ex, matches.future(k), what=f'{size} frame'))
+            want = offline.recognise(node.extractor.describe([frame])[0])
+            assert got[0].reference_index == want[0].reference_index
+            assert got[0].quality == pytest.approx(want[0].quality, rel=1e-4, abs=1e-6)
+        assert node.counts()['processed'] == 3 and node.counts()['rejected'] == 4
 
 
 def test_compressed_images(context, databases, night):
@@ -263,6 +275,22 @@ def test_missing_or_incompatible_database_fails_at_startup(context, databases, o
         RecognitionNode(context=context, parameter_overrides=_params(**params))
     with pytest.raises(StartupError, match=message):
         CalibrationNode(context=context, parameter_overrides=_params(**params))
+
+
+@pytest.mark.parametrize('node_class, name, value, reason', [
+    (RecognitionNode, 'window', -1, 'window must be >= 0, got -1'),
+    (RecognitionNode, 'top_k', 0, 'top_k must be >= 1, got 0'),
+    (RecognitionNode, 'threshold', -0.5, 'threshold must be >= 0'),
+    (RecognitionNode, 'runtime', 'cuda', 'runtime'),
+    (CalibrationNode, 'num_pairs', 0, 'num_pairs must be >= '),
+    (CalibrationNode, 'stride', 0, 'stride must be >= 1, got 0'),
+    (CalibrationNode, 'method', 'magic', 'method'),
+])
+def test_out_of_range_parameters_are_refused_at_startup(context, databases, node_class, name,
+                                                       value, reason):
+    with pytest.raises(StartupError, match=re.escape(reason)):
+        node_class(context=context, parameter_overrides=_params(
+            reference_db=str(databases['route']), **{name: value}))
 
 
 def test_incompatible_mask_file_fails_at_startup(context, databases, tmp_path):

@@ -51,6 +51,9 @@ class ConvertOptions:
     compress: bool = False
     overwrite: bool = False
     progress: bool = True
+    #: An image file that cannot be read: 'fail' (no bag is written) or 'skip' (the frame,
+    #: its pose and fix are left out; the bag's frame indices keep the others' numbers).
+    on_bad_image: str = 'fail'
 
 
 @dataclass
@@ -65,6 +68,8 @@ class ConvertStats:
     bytes: int = 0
     topics: dict[str, str] = field(default_factory=dict)
     indices: list[int] = field(default_factory=list)
+    #: Frames left out by ``on_bad_image='skip'``: (frame index, reason).
+    skipped: list[tuple[int, str]] = field(default_factory=list)
 
     @property
     def fps(self) -> float:
@@ -189,7 +194,15 @@ def convert(source: Source, out: str | os.PathLike, options: ConvertOptions | No
 def _write_frame(bag: BagWriter, frame: SourceFrame, image_topic: str, source: Source,
                  opts: ConvertOptions, stats: ConvertStats) -> None:
     stamp = frame.stamp_ns
-    rgb = process_image(frame.load(), opts.crop, opts.resize)
+    try:
+        image = frame.load()
+    except FmapVprError as exc:
+        if opts.on_bad_image != 'skip':
+            raise FmapVprError(f'frame {frame.index}: {exc} (--on-bad-image skip leaves such '
+                               'frames out)') from None
+        stats.skipped.append((frame.index, str(exc)))
+        return
+    rgb = process_image(image, opts.crop, opts.resize)
     if opts.image_format == 'raw':
         data = m.image_msg(rgb, stamp)
     else:

@@ -28,6 +28,7 @@ from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
 from fmap_vpr.bags.messages import typestore
 from fmap_vpr.errors import FmapVprError
+from fmap_vpr.fileio import fsync_path, replace_directory
 
 STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 
@@ -111,23 +112,9 @@ class BagWriter:
             writer.close()
             built = tmpdir / self.path.name
             for item in built.iterdir():
-                _fsync(item)
-            _fsync(built)
-            old = None
-            if self.path.exists():
-                old = tmpdir / '.replaced'
-                os.replace(self.path, old)
-            os.replace(built, self.path)
-            _fsync(self.path.parent)
+                fsync_path(item)
+            fsync_path(built)
+            replace_directory(built, self.path, tmpdir)
         finally:
             shutil.rmtree(tmpdir, ignore_errors=True)
 
-
-def _fsync(path: Path) -> None:
-    """Flush a file or directory to disk (best effort on file systems without dir fsync)."""
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)

@@ -63,6 +63,9 @@ def _common_convert_options() -> argparse.ArgumentParser:
                    help='zstd-compress MCAP chunks (sqlite3: each message)')
     g.add_argument('--overwrite', action='store_true', help='replace OUT if it exists')
     g.add_argument('--no-progress', action='store_true', help='no progress bar')
+    g.add_argument('--on-bad-image', choices=('fail', 'skip'), default='fail',
+                   help='an image file that cannot be read: fail (default; no bag is '
+                        'written) or skip it with a warning (its pose and fix too)')
     s = p.add_argument_group('frames')
     s.add_argument('--start', type=int, default=0,
                    help='first frame index of the full sequence (default 0)')
@@ -172,8 +175,10 @@ def run_convert(args: argparse.Namespace) -> int:
         storage=args.storage, image_format=args.image_format, jpeg_quality=args.jpeg_quality,
         image_topic=args.image_topic, selection=Selection(args.start, args.end, args.skip),
         crop=args.crop, resize=args.resize, compress=args.compress, overwrite=args.overwrite,
-        progress=not args.no_progress)
+        progress=not args.no_progress, on_bad_image=args.on_bad_image)
     stats = convert(source, args.out, opts)
+    for index, reason in stats.skipped:
+        print(f'warning: skipped frame {index}: {reason}', file=sys.stderr)
     print(f'wrote {stats.path}: {stats.frames} frames, {stats.gps} GPS fixes, {stats.poses} '
           f'poses, {stats.bytes / 1e6:.1f} MB in {stats.seconds:.1f} s '
           f'({stats.fps:.1f} frames/s)')

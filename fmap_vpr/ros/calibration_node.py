@@ -18,7 +18,11 @@ the same function as ``fmap-vpr calibrate``. The mask goes to ``feature_mask``
 A collection that stalls (no images, no positions, every fix refused, no pair within the
 tolerance) is reported with its reason as WARN in the log and on ``/diagnostics``; a fault
 (any exception while describing a frame or calibrating) is logged and reported as ERROR,
-and the node keeps serving (``~/recalibrate``).
+and the node keeps serving (``~/recalibrate``). A frame whose stamp repeats the previous
+frame's (a driver publishing the same image twice) is skipped and counted
+(``duplicate_frames``), so that no pair is calibrated twice. A stream that ends before
+``num_pairs`` pairs (a short bag) publishes nothing: the node stays collecting and says
+``stalled at k/num_pairs pairs`` with the reason.
 
 ``method`` chooses the calibration: ``paper`` (the DB's layer, the given rule), ``auto``
 (self-tuning: layer among ``auto_layers`` and stop rule by cross-validation over the pairs,
@@ -63,7 +67,7 @@ from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, PlainNode
 from fmap_vpr.ros.mask_msg import mask_to_msg
 from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
-from fmap_vpr.ros.qos import MASK_QOS, POSITION_QOS
+from fmap_vpr.ros.qos import CALIBRATION_IMAGE_QOS, MASK_QOS, POSITION_QOS
 from fmap_vpr.ros.startup import load_database_and_extractor, run_node
 from fmap_vpr.ros.sync import InterpolatingSynchroniser, Pair, stamp_to_sec
 from fmap_vpr.triplets import find_true_references
@@ -115,7 +119,7 @@ class CalibrationLogic:
         self._counts = dict(images_in=0, positions_in=0, rejected_images=0,
                             rejected_positions=0, unpaired=0, unpaired_gap=0,
                             unpaired_before_positions=0, rejected_pairs=0, dropped_frames=0,
-                            failures=0, calibrations=0)
+                            duplicate_frames=0, failures=0, calibrations=0)
         self._nearest_rejected = float('inf')   # closest reference of a rejected pair
         self._last_position_error = ''
         self._warned_frame = False
@@ -123,6 +127,7 @@ class CalibrationLogic:
         self._last_failure = ''
         self._last_failure_time: float | None = None
         self._camera_frame = ''
+        self._last_image_stamp: float | None = None
         self._collection_started = time.monotonic()
         self._last_progress = time.monotonic()
         self._last_image = 0.0
@@ -143,7 +148,7 @@ class CalibrationLogic:
         """Subscribe to images and positions; publish a saved mask or start collecting."""
         p = self._p
         self._image_sub = subscribe_images(self, p['image_type'], p['compressed_suffix'],
-                                           self._on_image)
+                                           self._on_image, CALIBRATION_IMAGE_QOS)
         self._pos_sub = self.create_subscription(POSITION_MESSAGES[p['position_source']],
                                                  p['position_topic'], self._on_position,
                                                  POSITION_QOS)
@@ -367,6 +372,7 @@ class CalibrationLogic:
             self._generation += 1
             self._state = 'collecting'
             self._frame_count = self._selected = 0
+            self._last_image_stamp = None
             self._pooled, self._true, self._stamps = [], [], []
             self._sync.reset()
             self._collection_started = self._last_progress = time.monotonic()
@@ -392,6 +398,11 @@ class CalibrationLogic:
             self._camera_frame = msg.header.frame_id
             if self._state != 'collecting':
                 return
+            stamp = stamp_to_sec(msg.header.stamp)
+            if stamp == self._last_image_stamp:
+                self._counts['duplicate_frames'] += 1
+                return
+            self._last_image_stamp = stamp
             k = self._frame_count
             self._frame_count += 1
             if k == p['skip_frames'] and not self._pooled:
@@ -399,7 +410,7 @@ class CalibrationLogic:
             if k < p['skip_frames'] or (k - p['skip_frames']) % p['stride']:
                 return
             self._selected += 1
-            self._enqueue(self._sync.add_image(stamp_to_sec(msg.header.stamp), msg))
+            self._enqueue(self._sync.add_image(stamp, msg))
 
     def _on_position(self, msg: Any) -> None:
         try:

@@ -10,6 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from rclpy.subscription import Subscription
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
@@ -31,11 +32,12 @@ def image_topic(node: Node, image_type: str, compressed_suffix: str = '/compress
 
 
 def subscribe_images(node: Node, image_type: str, compressed_suffix: str,
-                     callback: Callable[[Image | CompressedImage], None]) -> Subscription:
+                     callback: Callable[[Image | CompressedImage], None],
+                     qos: QoSProfile = SENSOR_QOS) -> Subscription:
     """Subscribe the node's camera input (sensor-data QoS); see :func:`image_topic`."""
     msg_type = CompressedImage if image_type == 'compressed' else Image
     return node.create_subscription(msg_type, image_topic(node, image_type, compressed_suffix),
-                                    callback, SENSOR_QOS)
+                                    callback, qos)
 
 
 def rgb_to_image(rgb: np.ndarray, header: Header | None = None,

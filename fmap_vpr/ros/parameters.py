@@ -180,6 +180,14 @@ def declare(node: Node, name: str, default: bool | int | float | str, descriptio
     try:
         declared = node.declare_parameter(name, default, desc)
     except rclpy.exceptions.ParameterException as exc:
+        # rclpy says 'out of range. Min: 1, Max: 9223372036854775807': say it as we do at
+        # run time, from the value given (rclpy keeps the overrides in a private dict).
+        override = getattr(node, '_parameter_overrides', {}).get(name)
+        if override is not None and (minimum is not None or maximum is not None):
+            _, reason = ParameterSpec(name, default, choices, minimum, maximum).check(
+                override.value)
+            if reason:  # the range in our words, not the descriptor's
+                raise StartupError(reason) from None
         raise StartupError(f'parameter {name}: {exc}') from None
     value, reason = ParameterSpec(name, default, choices, minimum, maximum).check(
         declared.value)

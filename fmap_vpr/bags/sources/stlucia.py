@@ -67,6 +67,9 @@ def read_fgps(path: Path, lat_sign: str = 'auto') -> np.ndarray:
             except ValueError:
                 raise FmapVprError(f'{path}:{n}: expected "lat,lon", got {line.strip()!r}') \
                     from None
+            if not (abs(lat) <= 90 and abs(lon) <= 180):  # NaN fails both
+                raise FmapVprError(f'{path}:{n}: latitude {lat} / longitude {lon} out of '
+                                   'range (|lat| <= 90, |lon| <= 180)')
             rows.append((lat, lon))
     if not rows:
         raise FmapVprError(f'{path} is empty')

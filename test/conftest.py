@@ -78,9 +78,16 @@ def gp(shared_datasets) -> Path:
 
 @pytest.fixture(scope='session')
 def extractor():
-    """The default extractor (MobileNetV2, the default layer)."""
+    """The node tests' extractor: MobileNetV2 ``features.11.conv.0`` (384 maps, fast).
+
+    Named, not the package default: these tests check the nodes against the library, which
+    holds for any layer; the default configuration has its own pinned test
+    (test_default_configuration.py).
+    """
     from fmap_vpr.extractor import FeatureExtractor
-    return FeatureExtractor()
+
+    from node_testing import TEST_BACKBONE, TEST_LAYER
+    return FeatureExtractor(TEST_BACKBONE, TEST_LAYER)
 
 
 @pytest.fixture(scope='session')

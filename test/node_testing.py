@@ -23,6 +23,8 @@ from fmap_vpr.ros.qos import MASK_QOS, SENSOR_QOS
 
 #: The node tests' UTM database frame: RobotCar's zone 30U, 2 km east of its usual origin.
 UTM_FRAME = PositionFrame.utm(30, False, 622000.0, 5735500.0)
+#: The backbone and layer of the node tests' extractor and databases (conftest.py).
+TEST_BACKBONE, TEST_LAYER = 'mobilenet_v2', 'features.11.conv.0'
 
 
 @contextlib.contextmanager

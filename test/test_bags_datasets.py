@@ -198,30 +198,32 @@ def test_st_lucia_gps_as_a_slower_receiver_stream(tmp_path):
     assert [f.source_index for f in frames] == [1, 3, 5, 7, 9]
 
 
-@pytest.mark.parametrize('row, message', [
-    ('-27.49,abc', r'fGPS.txt:3: expected "lat,lon"'),
-    ('nan,153.01', r'fGPS.txt:3: latitude nan / longitude 153.01 out of range'),
-    ('-27.49,253.0', r'fGPS.txt:3: latitude -27.49 / longitude 253.0 out of range'),
-])
-def test_gps_files_with_bad_rows_name_the_line(tmp_path, row, message):
+def _read_fgps(path):
     from fmap_vpr.bags.sources.stlucia import read_fgps
-    path = tmp_path / 'fGPS.txt'
-    path.write_text(f'-27.4975,153.0136\n-27.4976,153.0137\n{row}\n-27.4977,153.0138\n')
-    with pytest.raises(FmapVprError, match=message):
-        read_fgps(path)
+    return read_fgps(path)
 
 
-@pytest.mark.parametrize('row, message', [
-    ('1.5,x', r'positions.csv:3: non-numeric value .x. in column .lon.'),
-    ('inf,153.0', r'positions.csv:3: lat inf is not finite'),
-    ('-97.0,153.0', r'positions.csv:3: lat -97.0 is out of range \(\|lat\| <= 90\)'),
-])
-def test_position_csv_with_bad_rows_names_the_line(tmp_path, row, message):
+def _read_csv(path):
     from fmap_vpr.positions import read_positions_csv
-    path = tmp_path / 'positions.csv'
-    path.write_text(f'lat,lon\n-27.4975,153.0136\n{row}\n')
+    return read_positions_csv(path)
+
+
+@pytest.mark.parametrize('name, text, message', [
+    ('fGPS.txt', '-27.4975,153.0136\n-27.49,abc\n', r'fGPS.txt:2: expected "lat,lon"'),
+    ('fGPS.txt', '-27.4975,153.0136\nnan,153.01\n',
+     r'fGPS.txt:2: latitude nan / longitude 153.01 out of range'),
+    ('fGPS.txt', '-27.4975,153.0136\n-27.49,253.0\n',
+     r'fGPS.txt:2: latitude -27.49 / longitude 253.0 out of range'),
+    ('positions.csv', 'lat,lon\n-27.4975,153.0136\n1.5,x\n',
+     r'positions.csv:3: non-numeric value .x. in column .lon.'),
+    ('positions.csv', 'lat,lon\n-27.4975,153.0136\ninf,153.0\n',
+     r'positions.csv:3: lat inf is not finite'),
+    ('positions.csv', 'lat,lon\n-27.4975,153.0136\n-97.0,153.0\n',
+     r'positions.csv:3: lat -97.0 is out of range \(\|lat\| <= 90\)'),
+    ('positions.csv', 'x,y\n0,0\n1,nan\n', r'positions.csv:3: y nan is not finite'),
+])
+def test_gps_and_position_files_with_bad_rows_name_the_line(tmp_path, name, text, message):
+    path = tmp_path / name
+    path.write_text(text)
     with pytest.raises(FmapVprError, match=message):
-        read_positions_csv(path)
-    path.write_text('x,y\n0,0\n1,nan\n')
-    with pytest.raises(FmapVprError, match=r'positions.csv:3: y nan is not finite'):
-        read_positions_csv(path)
+        (_read_fgps if name == 'fGPS.txt' else _read_csv)(path)

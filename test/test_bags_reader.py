@@ -82,8 +82,10 @@ def test_empty_bag(tmp_path):
 
 
 def test_unknown_type_and_wrong_topics(tmp_path, tiny_bag):
+    # the same storage as tiny_bag: an MCAP and a sqlite3 bag with a type no one here knows
+    plugin = StoragePlugin.SQLITE3 if tiny_bag.name.endswith('sqlite3') else StoragePlugin.MCAP
     path = tmp_path / 'unknown'
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
         conn = writer.add_connection('/weird', 'my_pkg/msg/Weird', msgdef='int32 x',
                                      rihs01='RIHS01_' + '0' * 64)
         writer.write(conn, 1, b'\x00\x01\x00\x00\x07\x00\x00\x00')

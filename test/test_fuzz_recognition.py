@@ -112,7 +112,9 @@ def test_any_mask_message_is_taken_or_refused_with_a_reason(ready_node, msg):
     _answered_or_refused(take)
 
 
-descriptor_values = st.floats(allow_nan=True, allow_infinity=True, width=32)
+# No subnormals: OpenVINO, loaded by earlier tests, sets the CPU to flush them to zero.
+descriptor_values = st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=False,
+                              width=32)
 
 
 @settings(max_examples=200, deadline=None, derandomize=True)
@@ -136,7 +138,7 @@ def test_any_descriptor_arrays_are_matched_or_refused(refs, query, window):
 
 @settings(max_examples=60, deadline=None, derandomize=True)
 @given(pooled=hnp.arrays(np.float32, st.sampled_from([(384, 5), (384, 4), (100, 5), (384,)]),
-                         elements=st.floats(allow_nan=True, allow_infinity=True, width=32)))
+                         elements=descriptor_values))
 def test_any_pooled_descriptor_is_recognised_or_refused(databases, pooled):
     db = ReferenceDatabase.load(databases['route'])
     recognizer = PlaceRecognizer(db, 5)

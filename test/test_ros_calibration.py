@@ -243,12 +243,16 @@ def test_managed_calibration_node(context, databases, night):
         assert not calib._configured
 
 
-def test_duplicate_frames_are_skipped_and_a_short_stream_publishes_nothing(
-        context, databases, night):
-    """A frame published twice (same stamp) is one pair; a bag that ends early says so."""
-    calib = CalibrationNode(context=context, parameter_overrides=_params(
-        reference_db=str(databases['route']), num_pairs=3, stride=1, exclusion=5,
+def _quick_calibration(context, db_path, num_pairs: int) -> CalibrationNode:
+    """A calibration node of ``num_pairs`` consecutive pairs that reports stalls quickly."""
+    return CalibrationNode(context=context, parameter_overrides=_params(
+        reference_db=str(db_path), num_pairs=num_pairs, stride=1, exclusion=5,
         stall_timeout=0.5, diagnostics_period=0.1))
+
+
+def test_duplicate_frames_are_skipped(context, databases, night):
+    """A frame published twice in a row (same stamp) makes one pair, not two."""
+    calib = _quick_calibration(context, databases['route'], 3)
     feeder, image_pub, pose_pub, masks = _feeder(context)
     with executor_with(context, calib, feeder) as ex:
         _discovered(ex, image_pub, pose_pub)
@@ -270,12 +274,9 @@ def test_duplicate_frames_are_skipped_and_a_short_stream_publishes_nothing(
         assert calib.status()['duplicate_frames'] == 3
 
 
-
 def test_a_stream_that_ends_before_the_pairs_publishes_nothing_and_says_so(
         context, databases, night):
-    calib = CalibrationNode(context=context, parameter_overrides=_params(
-        reference_db=str(databases['route']), num_pairs=5, stride=1, exclusion=5,
-        stall_timeout=0.5, diagnostics_period=0.1))
+    calib = _quick_calibration(context, databases['route'], 5)
     feeder, image_pub, pose_pub, masks = _feeder(context)
     with executor_with(context, calib, feeder) as ex:
         _discovered(ex, image_pub, pose_pub)

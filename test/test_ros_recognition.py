@@ -254,12 +254,12 @@ def test_filter_early_match_late_mask_redescribes_the_references(context, gp, tm
     folder.mkdir()
     for i in range(40):
         shutil.copy(gp / 'day_right' / f'Image{i:03d}.jpg', folder)
-    plain = FeatureExtractor()
+    plain = FeatureExtractor('mobilenet_v2', LAYER)
     db = database_from_images(plain, folder, progress=False)
     db.save(tmp_path / 'db.npz')
     mask = FeatureMask('mobilenet_v2', 'features.7.conv.0', 192, np.arange(0, 192, 2),
                        extraction_layer=LAYER, database_fingerprint=db.fingerprint)
-    zeroed = FeatureExtractor(zeroed=mask.zeroed_maps())
+    zeroed = FeatureExtractor('mobilenet_v2', LAYER, zeroed=mask.zeroed_maps())
     feml_db = database_from_images(zeroed, folder, progress=False)
     offline = PlaceRecognizer(ReferenceDatabase(feml_db.descriptors, feml_db.metadata), 5,
                               mask=None)

@@ -526,6 +526,162 @@ def figure_table(rows: list[dict], default: tuple[str, str]) -> list[str]:
     return lines
 
 
+def _intro_lines() -> list[str]:
+    """Title, machine and the protocol of every row."""
+    return ['# Results: Feature Map Filtering on the shared datasets', '',
+            'Regenerate with `make results` (`scripts/results.py`: this file, the figures in '
+            '`docs/results/` and `docs/results/results.json`).',
+            f'Machine: {cpu_model()}, {os.cpu_count()} CPU cores, '
+            f'{platform.python_implementation()} {platform.python_version()}, torch '
+            f'{torch.__version__}; generated {time.strftime("%Y-%m-%d")}. Only networks '
+            'whose real ImageNet weights are installed here (MobileNetV2, '
+            'EfficientNet-Lite0) are measured; no figure here is a HybridNet or AlexNet one.',
+            '', 'Protocol of every row: calibration on the query frames listed per pairing '
+            '(before the evaluated section; true reference = same frame, or the '
+            'ground-truth file; pairs without a true reference within the tolerance are '
+            'rejected; one random negative outside the window, seed 0), then single-frame '
+            'matching of every test query against all references. Two metric families:',
+            '', '- **paper** (Hausler et al.): accept when quality <= threshold; TP/FP/FN/TN '
+            'as the reference code, so recall always reaches 1; max F1 and AUC over the '
+            'exact threshold sweep, R@1 of the best match.',
+            '- **standard** (VPR_Tutorial conventions): the cosine-similarity matrix; hard '
+            f'ground truth = the tolerance, soft = {SOFT_FACTOR}x it (pairs in between are '
+            'ignored); AUC-PR of multi-match (every entry) and single-best-match curves, '
+            'R@K, recall at 100% precision (single).', '',
+            '"abs" = the paper\'s absolute delta 0.1; "rel" = the scale-free rule, delta '
+            f'{SCALE_FREE_DELTA}; "base" = all maps.', '']
+
+
+def _default_lines(ranked: list[dict], default: dict) -> list[str]:
+    """The protocol of the default choice and the top of the ranking."""
+    chosen = (default['backbone'], default['layer'])
+    lines = ['## The default backbone and layer', '',
+             'Protocol: for every layer `fmap-vpr layers` lists, of both backbones, on all '
+             'four pairings, the mean of six figures in [0, 1]: paper max F1, standard '
+             'single-match AUC-PR and standard R@1, each for the baseline and for the '
+             'filtered descriptor (scale-free rule). The layers are ranked by the mean over '
+             'the four pairings; the default is the best one, or an earlier (cheaper) layer '
+             'of the same backbone within 0.01 of it.', '',
+             f'**Default: {default["backbone"]} `{default["layer"]}` '
+             f'({default["maps"]} maps), score {default["score"]:.3f}.**', '',
+             '| rank | backbone | layer | maps | score | ' + ' | '.join(PAIRINGS) + ' |',
+             '|---|---|---|---|---|' + '---|' * len(PAIRINGS)]
+    for i, e in enumerate(ranked[:12], 1):
+        mark = ' **(default)**' if (e['backbone'], e['layer']) == chosen else ''
+        lines.append(f'| {i} | {e["backbone"]} | `{e["layer"]}`{mark} | {e["maps"]} | '
+                     f'{e["score"]:.3f} | '
+                     + ' | '.join(f'{e["per_pairing"][n]:.3f}' for n in PAIRINGS) + ' |')
+    for backbone in BACKBONES:
+        mine = [e for e in ranked if e['backbone'] == backbone]
+        lines += ['', f'Best {backbone} layer: `{mine[0]["layer"]}` ({mine[0]["score"]:.3f}); '
+                  f'its {len(mine)} layers range {min(e["score"] for e in mine):.3f} to '
+                  f'{mine[0]["score"]:.3f}.']
+    return [*lines, '']
+
+
+def _resize_lines(resize: list[dict]) -> list[str]:
+    """Gardens Point before and after the antialiased resize."""
+    lines = ['## Before and after the antialiased resize (Gardens Point day_right -> '
+             'night_right)', '',
+             'The same frames shrunk from 960x540 to 224x224 with OpenCV\'s Lanczos4 (no '
+             'low-pass: aliasing) and with the antialiased resize now used everywhere.', '',
+             '| backbone | layer | resize | max F1 base / rel | R@1 base / rel | '
+             'std AUC single base / rel |', '|---|---|---|---|---|---|']
+    for r in resize:
+        b, s = r['baseline'], r['rel']
+        lines.append(f'| {r["backbone"]} | `{r["layer"]}` | {r["resize"]} | '
+                     f'{_f(b["max_f1"])} / {_f(s["max_f1"])} | {_f(b["recall_at_1"])} / '
+                     f'{_f(s["recall_at_1"])} | {_f(b["standard"]["auc_pr_single"])} / '
+                     f'{_f(s["standard"]["auc_pr_single"])} |')
+    return [*lines, '']
+
+
+def _paper_lines(rows: list[dict], chosen: tuple[str, str]) -> list[str]:
+    """The paper's published figures beside the default's."""
+    lines = ['## The paper\'s figures beside ours', '',
+             'The paper evaluated HybridNet and BVLC AlexNet (Caffe weights, not available '
+             'here) on St Lucia, Nordland and Oxford RobotCar; only the shared datasets are '
+             'on this machine. Max F1 base -> filtered:', '',
+             '| source | dataset | network | layer | max F1 base -> filtered | maps kept |',
+             '|---|---|---|---|---|---|']
+    for ds, net, layer, base, filt, kept in PAPER_FIGURES:
+        lines.append(f'| paper | {ds} | {net} | {layer} | {base:.2f} -> {filt:.2f} | {kept} |')
+    for name in PAIRINGS:
+        r = next(x for x in rows if x['dataset'] == name and (x['backbone'], x['layer'])
+                 == chosen)
+        lines.append(f'| ours (default) | {name} | {r["backbone"]} | `{r["layer"]}` | '
+                     f'{r["baseline"]["max_f1"]:.2f} -> {r["rel"]["max_f1"]:.2f} (rel), '
+                     f'{r["abs"]["max_f1"]:.2f} (abs) | {r["rel"]["maps_kept"]}/'
+                     f'{r["maps_total"]} (rel) |')
+    return [*lines, '']
+
+
+def _pr_figure(plt, d: dict, name: str, path: Path) -> None:
+    """PR curves (paper protocol) of one row: all maps and both filtering rules."""
+    fig, ax = plt.subplots(figsize=(4.5, 3.6), dpi=100)
+    labels = {'baseline': 'all maps', 'abs': 'filtered, abs', 'rel': 'filtered, rel'}
+    for k, label in labels.items():
+        rec, prec = d['curves'][k]
+        order = np.argsort(rec, kind='stable')
+        ax.plot(np.asarray(rec)[order], np.asarray(prec)[order],
+                label=f'{label} (max F1 {d[k]["max_f1"]:.2f})')
+    ax.set_xlabel('recall')
+    ax.set_ylabel('precision')
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f'{name}: {d["backbone"]} {d["layer"]} (paper protocol)', fontsize=7)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _examples_figure(plt, ex: dict, p: Pairing, path: Path) -> None:
+    """Queries that filtering matches right and all maps wrong, with both references."""
+    refs, qs = folder_images(p.reference), folder_images(p.query)
+    trip = ex['fixed']['rel'][:3]
+    fig, axes = plt.subplots(len(trip), 3, figsize=(7.5, 1.9 * len(trip)), dpi=100,
+                             squeeze=False)
+    for row_axes, (qi, b, f) in zip(axes, trip):
+        for ax, (img, title) in zip(row_axes, (
+                (read_image(qs[qi]), f'query {qi}'),
+                (read_image(refs[b]), f'all maps: ref {b} (wrong)'),
+                (read_image(refs[f]), f'filtered: ref {f} (right)'))):
+            ax.imshow(img)
+            ax.set_title(title, fontsize=7)
+            ax.axis('off')
+    fig.suptitle(f'{ex["backbone"]} {ex["layer"]} (scale-free rule)', fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, pil_kwargs={'quality': 70})
+    plt.close(fig)
+
+
+def _pairing_lines(plt, name: str, p: Pairing, rows: list[dict], chosen: tuple[str, str],
+                   fig_dir: Path) -> list[str]:
+    """One pairing: the paper's layers and the default, PR curves, fixed examples."""
+    keep = {chosen}
+    for backbone in BACKBONES:
+        spec = get_spec(backbone)
+        keep |= {(backbone, spec.aliases[a]) for a in ('conv2', 'conv3', 'conv4', 'conv5')}
+    sel = [r for r in rows if r['dataset'] == name and (r['backbone'], r['layer']) in keep]
+    tol = f'file {p.ground_truth}' if p.ground_truth else f'{p.tolerance} frames'
+    lines = [f'## {name}', '',
+             f'Reference `{p.reference}`, query `{p.query}`, calibration '
+             f'`{p.calibration.start}:{p.calibration.stop}'
+             f'{":" + str(p.calibration.step) if p.calibration.step else ""}`, test '
+             f'`{p.test.start}:{p.test.stop or ""}`, tolerance {tol}, window {p.window}. '
+             'Layers: conv2..conv5 of each backbone and the default.', '']
+    lines += figure_table(sel, chosen)
+    slug = name.split()[0] + '_' + name.split()[1].replace('->', '_to_')
+    _pr_figure(plt, next(r for r in sel if (r['backbone'], r['layer']) == chosen), name,
+               fig_dir / f'{slug}_pr.png')
+    lines += ['', f'![PR curves of the default](results/{slug}_pr.png)']
+    ex = next((r for r in sel if r['fixed'].get('rel')), None)
+    if ex is not None:
+        _examples_figure(plt, ex, p, fig_dir / f'{slug}_examples.jpg')
+        lines.append(f'![filtering fixes these matches](results/{slug}_examples.jpg)')
+    return [*lines, '']
+
+
 def write_report(rows: list[dict], ranked: list[dict], default: dict, resize: list[dict],
                  out: Path, beyond: dict | None = None) -> None:
     """docs/results.md, the figures and results.json."""
@@ -536,139 +692,10 @@ def write_report(rows: list[dict], ranked: list[dict], default: dict, resize: li
     fig_dir = out / 'results'
     fig_dir.mkdir(parents=True, exist_ok=True)
     chosen = (default['backbone'], default['layer'])
-    lines = ['# Results: Feature Map Filtering on the shared datasets', '',
-             'Regenerate with `make results` (`scripts/results.py`: this file, the figures in '
-             '`docs/results/` and `docs/results/results.json`).',
-             f'Machine: {cpu_model()}, {os.cpu_count()} CPU cores, '
-             f'{platform.python_implementation()} {platform.python_version()}, torch '
-             f'{torch.__version__}; generated {time.strftime("%Y-%m-%d")}. Only networks '
-             'whose real ImageNet weights are installed here (MobileNetV2, '
-             'EfficientNet-Lite0) are measured; no figure here is a HybridNet or AlexNet one.',
-             '', 'Protocol of every row: calibration on the query frames listed per pairing '
-             '(before the evaluated section; true reference = same frame, or the '
-             'ground-truth file; pairs without a true reference within the tolerance are '
-             'rejected; one random negative outside the window, seed 0), then single-frame '
-             'matching of every test query against all references. Two metric families:',
-             '', '- **paper** (Hausler et al.): accept when quality <= threshold; TP/FP/FN/TN '
-             'as the reference code, so recall always reaches 1; max F1 and AUC over the '
-             'exact threshold sweep, R@1 of the best match.',
-             '- **standard** (VPR_Tutorial conventions): the cosine-similarity matrix; hard '
-             f'ground truth = the tolerance, soft = {SOFT_FACTOR}x it (pairs in between are '
-             'ignored); AUC-PR of multi-match (every entry) and single-best-match curves, '
-             'R@K, recall at 100% precision (single).', '',
-             '"abs" = the paper\'s absolute delta 0.1; "rel" = the scale-free rule, delta '
-             f'{SCALE_FREE_DELTA}; "base" = all maps.', '']
-    # --- default choice
-    top = [e for e in ranked][:12]
-    lines += ['## The default backbone and layer', '',
-              'Protocol: for every layer `fmap-vpr layers` lists, of both backbones, on all '
-              'four pairings, the mean of six figures in [0, 1]: paper max F1, standard '
-              'single-match AUC-PR and standard R@1, each for the baseline and for the '
-              'filtered descriptor (scale-free rule). The layers are ranked by the mean over '
-              'the four pairings; the default is the best one, or an earlier (cheaper) layer '
-              'of the same backbone within 0.01 of it.', '',
-              f'**Default: {default["backbone"]} `{default["layer"]}` '
-              f'({default["maps"]} maps), score {default["score"]:.3f}.**', '',
-              '| rank | backbone | layer | maps | score | ' + ' | '.join(PAIRINGS) + ' |',
-              '|---|---|---|---|---|' + '---|' * len(PAIRINGS)]
-    for i, e in enumerate(top, 1):
-        mark = ' **(default)**' if (e['backbone'], e['layer']) == chosen else ''
-        lines.append(f'| {i} | {e["backbone"]} | `{e["layer"]}`{mark} | {e["maps"]} | '
-                     f'{e["score"]:.3f} | '
-                     + ' | '.join(f'{e["per_pairing"][n]:.3f}' for n in PAIRINGS) + ' |')
-    for backbone in BACKBONES:
-        best = next(e for e in ranked if e['backbone'] == backbone)
-        lines.append('')
-        lines.append(f'Best {backbone} layer: `{best["layer"]}` ({best["score"]:.3f}); its '
-                     f'{len([e for e in ranked if e["backbone"] == backbone])} layers range '
-                     f'{min(e["score"] for e in ranked if e["backbone"] == backbone):.3f} to '
-                     f'{best["score"]:.3f}.')
-    lines.append('')
-    # --- resize
-    lines += ['## Before and after the antialiased resize (Gardens Point day_right -> '
-              'night_right)', '',
-              'The same frames shrunk from 960x540 to 224x224 with OpenCV\'s Lanczos4 (no '
-              'low-pass: aliasing) and with the antialiased resize now used everywhere.', '',
-              '| backbone | layer | resize | max F1 base / rel | R@1 base / rel | '
-              'std AUC single base / rel |', '|---|---|---|---|---|---|']
-    for r in resize:
-        b, s = r['baseline'], r['rel']
-        lines.append(f'| {r["backbone"]} | `{r["layer"]}` | {r["resize"]} | '
-                     f'{_f(b["max_f1"])} / {_f(s["max_f1"])} | {_f(b["recall_at_1"])} / '
-                     f'{_f(s["recall_at_1"])} | {_f(b["standard"]["auc_pr_single"])} / '
-                     f'{_f(s["standard"]["auc_pr_single"])} |')
-    lines.append('')
-    # --- the paper's table beside ours
-    lines += ['## The paper\'s figures beside ours', '',
-              'The paper evaluated HybridNet and BVLC AlexNet (Caffe weights, not available '
-              'here) on St Lucia, Nordland and Oxford RobotCar; only the shared datasets are '
-              'on this machine. Max F1 base -> filtered:', '',
-              '| source | dataset | network | layer | max F1 base -> filtered | maps kept |',
-              '|---|---|---|---|---|---|']
-    for ds, net, layer, base, filt, kept in PAPER_FIGURES:
-        lines.append(f'| paper | {ds} | {net} | {layer} | {base:.2f} -> {filt:.2f} | {kept} |')
-    for name in PAIRINGS:
-        r = next(x for x in rows if x['dataset'] == name and (x['backbone'], x['layer'])
-                 == chosen)
-        lines.append(f'| ours (default) | {name} | {r["backbone"]} | `{r["layer"]}` | '
-                     f'{r["baseline"]["max_f1"]:.2f} -> {r["rel"]["max_f1"]:.2f} (rel), '
-                     f'{r["abs"]["max_f1"]:.2f} (abs) | {r["rel"]["maps_kept"]}/'
-                     f'{r["maps_total"]} (rel) |')
-    lines.append('')
-    # --- per pairing: the paper's layers plus the default
+    lines = [*_intro_lines(), *_default_lines(ranked, default), *_resize_lines(resize),
+             *_paper_lines(rows, chosen)]
     for name, p in PAIRINGS.items():
-        keep = set()
-        for backbone in BACKBONES:
-            spec = get_spec(backbone)
-            keep |= {(backbone, spec.aliases[a]) for a in ('conv2', 'conv3', 'conv4', 'conv5')}
-        keep.add(chosen)
-        sel = [r for r in rows if r['dataset'] == name and (r['backbone'], r['layer']) in keep]
-        tol = f'file {p.ground_truth}' if p.ground_truth else f'{p.tolerance} frames'
-        lines += [f'## {name}', '',
-                  f'Reference `{p.reference}`, query `{p.query}`, calibration '
-                  f'`{p.calibration.start}:{p.calibration.stop}'
-                  f'{":" + str(p.calibration.step) if p.calibration.step else ""}`, test '
-                  f'`{p.test.start}:{p.test.stop or ""}`, tolerance {tol}, window {p.window}. '
-                  'Layers: conv2..conv5 of each backbone and the default.', '']
-        lines += figure_table(sel, chosen)
-        slug = name.split()[0] + '_' + name.split()[1].replace('->', '_to_')
-        d = next(r for r in sel if (r['backbone'], r['layer']) == chosen)
-        fig, ax = plt.subplots(figsize=(4.5, 3.6), dpi=100)
-        for k in ('baseline', 'abs', 'rel'):
-            rec, prec = d['curves'][k]
-            order = np.argsort(rec, kind='stable')
-            fig_label = {'baseline': 'all maps', 'abs': 'filtered, abs', 'rel': 'filtered, rel'}
-            ax.plot(np.asarray(rec)[order], np.asarray(prec)[order],
-                    label=f'{fig_label[k]} (max F1 {d[k]["max_f1"]:.2f})')
-        ax.set_xlabel('recall')
-        ax.set_ylabel('precision')
-        ax.set_ylim(0, 1.02)
-        ax.set_title(f'{name}: {d["backbone"]} {d["layer"]} (paper protocol)', fontsize=7)
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(fig_dir / f'{slug}_pr.png')
-        plt.close(fig)
-        lines += ['', f'![PR curves of the default](results/{slug}_pr.png)']
-        ex = next((r for r in sel if r['fixed'].get('rel')), None)
-        if ex is not None:
-            refs, qs = folder_images(p.reference), folder_images(p.query)
-            trip = ex['fixed']['rel'][:3]
-            fig, axes = plt.subplots(len(trip), 3, figsize=(7.5, 1.9 * len(trip)), dpi=100,
-                                     squeeze=False)
-            for row_axes, (qi, b, f) in zip(axes, trip):
-                for ax, (img, title) in zip(row_axes, (
-                        (read_image(qs[qi]), f'query {qi}'),
-                        (read_image(refs[b]), f'all maps: ref {b} (wrong)'),
-                        (read_image(refs[f]), f'filtered: ref {f} (right)'))):
-                    ax.imshow(img)
-                    ax.set_title(title, fontsize=7)
-                    ax.axis('off')
-            fig.suptitle(f'{ex["backbone"]} {ex["layer"]} (scale-free rule)', fontsize=8)
-            fig.tight_layout()
-            fig.savefig(fig_dir / f'{slug}_examples.jpg', pil_kwargs={'quality': 70})
-            plt.close(fig)
-            lines.append(f'![filtering fixes these matches](results/{slug}_examples.jpg)')
-        lines.append('')
+        lines += _pairing_lines(plt, name, p, rows, chosen, fig_dir)
     if beyond:
         lines += beyond_lines(beyond)
     lines += ['## What differs from the paper', '',

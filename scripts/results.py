@@ -369,9 +369,11 @@ def beyond_paper(default: dict, cache: Path, log=print) -> dict:
         for seq_label, seq in SEQUENCES.items():
             res = evaluate_descriptors(multi.for_layer(chosen), qry[chosen], gt, calib, test,
                                        found, mask=choice.mask, sequence=seq, **common)
-            kept = f'{choice.mask.kept.size}/{choice.mask.num_maps} of {chosen}'
-            part = _methods_row(f'self-tuning ({choice.chosen.rule.label})', res, seq_label,
-                                kept)
+            # one method label on every pairing (the ranking averages over pairings); the
+            # choice it made goes with the maps
+            kept = (f'{choice.mask.kept.size}/{choice.mask.num_maps} of {chosen}, '
+                    f'{choice.chosen.rule.label}')
+            part = _methods_row('self-tuning', res, seq_label, kept)
             rows += part if seq_label == 'seq10' else part[1:]
         # Filter Early, Match Late
         filter_db = ReferenceDatabase(ref[filter_layer], {**meta, 'layer': filter_layer})

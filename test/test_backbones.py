@@ -37,7 +37,7 @@ def few_threads():
 
 @pytest.fixture(scope='module')
 def mobilenet():
-    return FeatureExtractor('mobilenet_v2')
+    return FeatureExtractor('mobilenet_v2', 'features.11.conv.0')  # conv2, 384 maps
 
 
 @pytest.fixture(scope='module')
@@ -59,12 +59,14 @@ def photos():
 
 def test_registry_names_and_errors():
     names = list_backbones()
-    assert names[0] == 'mobilenet_v2'
+    assert names[0] == 'efficientnet_lite0'  # the default first
     assert set(names) >= {'mobilenet_v2', 'efficientnet_lite0', 'alexnet', 'hybridnet',
                           'amosnet', 'bvlc_alexnet'}
     with pytest.raises(FmapVprError, match='mobilenet_v2.*alexnet|alexnet.*mobilenet_v2'):
         get_spec('resnet9000')
-    assert resolve_layer('mobilenet_v2', None) == 'features.11.conv.0'
+    # each backbone's default layer: its best by the protocol of docs/results.md
+    assert resolve_layer('mobilenet_v2', None) == 'features.12.conv.1'
+    assert get_spec('mobilenet_v2').layers['features.12.conv.1'] == 576
     assert get_spec('mobilenet_v2').layers['features.11.conv.0'] == 384
     assert resolve_layer('mobilenet_v2', 'features.4') == 'features.4'
     assert resolve_layer('alexnet', 'conv2') == 'features.3'
@@ -187,7 +189,7 @@ def test_batch_equals_one_by_one(mobilenet, photos):
     assert batch.shape == (16, 384, 5) and batch.dtype == np.float32
     single = np.stack([mobilenet.describe_one(p) for p in photos[:6]])
     np.testing.assert_allclose(batch[:6], single, rtol=1e-4, atol=1e-4)
-    small = FeatureExtractor('mobilenet_v2', batch_size=5)
+    small = FeatureExtractor('mobilenet_v2', mobilenet.layer, batch_size=5)
     np.testing.assert_allclose(small.describe(photos), batch, rtol=1e-4, atol=1e-4)
     acts = mobilenet.activations(photos[:3])
     assert acts.shape == (3, 384, 14, 14)
@@ -200,7 +202,7 @@ def test_preprocessing_is_antialiased_resize_imagenet_and_crop(mobilenet):
     resized = resize_image(img, 224, 224) / 255.0
     want = ((resized - [0.485, 0.456, 0.406]) / [0.229, 0.224, 0.225]).transpose(2, 0, 1)
     np.testing.assert_allclose(x, want, rtol=1e-5, atol=1e-5)
-    cropped = FeatureExtractor('mobilenet_v2', crop=(20, 60))
+    cropped = FeatureExtractor('mobilenet_v2', mobilenet.layer, crop=(20, 60))
     np.testing.assert_allclose(cropped.describe_one(img),
                                mobilenet.describe_one(np.ascontiguousarray(img[20:-60])),
                                rtol=1e-5, atol=1e-5)

@@ -137,7 +137,7 @@ def test_extraction_smoke(tmp_path):
     before = torch.get_num_threads()
     _write_frames(tmp_path / 'db_images', 3, (320, 180), 5)
     try:
-        res = bench_extraction(backbones=['mobilenet_v2', 'alexnet'], repeats=2,
+        res = bench_extraction(backbones=['efficientnet_lite0', 'alexnet'], repeats=2,
                                max_seconds=0.1, all_layers=False, batch=2,
                                frame_path=tmp_path / 'no.jpg', out_dir=tmp_path,
                                build_db_folder=tmp_path / 'db_images', log=quiet)
@@ -148,7 +148,7 @@ def test_extraction_smoke(tmp_path):
     runtimes = ['torch', 'openvino'] if openvino_available() else ['torch']
     assert res['runtimes'] == runtimes and res['threads'] == 1
     rows = {(r['backbone'], r['runtime']): r for r in res['rows']}
-    assert set(rows) == {('mobilenet_v2', rt) for rt in runtimes} | {('alexnet', 'torch')}
+    assert set(rows) == {('efficientnet_lite0', rt) for rt in runtimes} | {('alexnet', 'torch')}
     for r in res['rows']:
         for key in ('preprocess', 'forward', 'graph', 'total'):
             assert _timing_ok(r[key]), key
@@ -161,12 +161,12 @@ def test_extraction_smoke(tmp_path):
             assert r['ratio_to_bare_openvino'] is None
         else:
             assert math.isclose(r['ratio_to_bare_openvino'], med['total'] / bare['median_ms'])
-    mob = rows[('mobilenet_v2', 'torch')]
-    assert mob['default'] and mob['weights'] == 'real' and mob['label'] == 'default=conv2'
+    mob = rows[('efficientnet_lite0', 'torch')]  # the default backbone
+    assert mob['default'] and mob['weights'] == 'real' and mob['label'] == 'default'
     alex = rows[('alexnet', 'torch')]
     assert alex['weights'] == RANDOM_LABEL and alex['bare_openvino_forward'] is None
     if openvino_available():
-        ov = rows[('mobilenet_v2', 'openvino')]
+        ov = rows[('efficientnet_lite0', 'openvino')]
         # One round-robin run: both rows share the preprocessing and the bare OV figures.
         assert ov['forward'] == ov['bare_openvino_forward'] == mob['bare_openvino_forward']
         assert ov['preprocess'] == mob['preprocess']
@@ -177,7 +177,7 @@ def test_extraction_smoke(tmp_path):
         assert props['INFERENCE_NUM_THREADS'] == '1'
         assert any(f in props['INFERENCE_PRECISION_HINT'] for f in ('float32', 'f32'))
     assert [(r['backbone'], r['runtime']) for r in res['throughput']] == [
-        ('mobilenet_v2', rt) for rt in runtimes]
+        ('efficientnet_lite0', rt) for rt in runtimes]
     for r in res['throughput']:
         assert r['batch'] == 2 and r['threads'] == 2 and _timing_ok(r['batch_ms'])
         assert math.isclose(r['ms_per_image'], r['batch_ms']['median_ms'] / 2)
@@ -201,7 +201,7 @@ def test_extraction_smoke(tmp_path):
     # The report's targets follow from the reported figures.
     bench = _bench_script()
     ratio_t, prep_t, build_t = bench.extraction_targets(res)
-    auto = rows[('mobilenet_v2', bench.auto_runtime())]
+    auto = rows[('efficientnet_lite0', bench.auto_runtime())]
     assert ratio_t['met'] == (auto['ratio_to_bare_openvino'] <= 1.5)
     assert prep_t['met'] == (auto['preprocess']['median_ms'] < 1.0)
     assert build_t['met'] == 'info'

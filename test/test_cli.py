@@ -4,6 +4,7 @@ import os
 import numpy as np
 import pytest
 
+from fmap_vpr.backbones import DEFAULT_BACKBONE, get_spec
 from fmap_vpr.calibration import calibrate_naive
 from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
@@ -48,14 +49,17 @@ def test_evaluate_report_matches_direct_computation(gp_subset, tmp_path, capsys)
     assert rc == 0
     assert 'standard metrics' in capsys.readouterr().out
     report = json.loads(out.read_text())
-    assert report['backbone'] == 'mobilenet_v2' and report['maps_total'] == 384
+    assert (report['backbone'], report['layer']) == (DEFAULT_BACKBONE,
+                                                     get_spec(DEFAULT_BACKBONE).default_layer)
     assert report['calibration_pairs'] == {
         'requested': 20, 'used': 20, 'rejected_without_true_reference': 0,
         'rejected_beyond_tolerance': 0}
     assert (tmp_path / 'pr.png').stat().st_size > 1000
     cached = sorted((gp_subset / 'cache').glob('*.npy'), key=lambda p: p.stat().st_mtime)
     ref, qry = (np.load(p) for p in cached[:2])
-    for part, kept in (('baseline', np.arange(384)), ('filtered', report['kept'])):
+    assert ref.shape == (40, report['maps_total'], 5)
+    for part, kept in (('baseline', np.arange(report['maps_total'])),
+                       ('filtered', report['kept'])):
         refs = [ref[k][kept].ravel().astype(np.float64) for k in range(40)]
         matches = [naive_match(qry[i][kept].ravel().astype(np.float64), refs, 5)
                    for i in range(20, 40)]
@@ -104,7 +108,8 @@ def test_evaluate_with_sequence_matching(gp_subset, tmp_path, capsys):
     cached = sorted((gp_subset / 'cache').glob('*.npy'), key=lambda p: p.stat().st_mtime)
     ref, qry = (np.load(p).astype(np.float64) for p in cached[:2])
     frames = np.arange(20, 40)
-    for part, kept in (('baseline', np.arange(384)), ('filtered', report['kept'])):
+    for part, kept in (('baseline', np.arange(report['maps_total'])),
+                       ('filtered', report['kept'])):
         refs = ref[:, kept].reshape(40, -1)
         queries = qry[20:40][:, kept].reshape(20, -1)
         cos = queries @ refs.T / np.outer(np.linalg.norm(queries, axis=1),
@@ -149,26 +154,27 @@ def test_build_db_and_calibrate(gp_subset, tmp_path):
     db_path = tmp_path / 'db.npz'
     assert main(['build-db', '--images', str(gp_subset / 'ref'), '--out', str(db_path),
                  '--cache', str(gp_subset / 'cache'), '--quiet']) == 0
-    db = ReferenceDatabase.load(db_path, 'mobilenet_v2', 'features.11.conv.0')
-    assert len(db) == 40 and db.num_maps == 384
+    default = FeatureExtractor()  # what build-db and calibrate use without --backbone
+    db = ReferenceDatabase.load(db_path, default.backbone, default.layer)
+    assert len(db) == 40 and db.num_maps == default.num_maps
     mask_path = tmp_path / 'mask.yaml'
     assert main(['calibrate', '--db', str(db_path), '--query', str(gp_subset / 'query'),
                  '--calibration', '0:8', '--out', str(mask_path), '--cache',
                  str(gp_subset / 'cache'), '--quiet', '--scale-free', '--delta', '1',
                  '--window', '5']) == 0
     mask = FeatureMask.load(mask_path)
-    assert mask.label == 'mobilenet_v2/features.11.conv.0'
+    assert mask.label == f'{default.backbone}/{default.layer}'
     assert mask.params['true_indices'] == list(range(8))
     # The same mask from the literal calibration on the stored descriptors and the
     # recorded negatives (frame-aligned: query i shows reference i).
-    query = FeatureExtractor().describe([read_image(p) for p in
-                                         sorted((gp_subset / 'query').iterdir())[:8]])
+    query = default.describe([read_image(p) for p in
+                              sorted((gp_subset / 'query').iterdir())[:8]])
     negatives = np.asarray(mask.params['negative_indices'])
     assert negatives.shape == (8,) and (np.abs(negatives - np.arange(8)) > 5).all()
     naive = calibrate_naive(query, db.descriptors[:8], db.descriptors[negatives], 1.0,
                             delta_mode='relative')
     assert mask.kept.tolist() == naive.kept.tolist()
-    assert 0 < mask.kept.size < 384
+    assert 0 < mask.kept.size < db.num_maps
 
 
 def test_user_errors_exit_1_without_traceback(gp_subset, tmp_path, capsys):
@@ -200,7 +206,7 @@ def test_layers_lists_default_backbone(capsys):
 def test_build_db_with_several_layers_and_self_tuning(gp_subset, tmp_path, capsys):
     db_path = tmp_path / 'multi.npz'
     assert main(['build-db', '--images', str(gp_subset / 'ref'), '--out', str(db_path),
-                 '--layers', 'conv2', 'conv4', '--quiet']) == 0
+                 '--backbone', 'mobilenet_v2', '--layers', 'conv2', 'conv4', '--quiet']) == 0
     db = ReferenceDatabase.load(db_path)
     assert db.layers == ['features.11.conv.0', 'features.17.conv.0']
     assert db.for_layer('features.17.conv.0').num_maps == 960
@@ -213,7 +219,7 @@ def test_build_db_with_several_layers_and_self_tuning(gp_subset, tmp_path, capsy
     assert main(['evaluate', '--reference', str(gp_subset / 'ref'), '--query',
                  str(gp_subset / 'query'), '--tolerance-frames', '2', '--calibration', '0:20',
                  '--test', '20:40', '--window', '5', '--auto', '--layers', 'conv2', 'conv4',
-                 '--quiet', '--json', str(out)]) == 0
+                 '--backbone', 'mobilenet_v2', '--quiet', '--json', str(out)]) == 0
     assert 'self-tuning chose' in capsys.readouterr().out
     report = json.loads(out.read_text())
     auto = report['auto']
@@ -231,7 +237,8 @@ def test_filter_early_match_late(gp_subset, tmp_path, capsys):
     out = tmp_path / 'feml.json'
     assert main(['evaluate', '--reference', str(gp_subset / 'ref'), '--query',
                  str(gp_subset / 'query'), '--tolerance-frames', '2', '--calibration', '0:20',
-                 '--test', '20:40', '--window', '5', '--feml', 'conv2:conv4', '--quiet',
+                 '--test', '20:40', '--window', '5', '--feml', 'conv2:conv4',
+                 '--backbone', 'mobilenet_v2', '--quiet',
                  '--scale-free', '--delta', '1', '--json', str(out),
                  '--sequence-length', '3']) == 0
     report = json.loads(out.read_text())
@@ -246,7 +253,8 @@ def test_filter_early_match_late(gp_subset, tmp_path, capsys):
     plain = tmp_path / 'plain.json'
     assert main(['evaluate', '--reference', str(gp_subset / 'ref'), '--query',
                  str(gp_subset / 'query'), '--tolerance-frames', '2', '--calibration', '0:20',
-                 '--test', '20:40', '--window', '5', '--layer', 'conv4', '--quiet',
+                 '--test', '20:40', '--window', '5', '--backbone', 'mobilenet_v2',
+                 '--layer', 'conv4', '--quiet',
                  '--json', str(plain), '--sequence-length', '3']) == 0
     plain_report = json.loads(plain.read_text())
     assert report['baseline'] == plain_report['baseline']
@@ -258,6 +266,7 @@ def test_build_db_for_a_filter_early_match_late_mask(gp_subset, tmp_path, capsys
     from fmap_vpr.bags.describe import redescribe_database
     plain_path, feml_path = tmp_path / 'plain.npz', tmp_path / 'feml.npz'
     assert main(['build-db', '--images', str(gp_subset / 'ref'), '--out', str(plain_path),
+                 '--backbone', 'mobilenet_v2', '--layer', 'features.11.conv.0',
                  '--cache', str(gp_subset / 'cache'), '--quiet']) == 0
     plain = ReferenceDatabase.load(plain_path)
     assert plain.metadata['source']['kind'] == 'images'
@@ -269,7 +278,7 @@ def test_build_db_for_a_filter_early_match_late_mask(gp_subset, tmp_path, capsys
                  '--feml-mask', str(tmp_path / 'feml.yaml'), '--quiet']) == 0
     assert '128 maps of features.7.conv.0 zeroed' in capsys.readouterr().out
     feml = ReferenceDatabase.load(feml_path)
-    zeroed = FeatureExtractor(zeroed=mask.zeroed_maps())
+    zeroed = FeatureExtractor('mobilenet_v2', 'features.11.conv.0', zeroed=mask.zeroed_maps())
     refs = [read_image(p) for p in sorted((gp_subset / 'ref').iterdir())]
     np.testing.assert_allclose(feml.descriptors, zeroed.describe(refs), rtol=1e-5, atol=1e-6)
     assert feml.metadata['zeroed'] == {'layer': 'features.7.conv.0',

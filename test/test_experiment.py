@@ -114,7 +114,7 @@ def test_build_db_from_bag(gp_bags, tmp_path):
     """`fmap-vpr build-db --bag` keeps stamps, frame indices and route positions."""
     out = tmp_path / 'db.npz'
     assert main(['build-db', '--bag', str(gp_bags / 'day_right'), '--out', str(out),
-                 '--quiet', '--layers', 'conv2', 'conv1']) == 0
+                 '--quiet', '--backbone', 'mobilenet_v2', '--layers', 'conv2', 'conv1']) == 0
     db = ReferenceDatabase.load(out, 'mobilenet_v2')
     assert db.layers == ['features.11.conv.0', 'features.7.conv.0']
     assert len(db) == N and db.frame_id == 'route' and db.has_positions
@@ -128,7 +128,8 @@ def test_build_db_from_bag(gp_bags, tmp_path):
     # described again from the bag it records (what a Filter Early, Match Late mask needs)
     from fmap_vpr.bags.describe import redescribe_database
     from fmap_vpr.extractor import FeatureExtractor
-    again = redescribe_database(db, FeatureExtractor(zeroed=('conv1', [0, 5, 7])))
+    zeroed = FeatureExtractor('mobilenet_v2', 'conv2', zeroed=('conv1', [0, 5, 7]))
+    again = redescribe_database(db, zeroed)
     assert again.fingerprint == db.fingerprint and again.metadata['zeroed']['maps'] == [0, 5, 7]
     np.testing.assert_array_equal(again.stamps, db.stamps)
     assert not np.allclose(again.descriptors, db.descriptors)

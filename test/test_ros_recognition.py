@@ -215,7 +215,7 @@ def test_masks_for_another_database_or_layer(context, databases, night, night_po
         spin_until(ex, lambda: node.counts()['masks_received'] == 1, what='the conv1 mask')
         msg = _publish_and_get(ex, pub, matches, night[7], 7.0)
         assert node.recognizer.layer == 'features.7.conv.0'
-        query = FeatureExtractor(layer='features.7.conv.0').describe_one(night[7])
+        query = FeatureExtractor('mobilenet_v2', 'features.7.conv.0').describe_one(night[7])
         _same(decode_place_match(msg), PlaceRecognizer(two, 5, mask=conv1).recognise(query))
         assert set(place_match_points(msg)['mask_id']) == {int(conv1.fingerprint[:8], 16)}
         level, _, values = node.diagnostic_status()

@@ -14,7 +14,8 @@ from fmap_vpr.images import list_images, read_image
 from fmap_vpr.pipeline import calibrate_against_database
 from fmap_vpr.runtime import cache_dir, resolve_runtime
 
-DEFAULT_LAYERS = ('conv1', 'conv2', 'conv3', 'conv4', 'conv5')
+#: conv1..conv5 and (None) each backbone's default layer.
+DEFAULT_LAYERS = ('conv1', 'conv2', 'conv3', 'conv4', 'conv5', None)
 
 
 @pytest.fixture(scope='module')
@@ -52,7 +53,7 @@ def test_calibration_masks_are_identical_across_runtimes(shared_datasets):
                                                 delta=1.0, delta_mode='relative',
                                                 exclusion=10))
     assert masks[0].kept.tolist() == masks[1].kept.tolist()
-    assert masks[0].kept.size < 384  # the calibration did remove maps
+    assert masks[0].kept.size < ex.num_maps  # the calibration did remove maps
 
 
 def test_converted_models_are_cached_and_a_damaged_entry_is_replaced(tmp_path, monkeypatch,

@@ -110,7 +110,7 @@ SPEC = BackboneSpec(
     aliases={'conv1': 'features.7.conv.0', 'conv2': 'features.11.conv.0',
              'conv3': 'features.14.conv.0', 'conv4': 'features.17.conv.0',
              'conv5': 'features.18'},
-    default_layer='features.11.conv.0',
+    default_layer='features.12.conv.1',
     normalisation=IMAGENET_NORM,
     weights=f'torchvision ImageNet {WEIGHTS_FILE} from pip package {WEIGHTS_PIP}',
     family='torchvision',

@@ -17,7 +17,7 @@ if TYPE_CHECKING:  # only for annotations: the model classes import this module
     from fmap_vpr.backbones.base import Backbone
 
 #: The backbone of the CLI, the nodes and the Python API when none is named.
-DEFAULT_BACKBONE = 'mobilenet_v2'
+DEFAULT_BACKBONE = 'efficientnet_lite0'
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -83,6 +83,16 @@ def test_play_in_order_with_timing(ros, bag):
     node, executor = ros
     rec = _Recorder(node, {m.IMAGE_TOPIC: Image, m.POSE_TOPIC: PoseStamped})
     player = BagPlayer(bag, node, rate=4.0, wait_for_subscribers=5.0, qos_depth=0)
+    # When the player publishes each image (its own thread): a busy receiving executor
+    # takes messages in bursts, so receive times say nothing about the player's timing.
+    published_at = []
+    publish = player._publish
+
+    def timed_publish(topic, stamp, data):
+        if topic == m.IMAGE_TOPIC:
+            published_at.append(time.monotonic())
+        publish(topic, stamp, data)
+    player._publish = timed_publish
     try:
         _play(executor, player, lambda: len(rec.got[m.IMAGE_TOPIC]) == N
               and len(rec.got[m.POSE_TOPIC]) == N)
@@ -96,8 +106,9 @@ def test_play_in_order_with_timing(ros, bag):
     assert [msg.pose.position.x for _, msg in rec.got[m.POSE_TOPIC]] == list(range(N))
     # The recorded timing at rate 4: 19 gaps of 0.1 s take at least 1.9 / 4 s (a loaded
     # machine can only make it longer; max speed would take ~0.01 s).
-    span = images[-1][0] - images[0][0]
-    assert 1.9 / 4.0 - 0.05 <= span < 10.0
+    assert len(published_at) == N
+    span = published_at[-1] - published_at[0]
+    assert 1.9 / 4.0 - 0.005 <= span < 10.0
     assert player.published == 2 * N
 
 

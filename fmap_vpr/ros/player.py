@@ -224,7 +224,9 @@ class BagPlayer:
                 if self._stop.is_set():
                     break
                 if t0 is None:
-                    t0 = stamp
+                    # the clock starts with the first message, not before the bag is opened
+                    # (opening it took tens of ms: the next messages would catch up)
+                    t0, wall0 = stamp, time.monotonic()
                 if self.rate > 0:
                     self._sleep_until(wall0 + (stamp - t0) / 1e9 / self.rate, wall0, t0)
                     if self._stop.is_set():

@@ -712,7 +712,7 @@ def write_report(rows: list[dict], ranked: list[dict], default: dict, resize: li
             'ranking': ranked, 'default': default,
             'resize': [{k: v for k, v in r.items() if k != 'curves'} for r in resize],
             'beyond': beyond}
-    (fig_dir / 'results.json').write_text(json.dumps(slim, indent=1))
+    (fig_dir / 'results.json').write_text(json.dumps(slim, separators=(',', ':')))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -532,7 +532,7 @@ def _intro_lines() -> list[str]:
     """Title, machine and the protocol of every row."""
     return ['# Results: Feature Map Filtering on the shared datasets', '',
             'Regenerate with `make results` (`scripts/results.py`: this file, the figures in '
-            '`docs/results/` and `docs/results/results.json`).',
+            '`docs/results/`; the raw figures go to `docs/results/results.json`, not tracked).',
             f'Machine: {cpu_model()}, {os.cpu_count()} CPU cores, '
             f'{platform.python_implementation()} {platform.python_version()}, torch '
             f'{torch.__version__}; generated {time.strftime("%Y-%m-%d")}. Only networks '

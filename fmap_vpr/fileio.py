@@ -12,9 +12,10 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import functools
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 #: ``renameat2`` flag: swap two paths atomically (Linux >= 3.15, glibc >= 2.28).
@@ -64,13 +65,18 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
         Path(tmp).write_text(text, encoding='utf-8')
 
 
-def _exchange(a: Path, b: Path) -> bool:
-    """Swap ``a`` and ``b`` in one system call; False where the system cannot."""
+@functools.cache
+def _renameat2() -> Callable[..., int] | None:
+    """Return libc's ``renameat2``, looked up once (None where there is none)."""
     libc_name = ctypes.util.find_library('c')
     if libc_name is None:
-        return False
-    libc = ctypes.CDLL(libc_name, use_errno=True)
-    renameat2 = getattr(libc, 'renameat2', None)
+        return None
+    return getattr(ctypes.CDLL(libc_name, use_errno=True), 'renameat2', None)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap ``a`` and ``b`` in one system call; False where the system cannot."""
+    renameat2 = _renameat2()
     if renameat2 is None:
         return False
     return renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b),

@@ -539,7 +539,7 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
     client = Client(domain_id)
     client.watch_diagnostics()
     result: dict = {'settings': 'config/default.yaml (defaults: runtime auto, num_threads 0 '
-                    '= all cores but one, all maps until a mask arrives)', 'inputs': inputs,
+                    '= all cores, all maps until a mask arrives)', 'inputs': inputs,
                     'rates': [], 'torch_rates': [], 'sequence_rates': [],
                     'seconds_per_rate': float(seconds)}
     nodes: list[NodeProcess] = []

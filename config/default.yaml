@@ -15,7 +15,7 @@
     weights: ""             # "" = default weights lookup
     image_type: raw         # raw (sensor_msgs/Image on image) | compressed (CompressedImage
     compressed_suffix: /compressed  # on <image>/compressed, the image_transport convention)
-    num_threads: 0          # network threads; 0 = all cores but one (a core left to DDS)
+    num_threads: 0          # network and resize threads (the matcher's BLAS: 1); 0 = all cores
     runtime: auto           # auto (OpenVINO on CPU if installed, else torch) | openvino | torch
     diagnostics_period: 1.0
 

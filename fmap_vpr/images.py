@@ -73,5 +73,7 @@ def resize_image(image: np.ndarray, height: int, width: int) -> np.ndarray:
     x = torch.from_numpy(np.ascontiguousarray(image))
     x = (x[None, None] if grey else x.permute(2, 0, 1)[None])
     out = F.interpolate(x, size=(height, width), mode='bicubic', antialias=True,
-                        align_corners=False)[0]
-    return (out[0] if grey else out.permute(1, 2, 0)).numpy()
+                        align_corners=False)[0].numpy()
+    # torch returns planes (3, h, w): interleave them in one pass (a strided numpy copy of
+    # the transposed view took half a millisecond, half the resize itself).
+    return out[0] if grey else cv2.merge(list(out))

@@ -209,8 +209,8 @@ def declare_input_parameters(target: NodeParameters | Node) -> dict:
       'first')
     d('weights', '', 'Weights file for the backbone; empty = default lookup')
     d('crop', 'int[]', 'Expected [top, bottom] crop in px of the DB; unset = the DB\'s')
-    d('num_threads', 0, 'Torch CPU threads for the network; 0 = all cores but one (at least '
-      '1), leaving a core to DDS and the executor', minimum=0)
+    d('num_threads', 0, 'CPU threads of the network and the resize (runtime, torch); 0 = all '
+      'cores. The matcher\'s BLAS always gets 1 (its idle threads spin)', minimum=0)
     d('runtime', 'auto', 'Where the network runs: auto (OpenVINO on CPU when installed, else '
       'torch), openvino or torch', choices=RUNTIMES)
     d('image_type', 'raw', 'raw = sensor_msgs/Image on image, compressed = '

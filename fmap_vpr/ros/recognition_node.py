@@ -62,11 +62,11 @@ from fmap_vpr.ros.startup import (
     load_reference_database,
     make_query_extractor,
     run_node,
-    torch_threads,
 )
 from fmap_vpr.ros.worker import NewestItemWorker
 from fmap_vpr.runtime import cache_dir
 from fmap_vpr.sequence import RESET_REASONS, SequenceParams
+from fmap_vpr.threads import limit_threads, thread_budget
 
 NODE_NAME = 'recognition_node'
 #: Default name of the frame of the reference positions (not ``map``: that is the robot's).
@@ -164,7 +164,7 @@ class RecognitionLogic:
         """Load the database, the network and the initial mask; create publishers."""
         p = self.params
         self._lock = threading.Lock()
-        self._threads = torch_threads(p['num_threads'])
+        self._threads = limit_threads(thread_budget(p['num_threads']))
         self.db = load_reference_database(p['reference_db'], p['backbone'], p['layer'],
                                           p['crop'])
         self._extractors: dict[tuple, FeatureExtractor] = {}

@@ -1,15 +1,13 @@
-"""Starting a node: the reference database and its extractor, torch threads, ``main()``."""
+"""Starting a node: the reference database and its extractor, CPU threads, ``main()``."""
 
 from __future__ import annotations
 
 import contextlib
-import os
 import sys
 from collections.abc import Callable, Sequence
 
 import numpy as np
 import rclpy
-import torch
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -20,21 +18,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.ros.dds import apply_shm_profile
-
-
-def torch_threads(requested: int) -> int:
-    """Return the torch thread count for ``requested`` (0 = all cores but one, >= 1).
-
-    On 2 cores, 2 torch threads compete with the DDS and executor threads that receive the
-    images: the node sustained 15 Hz with 2 threads and 40 Hz with 1 (``make bench``).
-    """
-    if requested > 0:
-        return int(requested)
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cores = os.cpu_count() or 1
-    return max(1, cores - 1)
+from fmap_vpr.threads import limit_threads, thread_budget
 
 
 def load_reference_database(path: str, backbone: str = '', layer: str = '',
@@ -102,12 +86,12 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
                                 ) -> tuple[ReferenceDatabase, FeatureExtractor]:
     """Load the reference DB and the extractor it was built with; raise StartupError.
 
-    See :func:`load_reference_database` and :func:`make_query_extractor`; sets the torch
-    thread count (:func:`torch_threads`) and logs what was loaded.
+    See :func:`load_reference_database` and :func:`make_query_extractor`; limits torch and
+    BLAS to the node's threads (:func:`fmap_vpr.threads.thread_budget`: 0 = all cores but
+    one) and logs what was loaded.
     """
     db = load_reference_database(path, backbone, layer, crop)
-    threads = torch_threads(num_threads)
-    torch.set_num_threads(threads)
+    threads = limit_threads(thread_budget(num_threads))
     try:
         extractor = make_query_extractor(db, weights, runtime, threads)
     except FmapVprError as exc:

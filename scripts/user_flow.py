@@ -32,7 +32,8 @@ from fmap_vpr.ros.player import BagPlayer
 REPO = Path(__file__).resolve().parents[1]
 #: Node log lines worth a transcript (calibration pairs are summarised, not listed).
 NOTEWORTHY = re.compile(r'ready:|rejected|calibrated|new feature mask|stalled|cannot start|'
-                        r'FATAL|ERROR|Traceback|calibration pair (1|\d*0)/')
+                        r'FATAL|ERROR|Traceback|calibration pair (1|\d*0)/|'
+                        r'most recent call first|  File "')  # stacks of a hung process
 
 
 class UserFlow:
@@ -166,8 +167,7 @@ class UserFlow:
             try:
                 codes[name] = proc.wait(30.0)
             except subprocess.TimeoutExpired:
-                proc.proc.kill()
-                codes[name] = proc.wait(5.0)
+                codes[name] = proc.kill_hung()  # its thread stacks land in its output
         for name, proc in self.processes.items():
             lines = [line.strip() for line in proc.output.splitlines()
                      if NOTEWORTHY.search(line)]

@@ -1,7 +1,9 @@
 """The nodes as separate processes: start-up errors, clean Ctrl-C / SIGTERM, DDS profile."""
 
 import signal
+import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -39,9 +41,50 @@ def test_recognition_node_ctrl_c_is_clean(small_db, tmp_path):
     p = NodeProcess('recognition_node', ['--params-file', str(CONFIG / 'default.yaml'),
                                          '-p', f'reference_db:={small_db}'], cwd=tmp_path)
     p.wait_for_line('ready:')
+    p.send_signal(signal.SIGUSR1)  # where each thread is (what a hung node is asked)
+    p.wait_for_line('most recent call first')
+    p.wait_for_line('in run_node')  # the main thread, spinning
     p.send_signal(signal.SIGINT)
     assert p.wait() == 0, p.output
     assert 'Traceback' not in p.output
+
+
+def test_a_signal_while_spinning_only_flags_the_stop():
+    # Once a node runs, SIGINT / SIGTERM must not raise inside whatever the main thread
+    # runs (a KeyboardInterrupt between a lock's acquire and its `with` block left the lock
+    # held and the node hung on Ctrl-C); a second signal after restore() interrupts again.
+    code = textwrap.dedent("""
+        import os, signal, threading
+        from fmap_vpr.ros.startup import StopRequest
+        stop = StopRequest()
+        stop.interrupt_on_signals()  # while the node starts: abandon the start
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                os.kill(os.getpid(), sig)
+                sum(range(10000))
+            except KeyboardInterrupt as exc:
+                print('starting:', exc)
+        stop.flag_on_signals()
+        lock = threading.Lock()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with lock:
+                os.kill(os.getpid(), sig)
+                sum(range(10000))  # Python runs the handler here, inside the lock
+            print(signal.Signals(sig).name, stop.requested, lock.locked())
+            stop.requested = False
+        stop.restore()
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            sum(range(10000))
+        except KeyboardInterrupt:
+            print('restored: KeyboardInterrupt')
+    """)
+    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=60, check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == ['starting: SIGINT', 'starting: SIGTERM',
+                                        'SIGINT True False', 'SIGTERM True False',
+                                        'restored: KeyboardInterrupt'], done.stdout
 
 
 def test_calibration_node_sigterm_is_clean_and_mask_file_intact(small_db, tmp_path):

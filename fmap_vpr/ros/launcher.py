@@ -9,6 +9,7 @@ end-to-end benchmarks and the process tests all start nodes through here.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -174,8 +175,19 @@ class NodeProcess:
         try:
             return self.wait(timeout)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.wait(5.0)
+            return self.kill_hung()
+
+    def kill_hung(self) -> int:
+        """Kill a process that did not stop; its threads' stacks go to its output first.
+
+        Our nodes print every thread's stack on SIGUSR1 (:func:`fmap_vpr.ros.startup.run_node`),
+        so the output says where a hung shutdown waited.
+        """
+        self.send_signal(signal.SIGUSR1)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(2.0)
+        self.proc.kill()
+        return self.wait(5.0)
 
 
 class NodeLauncher:

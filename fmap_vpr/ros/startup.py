@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import faulthandler
+import signal
 import sys
 from collections.abc import Callable, Sequence
 
@@ -11,6 +13,7 @@ import rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 from fmap_vpr.backbones import resolve_layer
@@ -106,6 +109,45 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
     return db, extractor
 
 
+#: Seconds between checks for a stop request while spinning (a signal handler only sets it).
+SIGNAL_POLL_S = 0.1
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class StopRequest:
+    """SIGINT / SIGTERM handling of a node process.
+
+    While the node starts a signal interrupts (KeyboardInterrupt: nothing to shut down yet);
+    once it runs, a signal only sets :attr:`requested` and the spin loop ends after the
+    callback in hand, so no exception ever lands inside a callback or a lock.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._saved = {sig: signal.getsignal(sig) for sig in STOP_SIGNALS}
+
+    def _interrupt(self, signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    def _flag(self, _signum: int, _frame: object) -> None:
+        self.requested = True
+
+    def interrupt_on_signals(self) -> None:
+        """Raise KeyboardInterrupt on SIGINT / SIGTERM."""
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, self._interrupt)
+
+    def flag_on_signals(self) -> None:
+        """Only note SIGINT / SIGTERM in :attr:`requested`."""
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, self._flag)
+
+    def restore(self) -> None:
+        """Give the signals back their handlers from before."""
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+
+
 def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = None,
              managed: Callable[[], Node] | None = None) -> int:
     """Run a node until Ctrl-C / SIGTERM; return the process exit code.
@@ -117,6 +159,8 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
     SIGTERM end the node cleanly with code 0.
     """
     apply_shm_profile()
+    # `kill -USR1 <pid>` prints every thread's stack (where a hung node waits).
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     argv = list(sys.argv if args is None else args)
     user_args = [a for a in remove_ros_args(argv)[1:] if a]  # launch may pass ''
     unknown = [a for a in user_args if a != '--managed' or managed is None]
@@ -127,8 +171,14 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
     if '--managed' in user_args:
         factory = managed
     node = None
+    stop = StopRequest()
     try:
-        rclpy.init(args=argv)
+        # Our own signal handlers, not rclpy's: its chained Python handler raises
+        # KeyboardInterrupt at whatever line the main thread is on, and one raised between
+        # a lock's acquire and its ``with`` block left that lock held, so the node's own
+        # shutdown waited on it forever (a calibration node hung on Ctrl-C in the suite).
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+        stop.interrupt_on_signals()  # while the node starts: abandon the start
         executor = SingleThreadedExecutor()
         try:
             node = factory()
@@ -136,7 +186,9 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
             rclpy.logging.get_logger(name).fatal(f'cannot start: {exc}')
             return 1
         executor.add_node(node)
-        executor.spin()
+        stop.flag_on_signals()  # while it runs: finish the callback in hand, then stop
+        while not stop.requested and rclpy.ok():
+            executor.spin_once(timeout_sec=SIGNAL_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
@@ -144,10 +196,9 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
             raise
         # A signal shut the context down while the node was starting: not an error.
     finally:
+        stop.restore()  # a second Ctrl-C while shutting down interrupts as usual
         if node is not None:
             node.destroy_node()
-        # rclpy's SIGINT handler shuts the context down on its own thread; if it does so
-        # between try_shutdown's ok() check and its shutdown, rcl says "already called".
         with contextlib.suppress(RCLError):
             rclpy.try_shutdown()
     return 0

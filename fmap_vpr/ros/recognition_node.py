@@ -41,7 +41,6 @@ from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
-from fmap_vpr.bags.describe import redescribe_database
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
@@ -309,6 +308,9 @@ class RecognitionLogic:
                            f'of {zeroed[0]} zeroed (mask {mask.label})')
         self.get_logger().info(f'Filter Early, Match Late: {self._preparing}')
         t0 = time.monotonic()
+        # Imported here: the bag readers (rosbags, mcap) cost every start 0.35 s, and only
+        # a Filter Early, Match Late mask needs them.
+        from fmap_vpr.bags.describe import redescribe_database
         db = redescribe_database(self.db, extractor)
         self.get_logger().info(f'described the references in {time.monotonic() - t0:.1f} s; '
                                f'cached as {path}')

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fmap_vpr.backbones import DEFAULT_BACKBONE, get_spec
-from fmap_vpr.calibration import calibrate_naive
+from fmap_vpr.calibration import calibrate, calibrate_naive
 from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError
@@ -171,10 +171,16 @@ def test_build_db_and_calibrate(gp_subset, tmp_path):
                               sorted((gp_subset / 'query').iterdir())[:8]])
     negatives = np.asarray(mask.params['negative_indices'])
     assert negatives.shape == (8,) and (np.abs(negatives - np.arange(8)) > 5).all()
-    naive = calibrate_naive(query, db.descriptors[:8], db.descriptors[negatives], 1.0,
-                            delta_mode='relative')
-    assert mask.kept.tolist() == naive.kept.tolist()
+    triplets = (query, db.descriptors[:8], db.descriptors[negatives])
+    fast = calibrate(*triplets, 1.0, delta_mode='relative')
+    assert mask.kept.tolist() == fast.kept.tolist()
     assert 0 < mask.kept.size < db.num_maps
+    # ... and that calibration is the literal one on these real descriptors (O(C^3): the
+    # first 96 maps; all 672 took 70 s, and test_calibration covers the ties).
+    first = tuple(x[:, :96] for x in triplets)
+    naive = calibrate_naive(*first, 1.0, delta_mode='relative')
+    assert calibrate(*first, 1.0, delta_mode='relative').kept.tolist() == naive.kept.tolist()
+    assert 0 < naive.kept.size < 96
 
 
 def test_user_errors_exit_1_without_traceback(gp_subset, tmp_path, capsys):

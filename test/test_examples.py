@@ -7,7 +7,9 @@ namespace gets the same frames: two cameras as two processes.
 """
 
 import re
+import signal
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -45,12 +47,21 @@ def test_nav_consumer_receives_matches_and_poses_from_two_cameras(demo, tmp_path
         for proc in nodes + consumers:
             proc.wait_for_line('ready:' if proc in nodes else 'listening:')
         player = NodeProcess('player', command=[
-            sys.executable, '-m', 'fmap_vpr.cli', 'play', str(demo / 'query'), '--rate', '0.5',
+            sys.executable, '-m', 'fmap_vpr.cli', 'play', str(demo / 'query'), '--rate', '1.0',
             '--topics', '/camera/image_raw', '--wait-for-subscribers', '60'], cwd=tmp_path)
         assert player.wait(timeout=300) == 0, player.output
+        # The last answers are in once the consumers' output stops growing; then Ctrl-C
+        # (their --timeout would wait 20 s more).
+        seen, quiet_since = None, time.monotonic()
+        while time.monotonic() - quiet_since < 3.0:
+            now = [c.output.count('place_match stamp') for c in consumers]
+            if now != seen:
+                seen, quiet_since = now, time.monotonic()
+            time.sleep(0.1)
         for consumer in consumers:
-            assert consumer.wait(timeout=180) == 0, (consumer.output + nodes[0].output
-                                                     + player.output)
+            consumer.send_signal(signal.SIGINT)
+            assert consumer.wait(timeout=60) == 0, (consumer.output + nodes[0].output
+                                                    + player.output)
     finally:
         for proc in nodes + consumers:
             proc.stop()
@@ -62,6 +73,7 @@ def test_nav_consumer_receives_matches_and_poses_from_two_cameras(demo, tmp_path
                            r'sigma_xy (\S+) m', out)
         # frames the nodes had no time for are dropped (counted in their diagnostics)
         assert PLACES // 2 <= len(matches) <= PLACES, out
+        print(f'{len(matches)}/{PLACES} frames answered')
         assert all(frame == 'vpr_map' for _, frame, *_ in matches)
         # with threshold 1 every best match is accepted: one pose per match, same stamps
         pose_of = {p[0]: p for p in poses}

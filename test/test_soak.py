@@ -75,8 +75,9 @@ def test_soak_at_twice_the_sustainable_rate(shared_datasets, tmp_path, context):
     with executor_with(context, client) as ex:
         try:
             node.wait_for_line('ready:')
-            # 1. the sustainable rate: processed frames per second at 3x the bag rate
-            player, until = play(3.0, 15)
+            # 1. the sustainable rate: processed frames per second at 9x the bag rate (90 Hz: more
+            # than a node on 2 cores keeps up with)
+            player, until = play(9.0, 15)
             spin_until(ex, lambda: time.monotonic() > until, timeout=60, what='probe')
             player.send_signal(signal.SIGINT)
             player.wait()

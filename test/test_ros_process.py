@@ -56,6 +56,9 @@ def test_a_signal_while_spinning_only_flags_the_stop():
     code = textwrap.dedent("""
         import os, signal, threading
         from fmap_vpr.ros.startup import StopRequest
+        # What an interactive shell gives (a background job, CI's, inherits SIGINT ignored:
+        # restore() then rightly gives back "ignored").
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         stop = StopRequest()
         stop.interrupt_on_signals()  # while the node starts: abandon the start
         for sig in (signal.SIGINT, signal.SIGTERM):

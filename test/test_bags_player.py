@@ -215,3 +215,35 @@ def test_play_a_ros1_bag(ros, tmp_path):
         [-27.5 + k * 1e-5 for k in range(6)])
     assert [msg.pose.pose.position.y for _, msg in rec.got['/odom']] == [0, 2, 4, 6, 8, 10]
     assert m.stamp_ns_of(rec.got['/odom'][5][1]) == T0 + 5 * 10**8
+
+
+def test_min_subscribers_waits_for_every_camera_node(ros, bag):
+    # Two nodes on one camera topic: playing once the first matched cost the second its
+    # first 22 frames in a suite run.
+    node, executor = ros
+    first = _Recorder(node, {'/two/image_raw': Image})
+    player = BagPlayer(bag, node, rate=0, topics=[m.IMAGE_TOPIC], wait_for_subscribers=30.0,
+                       qos_depth=0, remap={m.IMAGE_TOPIC: '/two/image_raw'},
+                       min_subscribers=2)
+    second = None
+    try:
+        player.start()
+        deadline = time.monotonic() + 1.5  # one subscriber: nothing may go out
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        assert player.published == 0 and not first.got['/two/image_raw']
+        second = _Recorder(node, {'/two/image_raw': Image})
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not (
+                player.done and len(second.got['/two/image_raw']) == N):
+            executor.spin_once(timeout_sec=0.01)
+        assert player.wait_done(1.0)
+    finally:
+        player.close()
+        first.close()
+        if second is not None:
+            second.close()
+    assert [msg.data[0] for _, msg in second.got['/two/image_raw']] == list(range(N))
+    assert [msg.data[0] for _, msg in first.got['/two/image_raw']] == list(range(N))
+    with pytest.raises(BagError, match='min_subscribers'):
+        BagPlayer(bag, node, min_subscribers=0)

@@ -46,9 +46,12 @@ def test_nav_consumer_receives_matches_and_poses_from_two_cameras(demo, tmp_path
     try:
         for proc in nodes + consumers:
             proc.wait_for_line('ready:' if proc in nodes else 'listening:')
+        # Both nodes subscribed before the first frame (with one, the other lost its
+        # first 22 frames in a suite run).
         player = NodeProcess('player', command=[
-            sys.executable, '-m', 'fmap_vpr.cli', 'play', str(demo / 'query'), '--rate', '1.0',
-            '--topics', '/camera/image_raw', '--wait-for-subscribers', '60'], cwd=tmp_path)
+            sys.executable, '-m', 'fmap_vpr.cli', 'play', str(demo / 'query'), '--rate', '0.5',
+            '--topics', '/camera/image_raw', '--wait-for-subscribers', '60',
+            '--min-subscribers', '2'], cwd=tmp_path)
         assert player.wait(timeout=300) == 0, player.output
         # The last answers are in once the consumers' output stops growing; then Ctrl-C
         # (their --timeout would wait 20 s more).

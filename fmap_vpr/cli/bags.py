@@ -202,6 +202,9 @@ def _add_play(subparsers: argparse._SubParsersAction) -> None:
     play.add_argument('--clock', action='store_true', help='publish /clock with the bag time')
     play.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='SEC',
                       help='wait up to SEC seconds for a subscriber on every topic')
+    play.add_argument('--min-subscribers', type=int, default=1, metavar='N',
+                      help='with --wait-for-subscribers: wait for N subscribers per topic '
+                           '(default 1; e.g. 2 for two nodes on one camera topic)')
     play.add_argument('--qos-reliability', choices=('reliable', 'best_effort'),
                       help='override the publishers\' reliability')
     play.add_argument('--qos-depth', type=int, default=10, help='history depth (default 10)')
@@ -224,6 +227,7 @@ def run_play(args: argparse.Namespace) -> int:
                            start=args.start, duration=args.duration, loop=args.loop,
                            topics=args.topics, clock=args.clock,
                            wait_for_subscribers=args.wait_for_subscribers,
+                           min_subscribers=args.min_subscribers,
                            qos_depth=args.qos_depth, reliability=args.qos_reliability,
                            remap=dict(args.remap))
         print(f'playing {args.bag}: {info["message_count"]} messages, '

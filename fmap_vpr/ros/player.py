@@ -94,7 +94,8 @@ class BagPlayer:
         topics: only these topics (all by default).
         clock: also publish ``/clock`` (rosgraph_msgs/Clock) with the bag time.
         wait_for_subscribers: seconds to wait, before the first message, until every topic
-            has a subscriber (0: do not wait).
+            has ``min_subscribers`` subscribers (0: do not wait).
+        min_subscribers: how many subscribers that is (two cameras' nodes on one topic: 2).
         qos_depth: publisher history depth; 0 means keep-all, which with reliable
             subscribers makes max-speed playback lossless (the publisher waits for them).
         reliability: override, see :func:`topic_qos`.
@@ -108,17 +109,21 @@ class BagPlayer:
                  duration: float | None = None, loop: bool = False,
                  topics: Iterable[str] | None = None, clock: bool = False,
                  wait_for_subscribers: float = 0.0, qos_depth: int = 10,
-                 reliability: str | None = None, remap: dict[str, str] | None = None) -> None:
+                 reliability: str | None = None, remap: dict[str, str] | None = None,
+                 min_subscribers: int = 1) -> None:
         if rate < 0:
             raise BagError(f'rate must be >= 0, got {rate}')
         if start < 0 or (duration is not None and duration <= 0):
             raise BagError('start must be >= 0 and duration > 0')
+        if min_subscribers < 1:
+            raise BagError(f'min_subscribers must be >= 1, got {min_subscribers}')
         self.bag_path = Path(bag_path)
         self.node = node
         self.rate = float(rate)
         self.loop = loop
         self.clock = clock
         self.wait_for_subscribers = wait_for_subscribers
+        self.min_subscribers = int(min_subscribers)
         self.published = 0
         self.error: BaseException | None = None
         self._stop = threading.Event()
@@ -191,7 +196,8 @@ class BagPlayer:
     def _wait_subscribers(self) -> None:
         deadline = time.monotonic() + self.wait_for_subscribers
         while time.monotonic() < deadline and not self._stop.is_set():
-            if all(p.get_subscription_count() > 0 for p in self.publishers.values()):
+            if all(p.get_subscription_count() >= self.min_subscribers
+                   for p in self.publishers.values()):
                 self._stop.wait(SETTLE_S)
                 return
             self._stop.wait(0.01)

@@ -36,7 +36,7 @@ def thread_budget(requested: int) -> int:
     All cores, not all but one for DDS: once the BLAS stopped spinning (:func:`limit_threads`)
     a node with 2 network threads on 2 cores answered 99.3% of 960x540 frames at 60 Hz
     (p95 31 ms) against 93.0% (p95 40 ms) with 1, and two such nodes at 30 Hz 99% against 86%
-    (``make bench``).
+    (the ``benchmarks/ros_e2e.py`` node runs).
     """
     if requested > 0:
         return int(requested)

@@ -90,8 +90,8 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
     """Load the reference DB and the extractor it was built with; raise StartupError.
 
     See :func:`load_reference_database` and :func:`make_query_extractor`; limits torch and
-    BLAS to the node's threads (:func:`fmap_vpr.threads.thread_budget`: 0 = all cores but
-    one) and logs what was loaded.
+    BLAS to the node's threads (:func:`fmap_vpr.threads.thread_budget`: 0 = all cores;
+    :func:`fmap_vpr.threads.limit_threads`: the BLAS at 1) and logs what was loaded.
     """
     db = load_reference_database(path, backbone, layer, crop)
     threads = limit_threads(thread_budget(num_threads))
@@ -174,9 +174,9 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
     stop = StopRequest()
     try:
         # Our own signal handlers, not rclpy's: its chained Python handler raises
-        # KeyboardInterrupt at whatever line the main thread is on, and one raised between
-        # a lock's acquire and its ``with`` block left that lock held, so the node's own
-        # shutdown waited on it forever (a calibration node hung on Ctrl-C in the suite).
+        # KeyboardInterrupt at whatever line the main thread is on; one raised between a
+        # lock's acquire and its ``with`` block leaves the lock held for the shutdown to
+        # wait on (most likely why a calibration node hung on Ctrl-C in a suite run).
         rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
         stop.interrupt_on_signals()  # while the node starts: abandon the start
         executor = SingleThreadedExecutor()

@@ -517,6 +517,7 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
                           warmup_frames: int = 20, domain_id: int = 44,
                           probe_steps: int = 1, torch_rates: Sequence[float] = (),
                           sequence_rates: Sequence[float] = (),
+                          events_rates: Sequence[float] = (),
                           startup: bool = True, stop_drop_fraction: float | None = None,
                           inputs: dict | None = None, log: Callable = print) -> dict:
     """Play the day_right bag into one ``recognition_node`` at each rate.
@@ -529,7 +530,8 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
     starts a node with an empty model cache (cold) and the measured node with that cache
     (warm). ``torch_rates`` then replays those rates into a node with ``runtime:=torch``
     (the before figures), ``sequence_rates`` into one with sequence matching
-    (``sequence_length`` :data:`SEQUENCE_LENGTH`).
+    (``sequence_length`` :data:`SEQUENCE_LENGTH`), ``events_rates`` into one with
+    ``executor:=events``.
     """
     out_dir = Path(out_dir).resolve()
     inputs = inputs or prepare_inputs(out_dir, log=log)
@@ -540,7 +542,7 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
     client.watch_diagnostics()
     result: dict = {'settings': 'config/default.yaml (defaults: runtime auto, num_threads 0 '
                     '= all cores, all maps until a mask arrives)', 'inputs': inputs,
-                    'rates': [], 'torch_rates': [], 'sequence_rates': [],
+                    'rates': [], 'torch_rates': [], 'sequence_rates': [], 'events_rates': [],
                     'seconds_per_rate': float(seconds)}
     nodes: list[NodeProcess] = []
     try:
@@ -590,7 +592,8 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
             row['probe'] = True
             result['rates'].append(row)
         variants = {'torch': (['runtime:=torch'], torch_rates),
-                    'sequence': ([f'sequence_length:={SEQUENCE_LENGTH}'], sequence_rates)}
+                    'sequence': ([f'sequence_length:={SEQUENCE_LENGTH}'], sequence_rates),
+                    'events': (['executor:=events'], events_rates)}
         for variant, (params, variant_rates) in variants.items():
             if not variant_rates:
                 continue
@@ -615,22 +618,25 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
 def bench_two_nodes(out_dir: str | Path, rate: float = TWO_NODES_HZ,
                     seconds: float = PLAY_SECONDS, min_frames: int = 30,
                     warmup_frames: int = 20, domain_id: int = 44,
-                    namespaces: Sequence[str] = ('/cam0', '/cam1'),
+                    namespaces: Sequence[str] = ('/cam0', '/cam1'), params: Sequence[str] = (),
                     inputs: dict | None = None, log: Callable = print) -> dict:
-    """Two cameras: a ``recognition_node`` per namespace, a player each, at ``rate`` Hz."""
+    """Two cameras: a ``recognition_node`` per namespace, a player each, at ``rate`` Hz.
+
+    ``params`` are ``name:=value`` overrides of both nodes.
+    """
     out_dir = Path(out_dir).resolve()
     inputs = inputs or prepare_inputs(out_dir, log=log)
     bag = Path(inputs['bag'])
     client = Client(domain_id)
     client.watch_diagnostics()
     result: dict = {'rate_hz': float(rate), 'namespaces': list(namespaces), 'inputs': inputs,
-                    'seconds': float(seconds)}
+                    'seconds': float(seconds), 'params': list(params)}
     nodes: list[NodeProcess] = []
     try:
         t0 = time.monotonic()
         for ns in namespaces:
             nodes.append(start_recognition_node(
-                out_dir, inputs['db'], domain_id, namespace=ns,
+                out_dir, inputs['db'], domain_id, namespace=ns, params=params,
                 name=f'recognition_node_{ns.strip("/")}', cache_dir=out_dir / 'node_model_cache'))
         result['startup_s'] = [wait_ready(n, t0) for n in nodes]
         streams = [Stream(client, n, ns, f'recognition_node_{ns.strip("/")}')

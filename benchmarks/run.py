@@ -12,8 +12,10 @@ Sections (``--only`` picks some):
   start-up with a cold and a warm model cache;
 - ``ros``: a 960x540 bag -> ``recognition_node`` process at 30 / 60 / 90 Hz for 10 s each:
   answered, drops, latency, CPU per frame, memory, the highest drop-free rate, node start-up
-  (cold / warm model cache), and the torch runtime at 30 and 60 Hz (before);
-- ``ros-two-nodes``: two cameras (``/cam0``, ``/cam1``), a node each, at 30 Hz;
+  (cold / warm model cache), the torch runtime at 30 and 60 Hz (before), and the node with
+  ``executor:=events`` at 30 / 60 / 90 Hz;
+- ``ros-two-nodes``: two cameras (``/cam0``, ``/cam1``), a node each, at 30 Hz, with each
+  executor;
 - ``calibration-node``: 50th pair -> mask;
 - ``sequence``: one frame of sequence matching at 1442 / 10k / 100k references, N = 5 and 10.
 
@@ -513,6 +515,23 @@ def ros_targets(res: dict) -> list[dict]:
     return targets
 
 
+def events_targets(res: dict) -> list[dict]:
+    """Return the single-node targets again for the node with ``executor:=events``."""
+    at = {r['rate_hz']: r for r in res.get('events_rates', [])}.get(TARGET_HZ)
+    if at is None:
+        return []
+    return [target(f'answered at {TARGET_HZ:g} Hz, executor events',
+                   f'>= {TARGET_ANSWERED_PERCENT:g}%',
+                   f'{at["answered_percent"]:.1f}% ({at["answered"]}/{at["published"]})',
+                   at['answered_percent'] >= TARGET_ANSWERED_PERCENT),
+            target(f'p95 latency at {TARGET_HZ:g} Hz, executor events',
+                   f'<= {TARGET_P95_MS:g} ms', f'{at["latency"]["p95_ms"]:.1f} ms',
+                   at['latency']['p95_ms'] <= TARGET_P95_MS),
+            target(f'node CPU per frame at {TARGET_HZ:g} Hz, executor events', 'report',
+                   f'{at["cpu_ms_per_frame"]:.1f} ms ({at["node_cpu_percent"]:.0f}% of a core)',
+                   'info')]
+
+
 def run_ros(args: argparse.Namespace) -> dict:
     """Recognition node end to end at 30 / 60 / 90 Hz (+ a probe), torch at 30 / 60 Hz."""
     res = bench_recognition_e2e(Path(args.out) / 'ros',
@@ -521,8 +540,10 @@ def run_ros(args: argparse.Namespace) -> dict:
                                 probe_steps=0 if args.quick else 1,
                                 torch_rates=() if args.quick else (30.0, TARGET_HZ),
                                 sequence_rates=(30.0,) if args.quick else (30.0, TARGET_HZ),
+                                events_rates=(TARGET_HZ,) if args.quick else DEFAULT_RATES,
                                 inputs=_inputs(args))
     targets = ros_targets(res)
+    targets += events_targets(res)
     seq = {r['rate_hz']: r for r in res['sequence_rates']}.get(30.0)
     targets.append(target(f'node with sequence matching (N = {SEQUENCE_LENGTH}) at 30 Hz: '
                           'p95 latency', f'<= {TARGET_P95_MS:g} ms (reported)',
@@ -530,7 +551,8 @@ def run_ros(args: argparse.Namespace) -> dict:
                           'answered' if seq else None, 'info' if seq else None))
     lines = (_rate_lines(res['rates'], auto_runtime())
              + _rate_lines(res['torch_rates'], 'torch')
-             + _rate_lines(res['sequence_rates'], f'{auto_runtime()}, sequence {SEQUENCE_LENGTH}'))
+             + _rate_lines(res['sequence_rates'], f'{auto_runtime()}, sequence {SEQUENCE_LENGTH}')
+             + _rate_lines(res['events_rates'], f'{auto_runtime()}, executor events'))
     inp = res['inputs']
     w, h = inp['frame_size']
     note = (f'query bag {inp["bag"]} (gardens_point day_right, {inp["places"]} frames cycled '
@@ -544,6 +566,8 @@ def run_ros(args: argparse.Namespace) -> dict:
                else '')
             + (f', with sequence matching {res["sequence_startup_s"]:.2f} s'
                if 'sequence_startup_s' in res else '')
+            + (f', with executor events {res["events_startup_s"]:.2f} s'
+               if 'events_startup_s' in res else '')
             + f'; idle RSS {res["node_idle"]["rss_mib"]:.0f} MiB; latency = place_match '
             'received - image handed to publish (same clock); answered + drops = published; '
             'CPU % of one core, CPU ms per answered frame')
@@ -553,29 +577,39 @@ def run_ros(args: argparse.Namespace) -> dict:
 
 
 def run_ros_two_nodes(args: argparse.Namespace) -> dict:
-    """Two cameras, a recognition node each, at 30 Hz."""
-    res = bench_two_nodes(Path(args.out) / 'ros', rate=TWO_NODES_HZ,
-                          seconds=3.0 if args.quick else 10.0, domain_id=args.domain_id,
-                          inputs=_inputs(args))
-    rows = res['streams']
-    worst_answered = min(rows, key=lambda r: r['answered_percent'])
-    worst_p95 = max(rows, key=lambda r: r['latency']['p95_ms'])
-    targets = [target(f'two nodes at {TWO_NODES_HZ:g} Hz: answered (each)',
-                      f'>= {TARGET_ANSWERED_PERCENT:g}%',
-                      f'{worst_answered["answered_percent"]:.1f}% (worst, '
-                      f'{worst_answered["namespace"]})',
-                      worst_answered['answered_percent'] >= TARGET_ANSWERED_PERCENT),
-               target(f'two nodes at {TWO_NODES_HZ:g} Hz: p95 latency (each)',
-                      f'<= {TARGET_P95_MS:g} ms', f'{worst_p95["latency"]["p95_ms"]:.1f} ms '
-                      f'(worst, {worst_p95["namespace"]})',
-                      worst_p95['latency']['p95_ms'] <= TARGET_P95_MS)]
-    header = ['namespace'] + RATE_HEADER[1:]
-    lines = [[r['namespace']] + line[1:] for r, line in zip(rows, _rate_lines(rows, ''))]
-    note = (f'two recognition_node processes (namespaces {", ".join(res["namespaces"])}, '
+    """Two cameras, a recognition node each, at 30 Hz: default executor, then events."""
+    runs = {executor: bench_two_nodes(Path(args.out) / 'ros', rate=TWO_NODES_HZ,
+                                      seconds=3.0 if args.quick else 10.0,
+                                      domain_id=args.domain_id, inputs=_inputs(args),
+                                      params=() if executor == 'single_threaded'
+                                      else [f'executor:={executor}'])
+            for executor in ('single_threaded', 'events')}
+    targets, lines = [], []
+    for executor, res in runs.items():
+        rows = res['streams']
+        worst_answered = min(rows, key=lambda r: r['answered_percent'])
+        worst_p95 = max(rows, key=lambda r: r['latency']['p95_ms'])
+        what = '' if executor == 'single_threaded' else f', executor {executor}'
+        targets += [target(f'two nodes at {TWO_NODES_HZ:g} Hz{what}: answered (each)',
+                           f'>= {TARGET_ANSWERED_PERCENT:g}%',
+                           f'{worst_answered["answered_percent"]:.1f}% (worst, '
+                           f'{worst_answered["namespace"]})',
+                           worst_answered['answered_percent'] >= TARGET_ANSWERED_PERCENT),
+                    target(f'two nodes at {TWO_NODES_HZ:g} Hz{what}: p95 latency (each)',
+                           f'<= {TARGET_P95_MS:g} ms',
+                           f'{worst_p95["latency"]["p95_ms"]:.1f} ms (worst, '
+                           f'{worst_p95["namespace"]})',
+                           worst_p95['latency']['p95_ms'] <= TARGET_P95_MS)]
+        lines += [[executor, r['namespace']] + line[1:]
+                  for r, line in zip(rows, _rate_lines(rows, ''))]
+    header = ['executor', 'namespace'] + RATE_HEADER[1:]
+    first = runs['single_threaded']
+    note = (f'two recognition_node processes (namespaces {", ".join(first["namespaces"])}, '
             'config/default.yaml, images on <ns>/image), two players in this process (BagPlayer '
             'remap /camera/image_raw -> <ns>/image) playing the same bag at once; start-up '
-            + ', '.join(f'{s:.1f} s' for s in res['startup_s']) + ' (started together)')
-    return {**res, 'targets': targets,
+            + '; '.join(f'{executor} ' + ', '.join(f'{s:.1f} s' for s in res['startup_s'])
+                        for executor, res in runs.items()) + ' (started together)')
+    return {**first, 'events': runs['events'], 'targets': targets,
             'table': table(f'ROS end to end: two cameras at {TWO_NODES_HZ:g} Hz', header, lines,
                            targets) + f'\n  {note}'}
 

@@ -17,6 +17,8 @@
     compressed_suffix: /compressed  # on <image>/compressed, the image_transport convention)
     num_threads: 0          # network and resize threads (the matcher's BLAS: 1); 0 = all cores
     runtime: auto           # auto (OpenVINO on CPU if installed, else torch) | openvino | torch
+    executor: single_threaded  # | events (rclpy's experimental EventsExecutor: less CPU per
+                            # message, lower latency at 60 Hz; read at start)
     diagnostics_period: 1.0
 
     # recognition_node

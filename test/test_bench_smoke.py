@@ -321,8 +321,10 @@ def test_two_nodes_smoke(ros_inputs, shm_env):
     from benchmarks.ros_e2e import bench_two_nodes
     out, inputs = ros_inputs
     res = bench_two_nodes(out, rate=20, seconds=0.25, min_frames=5, warmup_frames=2,
-                          domain_id=int(os.environ['ROS_DOMAIN_ID']), inputs=inputs, log=quiet)
+                          domain_id=int(os.environ['ROS_DOMAIN_ID']), inputs=inputs, log=quiet,
+                          params=['executor:=events'])
     assert res['node_exit_codes'] == [0, 0]
+    assert res['params'] == ['executor:=events']
     assert [r['namespace'] for r in res['streams']] == ['/cam0', '/cam1']
     for row in res['streams']:
         _check_rate_row(row, 5)

@@ -11,7 +11,11 @@ import pytest
 
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.mask import FeatureMask
+from fmap_vpr.ros.images import rgb_to_image
 from fmap_vpr.ros.launcher import NodeProcess
+from fmap_vpr.ros.startup import EXECUTORS
+
+from node_testing import executor_with, header, recognition_client, spin_until
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config'
@@ -47,6 +51,35 @@ def test_recognition_node_ctrl_c_is_clean(small_db, tmp_path):
     p.send_signal(signal.SIGINT)
     assert p.wait() == 0, p.output
     assert 'Traceback' not in p.output
+
+
+@pytest.mark.parametrize('executor', EXECUTORS)
+def test_recognition_node_answers_frames_with_each_executor(executor, small_db, context,
+                                                            tmp_path):
+    """The node as a user starts it (default.yaml + executor) answers every frame sent one
+    at a time with a place_match of the frame's stamp, and exits 0 on Ctrl-C."""
+    p = NodeProcess('recognition_node', ['--params-file', str(CONFIG / 'default.yaml'),
+                                         '-p', f'reference_db:={small_db}',
+                                         '-p', f'executor:={executor}'], cwd=tmp_path)
+    try:
+        p.wait_for_line('ready:')
+        client, image_pub, _, matches = recognition_client(context)
+        rng = np.random.default_rng(1)
+        with executor_with(context, client) as spinning:
+            spin_until(spinning, lambda: image_pub.get_subscription_count() > 0)
+            for i in range(5):
+                msg = rgb_to_image(
+                    rng.integers(0, 256, (240, 320, 3), dtype=np.uint8), header(10.0 + i))
+                image_pub.publish(msg)
+                spin_until(spinning, lambda n=i + 1: len(matches.messages) >= n)
+        stamps = [m.header.stamp.sec for m in matches.messages]
+        assert stamps == [10, 11, 12, 13, 14]
+        p.send_signal(signal.SIGINT)
+        assert p.wait() == 0, p.output
+    finally:
+        p.kill_hung()
+    assert 'Traceback' not in p.output
+    assert f'spinning with the {executor} executor' in p.output
 
 
 def test_a_signal_while_spinning_only_flags_the_stop():

@@ -14,6 +14,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from lifecycle_msgs.srv import ChangeState, GetState
 from rcl_interfaces.srv import SetParameters
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -113,7 +115,11 @@ def _lifecycle(ex, client, node_name, label):
     return ok, state
 
 
-def test_managed_node_transitions(context, databases, night, tmp_path):
+@pytest.mark.parametrize('executor_type', [SingleThreadedExecutor, EventsExecutor],
+                         ids=['single_threaded', 'events'])
+def test_managed_node_transitions(executor_type, context, databases, night, tmp_path):
+    # Both executors a node process may spin with (parameter executor): the lifecycle
+    # services, and subscriptions destroyed and made again by deactivate / activate.
     node = ManagedRecognitionNode(context=context, parameter_overrides=_params(
         reference_db=str(databases['route'])))
     bad = ManagedRecognitionNode('bad_node', context=context, parameter_overrides=_params(
@@ -122,7 +128,7 @@ def test_managed_node_transitions(context, databases, night, tmp_path):
     pub = client.create_publisher(Image, 'image', qos_profile_sensor_data)
     matches = Collector()
     client.create_subscription(PointCloud2, 'place_match', matches, 10)
-    with executor_with(context, node, bad, client) as ex:
+    with executor_with(context, node, bad, client, executor_type=executor_type) as ex:
         assert _lifecycle(ex, client, 'bad_node', 'configure') == (False, 'unconfigured')
         assert _lifecycle(ex, client, 'recognition_node', 'configure') == (True, 'inactive')
         assert len(node.db) == 40 and node._image_sub is None  # inactive: not subscribed

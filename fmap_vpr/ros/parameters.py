@@ -23,6 +23,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from fmap_vpr.errors import StartupError
+from fmap_vpr.ros.startup import EXECUTORS
 from fmap_vpr.runtime import RUNTIMES
 
 IMAGE_TYPES = ('raw', 'compressed')
@@ -213,6 +214,10 @@ def declare_input_parameters(target: NodeParameters | Node) -> dict:
       'cores. The matcher\'s BLAS always gets 1 (its idle threads spin)', minimum=0)
     d('runtime', 'auto', 'Where the network runs: auto (OpenVINO on CPU when installed, else '
       'torch), openvino or torch', choices=RUNTIMES)
+    d('executor', 'single_threaded', 'How the process waits for messages (read at start): '
+      'single_threaded = rclpy\'s SingleThreadedExecutor; events = rclpy\'s experimental '
+      'EventsExecutor, less than half the CPU per message (lower latency at high frame '
+      'rates)', choices=EXECUTORS)
     d('image_type', 'raw', 'raw = sensor_msgs/Image on image, compressed = '
       'sensor_msgs/CompressedImage on image + compressed_suffix', choices=IMAGE_TYPES)
     d('compressed_suffix', '/compressed', 'image_transport convention: with image_type '
@@ -220,5 +225,6 @@ def declare_input_parameters(target: NodeParameters | Node) -> dict:
       'image:=/cam/image_raw gives /cam/image_raw/compressed); "" = CompressedImage on image '
       'itself (the earlier behaviour)')
     return {name: params[name] for name in ('reference_db', 'backbone', 'layer', 'weights',
-                                            'crop', 'num_threads', 'runtime', 'image_type',
+                                            'crop', 'num_threads', 'runtime', 'executor',
+                                            'image_type',
                                             'compressed_suffix')}

@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
@@ -109,6 +109,25 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
     return db, extractor
 
 
+#: Values of the nodes' ``executor`` parameter: how the process waits for messages.
+EXECUTORS = ('single_threaded', 'events')
+
+
+def make_executor(kind: str) -> Executor:
+    """Return the executor ``kind`` (one of :data:`EXECUTORS`) names.
+
+    ``events`` is rclpy's EventsExecutor (C++, experimental in Jazzy): per message it costs
+    the process less than half the CPU of the SingleThreadedExecutor, which rebuilds its
+    wait set in Python each time.
+    """
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    if kind == 'single_threaded':
+        return SingleThreadedExecutor()
+    raise FmapVprError(f'executor must be one of {", ".join(EXECUTORS)}, got {kind!r}')
+
+
 #: Seconds between checks for a stop request while spinning (a signal handler only sets it).
 SIGNAL_POLL_S = 0.1
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -170,7 +189,7 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
         return 2
     if '--managed' in user_args:
         factory = managed
-    node = None
+    node = executor = None
     stop = StopRequest()
     try:
         # Our own signal handlers, not rclpy's: its chained Python handler raises
@@ -179,13 +198,16 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
         # wait on (most likely why a calibration node hung on Ctrl-C in a suite run).
         rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
         stop.interrupt_on_signals()  # while the node starts: abandon the start
-        executor = SingleThreadedExecutor()
         try:
             node = factory()
+            kind = (node.get_parameter('executor').value if node.has_parameter('executor')
+                    else EXECUTORS[0])
+            executor = make_executor(kind)
         except FmapVprError as exc:
             rclpy.logging.get_logger(name).fatal(f'cannot start: {exc}')
             return 1
         executor.add_node(node)
+        node.get_logger().info(f'spinning with the {kind} executor')
         stop.flag_on_signals()  # while it runs: finish the callback in hand, then stop
         while not stop.requested and rclpy.ok():
             executor.spin_once(timeout_sec=SIGNAL_POLL_S)
@@ -197,6 +219,8 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
         # A signal shut the context down while the node was starting: not an error.
     finally:
         stop.restore()  # a second Ctrl-C while shutting down interrupts as usual
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         with contextlib.suppress(RCLError):

@@ -200,15 +200,17 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
         stop.interrupt_on_signals()  # while the node starts: abandon the start
         try:
             node = factory()
-            kind = (node.get_parameter('executor').value if node.has_parameter('executor')
-                    else EXECUTORS[0])
-            executor = make_executor(kind)
         except FmapVprError as exc:
             rclpy.logging.get_logger(name).fatal(f'cannot start: {exc}')
             return 1
+        # The node says it is ready while it is built: from here a signal only flags the
+        # stop (one raised inside the executor's constructor would leave it half made).
+        stop.flag_on_signals()  # while it runs: finish the callback in hand, then stop
+        kind = (node.get_parameter('executor').value if node.has_parameter('executor')
+                else EXECUTORS[0])
+        executor = make_executor(kind)
         executor.add_node(node)
         node.get_logger().info(f'spinning with the {kind} executor')
-        stop.flag_on_signals()  # while it runs: finish the callback in hand, then stop
         while not stop.requested and rclpy.ok():
             executor.spin_once(timeout_sec=SIGNAL_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -217,7 +217,8 @@ def declare_input_parameters(target: NodeParameters | Node) -> dict:
     d('executor', 'single_threaded', 'How the process waits for messages (read at start): '
       'single_threaded = rclpy\'s SingleThreadedExecutor; events = rclpy\'s experimental '
       'EventsExecutor, less than half the CPU per message (lower latency at high frame '
-      'rates)', choices=EXECUTORS)
+      'rates). Used by the node processes; a node built in your own process spins in your '
+      'executor', choices=EXECUTORS)
     d('image_type', 'raw', 'raw = sensor_msgs/Image on image, compressed = '
       'sensor_msgs/CompressedImage on image + compressed_suffix', choices=IMAGE_TYPES)
     d('compressed_suffix', '/compressed', 'image_transport convention: with image_type '

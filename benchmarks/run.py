@@ -489,47 +489,36 @@ RATE_HEADER = ['runtime', 'rate Hz', 'published', 'pub Hz', 'answered', 'answere
                'CPU ms/frame', 'RSS MiB', 'peak MiB']
 
 
+def rate_targets(at: dict | None, what: str = '') -> list[dict]:
+    """Answered, p95 latency and CPU per frame at :data:`TARGET_HZ` of row ``at``."""
+    return [target(f'answered at {TARGET_HZ:g} Hz{what}', f'>= {TARGET_ANSWERED_PERCENT:g}%',
+                   f'{at["answered_percent"]:.1f}% ({at["answered"]}/{at["published"]})'
+                   if at else None,
+                   None if at is None else at['answered_percent'] >= TARGET_ANSWERED_PERCENT),
+            target(f'p95 latency at {TARGET_HZ:g} Hz{what}', f'<= {TARGET_P95_MS:g} ms',
+                   f'{at["latency"]["p95_ms"]:.1f} ms' if at else None,
+                   None if at is None else at['latency']['p95_ms'] <= TARGET_P95_MS),
+            target(f'node CPU per frame at {TARGET_HZ:g} Hz{what}', 'report',
+                   f'{at["cpu_ms_per_frame"]:.1f} ms ({at["node_cpu_percent"]:.0f}% of a '
+                   'core)' if at else None, 'info' if at else None)]
+
+
 def ros_targets(res: dict) -> list[dict]:
-    """Targets of the single-node ROS section."""
-    at = res['target_rate_row']
+    """Targets of the single-node ROS section (default executor, then ``events``)."""
     tried = ', '.join(f'{r["rate_hz"]:g}' for r in res['rates'])
-    targets = [target(f'answered at {TARGET_HZ:g} Hz (960x540 rgb8, 10 s)',
-                      f'>= {TARGET_ANSWERED_PERCENT:g}%',
-                      f'{at["answered_percent"]:.1f}% ({at["answered"]}/{at["published"]})'
-                      if at else None,
-                      None if at is None else at['answered_percent'] >= TARGET_ANSWERED_PERCENT),
-               target(f'p95 latency at {TARGET_HZ:g} Hz', f'<= {TARGET_P95_MS:g} ms',
-                      f'{at["latency"]["p95_ms"]:.1f} ms' if at else None,
-                      None if at is None else at['latency']['p95_ms'] <= TARGET_P95_MS),
-               target('highest rate with no drops', 'report',
-                      f'{res["max_sustained_hz"]:g} Hz (rates tried: {tried}; with <= 1% '
-                      f'drops: {res["max_rate_1pct_drops_hz"]:g} Hz)', 'info'),
-               target(f'node CPU per frame at {TARGET_HZ:g} Hz', 'report',
-                      f'{at["cpu_ms_per_frame"]:.1f} ms ({at["node_cpu_percent"]:.0f}% of a '
-                      'core)' if at else None, 'info' if at else None)]
+    targets = rate_targets(res['target_rate_row'], ' (960x540 rgb8, 10 s)')
+    targets.append(target('highest rate with no drops', 'report',
+                          f'{res["max_sustained_hz"]:g} Hz (rates tried: {tried}; with <= 1% '
+                          f'drops: {res["max_rate_1pct_drops_hz"]:g} Hz)', 'info'))
     if 'startup_cold_s' in res:
         targets.append(target('node start-up, warm model cache', f'< {TARGET_STARTUP_S:g} s',
                               f'{res["startup_s"]:.2f} s (cold cache: '
                               f'{res["startup_cold_s"]:.2f} s)',
                               res['startup_s'] < TARGET_STARTUP_S))
+    events = {r['rate_hz']: r for r in res.get('events_rates', [])}.get(TARGET_HZ)
+    if events is not None:
+        targets += rate_targets(events, ', executor events')
     return targets
-
-
-def events_targets(res: dict) -> list[dict]:
-    """Return the single-node targets again for the node with ``executor:=events``."""
-    at = {r['rate_hz']: r for r in res.get('events_rates', [])}.get(TARGET_HZ)
-    if at is None:
-        return []
-    return [target(f'answered at {TARGET_HZ:g} Hz, executor events',
-                   f'>= {TARGET_ANSWERED_PERCENT:g}%',
-                   f'{at["answered_percent"]:.1f}% ({at["answered"]}/{at["published"]})',
-                   at['answered_percent'] >= TARGET_ANSWERED_PERCENT),
-            target(f'p95 latency at {TARGET_HZ:g} Hz, executor events',
-                   f'<= {TARGET_P95_MS:g} ms', f'{at["latency"]["p95_ms"]:.1f} ms',
-                   at['latency']['p95_ms'] <= TARGET_P95_MS),
-            target(f'node CPU per frame at {TARGET_HZ:g} Hz, executor events', 'report',
-                   f'{at["cpu_ms_per_frame"]:.1f} ms ({at["node_cpu_percent"]:.0f}% of a core)',
-                   'info')]
 
 
 def run_ros(args: argparse.Namespace) -> dict:
@@ -543,7 +532,6 @@ def run_ros(args: argparse.Namespace) -> dict:
                                 events_rates=(TARGET_HZ,) if args.quick else DEFAULT_RATES,
                                 inputs=_inputs(args))
     targets = ros_targets(res)
-    targets += events_targets(res)
     seq = {r['rate_hz']: r for r in res['sequence_rates']}.get(30.0)
     targets.append(target(f'node with sequence matching (N = {SEQUENCE_LENGTH}) at 30 Hz: '
                           'p95 latency', f'<= {TARGET_P95_MS:g} ms (reported)',
@@ -581,8 +569,7 @@ def run_ros_two_nodes(args: argparse.Namespace) -> dict:
     runs = {executor: bench_two_nodes(Path(args.out) / 'ros', rate=TWO_NODES_HZ,
                                       seconds=3.0 if args.quick else 10.0,
                                       domain_id=args.domain_id, inputs=_inputs(args),
-                                      params=() if executor == 'single_threaded'
-                                      else [f'executor:={executor}'])
+                                      params=[f'executor:={executor}'])
             for executor in ('single_threaded', 'events')}
     targets, lines = [], []
     for executor, res in runs.items():

@@ -73,11 +73,10 @@ def test_recognition_node_answers_frames_with_each_executor(executor, small_db, 
                 image_pub.publish(msg)
                 spin_until(spinning, lambda n=i + 1: len(matches.messages) >= n)
         stamps = [m.header.stamp.sec for m in matches.messages]
-        assert stamps == [10, 11, 12, 13, 14]
-        p.send_signal(signal.SIGINT)
-        assert p.wait() == 0, p.output
     finally:
-        p.kill_hung()
+        code = p.stop()  # Ctrl-C; killed (with its stacks printed) if it hangs
+    assert stamps == [10, 11, 12, 13, 14]
+    assert code == 0, p.output
     assert 'Traceback' not in p.output
     assert f'spinning with the {executor} executor' in p.output
 

@@ -206,6 +206,19 @@ def wait_ready(node: NodeProcess, t_start: float, timeout: float = 180.0) -> flo
     return time.monotonic() - t_start
 
 
+def wait_full_speed(node: NodeProcess, t_start: float, timeout: float = 120.0) -> float:
+    """Wait until the node resizes with torch's kernel; return the seconds since ``t_start``.
+
+    A node that started without torch (OpenVINO from the model cache) logs when it has
+    loaded it in the background; one that did not (cold cache, torch runtime) is at full
+    speed once ready. Measure rates only from here.
+    """
+    node.wait_for_line('spinning with the', timeout=timeout)  # after the start-up lines
+    if 'started without torch' in node.output:
+        node.wait_for_line('torch loaded in the background', timeout=timeout)
+    return time.monotonic() - t_start
+
+
 # ------------------------------------------------------------------------------ rclpy side
 def cdr_stamp_ns(data: bytes) -> int:
     """Header stamp (ns) of a serialised message whose first field is a std_msgs/Header."""
@@ -562,6 +575,7 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
         nodes.append(node)
         result['node'] = ' '.join(node.args)
         result['startup_s'] = wait_ready(node, t0)
+        result['full_speed_s'] = wait_full_speed(node, t0)
         result['node_idle'] = proc_sample(node.pid)
         log(f'ros e2e start-up with a {result["startup_cache"]} model cache: '
             f'{result["startup_s"]:.2f} s')
@@ -604,6 +618,7 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
                                           cache_dir=cache, name=f'recognition_{variant}')
             nodes.append(node)
             result[f'{variant}_startup_s'] = wait_ready(node, t0)
+            wait_full_speed(node, t0)
             stream.node, stream.name = node, f'recognition_{variant}'
             _warm_up(client, bag, [stream], float(variant_rates[0]), warmup_frames, log)
             result[f'{variant}_rates'] = [run(float(rate)) for rate in variant_rates]
@@ -639,6 +654,7 @@ def bench_two_nodes(out_dir: str | Path, rate: float = TWO_NODES_HZ,
                 out_dir, inputs['db'], domain_id, namespace=ns, params=params,
                 name=f'recognition_node_{ns.strip("/")}', cache_dir=out_dir / 'node_model_cache'))
         result['startup_s'] = [wait_ready(n, t0) for n in nodes]
+        result['full_speed_s'] = [wait_full_speed(n, t0) for n in nodes]
         streams = [Stream(client, n, ns, f'recognition_node_{ns.strip("/")}')
                    for n, ns in zip(nodes, namespaces)]
         for s in streams:

@@ -549,6 +549,8 @@ def run_ros(args: argparse.Namespace) -> dict:
             f'{res["settings"]}, separate process, {res["seconds_per_rate"]:g} s per rate; '
             f'start-up (process start -> "ready:") {res["startup_s"]:.2f} s with a '
             f'{res["startup_cache"]} model cache'
+            + (f' (torch loaded in the background {res["full_speed_s"]:.2f} s after the start: '
+               'rates are measured from then)' if 'full_speed_s' in res else '')
             + (f', {res["startup_cold_s"]:.2f} s cold' if 'startup_cold_s' in res else '')
             + (f', torch runtime {res["torch_startup_s"]:.2f} s' if 'torch_startup_s' in res
                else '')

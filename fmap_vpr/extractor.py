@@ -6,24 +6,36 @@ import copy
 import os
 import time
 from collections.abc import Iterable, Iterator, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from fmap_vpr import __version__
 from fmap_vpr.backbones import (
     DEFAULT_BACKBONE,
-    Backbone,
     Normalisation,
     get_spec,
     layers_table,
     load_backbone,
+    locate_weights,
 )
 from fmap_vpr.backbones.weights import sha256_prefix
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.images import RESIZE_METHOD, resize_image
 from fmap_vpr.pooling import pool5
-from fmap_vpr.runtime import DescriptorNet, make_runtime
+from fmap_vpr.runtime import (
+    OpenVINORuntime,
+    compiled_model_key,
+    make_runtime,
+    resolve_runtime,
+)
+from fmap_vpr.threads import available_cores
+
+if TYPE_CHECKING:
+    import torch
+
+    from fmap_vpr.backbones.nets.base import Backbone
+    from fmap_vpr.descriptor_net import DescriptorNet
 
 __all__ = ['DEFAULT_BACKBONE', 'FeatureExtractor', 'layers_table']
 
@@ -63,6 +75,18 @@ def _check_image(image: object, index: int) -> np.ndarray:
     return image
 
 
+def _parse_device(device: str | torch.device) -> str | torch.device:
+    """Return ``device`` checked: ``'cpu'`` stays a name (no torch needed), others parse."""
+    if isinstance(device, str) and device == 'cpu':
+        return device  # torch takes the name wherever it takes a device
+    import torch
+
+    try:
+        return torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise FmapVprError(f'bad device {device!r}: {exc}') from exc
+
+
 class FeatureExtractor:
     """Pooled activations of one layer of one backbone (the Feature Map Filtering input).
 
@@ -72,6 +96,10 @@ class FeatureExtractor:
     (C, H, W) activations are pooled to (C, 5) (:func:`fmap_vpr.pooling.pool5`).
     Normalisation, network and pooling run as one graph in the chosen ``runtime``
     (:mod:`fmap_vpr.runtime`): ``auto`` = OpenVINO on CPU when installed, else torch.
+
+    On OpenVINO with the compiled model in the cache, nothing here imports torch: the
+    network (:attr:`model`, for :meth:`activations`, :meth:`classify` and the like) is
+    loaded when first used.
     """
 
     def __init__(self, backbone: str = DEFAULT_BACKBONE, layer: str | None = None,
@@ -105,30 +133,80 @@ class FeatureExtractor:
         self.batch_size = int(batch_size)
         self.overlap = bool(overlap)
         self.last_ms_per_image: float | None = None
-        try:
-            self.device = torch.device(device)
-        except (RuntimeError, TypeError) as exc:
-            raise FmapVprError(f'bad device {device!r}: {exc}') from exc
+        self.device = _parse_device(device)
         if model is not None and model.spec.name != backbone:
             raise FmapVprError(f'model is a {model.spec.name}, not a {backbone}')
-        self.model = (load_backbone(backbone, weights, self.device) if model is None
-                      else model.eval().to(self.device))
-        self.zeroed = None if zeroed is None else self._zero_maps(*zeroed)
-        bad = [name for name, t in [*self.model.named_parameters(), *self.model.named_buffers()]
+        if num_threads is not None and int(num_threads) < 1:
+            raise FmapVprError(f'num_threads must be >= 1, got {num_threads}')
+        self._weights = weights
+        self._model: Backbone | None = None
+        self._net: DescriptorNet | None = None
+        self.zeroed: tuple[str, list[int]] | None = None
+        self.normalisation = self.spec.normalisation
+        self.weights_path: os.PathLike | None = None
+        self.runtime = None
+        if model is None and zeroed is None and self.spec.family != 'caffe':
+            # (a Caffe model's mean is in its file: only loading it tells the graph)
+            self.runtime = self._cached_runtime(runtime, num_threads)
+        if self.runtime is None:
+            if model is not None:
+                self._model = model.eval().to(self.device)
+                self._check_weights()
+            self.zeroed = None if zeroed is None else self._zero_maps(*zeroed)
+            self.normalisation = self._normalisation()
+            self.weights_path = self.model.weights_path
+            import torch
+
+            threads = torch.get_num_threads() if num_threads is None else int(num_threads)
+            self.runtime = make_runtime(runtime, self.net, self.device, self.input_size,
+                                        threads)
+
+    def _cached_runtime(self, runtime: str, num_threads: int | None) -> OpenVINORuntime | None:
+        """Return OpenVINO on the cached compiled model of these settings, else None."""
+        if resolve_runtime(runtime, self.device) != 'openvino':
+            return None
+        path = locate_weights(self.backbone, self._weights)
+        key = compiled_model_key(self.backbone, self.layer, self.overlap, self.input_size,
+                                 sha256_prefix(path, 64), self.normalisation)
+        threads = available_cores() if num_threads is None else int(num_threads)
+        compiled = OpenVINORuntime.from_cache(key, self.input_size, threads)
+        if compiled is not None:
+            self.weights_path = path
+        return compiled
+
+    @property
+    def model(self) -> Backbone:
+        """The torch network with its weights (loaded now if the runtime did not need it)."""
+        if self._model is None:
+            self._model = load_backbone(self.backbone, self._weights, self.device)
+            self._check_weights()
+        return self._model
+
+    @property
+    def net(self) -> DescriptorNet:
+        """The torch graph the runtimes run (:class:`~fmap_vpr.descriptor_net.DescriptorNet`)."""
+        if self._net is None:
+            from fmap_vpr.descriptor_net import DescriptorNet
+
+            self._net = DescriptorNet(self.model, self.layer, self.normalisation, self.overlap)
+            self._net.to(self.device)
+        return self._net
+
+    def _check_weights(self) -> None:
+        import torch
+
+        model = self._model
+        bad = [name for name, t in [*model.named_parameters(), *model.named_buffers()]
                if t.is_floating_point() and not torch.isfinite(t).all()]
         if bad:
-            raise FmapVprError(f'{backbone} weights hold NaN/inf values ({", ".join(bad[:3])}'
-                               f'{" ..." if len(bad) > 3 else ""}): a broken weights file')
-        self.normalisation = self._normalisation()
-        self.net = DescriptorNet(self.model, self.layer, self.normalisation, self.overlap)
-        self.net.to(self.device)
-        threads = torch.get_num_threads() if num_threads is None else int(num_threads)
-        if threads < 1:
-            raise FmapVprError(f'num_threads must be >= 1, got {num_threads}')
-        self.runtime = make_runtime(runtime, self.net, self.device, self.input_size, threads)
+            raise FmapVprError(f'{self.backbone} weights hold NaN/inf values '
+                               f'({", ".join(bad[:3])}{" ..." if len(bad) > 3 else ""}): a '
+                               'broken weights file')
 
     def _zero_maps(self, filter_layer: str, maps: Sequence[int]) -> tuple[str, list[int]]:
         """Zero ``maps`` of ``filter_layer`` in (a copy of) the network; check it is used."""
+        import torch
+
         layer = self.spec.resolve_layer(filter_layer)
         order = list(self.spec.layers)
         if order.index(layer) >= order.index(self.layer):
@@ -143,7 +221,7 @@ class FeatureExtractor:
         except AttributeError:
             raise FmapVprError(f'{self.backbone}: zeroing maps needs a layer that is a module '
                                f'of the network ({layer} is not)') from None
-        self.model = copy.deepcopy(self.model)
+        self._model = copy.deepcopy(self.model)
         module = self.model.get_submodule(layer)
         keep = torch.ones(1, channels, 1, 1, device=self.device)
         keep[0, maps] = 0.0
@@ -182,12 +260,17 @@ class FeatureExtractor:
             if top + bottom >= image.shape[0]:
                 raise FmapVprError(f'crop {self.crop} removes all {image.shape[0]} rows of '
                                    f'image {i}')
-            resized = resize_image(image[top:image.shape[0] - bottom], h, w)
-            batch[i] = resized[:, :, None] if resized.ndim == 2 else resized
+            cropped = image[top:image.shape[0] - bottom]
+            if cropped.ndim == 2:  # grey: resized once, then into all three channels
+                batch[i] = resize_image(cropped, h, w)[:, :, None]
+            else:  # straight into the batch: no array per frame
+                resize_image(cropped, h, w, out=batch[i])
         return batch
 
     def preprocess(self, images: np.ndarray | Iterable[np.ndarray]) -> torch.Tensor:
         """Return the network input: cropped, resized, normalised (N, 3, H, W) floats."""
+        import torch
+
         with torch.inference_mode():
             return self.net.normalise(torch.from_numpy(self.prepare(images)).to(self.device))
 
@@ -199,11 +282,15 @@ class FeatureExtractor:
             yield self.prepare(items[start:start + self.batch_size])
 
     def _inputs(self, images: np.ndarray | Iterable[np.ndarray]) -> Iterator[torch.Tensor]:
+        import torch
+
         for batch in self._batches(images):
             yield self.net.normalise(torch.from_numpy(batch).to(self.device))
 
     def activations(self, images: np.ndarray | Iterable[np.ndarray]) -> torch.Tensor:
         """Raw (N, C, H, W) activations of the layer (torch, on the CPU)."""
+        import torch
+
         with torch.inference_mode():
             return torch.cat([self.model.forward_to(x, self.layer).cpu()
                               for x in self._inputs(images)])
@@ -227,6 +314,8 @@ class FeatureExtractor:
         """
         canonical = {self.spec.resolve_layer(layer): layer for layer in layers}
         out: dict[str, list[np.ndarray]] = {layer: [] for layer in canonical}
+        import torch
+
         with torch.inference_mode():
             for x in self._inputs(images):
                 acts = self.model.forward_layers(x, list(canonical))
@@ -245,12 +334,14 @@ class FeatureExtractor:
 
     def classify(self, images: np.ndarray | Iterable[np.ndarray]) -> torch.Tensor:
         """Full-network classifier outputs (N, classes) (where the weights have a head)."""
+        import torch
+
         with torch.inference_mode():
             return torch.cat([self.model.classify(x).cpu() for x in self._inputs(images)])
 
     def metadata(self) -> dict:
         """Describe what produced the descriptors (stored with databases, checked on match)."""
-        path = self.model.weights_path
+        path = self.weights_path
         return {
             'backbone': self.backbone,
             'layer': self.layer,

@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from numpy.typing import ArrayLike
 
 from fmap_vpr.errors import FmapVprError
@@ -138,7 +137,11 @@ class Matcher:
         inverse = (1.0 / np.maximum(norms, _EPS)).astype(np.float32)[:, None]
         self._refs = np.ascontiguousarray(refs * inverse, dtype=store)
         self.store = store
-        self._torch_refs = torch.from_numpy(self._refs) if store == 'float16' else None
+        self._torch_refs = None
+        if store == 'float16':  # numpy has no fast float16 product: torch's (its import)
+            import torch
+
+            self._torch_refs = torch.from_numpy(self._refs)
         self.window = _check_window(window)
         self.obs_threshold = float(obs_threshold)
 
@@ -152,6 +155,8 @@ class Matcher:
         if self._torch_refs is None:
             q = units.astype(np.float32)
             return self._refs @ q if q.ndim == 1 else q @ self._refs.T
+        import torch
+
         q = torch.from_numpy(np.ascontiguousarray(units, dtype=np.float16))
         with torch.inference_mode():
             sims = self._torch_refs @ q if q.ndim == 1 else q @ self._torch_refs.T

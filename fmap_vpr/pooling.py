@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
 from numpy.typing import ArrayLike
+
+if TYPE_CHECKING:  # torch is imported by whoever hands tensors in: not needed here
+    import torch
 
 POOLED_VALUES = 5
 
@@ -58,6 +62,8 @@ def pool5_tensor(activations: torch.Tensor, overlap: bool = True) -> torch.Tenso
     parts = [activations.amax(dim=(-2, -1))]
     parts += [activations[..., r, c].amax(dim=(-2, -1))
               for r in rows for c in cols]
+    import torch
+
     return torch.stack(parts, dim=-1)
 
 

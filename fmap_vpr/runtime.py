@@ -1,16 +1,19 @@
 """Where the network runs: torch eager (the reference, and the GPU path) or OpenVINO on CPU.
 
-Both run the same :class:`DescriptorNet`: a uint8 (N, H, W, 3) RGB batch, already cropped
-and resized, is normalised, run through the backbone up to one layer and max-pooled into
-(N, C, 5) descriptors, all inside the graph. OpenVINO compiles that graph from our own torch
-modules (nothing is downloaded), in f32 (set explicitly: no silent bf16 / f16), and caches
-the converted model per backbone / layer / weights / version so a node starts quickly.
+Both run the same :class:`~fmap_vpr.descriptor_net.DescriptorNet`: a uint8 (N, H, W, 3)
+RGB batch, already cropped and resized, is normalised, run through the backbone up to one
+layer and max-pooled into (N, C, 5) descriptors, all inside the graph. OpenVINO compiles
+that graph from our own torch modules (nothing is downloaded), in f32 (set explicitly: no
+silent bf16 / f16), and caches the converted model per backbone / layer / weights / version
+(:func:`compiled_model_key`) so a node starts quickly: from a cached model it needs no torch
+at all (:meth:`OpenVINORuntime.from_cache`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib.metadata
 import importlib.util
 import json
 import os
@@ -19,17 +22,20 @@ import tempfile
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
-import torch
-from torch import nn
 
 from fmap_vpr import __version__
-from fmap_vpr.backbones import Backbone, Normalisation
+from fmap_vpr.backbones import Normalisation
 from fmap_vpr.backbones.weights import sha256_prefix
 from fmap_vpr.errors import FmapVprError
-from fmap_vpr.pooling import pool5_tensor
+
+if TYPE_CHECKING:
+    import torch
+
+    from fmap_vpr.backbones.nets.base import Backbone
+    from fmap_vpr.descriptor_net import DescriptorNet
 
 #: Runtime names: ``auto`` picks OpenVINO on CPU when it is installed, else torch.
 RUNTIMES = ('auto', 'openvino', 'torch')
@@ -42,14 +48,19 @@ def openvino_available() -> bool:
     return importlib.util.find_spec('openvino') is not None
 
 
-def resolve_runtime(name: str, device: torch.device) -> str:
+def device_type(device: str | torch.device) -> str:
+    """Return ``'cpu'``, ``'cuda'``, ... of a torch device or its name (no torch needed)."""
+    return getattr(device, 'type', None) or str(device).split(':')[0]
+
+
+def resolve_runtime(name: str, device: str | torch.device) -> str:
     """Return the runtime ``name`` stands for on ``device`` (``auto``: openvino or torch)."""
     if name not in RUNTIMES:
         raise FmapVprError(f'runtime must be one of {", ".join(RUNTIMES)}, got {name!r}')
     if name == 'auto':
-        return 'openvino' if device.type == 'cpu' and openvino_available() else 'torch'
+        return 'openvino' if device_type(device) == 'cpu' and openvino_available() else 'torch'
     if name == 'openvino':
-        if device.type != 'cpu':
+        if device_type(device) != 'cpu':
             raise FmapVprError(f'the openvino runtime runs on the CPU, not {device}')
         if not openvino_available():
             raise FmapVprError('runtime openvino: the openvino package is not installed '
@@ -62,35 +73,6 @@ def cache_dir() -> Path:
     """Return the cache folder (``$FMAP_VPR_CACHE_DIR``, default ~/.cache/fmap_vpr)."""
     root = os.environ.get(CACHE_DIR_ENV)
     return Path(root).expanduser() if root else Path.home() / '.cache' / 'fmap_vpr'
-
-
-class DescriptorNet(nn.Module):
-    """uint8 (N, H, W, 3) RGB -> normalised input -> backbone to ``layer`` -> (N, C, 5)."""
-
-    def __init__(self, model: Backbone, layer: str, normalisation: Normalisation,
-                 overlap: bool = True) -> None:
-        super().__init__()
-        self.model = model
-        self.layer = layer
-        self.overlap = overlap
-        self.bgr = normalisation.channel_order == 'BGR'
-        self.scale = float(normalisation.scale)
-        self.register_buffer('mean', torch.tensor(normalisation.mean,
-                                                  dtype=torch.float32).view(1, 3, 1, 1))
-        self.register_buffer('std', torch.tensor(normalisation.std,
-                                                 dtype=torch.float32).view(1, 3, 1, 1))
-
-    def normalise(self, batch: torch.Tensor) -> torch.Tensor:
-        """Return the network input (N, 3, H, W) float of a uint8 (N, H, W, 3) RGB batch."""
-        x = batch.permute(0, 3, 1, 2).to(self.mean.dtype)
-        if self.bgr:
-            x = x.flip(1)
-        return (x * self.scale - self.mean) / self.std
-
-    def forward(self, batch: torch.Tensor) -> torch.Tensor:
-        """Pooled descriptors (N, C, 5) of a uint8 (N, H, W, 3) RGB batch."""
-        return pool5_tensor(self.model.forward_to(self.normalise(batch), self.layer),
-                            self.overlap)
 
 
 class Runtime(Protocol):
@@ -113,6 +95,8 @@ class TorchRuntime:
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
         """Return pooled descriptors (N, C, 5) float32 of a uint8 (N, H, W, 3) batch."""
+        import torch
+
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(batch)).to(self.device)
             return self.net(x).float().cpu().numpy()
@@ -141,8 +125,12 @@ class OpenVINORuntime:
 
     name = 'openvino'
 
-    def __init__(self, net: DescriptorNet, input_size: tuple[int, int], key: dict,
+    def __init__(self, net: DescriptorNet | None, input_size: tuple[int, int], key: dict,
                  threads: int, cache: Path | None = None) -> None:
+        """Compile ``net`` for ``threads`` CPU threads, through the cache.
+
+        With ``net=None`` the cached model of ``key`` must be there (:meth:`from_cache`).
+        """
         import openvino as ov  # optional dependency: only this runtime needs it
         import openvino.properties as props
         import openvino.properties.hint as hints
@@ -163,17 +151,34 @@ class OpenVINORuntime:
                                f'{exc}') from exc
         self.request = self.compiled.create_infer_request()
 
-    def _converted(self, ov: Any, core: Any, net: DescriptorNet,
+    @classmethod
+    def from_cache(cls, key: dict, input_size: tuple[int, int], threads: int,
+                   cache: Path | None = None) -> OpenVINORuntime | None:
+        """Return the runtime of the cached model of ``key``; None if it is not cached.
+
+        Needs no torch model and no torch: what a node starting on a warm cache runs.
+        """
+        if cached_model_path(key, cache) is None:
+            return None
+        try:
+            return cls(None, input_size, key, threads, cache)
+        except _NotCached:
+            return None  # damaged: the caller builds the network and converts again
+
+    def _converted(self, ov: Any, core: Any, net: DescriptorNet | None,
                    input_size: tuple[int, int], key: dict) -> Any:
         """Return the converted model: from the cache, or converted now and cached."""
-        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:24]
-        folder = self.cache / 'openvino' / 'models'
-        xml = folder / f'{key["backbone"]}-{digest}.xml'
+        xml = model_cache_path(key, self.cache)
+        folder = xml.parent
         if xml.is_file() and xml.with_suffix('.bin').is_file():
             try:
                 return core.read_model(str(xml))
             except RuntimeError:
                 pass  # a damaged cache entry: convert again
+        if net is None:
+            raise _NotCached(xml)
+        import torch
+
         h, w = input_size
         example = torch.zeros((1, h, w, 3), dtype=torch.uint8)
         with _no_telemetry(), torch.no_grad(), warnings.catch_warnings():
@@ -201,6 +206,50 @@ class OpenVINORuntime:
         return np.array(result[0], dtype=np.float32)
 
 
+class _NotCached(Exception):
+    """The compiled-model cache has no usable entry (and there is no network to convert)."""
+
+
+def model_cache_path(key: dict, cache: Path | None = None) -> Path:
+    """Return where the converted model of ``key`` is (or would be) cached (``.xml``)."""
+    root = cache_dir() if cache is None else cache
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:24]
+    return root / 'openvino' / 'models' / f'{key["backbone"]}-{digest}.xml'
+
+
+def cached_model_path(key: dict, cache: Path | None = None) -> Path | None:
+    """Return the cached converted model of ``key`` (``.xml`` beside its ``.bin``), or None."""
+    xml = model_cache_path(key, cache)
+    return xml if xml.is_file() and xml.with_suffix('.bin').is_file() else None
+
+
+def _distribution_version(name: str) -> str | None:
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def compiled_model_key(backbone: str, layer: str, overlap: bool, input_size: tuple[int, int],
+                       weights: str, normalisation: Normalisation,
+                       zeroed: list[float] | None = None) -> dict:
+    """Return what identifies a converted model: network, weights, graph, versions.
+
+    ``weights`` is :func:`model_fingerprint`; ``zeroed`` the keep-vector of Filter Early,
+    Match Late (None: nothing zeroed). The normalisation enters as the graph holds it
+    (float32 mean and std). Versions are the installed distributions', read without
+    importing them.
+    """
+    as_f32 = [float(v) for v in np.asarray(normalisation.mean, np.float32).ravel()]
+    std_f32 = [float(v) for v in np.asarray(normalisation.std, np.float32).ravel()]
+    return {'backbone': backbone, 'layer': layer, 'overlap': bool(overlap),
+            'input_size': list(input_size), 'weights': weights, 'zeroed': zeroed,
+            'normalisation': [normalisation.channel_order == 'BGR', float(normalisation.scale),
+                              as_f32, std_f32],
+            'openvino': _distribution_version('openvino'),
+            'torch': _distribution_version('torch'), 'fmap_vpr': __version__}
+
+
 def model_fingerprint(model: Backbone) -> str:
     """Return what identifies the weights: the file's hash, else the parameters' hash."""
     if model.weights_path is not None:
@@ -212,17 +261,13 @@ def model_fingerprint(model: Backbone) -> str:
     return digest.hexdigest()
 
 
-def make_runtime(name: str, net: DescriptorNet, device: torch.device,
+def make_runtime(name: str, net: DescriptorNet, device: str | torch.device,
                  input_size: tuple[int, int], threads: int) -> Runtime:
     """Build runtime ``name`` (resolved with :func:`resolve_runtime`) for ``net``."""
     if resolve_runtime(name, device) == 'torch':
         return TorchRuntime(net, device)
-    import openvino as ov
-    key = {'backbone': net.model.spec.name, 'layer': net.layer, 'overlap': net.overlap,
-           'input_size': list(input_size), 'weights': model_fingerprint(net.model),
-           'zeroed': (net.model.zeroed_maps_keep.flatten().tolist()
-                      if hasattr(net.model, 'zeroed_maps_keep') else None),
-           'normalisation': [net.bgr, net.scale, net.mean.flatten().tolist(),
-                             net.std.flatten().tolist()],
-           'openvino': ov.__version__, 'torch': torch.__version__, 'fmap_vpr': __version__}
+    zeroed = (net.model.zeroed_maps_keep.flatten().tolist()
+              if hasattr(net.model, 'zeroed_maps_keep') else None)
+    key = compiled_model_key(net.model.spec.name, net.layer, net.overlap, input_size,
+                             model_fingerprint(net.model), net.normalisation, zeroed)
     return OpenVINORuntime(net, input_size, key, threads)

@@ -11,9 +11,10 @@ from __future__ import annotations
 import ctypes
 import functools
 import os
+import sys
 from pathlib import Path
 
-import torch
+from fmap_vpr import lazy_torch
 
 #: Entry points that set the pool size of an OpenBLAS build (numpy's wheels: scipy_openblas).
 _OPENBLAS_SETTERS = ('scipy_openblas_set_num_threads64_', 'scipy_openblas_set_num_threads',
@@ -80,12 +81,15 @@ def limit_threads(threads: int, blas: int = 1) -> int:
     The BLAS gets one thread by default: the matcher's products are memory-bound
     matrix-vector products, and OpenBLAS's idle threads spin, taking the cores the network
     and DDS need. Every OpenBLAS loaded by then is limited (numpy's, and OpenCV's own copy);
-    another BLAS keeps its own settings (``OMP_NUM_THREADS`` and the like).
+    another BLAS keeps its own settings (``OMP_NUM_THREADS`` and the like). torch is set
+    only if it is loaded (:func:`fmap_vpr.lazy_torch.is_loaded`): call this again once it
+    is (``lazy_torch.load_in_background(then=...)``).
     """
     threads, blas = int(threads), int(blas)
     if threads < 1 or blas < 1:
         raise ValueError(f'thread counts must be >= 1, got {threads} and {blas}')
-    torch.set_num_threads(threads)
+    if lazy_torch.is_loaded():
+        sys.modules['torch'].set_num_threads(threads)
     for lib, setter, _ in _openblas_libraries():
         getattr(lib, setter)(ctypes.c_int(blas))
     return threads

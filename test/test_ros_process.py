@@ -81,6 +81,33 @@ def test_recognition_node_answers_frames_with_each_executor(executor, small_db, 
     assert f'spinning with the {executor} executor' in p.output
 
 
+def test_recognition_node_starts_without_torch_and_answers_alike(small_db, context, tmp_path):
+    """With the model cache warm (``small_db`` built the default extractor in this session)
+    the node starts without torch and imports it after ``ready``; a frame answered before
+    that and the same frame answered after give the same place_match, byte for byte."""
+    p = NodeProcess('recognition_node', ['--params-file', str(CONFIG / 'default.yaml'),
+                                         '-p', f'reference_db:={small_db}'], cwd=tmp_path)
+    frame = np.random.default_rng(2).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    try:
+        p.wait_for_line('ready:')
+        p.wait_for_line('started without torch', timeout=30)  # logged just after ready
+        client, image_pub, _, matches = recognition_client(context)
+        with executor_with(context, client) as spinning:
+            spin_until(spinning, lambda: image_pub.get_subscription_count() > 0)
+            image_pub.publish(rgb_to_image(frame, header(10.0)))
+            spin_until(spinning, lambda: len(matches.messages) >= 1)
+            p.wait_for_line('torch loaded in the background')
+            image_pub.publish(rgb_to_image(frame, header(11.0)))
+            spin_until(spinning, lambda: len(matches.messages) >= 2)
+    finally:
+        code = p.stop()
+    first, second = matches.messages
+    assert (first.header.stamp.sec, second.header.stamp.sec) == (10, 11)
+    assert bytes(first.data) == bytes(second.data)
+    assert code == 0, p.output
+    assert 'Traceback' not in p.output
+
+
 def test_a_signal_while_spinning_only_flags_the_stop():
     # Once a node runs, SIGINT / SIGTERM must not raise inside whatever the main thread
     # runs (a KeyboardInterrupt between a lock's acquire and its `with` block left the lock

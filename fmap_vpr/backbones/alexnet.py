@@ -11,16 +11,12 @@ Weights: torchvision's ``alexnet-owt-7be5be79.pth``; it is not shipped, pass
 
 from __future__ import annotations
 
-import torch
-from torch import nn
-
-from fmap_vpr.backbones.base import FeaturesBackbone
-from fmap_vpr.backbones.spec import IMAGENET_NORM, BackboneSpec, WeightsLocation
+from fmap_vpr.backbones.spec import IMAGENET_NORM, BackboneSpec, Deferred, WeightsLocation
 
 WEIGHTS_FILE = 'alexnet-owt-7be5be79.pth'
 WEIGHTS_URL = 'https://download.pytorch.org/models/alexnet-owt-7be5be79.pth'
 
-_CONVS = [(3, 64, 11, 4, 2), (64, 192, 5, 1, 2), (192, 384, 3, 1, 1), (384, 256, 3, 1, 1),
+CONVS = [(3, 64, 11, 4, 2), (64, 192, 5, 1, 2), (192, 384, 3, 1, 1), (384, 256, 3, 1, 1),
           (256, 256, 3, 1, 1)]
 # index in ``features`` of each conv; its ReLU follows at index + 1.
 CONV_INDEX = [0, 3, 6, 8, 10]
@@ -28,34 +24,10 @@ CONV_INDEX = [0, 3, 6, 8, 10]
 
 def _layers() -> dict[str, int]:
     layers = {}
-    for idx, (_, cout, _, _, _) in zip(CONV_INDEX, _CONVS):
+    for idx, (_, cout, _, _, _) in zip(CONV_INDEX, CONVS):
         layers[f'features.{idx}'] = cout
         layers[f'features.{idx + 1}'] = cout
     return layers
-
-
-
-
-class AlexNet(FeaturesBackbone):
-    """torchvision AlexNet; ReLUs are not in-place so every tap is a distinct tensor."""
-
-    def __init__(self, num_classes: int = 1000) -> None:
-        super().__init__(SPEC)
-        layers: list[nn.Module] = []
-        for i, (cin, cout, k, s, p) in enumerate(_CONVS):
-            layers += [nn.Conv2d(cin, cout, k, s, p), nn.ReLU()]
-            if i in (0, 1, 4):
-                layers.append(nn.MaxPool2d(3, 2))
-        self.features = nn.Sequential(*layers)
-        self.avgpool = nn.AdaptiveAvgPool2d((6, 6))
-        self.classifier = nn.Sequential(
-            nn.Dropout(0.5), nn.Linear(256 * 36, 4096), nn.ReLU(),
-            nn.Dropout(0.5), nn.Linear(4096, 4096), nn.ReLU(), nn.Linear(4096, num_classes))
-
-    def logits(self, x: torch.Tensor) -> torch.Tensor:
-        """ImageNet logits."""
-        x = self.avgpool(self.features(x)).flatten(1)
-        return self.classifier(x)
 
 
 SPEC = BackboneSpec(
@@ -71,7 +43,7 @@ SPEC = BackboneSpec(
     family='torchvision',
     notes='NOT the paper\'s AlexNet (see bvlc_alexnet). convN = conv output before its '
           'ReLU, reluN = after it. Default features.3 = conv2 before ReLU, as the reference.',
-    factory=AlexNet,
+    factory=Deferred('fmap_vpr.backbones.nets.alexnet', 'AlexNet'),
     weights_location=WeightsLocation(
         WEIGHTS_FILE, f'download it (on a machine with internet) from {WEIGHTS_URL}'),
     head_prefix='classifier.',

@@ -14,17 +14,9 @@ file (``--mean``), or the ImageNet BGR mean (104, 117, 123) when none was given;
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
-import torch
-
-from fmap_vpr.backbones.base import Backbone
-from fmap_vpr.backbones.caffe import CaffeNet, load_converted
-from fmap_vpr.backbones.spec import CAFFE_NORM, BackboneSpec, WeightsLocation
-from fmap_vpr.errors import FmapVprError, WeightsError
+from fmap_vpr.backbones.spec import CAFFE_NORM, BackboneSpec, Deferred, WeightsLocation
 
 
 def _conv(name: str, bottom: str, num: int, kernel: int, stride: int = 1, pad: int = 0,
@@ -101,73 +93,15 @@ _HYBRID_TAPS = {f'relu{i}': (f'relu{i}', f'blob:conv{i}') for i in range(3, 7)}
 _CONVERT_HINT = ('convert the Caffe model with `fmap-vpr convert-caffe --prototxt '
                  'deploy.prototxt --caffemodel MODEL.caffemodel --out {name}.pt`')
 
-class CaffeBackbone(Backbone):
-    """A named backbone backed by an imported Caffe network."""
 
-    def __init__(self, spec: BackboneSpec, net: CaffeNet, source: str = 'network') -> None:
-        super().__init__(spec)
-        self.net = net
-        self.taps: dict[str, str] = {}
-        problems = []
-        for layer, channels in spec.layers.items():
-            found = None
-            for candidate in spec.extra['taps'][layer]:
-                try:
-                    found = net.resolve_tap(candidate)
-                    break
-                except FmapVprError:
-                    continue
-            if found is None:
-                problems.append(f'no layer {" or ".join(spec.extra["taps"][layer])} '
-                                f'(for {layer})')
-                continue
-            shape = net.output_shape(found)
-            if len(shape) != 3 or shape[0] != channels:
-                problems.append(f'{layer} ({found}) has {shape[0]} channels, '
-                                f'{spec.name} needs {channels}')
-                continue
-            self.taps[layer] = found
-        if problems:
-            raise WeightsError(f'{source} is not a {spec.name} network: ' + '; '.join(problems))
-        self.mean_bgr = getattr(net, 'mean_bgr', None)
-
-    def forward_to(self, x: torch.Tensor, layer: str) -> torch.Tensor:
-        """Activations of canonical ``layer``; the network stops there."""
-        if layer not in self.taps:
-            raise FmapVprError(f'{self.spec.name} has no layer {layer!r}')
-        return self.net(x, stop=self.taps[layer])
-
-    def forward_layers(self, x: torch.Tensor, layers: Sequence[str]) -> dict[str, torch.Tensor]:
-        """Activations of several canonical ``layers`` in one pass (up to the deepest)."""
-        unknown = [layer for layer in layers if layer not in self.taps]
-        if unknown:
-            raise FmapVprError(f'{self.spec.name} has no layer {unknown[0]!r}')
-        order = list(self.spec.layers)
-        deepest = max(layers, key=order.index)
-        caught: dict[str, torch.Tensor] = {self.taps[layer]: None for layer in layers}
-        self.net(x, stop=self.taps[deepest], collect=caught)
-        return {layer: caught[self.taps[layer]] for layer in layers}
-
-    def logits(self, x: torch.Tensor) -> torch.Tensor:
-        """Output of the last layer (probabilities if the prototxt ends in Softmax)."""
-        return self.net(x)
-
-
-def _random_network(name: str) -> CaffeBackbone:
-    """Build the named network from its built-in prototxt, randomly initialised."""
-    spec = _SPECS[name]
-    return CaffeBackbone(spec, CaffeNet(spec.extra['prototxt']), 'built-in prototxt')
-
-
-def _load_converted(spec: BackboneSpec, path: Path) -> CaffeBackbone:
-    """Build the named network from a file written by ``fmap-vpr convert-caffe``."""
-    return CaffeBackbone(spec, load_converted(path, spec.name), str(path))
+_NETWORK = 'fmap_vpr.backbones.nets.caffe_nets'
 
 
 def _caffe_spec(name: str, **kwargs: Any) -> BackboneSpec:
     return BackboneSpec(
         name=name, input_size=(227, 227), normalisation=CAFFE_NORM, family='caffe',
-        factory=functools.partial(_random_network, name), loader=_load_converted,
+        factory=Deferred(_NETWORK, 'random_network', (name,)),
+        loader=Deferred(_NETWORK, 'load_converted_backbone'),
         weights_location=WeightsLocation(f'{name}.pt', _CONVERT_HINT.format(name=name)),
         **kwargs)
 

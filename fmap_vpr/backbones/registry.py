@@ -1,8 +1,10 @@
 """The backbone registry: every module of this package that defines ``SPECS`` is a backbone.
 
-Adding a backbone is one new file here with its model and its
-:class:`~fmap_vpr.backbones.spec.BackboneSpec` (factory, weights location, layers); the
-functions below are generic over the specs.
+Adding a backbone is one file here with its :class:`~fmap_vpr.backbones.spec.BackboneSpec`
+(layers, weights location, its factory as a :class:`~fmap_vpr.backbones.spec.Deferred`)
+and one in :mod:`fmap_vpr.backbones.nets` with its torch network. The specs import no
+torch: listing backbones, resolving layers and locating weights stay cheap. The functions
+below are generic over the specs.
 """
 
 from __future__ import annotations
@@ -11,18 +13,21 @@ import functools
 import importlib
 import os
 import pkgutil
-
-import torch
+from typing import TYPE_CHECKING
 
 import fmap_vpr.backbones as package
-from fmap_vpr.backbones.base import Backbone
 from fmap_vpr.backbones.spec import DEFAULT_BACKBONE, BackboneSpec
 from fmap_vpr.backbones.weights import load_state_dict_backbone
 from fmap_vpr.backbones.weights import locate_weights as _locate
 from fmap_vpr.errors import FmapVprError
 
+if TYPE_CHECKING:
+    import torch
+
+    from fmap_vpr.backbones.nets.base import Backbone
+
 #: Modules of the package that are infrastructure, not backbones.
-_NOT_BACKBONES = frozenset({'base', 'registry', 'spec', 'weights'})
+_NOT_BACKBONES = frozenset({'registry', 'spec', 'weights'})
 
 
 @functools.cache

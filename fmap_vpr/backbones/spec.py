@@ -1,11 +1,14 @@
 """What describes a backbone: layers, preprocessing, where its weights are, how to build it.
 
-A leaf module (no model code): every model module defines its ``SPECS`` with these types
-and the registry (:mod:`fmap_vpr.backbones.registry`) collects them.
+A leaf module (no model code, no torch): every backbone module of this package defines its
+``SPECS`` with these types and the registry (:mod:`fmap_vpr.backbones.registry`) collects
+them; the networks themselves (torch) live in :mod:`fmap_vpr.backbones.nets` and are
+imported only when one is built (:class:`Deferred`).
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,7 +17,7 @@ from typing import TYPE_CHECKING
 from fmap_vpr.errors import FmapVprError
 
 if TYPE_CHECKING:  # only for annotations: the model classes import this module
-    from fmap_vpr.backbones.base import Backbone
+    from fmap_vpr.backbones.nets.base import Backbone
 
 #: The backbone of the CLI, the nodes and the Python API when none is named.
 DEFAULT_BACKBONE = 'efficientnet_lite0'
@@ -68,6 +71,24 @@ class WeightsLocation:
     install_hint: str
     package: str | None = None
     package_dir: str = ''
+
+
+@dataclass(frozen=True)
+class Deferred:
+    """``module.name(*args, ...)``, imported at the first call: specs stay torch-free.
+
+    A node that runs a compiled model from the cache never builds a network, so it never
+    imports torch (:mod:`fmap_vpr.lazy_torch`).
+    """
+
+    module: str
+    name: str
+    args: tuple = ()
+
+    def __call__(self, *args: object, **kwargs: object) -> object:
+        """Import the target and call it with ``args`` first, then the call's arguments."""
+        target = getattr(importlib.import_module(self.module), self.name)
+        return target(*self.args, *args, **kwargs)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,8 @@
-"""Locating, reading and checking weight files (nothing is ever downloaded)."""
+"""Locating, reading and checking weight files (nothing is ever downloaded).
+
+Locating and hashing need no torch (a node on a cached compiled model only locates and
+hashes); reading and loading import it.
+"""
 
 from __future__ import annotations
 
@@ -7,14 +11,16 @@ import importlib.util
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
-from torch import nn
-
-from fmap_vpr.backbones.base import Backbone
 from fmap_vpr.backbones.spec import BackboneSpec
 from fmap_vpr.errors import WeightsError
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
+
+    from fmap_vpr.backbones.nets.base import Backbone
 
 WEIGHTS_DIR_ENV = 'FMAP_VPR_WEIGHTS_DIR'
 _SHA_CACHE: dict[tuple[str, int, int], str] = {}
@@ -67,6 +73,8 @@ def sha256_prefix(path: Path, length: int = 12) -> str:
 
 def read_torch_file(path: Path, backbone: str) -> Any:
     """``torch.load`` a weights file safely (weights_only), as WeightsError on failure."""
+    import torch
+
     try:
         return torch.load(path, map_location='cpu', weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any failure means unusable weights
@@ -75,6 +83,8 @@ def read_torch_file(path: Path, backbone: str) -> Any:
 
 def unwrap_state_dict(obj: object, path: Path, backbone: str) -> dict[str, torch.Tensor]:
     """Get the tensor dict out of a checkpoint (plain, {'state_dict': ...}, DataParallel)."""
+    import torch
+
     if isinstance(obj, Mapping):
         for key in ('state_dict', 'model'):
             if key in obj and isinstance(obj[key], Mapping):

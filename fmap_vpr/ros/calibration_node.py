@@ -97,6 +97,10 @@ class CalibrationLogic:
     def _configure(self) -> None:
         """Load the DB and the extractor, check the settings, create publishers, the worker."""
         p = self._p
+        # torch now, not in the background as the recognition node does: its resize kernel
+        # from the first frame, so that no calibration pair is lost to a slow start (the
+        # start itself is not urgent here: the node waits for 50 pairs).
+        import torch  # noqa: F401
         self.db, self.extractor = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
             p['num_threads'], p['runtime'])

@@ -59,6 +59,7 @@ from fmap_vpr.ros.place_match import encode_place_match
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
 from fmap_vpr.ros.startup import (
     load_reference_database,
+    load_torch_after_start,
     make_query_extractor,
     run_node,
 )
@@ -221,6 +222,7 @@ class RecognitionLogic:
             f'{p["threshold"]}, '
             f'{"single frames" if seq is None else f"sequences of {seq.length} frames"}, '
             f'mask {self._mask_label()}')
+        load_torch_after_start(self, self._threads)
 
     def _deactivate(self) -> None:
         """Unsubscribe (no more input, so nothing is published)."""

@@ -16,6 +16,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
+from fmap_vpr import lazy_torch
 from fmap_vpr.backbones import resolve_layer
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError, StartupError
@@ -107,6 +108,33 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
         f'{"in frame " + repr(db.frame_id) if db.has_positions else "none (route indices)"}, '
         f'fingerprint {db.fingerprint}')
     return db, extractor
+
+
+def load_torch_after_start(node: Node, threads: int) -> None:
+    """Import torch in the background once ``node`` is ready (it started without it).
+
+    A node on OpenVINO with its compiled model cached starts without torch (about 3 s of
+    imports, :mod:`fmap_vpr.lazy_torch`) and resizes frames in numpy meanwhile: the same
+    bytes, about ten times slower. Once torch is in, the resize runs its kernel and torch
+    gets the node's ``threads``. Nothing happens where torch is loaded already.
+    """
+    def loaded() -> None:
+        limit_threads(threads)
+        with contextlib.suppress(Exception):  # the node may be gone by now: only a log line
+            if lazy_torch.load_error is not None:
+                node.get_logger().warning(
+                    f'torch failed to load in the background ({lazy_torch.load_error!r}): '
+                    'frames stay resized in numpy (the same result, about 7 ms per 960x540 '
+                    'frame)')
+            else:
+                node.get_logger().info(
+                    f'torch loaded in the background in {lazy_torch.load_seconds:.1f} s: '
+                    'frames are resized with its kernel from now on')
+
+    if lazy_torch.load_in_background(then=loaded) is not None:
+        node.get_logger().info(
+            'started without torch (OpenVINO from the model cache): importing it in the '
+            'background; until then frames are resized in numpy (the same result, slower)')
 
 
 #: Values of the nodes' ``executor`` parameter: how the process waits for messages.

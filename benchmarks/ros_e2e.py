@@ -723,7 +723,9 @@ def bench_calibration_e2e(out_dir: str | Path, runs: int = 3, num_pairs: int = 5
     params.write_text(json.dumps({'calibration_node': {'ros__parameters': {
         'reference_db': str(Path(inputs['db']).resolve()), 'stride': 1,
         'num_pairs': int(num_pairs), 'position_source': 'pose', 'position_topic': POSE_TOPIC,
-        'mask_file': str((out_dir / 'bench_feature_mask.yaml').resolve())}}}, indent=1))
+        'mask_file': str((out_dir / 'bench_feature_mask.yaml').resolve()),
+        # the mask of an earlier bench run is for this very DB: calibrate anyway
+        'reuse_mask_file': False}}}, indent=1))
     client = Client(domain_id)
     node = NodeProcess('calibration_node', [
         '--params-file', str(PARAMS_FILE), '--params-file', str(params),

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import copy
 import os
+import sys
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fmap_vpr import __version__
+from fmap_vpr import __version__, lazy_torch
 from fmap_vpr.backbones import (
     DEFAULT_BACKBONE,
     Normalisation,
@@ -112,9 +113,10 @@ class FeatureExtractor:
 
         ``crop`` is (top_px, bottom_px); ``overlap`` selects the reference's overlapping
         pooling quadrants; ``num_threads`` the CPU threads of the runtime (default: torch's
-        setting). ``zeroed = (filter_layer, maps)`` zeroes those maps of an earlier layer
-        inside the network (Filter Early, Match Late). Raises FmapVprError / WeightsError
-        on unusable settings.
+        setting; all cores for a cached OpenVINO model while torch is not loaded).
+        ``zeroed = (filter_layer, maps)`` zeroes those maps of an earlier layer inside the
+        network (Filter Early, Match Late). Raises FmapVprError / WeightsError on unusable
+        settings.
         """
         self.spec = get_spec(backbone)
         self.backbone = backbone
@@ -168,7 +170,12 @@ class FeatureExtractor:
         path = locate_weights(self.backbone, self._weights)
         key = compiled_model_key(self.backbone, self.layer, self.overlap, self.input_size,
                                  sha256_prefix(path, 64), self.normalisation)
-        threads = available_cores() if num_threads is None else int(num_threads)
+        if num_threads is not None:
+            threads = int(num_threads)
+        elif lazy_torch.is_loaded():
+            threads = sys.modules['torch'].get_num_threads()
+        else:
+            threads = available_cores()
         compiled = OpenVINORuntime.from_cache(key, self.input_size, threads)
         if compiled is not None:
             self.weights_path = path

@@ -240,12 +240,12 @@ def compiled_model_key(backbone: str, layer: str, overlap: bool, input_size: tup
     (float32 mean and std). Versions are the installed distributions', read without
     importing them.
     """
-    as_f32 = [float(v) for v in np.asarray(normalisation.mean, np.float32).ravel()]
+    mean_f32 = [float(v) for v in np.asarray(normalisation.mean, np.float32).ravel()]
     std_f32 = [float(v) for v in np.asarray(normalisation.std, np.float32).ravel()]
     return {'backbone': backbone, 'layer': layer, 'overlap': bool(overlap),
             'input_size': list(input_size), 'weights': weights, 'zeroed': zeroed,
             'normalisation': [normalisation.channel_order == 'BGR', float(normalisation.scale),
-                              as_f32, std_f32],
+                              mean_f32, std_f32],
             'openvino': _distribution_version('openvino'),
             'torch': _distribution_version('torch'), 'fmap_vpr': __version__}
 

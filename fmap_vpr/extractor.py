@@ -88,6 +88,15 @@ def _parse_device(device: str | torch.device) -> str | torch.device:
         raise FmapVprError(f'bad device {device!r}: {exc}') from exc
 
 
+def _threads(num_threads: int | None) -> int:
+    """Return ``num_threads``, else torch's setting (all cores while torch is not loaded)."""
+    if num_threads is not None:
+        return int(num_threads)
+    if lazy_torch.is_loaded():
+        return sys.modules['torch'].get_num_threads()
+    return available_cores()
+
+
 class FeatureExtractor:
     """Pooled activations of one layer of one backbone (the Feature Map Filtering input).
 
@@ -157,11 +166,8 @@ class FeatureExtractor:
             self.zeroed = None if zeroed is None else self._zero_maps(*zeroed)
             self.normalisation = self._normalisation()
             self.weights_path = self.model.weights_path
-            import torch
-
-            threads = torch.get_num_threads() if num_threads is None else int(num_threads)
             self.runtime = make_runtime(runtime, self.net, self.device, self.input_size,
-                                        threads)
+                                        _threads(num_threads))
 
     def _cached_runtime(self, runtime: str, num_threads: int | None) -> OpenVINORuntime | None:
         """Return OpenVINO on the cached compiled model of these settings, else None."""
@@ -170,13 +176,7 @@ class FeatureExtractor:
         path = locate_weights(self.backbone, self._weights)
         key = compiled_model_key(self.backbone, self.layer, self.overlap, self.input_size,
                                  sha256_prefix(path, 64), self.normalisation)
-        if num_threads is not None:
-            threads = int(num_threads)
-        elif lazy_torch.is_loaded():
-            threads = sys.modules['torch'].get_num_threads()
-        else:
-            threads = available_cores()
-        compiled = OpenVINORuntime.from_cache(key, self.input_size, threads)
+        compiled = OpenVINORuntime.from_cache(key, self.input_size, _threads(num_threads))
         if compiled is not None:
             self.weights_path = path
         return compiled

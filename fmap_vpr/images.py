@@ -99,7 +99,7 @@ def _shrink_torch(image: np.ndarray, height: int, width: int,
         image = image.copy()
     x = torch.from_numpy(np.ascontiguousarray(image))
     x = (x[None, None] if grey else x.permute(2, 0, 1)[None])
-    if out is None:  # torch's planes (3, h, w), interleaved in one pass (cv2.merge)
+    if out is None:  # (H, W, 3): torch writes it as a channels-last (1, 3, H, W) view
         out = np.empty((height, width) + image.shape[2:], np.uint8)
     target = torch.from_numpy(out)
     target = target[None, None] if grey else target.permute(2, 0, 1)[None]  # channels last

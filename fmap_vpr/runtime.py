@@ -158,12 +158,10 @@ class OpenVINORuntime:
 
         Needs no torch model and no torch: what a node starting on a warm cache runs.
         """
-        if cached_model_path(key, cache) is None:
-            return None
         try:
             return cls(None, input_size, key, threads, cache)
         except _NotCached:
-            return None  # damaged: the caller builds the network and converts again
+            return None  # not there, or damaged: the caller builds the network
 
     def _converted(self, ov: Any, core: Any, net: DescriptorNet | None,
                    input_size: tuple[int, int], key: dict) -> Any:
@@ -215,12 +213,6 @@ def model_cache_path(key: dict, cache: Path | None = None) -> Path:
     root = cache_dir() if cache is None else cache
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:24]
     return root / 'openvino' / 'models' / f'{key["backbone"]}-{digest}.xml'
-
-
-def cached_model_path(key: dict, cache: Path | None = None) -> Path | None:
-    """Return the cached converted model of ``key`` (``.xml`` beside its ``.bin``), or None."""
-    xml = model_cache_path(key, cache)
-    return xml if xml.is_file() and xml.with_suffix('.bin').is_file() else None
 
 
 def _distribution_version(name: str) -> str | None:

@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from benchmarks.timing import fmt, time_call, time_interleaved
+from benchmarks.timing import fmt, summary, time_call, time_interleaved
 from fmap_vpr import cli
 from fmap_vpr.backbones import (
     DEFAULT_BACKBONE,
@@ -71,6 +71,8 @@ RANDOM_LABEL = 'random weights (timing only)'
 #: 1 thread); preprocessing under 1 ms per 960x540 frame.
 TARGET_RATIO = 1.5
 TARGET_PREPROCESS_MS = 1.0
+#: Distinct frames of the preprocessing stream (cycled).
+PREPROCESS_FRAMES = 100
 #: Compiled-model properties compared between the runtime and the bare network.
 OV_PROPERTIES = ('PERFORMANCE_HINT', 'INFERENCE_PRECISION_HINT', 'NUM_STREAMS',
                  'INFERENCE_NUM_THREADS')
@@ -289,6 +291,36 @@ def time_layer(backbone: str, label: str, layer: str, frame: np.ndarray,
     return rows
 
 
+# ------------------------------------------------------------------------------ preprocessing
+def time_preprocessing(backbone: str, frames: Sequence[np.ndarray], runtime: str,
+                       threads: int = 1, calls: int = 300, warmup: int = 20) -> dict:
+    """``prepare`` of a stream of distinct frames, alone and between the network calls.
+
+    ``stream``: ``prepare`` of each frame in turn (``frames`` cycled), as a camera gives
+    them: every call sees a frame it has not just resized. ``pipeline``: the same, each
+    call followed by the runtime's graph on its batch (what ``describe_one`` does per
+    frame): the network's working set has evicted the resize's code and data from the
+    caches each time. Figures in ms; the first ``warmup`` calls are not counted.
+    """
+    torch.set_num_threads(int(threads))
+    ext = FeatureExtractor(backbone, batch_size=1, runtime=runtime, num_threads=threads)
+    out: dict[str, dict] = {}
+    for mode in ('stream', 'pipeline'):
+        times = []
+        for k in range(warmup + calls):
+            frame = frames[k % len(frames)]
+            t0 = time.perf_counter()
+            batch = ext.prepare([frame])
+            elapsed = time.perf_counter() - t0
+            if mode == 'pipeline':
+                ext.runtime(batch)
+            if k >= warmup:
+                times.append(elapsed * 1e3)
+        out[mode] = summary(times)
+    return {'backbone': backbone, 'runtime': runtime, 'threads': int(threads),
+            'frames': len(frames), 'input_size': list(ext.input_size), **out}
+
+
 # ------------------------------------------------------------------------------ throughput
 def time_batches(backbone: str, frames: Sequence[np.ndarray], runtimes: Sequence[str],
                  threads: int = 2, repeats: int = 8, max_seconds: float = 8.0) -> list[dict]:
@@ -386,14 +418,15 @@ def bench_extraction(backbones: Sequence[str] | None = None,
                      max_seconds: float = 8.0, random_weights: bool = True,
                      all_layers: bool = True, build_db_folder: str | Path | None = None,
                      out_dir: str | Path | None = None, budget_s: float | None = 420.0,
-                     log: Callable = print) -> dict:
+                     preprocess_calls: int = 300, log: Callable = print) -> dict:
     """Time feature extraction per runtime, backbone and layer (see the module docstring).
 
     ``backbones`` defaults to every registered one; those without weights are timed with
     random weights (if ``random_weights``), torch only, at their default layer. Default
     layers are timed first; once ``budget_s`` seconds have passed the remaining layers are
     skipped (listed in ``skipped``). ``build_db_folder`` (with ``out_dir``) also runs
-    ``fmap-vpr build-db`` on it per runtime. Returns ``{'rows', 'throughput', 'build_db',
+    ``fmap-vpr build-db`` on it per runtime. ``preprocess_calls``: calls of each
+    :func:`time_preprocessing` measurement. Returns ``{'rows', 'throughput', 'build_db',
     'startup', 'frame', ...}``.
     """
     saved_threads = torch.get_num_threads()
@@ -432,6 +465,13 @@ def bench_extraction(backbones: Sequence[str] | None = None,
                     + ('' if real else f'  [{RANDOM_LABEL}]'))
             rows += got
         real_names = [b for b in names if has_weights(b)]
+        stream, stream_source = load_frames(PREPROCESS_FRAMES, size=frame.shape[1::-1])
+        preprocessing = time_preprocessing(DEFAULT_BACKBONE, stream, runtimes[-1], threads,
+                                           calls=preprocess_calls)
+        preprocessing['source'] = stream_source
+        log(f'extract preprocessing {len(stream)} frames: stream '
+            f'{fmt(preprocessing["stream"])}, pipeline {fmt(preprocessing["pipeline"])}')
+        del stream
         frames, batch_source = load_frames(batch, size=frame.shape[1::-1])
         throughput = []
         for backbone in real_names:
@@ -454,7 +494,8 @@ def bench_extraction(backbones: Sequence[str] | None = None,
     return {'threads': int(threads), 'batch_threads': int(batch_threads), 'batch': int(batch),
             'runtimes': list(runtimes), 'frame': source, 'frame_shape': list(frame.shape),
             'batch_frames': batch_source, 'rows': rows, 'throughput': throughput,
-            'build_db': build_db, 'build_db_folder': None if build_db_folder is None
-            else str(build_db_folder), 'startup': startup, 'skipped': skipped,
+            'preprocessing': preprocessing, 'build_db': build_db,
+            'build_db_folder': None if build_db_folder is None else str(build_db_folder),
+            'startup': startup, 'skipped': skipped,
             'target_ratio': TARGET_RATIO, 'target_preprocess_ms': TARGET_PREPROCESS_MS,
             'seconds': time.perf_counter() - start}

@@ -390,6 +390,9 @@ def extraction_targets(res: dict) -> list[dict]:
     auto = auto_runtime()
     row = next((r for r in res['rows'] if r['default'] and r['runtime'] == auto), None)
     ratio = row['ratio_to_bare_openvino'] if row else None
+    prep = res.get('preprocessing')
+    stream = prep['stream']['median_ms'] if prep else None
+    pipeline = prep['pipeline']['median_ms'] if prep else None
     targets = [target(f'describe_one of a {res["frame_shape"][1]}x{res["frame_shape"][0]} '
                       f'frame, default backbone, {res["threads"]} thread',
                       f'<= {TARGET_RATIO:g} x the bare OpenVINO forward',
@@ -397,11 +400,13 @@ def extraction_targets(res: dict) -> list[dict]:
                       f'{row["bare_openvino_forward"]["median_ms"]:.2f} ms = x{ratio:.2f} '
                       f'(runtime {auto})' if ratio else None,
                       None if ratio is None else ratio <= TARGET_RATIO),
-               target('preprocessing (crop + antialiased resize) per frame',
-                      f'< {TARGET_PREPROCESS_MS:g} ms',
-                      f'{row["preprocess"]["median_ms"]:.2f} ms' if row else None,
-                      None if row is None else
-                      row['preprocess']['median_ms'] < TARGET_PREPROCESS_MS)]
+               target('preprocessing (crop + antialiased resize) per frame, a stream of '
+                      'distinct 960x540 frames', f'< {TARGET_PREPROCESS_MS:g} ms',
+                      f'{stream:.2f} ms' if stream is not None else None,
+                      None if stream is None else stream < TARGET_PREPROCESS_MS),
+               target('preprocessing per frame between the network calls (as in '
+                      'describe_one)', 'report',
+                      f'{pipeline:.2f} ms' if pipeline is not None else None, 'info')]
     if res['build_db']:
         targets.append(target(f'build-db images/s at batch {res["batch"]} per runtime',
                               'report (no target)', ', '.join(
@@ -444,6 +449,16 @@ def run_extraction(args: argparse.Namespace) -> dict:
             'small negative values are noise); all functions of a layer timed round-robin')
     text = table('Feature extraction per runtime and layer (ms per frame)', header, lines,
                  targets) + f'\n  {note}'
+    prep = res['preprocessing']
+    header = ['measured as', 'prep ms median (min..max)', 'calls']
+    lines = [[label, mmm(prep[mode]), prep[mode]['runs']] for mode, label in (
+        ('stream', 'prepare() of each frame in turn'),
+        ('pipeline', f'prepare(), then the {prep["runtime"]} graph on its batch'))]
+    text += table(f'Preprocessing ({prep["backbone"]} input {prep["input_size"][0]}x'
+                  f'{prep["input_size"][1]}, {prep["threads"]} thread)', header, lines)
+    text += (f'\n  frames: {prep["source"]}, cycled; the same function as the prep column '
+             'above, where it is timed round-robin with every runtime\'s forward (torch\'s '
+             'included) and so always after another network has run')
     build = {r['runtime']: r for r in res['build_db']}
     header = ['runtime', 'backbone', 'layer', 'threads', 'batch', 'ms/img', 'images/s',
               'build-db images/s']
@@ -680,8 +695,9 @@ def before_after(sections: dict) -> dict:
             return r[k]['median_ms'] if r else None
         add('describe_one 960x540, default layer, 1 thread (ms)', 'describe_one_ms',
             med(tr, 'total'), med(ar, 'total'))
-        add('preprocessing 960x540 (ms)', 'preprocess_ms', med(tr, 'preprocess'),
-            med(ar, 'preprocess'))
+        stream = ext['preprocessing']['stream']['median_ms'] if 'preprocessing' in ext else None
+        add('preprocessing 960x540 (ms; the same function for both runtimes)', 'preprocess_ms',
+            stream, stream)
         add('bare network forward, default layer (ms)', 'forward_ms', med(tr, 'forward'),
             med(ar, 'forward'))
         add('describe_one / bare OpenVINO forward', None,

@@ -71,7 +71,7 @@ RANDOM_LABEL = 'random weights (timing only)'
 #: 1 thread); preprocessing under 1 ms per 960x540 frame.
 TARGET_RATIO = 1.5
 TARGET_PREPROCESS_MS = 1.0
-#: Distinct frames of the preprocessing stream (cycled).
+#: Distinct frames of the preprocessing stream (cycled; fewer for fewer calls).
 PREPROCESS_FRAMES = 100
 #: Compiled-model properties compared between the runtime and the bare network.
 OV_PROPERTIES = ('PERFORMANCE_HINT', 'INFERENCE_PRECISION_HINT', 'NUM_STREAMS',
@@ -292,7 +292,7 @@ def time_layer(backbone: str, label: str, layer: str, frame: np.ndarray,
 
 
 # ------------------------------------------------------------------------------ preprocessing
-def time_preprocessing(backbone: str, frames: Sequence[np.ndarray], runtime: str,
+def time_preprocessing(backbone: str, frames: Sequence[np.ndarray], runtime: str = 'auto',
                        threads: int = 1, calls: int = 300, warmup: int = 20) -> dict:
     """``prepare`` of a stream of distinct frames, alone and between the network calls.
 
@@ -317,7 +317,7 @@ def time_preprocessing(backbone: str, frames: Sequence[np.ndarray], runtime: str
             if k >= warmup:
                 times.append(elapsed * 1e3)
         out[mode] = summary(times)
-    return {'backbone': backbone, 'runtime': runtime, 'threads': int(threads),
+    return {'backbone': backbone, 'runtime': ext.runtime.name, 'threads': int(threads),
             'frames': len(frames), 'input_size': list(ext.input_size), **out}
 
 
@@ -465,8 +465,9 @@ def bench_extraction(backbones: Sequence[str] | None = None,
                     + ('' if real else f'  [{RANDOM_LABEL}]'))
             rows += got
         real_names = [b for b in names if has_weights(b)]
-        stream, stream_source = load_frames(PREPROCESS_FRAMES, size=frame.shape[1::-1])
-        preprocessing = time_preprocessing(DEFAULT_BACKBONE, stream, runtimes[-1], threads,
+        stream, stream_source = load_frames(min(PREPROCESS_FRAMES, preprocess_calls),
+                                            size=frame.shape[1::-1])
+        preprocessing = time_preprocessing(DEFAULT_BACKBONE, stream, threads=threads,
                                            calls=preprocess_calls)
         preprocessing['source'] = stream_source
         log(f'extract preprocessing {len(stream)} frames: stream '

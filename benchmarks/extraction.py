@@ -197,9 +197,9 @@ def compiled_properties(compiled: object) -> dict[str, str]:
 class BareOpenVINO:
     """The truncated network alone, converted and compiled like the runtime's graph.
 
-    Same dynamic batch dimension, f32 precision hint, 1 stream, LATENCY mode and thread
-    count; the input is the normalised float (N, 3, H, W) batch, the output the layer's
-    activations (no normalisation, no pooling).
+    Same static batch-1 shape as the runtime's single-frame graph, f32 precision hint,
+    1 stream, LATENCY mode and thread count; the input is the normalised float (1, 3, H, W)
+    frame, the output the layer's activations (no normalisation, no pooling).
     """
 
     def __init__(self, model: Backbone, layer: str, input_size: tuple[int, int],
@@ -212,12 +212,12 @@ class BareOpenVINO:
             warnings.simplefilter('ignore', DeprecationWarning)
             converted = ov.convert_model(TruncatedNet(model, layer).eval(),
                                          example_input=example,
-                                         input=[(ov.PartialShape([-1, 3, h, w]), ov.Type.f32)])
+                                         input=[(ov.PartialShape([1, 3, h, w]), ov.Type.f32)])
         self.compiled = ov.Core().compile_model(converted, 'CPU', openvino_config(threads))
         self.request = self.compiled.create_infer_request()
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        """Return the activations of a ready float32 (N, 3, H, W) input."""
+        """Return the activations of a ready float32 (1, 3, H, W) input."""
         return self.request.infer({0: x}, share_inputs=True)[0]
 
 

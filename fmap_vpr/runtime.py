@@ -121,7 +121,12 @@ def _no_telemetry() -> Iterator[None]:
 
 
 class OpenVINORuntime:
-    """OpenVINO on the CPU: the same graph compiled in f32, one latency-oriented stream."""
+    """OpenVINO on the CPU: the same graph compiled in f32, one latency-oriented stream.
+
+    A single frame (what ``describe_one`` and the nodes run) goes through a graph compiled
+    for batch 1, a static shape (about 10% faster here than the same network with a dynamic
+    batch); larger batches through a dynamic-batch graph, compiled at the first of them.
+    """
 
     name = 'openvino'
 
@@ -137,19 +142,27 @@ class OpenVINORuntime:
 
         self.threads = int(threads)
         self.cache = cache_dir() if cache is None else cache
-        core = ov.Core()
-        model = self._converted(ov, core, net, input_size, key)
-        config = {hints.performance_mode: hints.PerformanceMode.LATENCY,
-                  hints.inference_precision: ov.Type.f32,
-                  props.num_streams: 1,
-                  props.inference_num_threads: self.threads,
-                  props.cache_dir: str(self.cache / 'openvino' / 'compiled')}
-        try:
-            self.compiled = core.compile_model(model, 'CPU', config)
-        except RuntimeError as exc:
-            raise FmapVprError(f'OpenVINO cannot compile {key["backbone"]}/{key["layer"]}: '
-                               f'{exc}') from exc
+        self._core = ov.Core()
+        self._model = self._converted(ov, self._core, net, input_size, key)
+        self._what = f'{key["backbone"]}/{key["layer"]}'
+        self._config = {hints.performance_mode: hints.PerformanceMode.LATENCY,
+                        hints.inference_precision: ov.Type.f32,
+                        props.num_streams: 1,
+                        props.inference_num_threads: self.threads,
+                        props.cache_dir: str(self.cache / 'openvino' / 'compiled')}
+        single = self._model.clone()
+        single.reshape([1, *input_size, 3])
+        #: The batch-1 graph (static shape); ``compiled_batches`` the dynamic one, once built.
+        self.compiled = self._compile(single)
         self.request = self.compiled.create_infer_request()
+        self.compiled_batches: Any = None
+        self._batch_request: Any = None
+
+    def _compile(self, model: Any) -> Any:
+        try:
+            return self._core.compile_model(model, 'CPU', self._config)
+        except RuntimeError as exc:
+            raise FmapVprError(f'OpenVINO cannot compile {self._what}: {exc}') from exc
 
     @classmethod
     def from_cache(cls, key: dict, input_size: tuple[int, int], threads: int,
@@ -200,7 +213,13 @@ class OpenVINORuntime:
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
         """Return pooled descriptors (N, C, 5) float32 of a uint8 (N, H, W, 3) batch."""
-        result = self.request.infer({0: np.ascontiguousarray(batch)}, share_inputs=True)
+        request = self.request
+        if len(batch) != 1:
+            if self._batch_request is None:
+                self.compiled_batches = self._compile(self._model)
+                self._batch_request = self.compiled_batches.create_infer_request()
+            request = self._batch_request
+        result = request.infer({0: np.ascontiguousarray(batch)}, share_inputs=True)
         return np.array(result[0], dtype=np.float32)
 
 

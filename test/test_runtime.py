@@ -33,11 +33,15 @@ def test_openvino_equals_torch_on_real_frames(backbone, alias, frames):
     ov = FeatureExtractor(backbone, layer, runtime='openvino', num_threads=1)
     ref = FeatureExtractor(backbone, layer, runtime='torch')
     assert (ov.runtime.name, ref.runtime.name) == ('openvino', 'torch')
-    a, b = ov.describe(frames), ref.describe(frames)
-    assert a.shape == b.shape == (len(frames), ov.num_maps, 5) and a.dtype == np.float32
+    b = ref.describe(frames)
+    batched = ov.describe(frames)  # the dynamic-batch graph
+    single = np.stack([ov.describe_one(f) for f in frames])  # the batch-1 graph
+    assert ov.runtime.compiled_batches is not None
     # 1e-4 relative; zeros of ReLU6 maps are compared to 1e-5 of each image's largest value.
     scale = np.abs(b).reshape(len(frames), -1).max(axis=1)[:, None, None]
-    assert (np.abs(a - b) <= 1e-4 * np.abs(b) + 1e-5 * scale).all()
+    for a in (batched, single):
+        assert a.shape == b.shape == (len(frames), ov.num_maps, 5) and a.dtype == np.float32
+        assert (np.abs(a - b) <= 1e-4 * np.abs(b) + 1e-5 * scale).all()
     assert ov.metadata()['runtime'] == 'openvino'
 
 
@@ -61,6 +65,8 @@ def test_converted_models_are_cached_and_a_damaged_entry_is_replaced(tmp_path, m
     monkeypatch.setenv('FMAP_VPR_CACHE_DIR', str(tmp_path))
     assert cache_dir() == tmp_path
     first = FeatureExtractor('mobilenet_v2', 'conv1', runtime='openvino', num_threads=1)
+    # One converted model, whose batch-1 graph is compiled at once, the batch graph on use.
+    assert first.runtime.compiled_batches is None
     models = sorted((tmp_path / 'openvino' / 'models').glob('*.xml'))
     assert len(models) == 1 and models[0].with_suffix('.bin').stat().st_size > 100_000
     again = FeatureExtractor('mobilenet_v2', 'conv1', runtime='openvino', num_threads=1)

@@ -73,6 +73,9 @@ TARGET_RATIO = 1.5
 TARGET_PREPROCESS_MS = 1.0
 #: Distinct frames of the preprocessing stream (cycled; fewer for fewer calls).
 PREPROCESS_FRAMES = 100
+#: Paced preprocessing: the thread sleeps a 30 Hz camera's gap before each of these calls.
+PACED_GAP_S = 1.0 / 30.0
+PACED_CALLS = 100
 #: Compiled-model properties compared between the runtime and the bare network.
 OV_PROPERTIES = ('PERFORMANCE_HINT', 'INFERENCE_PRECISION_HINT', 'NUM_STREAMS',
                  'INFERENCE_NUM_THREADS')
@@ -293,22 +296,29 @@ def time_layer(backbone: str, label: str, layer: str, frame: np.ndarray,
 
 # ------------------------------------------------------------------------------ preprocessing
 def time_preprocessing(backbone: str, frames: Sequence[np.ndarray], runtime: str = 'auto',
-                       threads: int = 1, calls: int = 300, warmup: int = 20) -> dict:
-    """``prepare`` of a stream of distinct frames, alone and between the network calls.
+                       threads: int = 1, calls: int = 300, warmup: int = 20,
+                       paced_calls: int = PACED_CALLS) -> dict:
+    """``prepare`` of a stream of distinct frames: back to back, between network calls, paced.
 
     ``stream``: ``prepare`` of each frame in turn (``frames`` cycled), as a camera gives
     them: every call sees a frame it has not just resized. ``pipeline``: the same, each
     call followed by the runtime's graph on its batch (what ``describe_one`` does per
     frame): the network's working set has evicted the resize's code and data from the
-    caches each time. Figures in ms; the first ``warmup`` calls are not counted.
+    caches each time. ``paced``: each call after the thread slept :data:`PACED_GAP_S` (a
+    30 Hz camera's gap; ``min(calls, paced_calls)`` calls): the same work then takes
+    longer, its code and data gone from the caches and the core idle (slower still on a
+    virtual machine, where the host reclaims an idle core). Figures in ms; the first
+    ``warmup`` calls are not counted.
     """
     torch.set_num_threads(int(threads))
     ext = FeatureExtractor(backbone, batch_size=1, runtime=runtime, num_threads=threads)
     out: dict[str, dict] = {}
-    for mode in ('stream', 'pipeline'):
+    for mode in ('stream', 'pipeline', 'paced'):
         times = []
-        for k in range(warmup + calls):
+        for k in range(warmup + (min(calls, paced_calls) if mode == 'paced' else calls)):
             frame = frames[k % len(frames)]
+            if mode == 'paced':
+                time.sleep(PACED_GAP_S)
             t0 = time.perf_counter()
             batch = ext.prepare([frame])
             elapsed = time.perf_counter() - t0
@@ -471,7 +481,8 @@ def bench_extraction(backbones: Sequence[str] | None = None,
                                            calls=preprocess_calls)
         preprocessing['source'] = stream_source
         log(f'extract preprocessing {len(stream)} frames: stream '
-            f'{fmt(preprocessing["stream"])}, pipeline {fmt(preprocessing["pipeline"])}')
+            f'{fmt(preprocessing["stream"])}, pipeline {fmt(preprocessing["pipeline"])}, '
+            f'paced {fmt(preprocessing["paced"])}')
         del stream
         frames, batch_source = load_frames(batch, size=frame.shape[1::-1])
         throughput = []

@@ -393,6 +393,7 @@ def extraction_targets(res: dict) -> list[dict]:
     prep = res.get('preprocessing')
     stream = prep['stream']['median_ms'] if prep else None
     pipeline = prep['pipeline']['median_ms'] if prep else None
+    paced = prep['paced']['median_ms'] if prep else None
     targets = [target(f'describe_one of a {res["frame_shape"][1]}x{res["frame_shape"][0]} '
                       f'frame, default backbone, {res["threads"]} thread',
                       f'<= {TARGET_RATIO:g} x the bare OpenVINO forward',
@@ -406,7 +407,9 @@ def extraction_targets(res: dict) -> list[dict]:
                       None if stream is None else stream < TARGET_PREPROCESS_MS),
                target('preprocessing per frame between the network calls (as in '
                       'describe_one)', 'report',
-                      f'{pipeline:.2f} ms' if pipeline is not None else None, 'info')]
+                      f'{pipeline:.2f} ms' if pipeline is not None else None, 'info'),
+               target('preprocessing per frame, each after 33 ms idle (a 30 Hz camera)',
+                      'report', f'{paced:.2f} ms' if paced is not None else None, 'info')]
     if res['build_db']:
         targets.append(target(f'build-db images/s at batch {res["batch"]} per runtime',
                               'report (no target)', ', '.join(
@@ -453,12 +456,15 @@ def run_extraction(args: argparse.Namespace) -> dict:
     header = ['measured as', 'prep ms median (min..max)', 'calls']
     lines = [[label, mmm(prep[mode]), prep[mode]['runs']] for mode, label in (
         ('stream', 'prepare() of each frame in turn'),
-        ('pipeline', f'prepare(), then the {prep["runtime"]} graph on its batch'))]
+        ('pipeline', f'prepare(), then the {prep["runtime"]} graph on its batch'),
+        ('paced', 'prepare() of each frame after 33 ms asleep (a 30 Hz camera)'))]
     text += table(f'Preprocessing ({prep["backbone"]} input {prep["input_size"][0]}x'
                   f'{prep["input_size"][1]}, {prep["threads"]} thread)', header, lines)
     text += (f'\n  frames: {prep["source"]}, cycled; the same function as the prep column '
              'above, where it is timed round-robin with every runtime\'s forward (torch\'s '
-             'included) and so always after another network has run')
+             'included) and so always after another network has run; paced: the same work '
+             'right after the thread slept runs slower (cold caches, an idle core: what a '
+             'node between 30 Hz frames sees, one at 60 Hz less)')
     build = {r['runtime']: r for r in res['build_db']}
     header = ['runtime', 'backbone', 'layer', 'threads', 'batch', 'ms/img', 'images/s',
               'build-db images/s']

@@ -103,9 +103,10 @@ def _shrink_torch(image: np.ndarray, height: int, width: int,
         out = np.empty((height, width) + image.shape[2:], np.uint8)
     target = torch.from_numpy(out)
     target = target[None, None] if grey else target.permute(2, 0, 1)[None]  # channels last
+    start = target.data_ptr()
     torch.ops.aten._upsample_bicubic2d_aa.out(x, [height, width], False, None, None,
                                               out=target)
-    if target.data_ptr() != out.ctypes.data:  # the kernel chose its own memory: copy back
+    if target.data_ptr() != start:  # the kernel chose its own memory: copy back
         out[...] = (target[0, 0] if grey else target[0].permute(1, 2, 0)).numpy()
     return out
 

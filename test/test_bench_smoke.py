@@ -201,17 +201,19 @@ def test_extraction_smoke(tmp_path):
         assert 0 < r['construct_s'] <= r['startup_s']
     # The report's targets follow from the reported figures.
     bench = _bench_script()
-    ratio_t, prep_t, pipeline_t, build_t = bench.extraction_targets(res)
+    ratio_t, prep_t, pipeline_t, paced_t, build_t = bench.extraction_targets(res)
     auto = rows[('efficientnet_lite0', bench.auto_runtime())]
     assert ratio_t['met'] == (auto['ratio_to_bare_openvino'] <= 1.5)
     prep = res['preprocessing']
     assert prep['runtime'] == bench.auto_runtime() and prep['backbone'] == 'efficientnet_lite0'
-    for mode in ('stream', 'pipeline'):
+    for mode in ('stream', 'pipeline', 'paced'):
         assert _timing_ok(prep[mode]) and prep[mode]['runs'] == 5
     assert prep_t['met'] == (prep['stream']['median_ms'] < 1.0)
     assert prep_t['measured'] == f'{prep["stream"]["median_ms"]:.2f} ms'
     assert pipeline_t['met'] == 'info'
     assert pipeline_t['measured'] == f'{prep["pipeline"]["median_ms"]:.2f} ms'
+    assert paced_t['met'] == 'info'
+    assert paced_t['measured'] == f'{prep["paced"]["median_ms"]:.2f} ms'
     assert build_t['met'] == 'info'
     ba = {row[0]: row for row in bench.before_after({'extraction': res})['rows']}
     describe = ba['describe_one 960x540, default layer, 1 thread (ms)']

@@ -54,6 +54,7 @@ from benchmarks.core import (  # noqa: E402
 )
 from benchmarks.extraction import (  # noqa: E402
     FRAME_FOLDER,
+    PACED_GAP_S,
     REAL_WEIGHT_BACKBONES,
     TARGET_PREPROCESS_MS,
     TARGET_RATIO,
@@ -408,7 +409,8 @@ def extraction_targets(res: dict) -> list[dict]:
                target('preprocessing per frame between the network calls (as in '
                       'describe_one)', 'report',
                       f'{pipeline:.2f} ms' if pipeline is not None else None, 'info'),
-               target('preprocessing per frame, each after 33 ms idle (a 30 Hz camera)',
+               target(f'preprocessing per frame, each after {PACED_GAP_S * 1e3:.0f} ms idle '
+                      f'(a {1 / PACED_GAP_S:.0f} Hz camera)',
                       'report', f'{paced:.2f} ms' if paced is not None else None, 'info')]
     if res['build_db']:
         targets.append(target(f'build-db images/s at batch {res["batch"]} per runtime',
@@ -457,7 +459,8 @@ def run_extraction(args: argparse.Namespace) -> dict:
     lines = [[label, mmm(prep[mode]), prep[mode]['runs']] for mode, label in (
         ('stream', 'prepare() of each frame in turn'),
         ('pipeline', f'prepare(), then the {prep["runtime"]} graph on its batch'),
-        ('paced', 'prepare() of each frame after 33 ms asleep (a 30 Hz camera)'))]
+        ('paced', f'prepare() of each frame after {PACED_GAP_S * 1e3:.0f} ms asleep '
+                  f'(a {1 / PACED_GAP_S:.0f} Hz camera)'))]
     text += table(f'Preprocessing ({prep["backbone"]} input {prep["input_size"][0]}x'
                   f'{prep["input_size"][1]}, {prep["threads"]} thread)', header, lines)
     text += (f'\n  frames: {prep["source"]}, cycled; the same function as the prep column '

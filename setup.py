@@ -21,9 +21,9 @@ setup(
     # rclpy and the message packages come from ROS 2 (apt, or the ros-jazzy-* PyPI wheels:
     # requirements.txt); pretrained weights from requirements-weights.txt.
     install_requires=['setuptools', 'numpy', 'torch', 'opencv-python-headless', 'PyYAML',
-                      'rosbags', 'mcap', 'tqdm', 'matplotlib'],
-    extras_require={'mat': ['scipy'], 'test': ['pytest', 'hypothesis', 'protobuf',
-                                               'scikit-image', 'ruff']},
+                      'rosbags', 'mcap', 'tqdm', 'matplotlib', 'faiss-cpu'],
+    extras_require={'mat': ['scipy'], 'cluster': ['ray'],
+                    'test': ['pytest', 'hypothesis', 'protobuf', 'scikit-image', 'ruff']},
     python_requires='>=3.11',
     zip_safe=False,
     maintainer='fmap_vpr developers',

@@ -17,7 +17,12 @@ Sections (``--only`` picks some):
 - ``ros-two-nodes``: two cameras (``/cam0``, ``/cam1``), a node each, at 30 Hz, with each
   executor;
 - ``calibration-node``: 50th pair -> mask;
-- ``sequence``: one frame of sequence matching at 1442 / 10k / 100k references, N = 5 and 10.
+- ``sequence``: one frame of sequence matching at 1442 / 10k / 100k references, N = 5 and 10;
+- ``scale``: the approximate index (``Matcher(index='ivf')``) against the exact scan at 100k /
+  300k / 1M references of the default descriptor (real Nordland summer plus references made
+  from them, 100 real winter queries): ms per query, agreement, index size and build time.
+  Its references are written under ``--scale-dir`` (default: the system's temporary folder,
+  6.7 GB at 1M) and removed afterwards.
 
 Every timing is the median of repeated runs after warm-up, printed with min and max;
 figures whose ratio is a target are timed round-robin in one run. The targets are reported
@@ -72,12 +77,18 @@ from benchmarks.ros_e2e import (  # noqa: E402
     bench_two_nodes,
     prepare_inputs,
 )
+from benchmarks.scale import (  # noqa: E402
+    QUICK_SIZES,
+    TARGET_AGREEMENT,
+    TARGET_MS,
+    bench_scale,
+)
 from fmap_vpr.backbones import DEFAULT_BACKBONE  # noqa: E402
 from fmap_vpr.images import list_images  # noqa: E402
 from fmap_vpr.runtime import CACHE_DIR_ENV, resolve_runtime  # noqa: E402
 
 SECTIONS = ('calibration', 'matching', 'extraction', 'ros', 'ros-two-nodes',
-            'calibration-node', 'sequence')
+            'calibration-node', 'sequence', 'scale')
 #: Sequence matching's own share of a frame at 100k references, N = 10 (on top of matching).
 SEQUENCE_TARGET_MS = 5.0
 PAPER = {'match_1442_full_ms': 68.0, 'match_1442_filtered_ms': 43.9}
@@ -678,10 +689,53 @@ def run_sequence(args: argparse.Namespace) -> dict:
             + f'\n  {note}'}
 
 
+def run_scale(args: argparse.Namespace) -> dict:
+    """Approximate index vs exact scan at growing sizes (see benchmarks/scale.py)."""
+    import tempfile
+
+    from benchmarks.scale import SIZES
+
+    sizes = tuple(args.scale_sizes or (QUICK_SIZES if args.quick else SIZES))
+    res = bench_scale(Path(args.scale_dir or tempfile.gettempdir()) / 'fmap_vpr_scale',
+                      sizes=sizes)
+    rows = res['rows']
+    header = ['N', 'search', 'ms median (min..max)', 'p95 ms', 'same best as exact',
+              '|quality - exact| median / max', 'index MiB', 'rows on disk GiB', 'build s',
+              'process RSS MiB', 'R@1 (+-10)']
+    lines = []
+    for r in rows:
+        lines.append([r['references'], 'exact (float16 scan)', mmm(r['exact']), '', '1.000',
+                      '0 / 0', '', f'{r["rows_file_bytes"] / 2**30:.2f} (in memory)', '', '',
+                      f'{r["exact_correct"]:.2f}'])
+        lines.append([r['references'], f'{r["kind"]} + exact re-rank', mmm(r['approx']),
+                      f2(r['p95_ms']), f'{r["agreement"]:.3f}',
+                      f'{r["quality_abs_diff_median"]:.2g} / {r["quality_abs_diff_max"]:.2g}',
+                      f'{r["index_bytes"] / 2**20:.0f}', f'{r["rows_file_bytes"] / 2**30:.2f}',
+                      f'{r["build_s"]:.0f}', f'{r["resident_mib"]:.0f}',
+                      f'{r["approx_correct"]:.2f}'])
+    targets = []
+    for r in rows:
+        ok = r['approx']['median_ms'] <= TARGET_MS and r['agreement'] >= TARGET_AGREEMENT
+        targets.append(target(f'index at {r["references"]} references',
+                              f'median <= {TARGET_MS:g} ms, same best as exact >= '
+                              f'{100 * TARGET_AGREEMENT:g}%',
+                              f'{r["approx"]["median_ms"]:.2f} ms, {100 * r["agreement"]:.0f}%',
+                              ok))
+    p = rows[0]['params'] if rows else {}
+    text = table(f'Scale: one query, D = 3360 (all maps), {res["queries"]} Nordland winter '
+                 'queries', header, lines, targets)
+    text += (f'\n  references: the 3576 Nordland summer descriptors, then blends of two random '
+             f'summer places with log-normal noise; window {res["window"]}; index: projection '
+             f'to {p.get("projection_dim")} dims, IVF (a third of the lists searched), 8-bit '
+             'codes; FAISS 1 thread, exact scan 1 torch thread; R@1: best within 10 frames '
+             'of the query\'s place')
+    return {**res, 'targets': targets, 'table': text}
+
+
 RUNNERS: dict[str, Callable[[argparse.Namespace], dict]] = {
     'calibration': run_calibration, 'matching': run_matching, 'extraction': run_extraction,
     'ros': run_ros, 'ros-two-nodes': run_ros_two_nodes,
-    'calibration-node': run_calibration_node, 'sequence': run_sequence}
+    'calibration-node': run_calibration_node, 'sequence': run_sequence, 'scale': run_scale}
 
 
 # ------------------------------------------------------------------------------ before/after
@@ -805,6 +859,10 @@ def main(argv: list[str] | None = None) -> int:
                         default=int(os.environ.get('ROS_DOMAIN_ID', '44') or 44),
                         help='ROS domain of the end-to-end sections (default $ROS_DOMAIN_ID '
                              'or 44)')
+    parser.add_argument('--scale-sizes', type=int, nargs='+',
+                        help='reference counts of the scale section (default 100k 300k 1M)')
+    parser.add_argument('--scale-dir', help='folder of the scale section\'s references '
+                        '(default: the system\'s temporary folder)')
     parser.add_argument('--report', default=None,
                         help='also write the tables and targets as Markdown (e.g. '
                              'docs/benchmarks.md)')

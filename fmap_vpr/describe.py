@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -48,10 +48,11 @@ def describe_stream(extractor: Describer, images: Iterable[np.ndarray],
                     progress: bool = True) -> np.ndarray:
     """Return pooled descriptors (N, C, 5) of a stream of RGB images, batch by batch.
 
-    Only one batch of decoded images is held at a time. ``total`` sizes the progress bar.
+    Only one batch of decoded images is held at a time (a few per worker when
+    ``extractor`` is a :class:`fmap_vpr.cluster.RayDescriber`). ``total`` sizes the progress
+    bar.
     """
-    return _describe_batches(extractor.describe, extractor.batch_size, images, total, desc,
-                             progress)
+    return _describe_batches(extractor, None, images, total, desc, progress)
 
 
 def describe_stream_layers(extractor: Describer, images: Iterable[np.ndarray],
@@ -59,26 +60,43 @@ def describe_stream_layers(extractor: Describer, images: Iterable[np.ndarray],
                            desc: str = 'describe', progress: bool = True
                            ) -> dict[str, np.ndarray]:
     """Like :func:`describe_stream` for several layers at once (one network pass each)."""
-    parts = _describe_batches(lambda batch: extractor.describe_layers(batch, layers),
-                              extractor.batch_size, images, total, desc, progress)
+    parts = _describe_batches(extractor, list(layers), images, total, desc, progress)
     return {layer: np.concatenate([p[layer] for p in parts]) for layer in parts[0]}
 
 
-def _describe_batches(describe: Callable[[list[np.ndarray]], Any], batch_size: int,
+def _batches(images: Iterable[np.ndarray], batch_size: int) -> Iterator[list[np.ndarray]]:
+    batch: list[np.ndarray] = []
+    for image in images:
+        batch.append(image)
+        if len(batch) >= batch_size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def _describe_batches(extractor: Describer, layers: list[str] | None,
                       images: Iterable[np.ndarray], total: int | None, desc: str,
                       progress: bool) -> Any:
+    """Describe ``images`` in batches of the extractor's size, in order.
+
+    An extractor with ``map_batches`` (a cluster) describes them in parallel; the batches
+    are the same either way, so are the descriptors.
+    """
     out: list = []
-    batch: list[np.ndarray] = []
+    batches = _batches(images, extractor.batch_size)
+    mapper = getattr(extractor, 'map_batches', None)
+    if mapper is not None:
+        results = mapper(batches, layers)
+    elif layers is None:
+        results = map(extractor.describe, batches)
+    else:
+        results = (extractor.describe_layers(batch, layers) for batch in batches)
     with tqdm(total=total, desc=desc, unit='img', disable=not progress, leave=False) as bar:
-        for image in images:
-            batch.append(image)
-            if len(batch) >= batch_size:
-                out.append(describe(batch))
-                bar.update(len(batch))
-                batch = []
-        if batch:
-            out.append(describe(batch))
-            bar.update(len(batch))
+        for result in results:
+            out.append(result)
+            some = result if layers is None else next(iter(result.values()))
+            bar.update(len(some))
     if not out:
         raise FmapVprError(f'{desc}: no images to describe')
     if isinstance(out[0], dict):

@@ -2,17 +2,27 @@
 
 Section 3 of the method. ``match`` is the plain per-call form; ``Matcher`` prepares the
 references once (unit-norm float32 matrix) and is the fast path the nodes use. Both give the
-same ``(best_index, quality)``; smaller quality means a more confident match.
+same ``(best_index, quality)``; smaller quality means a more confident match. For large maps
+``Matcher(index=...)`` searches an approximate index (:mod:`fmap_vpr.index`) and re-ranks
+its shortlist exactly.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from fmap_vpr.errors import FmapVprError
+from fmap_vpr.index import (
+    APPROXIMATE,
+    ApproximateIndex,
+    ArrayRows,
+    FileRows,
+    IndexParams,
+    resolve_kind,
+)
 
 OBS_THRESHOLD = 0.1
 FLOOR = 0.001
@@ -106,6 +116,25 @@ def match(query_descriptor: ArrayLike, reference_descriptors: ArrayLike, window:
     return best, quality_at(o, best, int(window))
 
 
+def ratio_quality(s_idx: float, s_out: float | None, s_min: float, s_max: float,
+                  obs_threshold: float = OBS_THRESHOLD) -> float:
+    """Quality from the four similarities it depends on (None: no reference outside).
+
+    ``s_idx`` the candidate's, ``s_out`` the best outside its window, ``s_min`` / ``s_max``
+    the lowest and highest of all: :func:`normalise_distances` and :func:`quality_at` of
+    just these values.
+    """
+    if s_max - s_min <= 0:
+        return 1.0
+    o_idx = (s_idx - s_min) / (s_max - s_min) - FLOOR
+    o_idx = o_idx if o_idx >= obs_threshold else FLOOR
+    o_out = FLOOR
+    if s_out is not None:
+        o_out = (s_out - s_min) / (s_max - s_min) - FLOOR
+        o_out = o_out if o_out >= obs_threshold else FLOOR
+    return float(np.log(o_idx) / np.log(o_out))
+
+
 def _check_window(window: int) -> int:
     window = int(window)
     if window < 0:
@@ -120,38 +149,85 @@ class Matcher:
     ``float16`` (half the memory; similarities lose about 3 decimal digits, see
     docs/benchmarks.md for the effect on recall). The few similarities a quality needs are
     always recomputed exactly (float64) from the stored rows.
+
+    ``index`` is how a query finds its candidates: ``exact`` scans every reference,
+    ``ivf`` searches an approximate index (:mod:`fmap_vpr.index`, ``index_params``)
+    and re-rank its shortlist exactly, ``auto`` (default) scans exactly while the map is
+    small enough for a camera frame (:data:`fmap_vpr.index.AUTO_EXACT_MAX_VALUES`). A built
+    :class:`~fmap_vpr.index.ApproximateIndex` may be given instead, and the references as
+    the :class:`~fmap_vpr.index.FileRows` it was stored with (large maps stay on disk).
     """
 
-    def __init__(self, reference_descriptors: ArrayLike, window: int,
-                 obs_threshold: float = OBS_THRESHOLD, store: str = 'float32') -> None:
-        """Store unit-norm references (N, D) once."""
+    def __init__(self, reference_descriptors: ArrayLike | FileRows, window: int,
+                 obs_threshold: float = OBS_THRESHOLD, store: str = 'float32',
+                 index: str | ApproximateIndex = 'auto',
+                 index_params: IndexParams | None = None) -> None:
+        """Store unit-norm references (N, D) once; build or take the index."""
         if store not in STORES:
             raise FmapVprError(f'store must be one of {", ".join(STORES)}, got {store!r}')
-        refs = np.asarray(reference_descriptors, dtype=np.float32)
-        if refs.ndim != 2 or refs.shape[0] < 1:
-            raise FmapVprError(f'reference descriptors must be (N, D) with N >= 1, '
-                               f'got {refs.shape}')
-        check_finite(refs, 'the reference descriptors')
-        # Norms accumulated in float64: a float32 sum of squares overflows above ~1e19.
-        norms = np.sqrt(np.einsum('ij,ij->i', refs, refs, dtype=np.float64))
-        inverse = (1.0 / np.maximum(norms, _EPS)).astype(np.float32)[:, None]
-        self._refs = np.ascontiguousarray(refs * inverse, dtype=store)
-        self.store = store
-        self._torch_refs = None
-        if store == 'float16':  # numpy has no fast float16 product: torch's (its import)
-            import torch
-
-            self._torch_refs = torch.from_numpy(self._refs)
         self.window = _check_window(window)
         self.obs_threshold = float(obs_threshold)
+        self.store = store
+        self._torch_refs = None
+        self._index: ApproximateIndex | None = None
+        if isinstance(reference_descriptors, FileRows):  # unit rows, read as needed
+            self._refs = None
+            self._rows: ArrayRows | FileRows = reference_descriptors
+        else:
+            refs = np.asarray(reference_descriptors, dtype=np.float32)
+            if refs.ndim != 2 or refs.shape[0] < 1:
+                raise FmapVprError(f'reference descriptors must be (N, D) with N >= 1, '
+                                   f'got {refs.shape}')
+            check_finite(refs, 'the reference descriptors')
+            # Norms accumulated in float64: a float32 sum of squares overflows above ~1e19.
+            norms = np.sqrt(np.einsum('ij,ij->i', refs, refs, dtype=np.float64))
+            inverse = (1.0 / np.maximum(norms, _EPS)).astype(np.float32)[:, None]
+            self._refs = np.ascontiguousarray(refs * inverse, dtype=store)
+            self._rows = ArrayRows(self._refs)
+            if store == 'float16':  # numpy has no fast float16 product: torch's (its import)
+                import torch
+
+                self._torch_refs = torch.from_numpy(self._refs)
+        n, dim = len(self._rows), self._rows.dim
+        if isinstance(index, ApproximateIndex):
+            if (index.num_references, index.dim) != (n, dim):
+                raise FmapVprError(f'the index is over ({index.num_references}, {index.dim}) '
+                                   f'references, not ({n}, {dim})')
+            self._index = index
+        elif resolve_kind(index, n, dim) in APPROXIMATE:
+            self._index = ApproximateIndex.build(self._rows, resolve_kind(index, n, dim),
+                                                 index_params)
+        if self._index is not None:
+            params = index_params or self._index.params
+            # A shortlist longer than the window always holds a reference outside it.
+            shortlist = max(params.shortlist, 2 * self.window + 32)
+            self._index = self._index.with_params(replace(params, shortlist=shortlist))
+
+    @property
+    def index_kind(self) -> str:
+        """Return the search in use: ``exact``, or the approximate index's kind."""
+        return 'exact' if self._index is None else self._index.kind
+
+    @property
+    def index(self) -> ApproximateIndex | None:
+        """Return the approximate index (None for the exact scan)."""
+        return self._index
 
     @property
     def nbytes(self) -> int:
-        """Return the memory the stored references take."""
-        return int(self._refs.nbytes)
+        """Return the memory the stored references take (not the index's)."""
+        return int(self._rows.nbytes)
 
     def _similarities(self, units: np.ndarray) -> np.ndarray:
         """Return float32 similarities: (N,) of one unit query, (M, N) of a batch."""
+        if self._refs is None:  # rows on disk: read block by block
+            q = units.astype(np.float32)
+            out = np.empty((len(self),) if q.ndim == 1 else (q.shape[0], len(self)),
+                           dtype=np.float32)
+            for start, block in self._rows.blocks():
+                b = block.astype(np.float32)
+                out[..., start:start + b.shape[0]] = b @ q if q.ndim == 1 else q @ b.T
+            return out
         if self._torch_refs is None:
             q = units.astype(np.float32)
             return self._refs @ q if q.ndim == 1 else q @ self._refs.T
@@ -164,15 +240,18 @@ class Matcher:
 
     def __len__(self) -> int:
         """Return the number of references."""
-        return self._refs.shape[0]
+        return len(self._rows)
 
     @property
     def dim(self) -> int:
         """Return the descriptor length D."""
-        return self._refs.shape[1]
+        return self._rows.dim
 
     def similarities(self, query_descriptor: ArrayLike) -> np.ndarray:
-        """Return cosine similarities (N,) of one query to every reference."""
+        """Return cosine similarities (N,) of one query to every reference.
+
+        Always all of them (an exact scan, also with an approximate index).
+        """
         return self._prepare(query_descriptor)[1]
 
     def scores(self, query_descriptor: ArrayLike) -> np.ndarray:
@@ -193,7 +272,7 @@ class Matcher:
         return q64, self._similarities(q64)
 
     def _exact(self, index: int, q64: np.ndarray) -> float:
-        return float(self._refs[index].astype(np.float64) @ q64)
+        return float(self._rows.take(np.array([index]))[0].astype(np.float64) @ q64)
 
     def _extreme(self, sims: np.ndarray, q64: np.ndarray, largest: bool,
                  offset: int = 0) -> int:
@@ -210,7 +289,7 @@ class Matcher:
             near = np.flatnonzero(sims <= sims.min() + _TIE)
         if near.size == 1:
             return int(near[0]) + offset
-        exact = self._refs[near + offset].astype(np.float64) @ q64
+        exact = self._rows.take(near + offset).astype(np.float64) @ q64
         return int(near[np.argmax(exact) if largest else np.argmin(exact)]) + offset
 
     def _quality(self, q64: np.ndarray, sims: np.ndarray, idx: int, s_min: float,
@@ -221,38 +300,49 @@ class Matcher:
         reference, the most similar one and the most similar one outside the window need
         normalising.
         """
-        if s_max - s_min <= 0:
-            return 1.0
         lo, hi = max(0, idx - self.window), min(sims.shape[0], idx + self.window + 1)
-        o_idx = (self._exact(idx, q64) - s_min) / (s_max - s_min) - FLOOR
-        o_idx = o_idx if o_idx >= self.obs_threshold else FLOOR
-        o_out = FLOOR
         best_out = [self._extreme(part, q64, True, start)
                     for part, start in ((sims[:lo], 0), (sims[hi:], hi)) if part.size]
-        if best_out:
-            s_out = max(self._exact(j, q64) for j in best_out)
-            o_out = (s_out - s_min) / (s_max - s_min) - FLOOR
-            o_out = o_out if o_out >= self.obs_threshold else FLOOR
-        return float(np.log(o_idx) / np.log(o_out))
+        s_out = max(self._exact(j, q64) for j in best_out) if best_out else None
+        return ratio_quality(self._exact(idx, q64), s_out, s_min, s_max, self.obs_threshold)
 
     def _match_sims(self, q64: np.ndarray, sims: np.ndarray) -> tuple[int, float]:
         best = self._extreme(sims, q64, True)
         s_min = self._exact(self._extreme(sims, q64, False), q64)
         return best, self._quality(q64, sims, best, s_min, self._exact(best, q64))
 
-    def match(self, query_descriptor: ArrayLike) -> tuple[int, float]:
-        """Return ``(best_index, quality)`` for one flattened query descriptor."""
+    def match(self, query_descriptor: ArrayLike, subset: ArrayLike | None = None
+              ) -> tuple[int, float]:
+        """Return ``(best_index, quality)`` for one flattened query descriptor.
+
+        ``subset`` (reference indices) restricts the match to those references, as if the
+        map held only them (scores normalised among them, the window in reference
+        indices): a prior-gated search. It is matched exactly.
+        """
+        if subset is not None or self._index is not None:
+            top = self.candidates(query_descriptor, 1, subset=subset)[0]
+            return top.reference_index, top.quality
         q64, sims = self._prepare(query_descriptor)
         return self._match_sims(q64, sims)
 
     def candidates(self, query_descriptor: ArrayLike, top_k: int = 5,
-                   threshold: float | None = None) -> list[PlaceMatch]:
+                   threshold: float | None = None, subset: ArrayLike | None = None
+                   ) -> list[PlaceMatch]:
         """Return the ``top_k`` best references, best first, each with its own quality.
 
         A candidate's quality is its score's log ratio to the best score outside its own
         window; candidate 0 equals :meth:`match`. With ``threshold``, a candidate is
-        accepted when its quality is at most that.
+        accepted when its quality is at most that. ``subset`` as in :meth:`match`.
+        With an approximate index the candidates are the exact ranking of its shortlist.
         """
+        if subset is not None:
+            q64 = self._unit_query(query_descriptor)
+            return self._shortlist_candidates(q64, self._subset(subset), top_k, threshold)
+        if self._index is not None:
+            q64 = self._unit_query(query_descriptor)
+            p = self._index.params
+            ids = self._index.shortlists(q64[None], p.shortlist, p.far)[0]
+            return self._shortlist_candidates(q64, ids, top_k, threshold)
         q64, sims = self._prepare(query_descriptor)
         s_min = self._exact(self._extreme(sims, q64, False), q64)
         best = self._extreme(sims, q64, True)
@@ -268,22 +358,61 @@ class Matcher:
                                   threshold is not None and quality <= threshold))
         return out
 
+    def _subset(self, subset: ArrayLike) -> np.ndarray:
+        ids = np.unique(np.asarray(subset, dtype=np.int64).ravel())
+        if ids.size == 0 or ids[0] < 0 or ids[-1] >= len(self):
+            raise FmapVprError(f'subset must hold reference indices in 0..{len(self) - 1} '
+                               f'(at least one), got {ids.size} values')
+        return ids
+
+    def _shortlist_candidates(self, q64: np.ndarray, ids: np.ndarray, top_k: int,
+                              threshold: float | None) -> list[PlaceMatch]:
+        """Candidates among the sorted references ``ids``, their similarities exact."""
+        # einsum, not BLAS: a BLAS thread pool beside FAISS's waits on busy cores.
+        sims = np.einsum('ij,j->i', self._rows.take(ids).astype(np.float64), q64)
+        s_min, s_max = float(sims.min()), float(sims.max())
+        order = np.lexsort((ids, -sims))  # best first, the lower index on exact ties
+        out = []
+        for pos in order[:max(1, int(top_k))]:
+            i = int(ids[pos])
+            outside = np.abs(ids - i) > self.window
+            s_out = float(sims[outside].max()) if outside.any() else None
+            quality = ratio_quality(float(sims[pos]), s_out, s_min, s_max, self.obs_threshold)
+            out.append(PlaceMatch(i, float(sims[pos]), quality,
+                                  threshold is not None and quality <= threshold))
+        return out
+
     def match_batch(self, query_descriptors: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Match (M, D) queries; returns best indices (M,) and qualities (M,).
 
-        One matrix product for all queries; each result equals :meth:`match` of that query.
+        One matrix product for all queries (one index search with an approximate index);
+        each result equals :meth:`match` of that query.
         """
+        if self._index is not None:
+            units = self._unit_queries(query_descriptors)
+            best = np.empty(units.shape[0], dtype=np.int64)
+            quality = np.empty(units.shape[0], dtype=np.float64)
+            p = self._index.params
+            for start in range(0, units.shape[0], 256):
+                part = units[start:start + 256]
+                for i, ids in enumerate(self._index.shortlists(part, p.shortlist, p.far)):
+                    top = self._shortlist_candidates(part[i], ids, 1, None)[0]
+                    best[start + i], quality[start + i] = top.reference_index, top.quality
+            return best, quality
         units, sims = self.batch_similarities(query_descriptors)
         return self.match_similarities(units, sims)
 
-    def batch_similarities(self, query_descriptors: ArrayLike
-                            ) -> tuple[np.ndarray, np.ndarray]:
-        """Return unit float64 queries (M, D) and their similarities (M, N), chunked."""
+    def _unit_queries(self, query_descriptors: ArrayLike) -> np.ndarray:
         queries = np.asarray(query_descriptors, dtype=np.float64)
         if queries.ndim != 2 or queries.shape[1] != self.dim:
             raise FmapVprError(f'queries must be (M, {self.dim}), got {queries.shape}')
         check_finite(queries, 'the query descriptors')
-        units = queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True), _EPS)
+        return queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True), _EPS)
+
+    def batch_similarities(self, query_descriptors: ArrayLike
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """Return unit float64 queries (M, D) and their similarities (M, N), chunked."""
+        units = self._unit_queries(query_descriptors)
         sims = np.empty((units.shape[0], len(self)), dtype=np.float32)
         for start in range(0, units.shape[0], 256):
             sims[start:start + 256] = self._similarities(units[start:start + 256])

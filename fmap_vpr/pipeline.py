@@ -6,8 +6,10 @@ same masks and the same matches for the same input.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -15,6 +17,15 @@ from numpy.typing import ArrayLike
 from fmap_vpr.calibration import calibrate
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
+from fmap_vpr.index import (
+    APPROXIMATE,
+    ApproximateIndex,
+    IndexParams,
+    index_key,
+    load_index,
+    resolve_kind,
+    save_index,
+)
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Matcher, PlaceMatch
 from fmap_vpr.pooling import flatten_descriptors
@@ -127,6 +138,49 @@ def matching_database(db: ReferenceDatabase, mask: FeatureMask | None) -> Refere
     return view
 
 
+def build_matcher(db: ReferenceDatabase, kept: ArrayLike | None, window: int,
+                  store: str = 'float32', index: str = 'auto',
+                  index_dir: str | os.PathLike | None = None,
+                  mask_fingerprint: str | None = None, params: IndexParams | None = None,
+                  log: Callable[[str], None] | None = None) -> Matcher:
+    """Return the matcher of ``db``'s maps ``kept`` (None: all) with the index ``index``.
+
+    With ``index_dir`` an approximate index is loaded from there when one was stored for this
+    database, layer and mask (``mask_fingerprint``), else built and stored: its unit
+    references stay on disk as float16 rows (the re-rank reads a few per query), so ``store``
+    applies to the exact scan only. Without ``index_dir`` it is built in memory.
+    """
+    maps = db.num_maps if kept is None else int(np.asarray(kept).size)
+    kind = resolve_kind(index, len(db), maps * 5)
+    if kind not in APPROXIMATE or index_dir is None:
+        return Matcher(flatten_descriptors(db.descriptors, kept), window, store=store,
+                       index=kind, index_params=params)
+    key = index_key(db.fingerprint, mask_fingerprint, db.layer, kind)
+    loaded = None
+    try:
+        loaded = load_index(index_dir, key)
+    except FmapVprError as exc:
+        if log is not None:
+            log(f'rebuilding the index: {exc}')
+    if loaded is not None and (len(loaded[0]), loaded[0].dim) != (len(db), maps * 5):
+        loaded = None
+    if loaded is None:
+        if log is not None:
+            log(f'building the {kind} index of {len(db)} references in {index_dir}')
+        flat = flatten_descriptors(db.descriptors, kept)
+        try:
+            loaded = save_index(index_dir, key, flat, build=lambda rows: ApproximateIndex.build(
+                rows, kind, params, log))
+        except OSError as exc:  # e.g. a read-only folder: this run builds it in memory
+            if log is not None:
+                log(f'cannot store the index in {index_dir} ({exc}): building it in memory')
+            return Matcher(flat, window, store=store, index=kind, index_params=params)
+    elif log is not None:
+        log(f'{kind} index of {len(db)} references loaded from {Path(index_dir) / key}')
+    rows, built = loaded
+    return Matcher(rows, window, index=built, index_params=params)
+
+
 @dataclass
 class Recognition:
     """What :meth:`PlaceRecognizer.recognise_frame` found for one frame.
@@ -150,14 +204,18 @@ class PlaceRecognizer:
 
     def __init__(self, db: ReferenceDatabase, window: int, mask: FeatureMask | None = None,
                  top_k: int = 5, threshold: float = 0.1, store: str = 'float32',
-                 sequence: SequenceParams | None = None) -> None:
+                 sequence: SequenceParams | None = None, index: str = 'auto',
+                 index_dir: str | os.PathLike | None = None,
+                 log: Callable[[str], None] | None = None) -> None:
         """Prepare the matcher for ``db`` with ``mask`` (None = all maps).
 
-        ``store`` is the matcher's reference store (``float32`` or ``float16``).
+        ``store`` is the matcher's reference store (``float32`` or ``float16``); ``index``
+        and ``index_dir`` the search of :func:`build_matcher` (``log`` its messages).
         """
         self.source_db = db
         self.db = db
         self.store = store
+        self.index, self.index_dir, self._log = index, index_dir, log
         self.window = int(window)
         self.top_k = int(top_k)
         self.threshold = float(threshold)
@@ -186,6 +244,11 @@ class PlaceRecognizer:
         return None if not zeroed else (zeroed['layer'], list(zeroed['maps']))
 
     @property
+    def matcher(self) -> Matcher:
+        """Return the matcher in use (its ``index_kind`` says how it searches)."""
+        return self._matcher
+
+    @property
     def sequence(self) -> SequenceMatcher | None:
         """Return the sequence matcher (None for single-frame matching)."""
         return self._sequence
@@ -195,8 +258,9 @@ class PlaceRecognizer:
         view = matching_database(self.source_db, mask)
         kept = (np.arange(view.num_maps) if mask is None or mask.extraction_layer
                 else mask.kept)
-        matcher = Matcher(flatten_descriptors(view.descriptors, kept), self.window,
-                          store=self.store)
+        matcher = build_matcher(view, kept, self.window, self.store, self.index,
+                                self.index_dir, None if mask is None else mask.fingerprint,
+                                log=self._log)
         self.db, self.mask, self._matcher = view, mask, matcher
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(matcher, self.sequence_params)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import time
 
 from fmap_vpr.backbones import get_spec
@@ -37,7 +39,33 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--feml-mask', default=None, metavar='MASK',
                    help='Filter Early, Match Late: describe with the maps this mask removes '
                         'zeroed, at its extraction layer (overrides --backbone/--layer)')
+    add_ray_args(p)
     p.set_defaults(func=run_build_db)
+
+
+def add_ray_args(p: argparse.ArgumentParser) -> None:
+    """Add ``--ray`` and ``--ray-workers`` (describe on a Ray cluster)."""
+    p.add_argument('--ray', default=None, metavar='local|ADDRESS',
+                   help='describe on Ray: local = a local cluster for this run, else the '
+                        'address of a running one (HOST:6379); the database is the same as '
+                        'without --ray')
+    p.add_argument('--ray-workers', type=int, default=None, metavar='N',
+                   help='Ray workers (default: one per CPU of the cluster), each with '
+                        '--threads threads (default 1)')
+
+
+def cluster_extractor(args: argparse.Namespace, zeroed: tuple[str, list[int]] | None = None,
+                      layer: str | None = None) -> contextlib.AbstractContextManager:
+    """Return a context giving the extractor of ``args``: plain, or on Ray with ``--ray``."""
+    if not getattr(args, 'ray', None):
+        return contextlib.nullcontext(make_extractor(args, layer, zeroed))
+    from fmap_vpr.cluster import RayDescriber
+
+    threads = args.threads or 1
+    worker_args = argparse.Namespace(**{k: v for k, v in vars(args).items() if k != 'func'})
+    worker_args.threads = threads
+    return RayDescriber(functools.partial(make_extractor, worker_args, layer, zeroed),
+                        args.ray, args.ray_workers, cpus_per_worker=threads, log=print)
 
 
 def run_build_db(args: argparse.Namespace) -> int:
@@ -57,21 +85,22 @@ def run_build_db(args: argparse.Namespace) -> int:
         args.layer = args.layers[0]
         spec = get_spec(args.backbone)
         layers = list(dict.fromkeys(spec.resolve_layer(layer) for layer in args.layers))
-    extractor = make_extractor(args, zeroed=zeroed)
-    t0 = time.perf_counter()
-    if args.images is not None:
-        db = database_from_images(extractor, args.images, args.positions, layers,
-                                  progress=not args.quiet, cache_dir=args.cache)
-    else:
-        db = describe_bag(extractor, args.bag, args.topic, args.position_topic,
-                          progress=not args.quiet, max_position_gap=args.max_position_gap,
-                          log=print, layers=layers)
-    seconds = time.perf_counter() - t0
+    with cluster_extractor(args, zeroed) as extractor:
+        t0 = time.perf_counter()
+        if args.images is not None:
+            db = database_from_images(extractor, args.images, args.positions, layers,
+                                      progress=not args.quiet, cache_dir=args.cache)
+        else:
+            db = describe_bag(extractor, args.bag, args.topic, args.position_topic,
+                              progress=not args.quiet, max_position_gap=args.max_position_gap,
+                              log=print, layers=layers)
+        seconds = time.perf_counter() - t0
     db.save(args.out)
     where = db.position_frame.describe() if db.has_positions else 'no'
     print(f'wrote {args.out}: {len(db)} references x {db.num_maps} maps '
           f'({db.backbone} {", ".join(db.layers)}, positions: {where}, fingerprint '
           f'{db.fingerprint})')
+    on_ray = f', on Ray {args.ray}' if getattr(args, 'ray', None) else ''
     print(f'described {len(db)} images in {seconds:.2f} s: {len(db) / seconds:.1f} images/s '
-          f'(runtime {extractor.runtime.name}, batch {extractor.batch_size})')
+          f'(runtime {extractor.runtime.name}, batch {extractor.batch_size}{on_ray})')
     return 0

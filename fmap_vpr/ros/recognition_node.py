@@ -45,6 +45,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import image_message_to_rgb
+from fmap_vpr.index import KINDS, index_directory
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import STORES, PlaceMatch
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition
@@ -106,6 +107,11 @@ class RecognitionLogic:
         d('top_k', 5, 'Candidates published per frame', live=True, minimum=1)
         d('reference_store', 'float32', 'How the matcher keeps the references: float32, or '
           'float16 (half the memory)', choices=STORES)
+        d('index', 'auto', 'How a frame finds its place: exact (scan every reference), ivf '
+          '(approximate index, its shortlist re-ranked exactly), auto (exact while the map '
+          'is small, ivf above)', choices=KINDS)
+        d('index_dir', '', 'Folder of the stored indexes (built once per mask, then loaded); '
+          'empty = REFERENCE_DB.index beside the database')
         d('threshold', 0.1, 'Accept a match when quality <= threshold', live=True,
           minimum=0.0)
         d('position_sigma', 10.0, 'place_pose 1-sigma position error (m) of a correct match '
@@ -279,7 +285,9 @@ class RecognitionLogic:
         """Return a recognizer for ``mask``; for FEML, describe the references if needed."""
         p = self.params
         kwargs = dict(mask=mask, top_k=p['top_k'], threshold=p['threshold'],
-                      store=p['reference_store'], sequence=self._sequence_params)
+                      store=p['reference_store'], sequence=self._sequence_params,
+                      index=p['index'], log=self.get_logger().info,
+                      index_dir=p['index_dir'] or index_directory(p['reference_db']))
         try:
             return PlaceRecognizer(self.db, p['window'], **kwargs)
         except DatabaseMismatchError:
@@ -561,7 +569,8 @@ class RecognitionLogic:
                       mask_source=source, reference_db=self.params['reference_db'],
                       database_fingerprint=self.db.fingerprint, backbone=self.db.backbone,
                       layer=active[0].layer if active is not None else self.db.layer,
-                      references=len(self.db), last_error=problem)
+                      references=len(self.db), last_error=problem,
+                      index=active[0].matcher.index_kind if active is not None else '')
         if self._sequence_params is not None:
             values.update(sequence_length=self._sequence_params.length,
                           sequence_frames_used=seq.frames_used if seq else 0,

@@ -1,0 +1,449 @@
+"""Approximate search for large reference maps: a FAISS index over the masked references.
+
+The exact scan of :class:`fmap_vpr.matching.Matcher` reads every stored reference per
+query, so its cost grows with the map (about 0.48 ms per 1000 references of the default
+3360-value descriptor in float16 here). Above :data:`AUTO_EXACT_MAX_VALUES` stored values the
+matcher's ``index='auto'`` uses an approximate index instead:
+
+1. the unit references are projected onto the ``projection_dim`` leading eigenvectors of
+   their second-moment matrix (uncentred PCA: inner products, not distances to a mean, are
+   what the projection keeps);
+2. a FAISS inverted file (``IVF``, inner-product metric) over the projected rows, stored as
+   8-bit scalars (``ivf``: 128 bytes per reference), searched in ``probes`` of its lists;
+3. the ``shortlist`` best of that search, and the ``far`` least similar (the search of the
+   negated query: the lowest similarity normalises the scores), are re-ranked exactly from
+   the stored rows, so the best place, its similarity and the quality ratio (best vs the best
+   outside the window) are the method's whenever the exact best is in the shortlist.
+
+The rows of the re-rank live in memory (:class:`ArrayRows`) or, for large maps, in a
+``.npy`` file read with ``pread`` (:class:`FileRows`): only the few rows a query needs are
+read, and the operating system's file cache (not the process) holds the rest.
+
+:func:`save_index` / :func:`load_index` keep an index beside its reference database,
+under a key made of the database's and the mask's fingerprints, so a node does not build it
+again at start-up unless the mask changed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from fmap_vpr.errors import FmapVprError
+from fmap_vpr.fileio import fsync_path, replace_directory
+
+#: Index kinds a matcher accepts; ``auto`` picks ``exact`` or ``ivf`` by the map's size.
+KINDS = ('auto', 'exact', 'ivf')
+#: The approximate kinds (FAISS factory strings in :func:`_factory`).
+APPROXIMATE = ('ivf',)
+#: ``auto`` scans exactly up to this many stored values (N x D): 20,000 places of the default
+#: 3360-value descriptor, about 10 ms of a 33 ms camera frame here.
+AUTO_EXACT_MAX_VALUES = 20_000 * 3360
+#: Rows per block when references are normalised, projected or written.
+_BLOCK = 16384
+_EPS = 1e-12
+#: Format of a stored index (``meta.json``).
+INDEX_FORMAT = 1
+
+
+def resolve_kind(kind: str, num_references: int, dim: int) -> str:
+    """Return the index kind ``kind`` means for ``num_references`` x ``dim`` references."""
+    if kind not in KINDS:
+        raise FmapVprError(f'index must be one of {", ".join(KINDS)}, got {kind!r}')
+    if kind != 'auto':
+        return kind
+    return 'exact' if num_references * dim <= AUTO_EXACT_MAX_VALUES else 'ivf'
+
+
+@dataclass(frozen=True)
+class IndexParams:
+    """Settings of an approximate index (defaults measured in ``make bench``, section scale).
+
+    ``lists`` 0 means about ``sqrt(N)`` lists, at most one per 39 training rows (FAISS's
+    minimum for a stable k-means); ``probes`` 0 means a third of the lists (at least 32).
+    Queries of another season lie far from their references' lists (Nordland winter against
+    summer plus blends, 100k references: the exact best is in the 8 nearest of 256 lists for
+    59% of the queries, in the 64 nearest for 99%), so a large share of the lists is
+    searched: the projected 8-bit codes are small enough for that. ``far_probes`` is the
+    search of the least similar references (their similarity only normalises the scores).
+    ``shortlist`` is raised to ``2 window + 32`` by
+    the matcher, so that a reference outside the best's window is always re-ranked.
+    """
+
+    projection_dim: int = 128
+    lists: int = 0
+    probes: int = 0
+    shortlist: int = 64
+    far: int = 16
+    far_probes: int = 8
+    train_size: int = 40000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        """Check the values."""
+        for name in ('projection_dim', 'shortlist', 'far', 'far_probes', 'train_size'):
+            if getattr(self, name) < 1:
+                raise FmapVprError(f'index {name} must be >= 1, got {getattr(self, name)}')
+        for name in ('lists', 'probes'):
+            if getattr(self, name) < 0:
+                raise FmapVprError(f'index {name} must be >= 0, got {getattr(self, name)}')
+
+    def lists_for(self, n: int) -> int:
+        """Return the number of IVF lists for ``n`` references."""
+        most = max(1, min(n, self.train_size) // 39)
+        return int(max(1, min(self.lists or round(math.sqrt(n)), most)))
+
+    def probes_for(self, lists: int) -> int:
+        """Return the number of lists a query searches."""
+        return int(max(1, min(lists, self.probes or max(math.ceil(lists / 3), 32))))
+
+
+# ------------------------------------------------------------------------------ rows
+class ArrayRows:
+    """Unit references held in memory: an (N, D) float32 or float16 array."""
+
+    def __init__(self, units: np.ndarray) -> None:
+        """Wrap ``units`` (already unit norm)."""
+        self.units = units
+
+    def __len__(self) -> int:
+        """Return N."""
+        return int(self.units.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """Return D."""
+        return int(self.units.shape[1])
+
+    @property
+    def nbytes(self) -> int:
+        """Return the bytes held in memory."""
+        return int(self.units.nbytes)
+
+    def take(self, ids: np.ndarray) -> np.ndarray:
+        """Return rows ``ids`` (sorted or not) in the stored dtype."""
+        return self.units[ids]
+
+    def blocks(self, size: int = _BLOCK) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(start, rows)`` blocks in order."""
+        for start in range(0, len(self), size):
+            yield start, self.units[start:start + size]
+
+
+class FileRows:
+    """Unit references in a ``.npy`` file, read row by row with ``pread``.
+
+    Not memory-mapped: a re-rank reads a few hundred rows, which the operating system caches,
+    and they never count in the process's resident memory.
+    """
+
+    def __init__(self, path: str | os.PathLike, limit: int | None = None) -> None:
+        """Open ``path`` (a 2-D C-order .npy file); ``limit``: only its first rows."""
+        self.path = Path(path)
+        try:
+            with open(self.path, 'rb') as f:
+                version = np.lib.format.read_magic(f)
+                read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0)
+                shape, fortran, dtype = read(f)
+                offset = f.tell()
+        except (OSError, ValueError) as exc:
+            raise FmapVprError(f'{self.path} is not a reference rows file: {exc}') from None
+        if len(shape) != 2 or fortran:
+            raise FmapVprError(f'{self.path}: rows must be a 2-D C-order array, got {shape}')
+        if limit is not None:
+            shape = (min(int(limit), shape[0]), shape[1])
+        self.shape, self.dtype, self.offset = tuple(shape), np.dtype(dtype), offset
+        self.row_bytes = self.shape[1] * self.dtype.itemsize
+        self._fd = os.open(self.path, os.O_RDONLY)
+
+    def __del__(self) -> None:
+        """Close the file."""
+        with contextlib.suppress(Exception):
+            os.close(self._fd)
+
+    def __len__(self) -> int:
+        """Return N."""
+        return int(self.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """Return D."""
+        return int(self.shape[1])
+
+    @property
+    def nbytes(self) -> int:
+        """Return the bytes held in memory (none: the rows stay in the file)."""
+        return 0
+
+    @property
+    def file_bytes(self) -> int:
+        """Return the size of the rows on disk."""
+        return len(self) * self.row_bytes
+
+    def take(self, ids: np.ndarray) -> np.ndarray:
+        """Return rows ``ids``; runs of consecutive rows are read in one call."""
+        ids = np.asarray(ids, dtype=np.int64)
+        out = np.empty((ids.size, self.dim), dtype=self.dtype)
+        if ids.size == 0:
+            return out
+        order = np.argsort(ids, kind='stable')
+        sorted_ids = ids[order]
+        breaks = np.flatnonzero(np.diff(sorted_ids) != 1) + 1
+        buf = np.empty((ids.size, self.dim), dtype=self.dtype)
+        view = memoryview(buf.reshape(-1).view(np.uint8))
+        for lo, hi in zip(np.r_[0, breaks], np.r_[breaks, ids.size], strict=True):
+            first = int(sorted_ids[lo])
+            want = (hi - lo) * self.row_bytes
+            got = os.preadv(self._fd, [view[lo * self.row_bytes:hi * self.row_bytes]],
+                            self.offset + first * self.row_bytes)
+            if got != want:
+                raise FmapVprError(f'{self.path}: short read at row {first}')
+        out[order] = buf
+        return out
+
+    def blocks(self, size: int = _BLOCK) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(start, rows)`` blocks in order."""
+        for start in range(0, len(self), size):
+            yield start, self.take(np.arange(start, min(start + size, len(self))))
+
+
+def unit_rows(references: np.ndarray, store: str = 'float32',
+              path: str | os.PathLike | None = None) -> ArrayRows | FileRows:
+    """Return the unit-norm rows of ``references`` (N, D), in memory or written to ``path``.
+
+    Normalised block by block (norms accumulated in float64), so ``references`` may be a
+    memory-mapped array larger than the memory. With ``path`` the rows go to a ``.npy`` file
+    (written in place; callers write into a temporary directory).
+    """
+    refs = references
+    if refs.ndim != 2 or refs.shape[0] < 1:
+        raise FmapVprError(f'reference descriptors must be (N, D) with N >= 1, got {refs.shape}')
+    n, d = refs.shape
+    out = (np.empty((n, d), dtype=store) if path is None else
+           np.lib.format.open_memmap(path, mode='w+', dtype=store, shape=(n, d)))
+    for start in range(0, n, _BLOCK):
+        block = np.asarray(refs[start:start + _BLOCK], dtype=np.float32)
+        if not np.isfinite(block).all():
+            raise FmapVprError('the reference descriptors hold NaN/inf values (a broken '
+                               'network, weights or input): refusing to match them')
+        norms = np.sqrt(np.einsum('ij,ij->i', block, block, dtype=np.float64))
+        out[start:start + _BLOCK] = block * (1.0 / np.maximum(norms, _EPS)).astype(
+            np.float32)[:, None]
+    if path is None:
+        return ArrayRows(out)
+    out.flush()
+    del out
+    return FileRows(path)
+
+
+# ------------------------------------------------------------------------------ index
+def _faiss():  # noqa: ANN202 - the module, imported on first use (about 0.3 s)
+    try:
+        import faiss
+    except ImportError as exc:  # pragma: no cover - faiss-cpu is a pinned dependency
+        raise FmapVprError(f'approximate indexes need faiss-cpu ({exc})') from None
+    return faiss
+
+
+def set_threads(count: int) -> None:
+    """Let FAISS use ``count`` threads (0: all cores)."""
+    faiss = _faiss()
+    faiss.omp_set_num_threads(int(count) if count > 0 else os.cpu_count() or 1)
+
+
+def _factory(kind: str, lists: int) -> str:
+    if kind == 'ivf':
+        return f'IVF{lists},SQ8'
+    raise FmapVprError(f'{kind!r} is not an approximate index kind ({", ".join(APPROXIMATE)})')
+
+
+def leading_directions(sample: np.ndarray, dim: int, seed: int = 0) -> np.ndarray:
+    """Return (D, dim) orthonormal leading eigenvectors of ``sample``'s second moment.
+
+    Uncentred: projected inner products approximate the full ones best in the mean square.
+    Randomised subspace iteration (Halko et al. 2011): a few products with the D x D
+    moment instead of its full eigendecomposition (10 s instead of 51 s at D = 3360 here).
+    """
+    x = np.asarray(sample, dtype=np.float32)
+    moment = (x.T @ x).astype(np.float64) / max(1, x.shape[0])
+    rng = np.random.default_rng(seed)
+    basis = np.linalg.qr(moment @ rng.standard_normal((moment.shape[0], dim + 32)))[0]
+    for _ in range(4):
+        basis = np.linalg.qr(moment @ basis)[0]
+    _, vectors = np.linalg.eigh(basis.T @ moment @ basis)
+    return np.ascontiguousarray((basis @ vectors[:, ::-1])[:, :dim], dtype=np.float32)
+
+
+class ApproximateIndex:
+    """A projection and a FAISS IVF index over unit references (see the module docstring)."""
+
+    def __init__(self, kind: str, params: IndexParams, projection: np.ndarray | None,
+                 index: object, num_references: int, dim: int, build_seconds: float = 0.0
+                 ) -> None:
+        """Wrap built parts (use :meth:`build` or :func:`load_index`)."""
+        self.kind, self.params, self.projection, self.index = kind, params, projection, index
+        self.num_references, self.dim = int(num_references), int(dim)
+        self.build_seconds = float(build_seconds)
+        self.index.nprobe = params.probes_for(self.index.nlist)
+        self._far = _faiss().SearchParametersIVF(nprobe=min(params.far_probes, self.index.nlist))
+
+    @classmethod
+    def build(cls, rows: ArrayRows | FileRows, kind: str = 'ivf',
+              params: IndexParams | None = None,
+              log: Callable[[str], None] | None = None) -> ApproximateIndex:
+        """Train and fill the index over ``rows`` (unit references)."""
+        faiss = _faiss()
+        params = params or IndexParams()
+        t0 = time.perf_counter()
+        n, d = len(rows), rows.dim
+        rng = np.random.default_rng(params.seed)
+        take = min(n, params.train_size)
+        sample_ids = np.sort(rng.choice(n, take, replace=False)) if take < n else np.arange(n)
+        sample = np.asarray(rows.take(sample_ids), dtype=np.float32)
+        projection = (leading_directions(sample[:20000], params.projection_dim, params.seed)
+                      if params.projection_dim < d else None)
+        pdim = d if projection is None else projection.shape[1]
+        lists = params.lists_for(n)
+        index = faiss.index_factory(pdim, _factory(kind, lists),
+                                    faiss.METRIC_INNER_PRODUCT)
+        index.cp.seed = params.seed
+        index.train(sample if projection is None else sample @ projection)
+        del sample
+        for start, block in rows.blocks():
+            block = np.asarray(block, dtype=np.float32)
+            index.add(block if projection is None else block @ projection)
+            if log is not None and (start // _BLOCK) % 16 == 15:
+                log(f'index {kind}: {start + block.shape[0]}/{n} references added')
+        return cls(kind, params, projection, index, n, d, time.perf_counter() - t0)
+
+    @property
+    def nbytes(self) -> int:
+        """Return the bytes of the index (codes, lists, projection)."""
+        faiss = _faiss()
+        size = int(faiss.serialize_index(self.index).size)
+        return size + (0 if self.projection is None else int(self.projection.nbytes))
+
+    def with_params(self, params: IndexParams) -> ApproximateIndex:
+        """Return this index searched with ``params`` (probes, shortlist, far)."""
+        return ApproximateIndex(self.kind, params, self.projection, self.index,
+                                self.num_references, self.dim, self.build_seconds)
+
+    def _project(self, units: np.ndarray) -> np.ndarray:
+        q = np.ascontiguousarray(units, dtype=np.float32)
+        if self.projection is None:
+            return q
+        if q.shape[0] <= 8:  # einsum, not BLAS: its thread pool waits on busy cores
+            return np.ascontiguousarray(np.einsum('md,dp->mp', q, self.projection))
+        return np.ascontiguousarray(q @ self.projection)
+
+    def search(self, units: np.ndarray, k: int) -> np.ndarray:
+        """Return (M, k) reference ids most similar to unit queries (M, D); -1 = none."""
+        k = max(1, min(int(k), self.num_references))
+        return self.index.search(self._project(units), k)[1]
+
+    def shortlists(self, units: np.ndarray, near: int, far: int) -> list[np.ndarray]:
+        """Per query: sorted unique ids of the ``near`` most and ``far`` least similar."""
+        projected = self._project(units)
+        k = max(1, min(int(near), self.num_references))
+        ids = self.index.search(projected, k)[1]
+        lows = self.index.search(-projected, max(1, min(int(far), self.num_references)),
+                                 params=self._far)[1]
+        out = []
+        for a, b in zip(ids, lows, strict=True):
+            both = np.concatenate([a, b])
+            out.append(np.unique(both[both >= 0]))
+        return out
+
+    def meta(self) -> dict:
+        """Return what :func:`save_index` records about the index."""
+        return {'kind': self.kind, 'params': asdict(self.params),
+                'num_references': self.num_references, 'dim': self.dim,
+                'build_seconds': self.build_seconds}
+
+
+# ------------------------------------------------------------------------------ storage
+def index_directory(database_path: str | os.PathLike) -> Path:
+    """Return the folder of the indexes kept beside a database file (``DB.index``)."""
+    return Path(f'{database_path}.index')
+
+
+def index_key(database_fingerprint: str, mask_fingerprint: str | None, layer: str,
+              kind: str) -> str:
+    """Return the name of a stored index: database, mask (``all``), layer and kind."""
+    safe = ''.join(c if c.isalnum() or c in '-_' else '_' for c in layer)
+    return f'{database_fingerprint}-{mask_fingerprint or "all"}-{safe}-{kind}'
+
+
+def save_index(folder: str | os.PathLike, key: str, rows: np.ndarray,
+               index: ApproximateIndex | None = None, extra: dict | None = None,
+               build: Callable[[FileRows], ApproximateIndex] | None = None
+               ) -> tuple[FileRows, ApproximateIndex]:
+    """Write unit ``rows`` and the index as ``folder/key/`` atomically; return them loaded.
+
+    Either ``index`` (built) or ``build`` (called with the written rows, so a large map is
+    normalised once, on disk). Nothing partial is ever left under ``key``: the files are
+    written in a temporary folder beside it and renamed.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f'.{key}.', dir=folder))
+    try:
+        stored = unit_rows(rows, 'float16', tmp / 'rows.npy')
+        built = index if index is not None else build(stored)
+        faiss = _faiss()
+        faiss.write_index(built.index, str(tmp / 'index.faiss'))
+        if built.projection is not None:
+            np.save(tmp / 'projection.npy', built.projection)
+        meta = {'format': INDEX_FORMAT, **built.meta(), **(extra or {})}
+        (tmp / 'meta.json').write_text(json.dumps(meta, indent=1), encoding='utf-8')
+        for name in os.listdir(tmp):
+            fsync_path(tmp / name)
+        del stored
+        replace_directory(tmp, folder / key, folder)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(folder / '.replaced', ignore_errors=True)
+    loaded = load_index(folder, key)
+    assert loaded is not None
+    return loaded
+
+
+def load_index(folder: str | os.PathLike, key: str, mmap: bool = True
+               ) -> tuple[FileRows, ApproximateIndex] | None:
+    """Return the rows and index stored as ``folder/key`` (None when there is none).
+
+    With ``mmap`` the FAISS codes are memory-mapped (read on demand) instead of read.
+    """
+    path = Path(folder) / key
+    if not (path / 'meta.json').is_file():
+        return None
+    try:
+        meta = json.loads((path / 'meta.json').read_text(encoding='utf-8'))
+        if meta.get('format') != INDEX_FORMAT:
+            raise FmapVprError(f'unsupported index format {meta.get("format")!r}')
+        faiss = _faiss()
+        flags = faiss.IO_FLAG_MMAP if mmap else 0
+        index = faiss.read_index(str(path / 'index.faiss'), flags)
+        projection = (np.load(path / 'projection.npy')
+                      if (path / 'projection.npy').is_file() else None)
+        rows = FileRows(path / 'rows.npy')
+        params = replace(IndexParams(), **meta['params'])
+    except (OSError, ValueError, KeyError, RuntimeError, TypeError) as exc:
+        raise FmapVprError(f'{path} is not a usable index: {exc}') from None
+    if len(rows) != meta['num_references'] or rows.dim != meta['dim']:
+        raise FmapVprError(f'{path}: rows {rows.shape} do not fit the index '
+                           f'({meta["num_references"]}, {meta["dim"]})')
+    return rows, ApproximateIndex(meta['kind'], params, projection, index,
+                                  meta['num_references'], meta['dim'],
+                                  meta.get('build_seconds', 0.0))

@@ -1,0 +1,217 @@
+"""The approximate index: agreement with the exact scan on real Nordland descriptors.
+
+The map is small (400 real summer places, then blends of them: 4000 references) so the
+suite stays fast; the figures at 100k .. 1M references come from ``make bench`` (scale).
+The exact scan (``index='exact'``) and the plain per-call ``match`` are the independent
+references.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks.scale import write_references
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.errors import FmapVprError
+from fmap_vpr.images import list_images
+from fmap_vpr.index import (
+    AUTO_EXACT_MAX_VALUES,
+    ApproximateIndex,
+    ArrayRows,
+    FileRows,
+    IndexParams,
+    index_key,
+    load_index,
+    resolve_kind,
+    save_index,
+)
+from fmap_vpr.mask import FeatureMask
+from fmap_vpr.matching import Matcher, match
+from fmap_vpr.pipeline import PlaceRecognizer, build_matcher
+from fmap_vpr.pooling import flatten_descriptors
+
+REAL = 400
+REFERENCES = 4000
+WINDOW = 10
+#: Every list searched, for the least similar references too: the shortlist is then the
+#: best of all references by the approximate score, and the re-rank must give the exact result.
+ALL_LISTS = IndexParams(projection_dim=64, probes=10_000, far_probes=10_000)
+
+
+@pytest.fixture(scope='module')
+def nordland(shared_datasets, extractor, tmp_path_factory):
+    """(references (4000, D) unit float16 with 400 real summer first, winter queries (40, D)."""
+    root = shared_datasets / 'nordland_tiny'
+    if not root.is_dir():
+        pytest.skip(f'no {root}')
+    summer = list_images(root / 'summer')[:REAL]
+    winter = list_images(root / 'winter')[:REAL:10]
+    from fmap_vpr.describe import describe_paths
+
+    base = tmp_path_factory.mktemp('nordland_index')
+    ref = flatten_descriptors(describe_paths(extractor, summer, progress=False))
+    qry = flatten_descriptors(describe_paths(extractor, winter, progress=False))
+    path = write_references(ref, REFERENCES, base / 'refs.npy')
+    return np.load(path), qry
+
+
+@pytest.fixture(scope='module')
+def exact(nordland):
+    refs, queries = nordland
+    return Matcher(refs, WINDOW, index='exact')
+
+
+@pytest.fixture(scope='module')
+def full_probe(nordland):
+    refs, _ = nordland
+    return Matcher(refs, WINDOW, index='ivf', index_params=ALL_LISTS)
+
+
+def test_auto_picks_exact_for_small_maps_and_ivf_above():
+    assert resolve_kind('auto', 20_000, 3360) == 'exact'
+    assert resolve_kind('auto', AUTO_EXACT_MAX_VALUES // 3360 + 1, 3360) == 'ivf'
+    assert resolve_kind('ivf', 10, 10) == 'ivf'
+    with pytest.raises(FmapVprError, match='index must be one of'):
+        resolve_kind('hnsw', 10, 10)
+
+
+def test_small_map_auto_is_the_exact_scan(nordland):
+    refs, queries = nordland
+    m = Matcher(refs, WINDOW)
+    assert m.index_kind == 'exact' and m.index is None
+
+
+def test_all_lists_searched_gives_the_exact_result(nordland, exact, full_probe):
+    _, queries = nordland
+    assert full_probe.index_kind == 'ivf'
+    for q in queries:
+        b_exact, q_exact = exact.match(q)
+        b_index, q_index = full_probe.match(q)
+        assert b_index == b_exact
+        assert q_index == pytest.approx(q_exact, abs=1e-9)
+
+
+def test_candidates_are_the_exact_top_k(nordland, exact, full_probe):
+    _, queries = nordland
+    for q in queries[:10]:
+        a = exact.candidates(q, 5, threshold=0.5)
+        b = full_probe.candidates(q, 5, threshold=0.5)
+        assert [c.reference_index for c in b] == [c.reference_index for c in a]
+        assert [c.similarity for c in b] == pytest.approx([c.similarity for c in a], abs=1e-6)
+        assert [c.quality for c in b] == pytest.approx([c.quality for c in a], abs=1e-9)
+        assert [c.accepted for c in b] == [c.accepted for c in a]
+
+
+def test_default_index_agrees_with_exact_on_most_queries(nordland, exact):
+    refs, queries = nordland
+    m = Matcher(refs, WINDOW, index='ivf')
+    best_exact, _ = exact.match_batch(queries)
+    best, quality = m.match_batch(queries)
+    assert (best == best_exact).mean() >= 0.95
+    # The batch path is the single-query path.
+    for q, b, quality_b in zip(queries[:5], best, quality, strict=False):
+        assert m.match(q) == (b, pytest.approx(quality_b, abs=1e-9))
+
+
+def test_subset_matches_as_if_the_map_held_only_those_references(nordland, exact,
+                                                                 full_probe):
+    refs, queries = nordland
+    lo, hi = 100, 900
+    for q in queries[:8]:
+        best, quality = match(q, refs[lo:hi].astype(np.float64), WINDOW)
+        for m in (exact, full_probe):
+            got = m.match(q, subset=np.arange(lo, hi))
+            assert got[0] == best + lo
+            # The matcher's references are float32: the ratio of logs keeps ~4 digits.
+            assert got[1] == pytest.approx(quality, rel=1e-3)
+            assert m.candidates(q, 3, subset=np.arange(lo, hi))[0].reference_index == best + lo
+        assert exact.match(q, subset=np.arange(lo, hi)) == pytest.approx(
+            full_probe.match(q, subset=np.arange(lo, hi)), abs=1e-9)
+    with pytest.raises(FmapVprError, match='subset'):
+        exact.match(queries[0], subset=[len(refs)])
+
+
+def test_similarities_stay_exact_with_an_index(nordland, exact, full_probe):
+    _, queries = nordland
+    np.testing.assert_allclose(full_probe.similarities(queries[0]),
+                               exact.similarities(queries[0]), atol=1e-6)
+
+
+def test_file_rows_read_the_rows_in_any_order(tmp_path, nordland):
+    refs, _ = nordland
+    np.save(tmp_path / 'rows.npy', refs)
+    rows = FileRows(tmp_path / 'rows.npy')
+    ids = np.array([5, 3, 4, 3999, 0, 1, 2, 5])
+    np.testing.assert_array_equal(rows.take(ids), refs[ids])
+    assert (len(rows), rows.dim, rows.nbytes) == (refs.shape[0], refs.shape[1], 0)
+    assert len(FileRows(tmp_path / 'rows.npy', limit=10)) == 10
+    (tmp_path / 'bad.npy').write_bytes(b'not an array')
+    with pytest.raises(FmapVprError, match='not a reference rows file'):
+        FileRows(tmp_path / 'bad.npy')
+
+
+def test_stored_index_loads_with_the_same_results(tmp_path, nordland, full_probe):
+    refs, queries = nordland
+    rows, index = save_index(tmp_path, 'k', refs, full_probe.index)
+    loaded = load_index(tmp_path, 'k')
+    assert loaded is not None
+    m = Matcher(loaded[0], WINDOW, index=loaded[1])
+    assert m.nbytes == 0  # the rows stay in the file
+    # Stored as float16 rows: what a float16 matcher over the same index gives.
+    same = Matcher(refs, WINDOW, store='float16', index=full_probe.index)
+    for q in queries[:10]:
+        assert m.match(q) == pytest.approx(same.match(q), abs=1e-9)
+    assert load_index(tmp_path, 'other') is None
+    meta = json.loads((tmp_path / 'k' / 'meta.json').read_text())
+    assert meta['num_references'] == len(refs) and meta['kind'] == 'ivf'
+
+
+def test_a_failed_build_leaves_nothing(tmp_path, nordland):
+    refs, _ = nordland
+
+    def fail(rows):
+        raise RuntimeError('worker died')
+
+    with pytest.raises(RuntimeError):
+        save_index(tmp_path, 'k', refs, build=fail)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_recognizer_stores_the_index_once_per_mask(tmp_path, nordland, monkeypatch):
+    refs, queries = nordland
+    pooled = refs.astype(np.float32).reshape(len(refs), -1, 5)
+    db = ReferenceDatabase(pooled, {'backbone': 'b', 'layer': 'l'})
+    mask = FeatureMask('b', 'l', pooled.shape[1], np.arange(0, pooled.shape[1], 2))
+    folder = tmp_path / 'db.npz.index'
+    first = PlaceRecognizer(db, WINDOW, index='ivf', index_dir=folder)
+    assert first.matcher.index_kind == 'ivf'
+    assert (folder / index_key(db.fingerprint, None, 'l', 'ivf') / 'meta.json').is_file()
+    built = []
+    real_build = ApproximateIndex.build
+    monkeypatch.setattr(ApproximateIndex, 'build', classmethod(
+        lambda cls, *a, **k: built.append(1) or real_build(*a, **k)))
+    again = PlaceRecognizer(db, WINDOW, index='ivf', index_dir=folder)
+    assert built == []  # loaded, not rebuilt
+    q = queries[0].astype(np.float32).reshape(-1, 5)
+    assert again.match(q) == first.match(q)
+    again.set_mask(mask)  # a new mask: a new index, stored under its fingerprint
+    assert built == [1]
+    assert (folder / index_key(db.fingerprint, mask.fingerprint, 'l', 'ivf')).is_dir()
+    assert (again.matcher.index_kind, len(again.matcher), again.matcher.dim) == (
+        'ivf', len(db), mask.kept.size * 5)
+    exact = build_matcher(db, mask.kept, WINDOW, index='exact')
+    assert exact.index_kind == 'exact'
+    best, _ = again.match(q)
+    assert best in [c.reference_index for c in exact.candidates(
+        flatten_descriptors(q, mask.kept), 20)]
+
+
+def test_index_over_rows_in_memory_matches_rows_on_disk(tmp_path, nordland):
+    refs, queries = nordland
+    params = IndexParams(projection_dim=32)
+    a = ApproximateIndex.build(ArrayRows(refs), 'ivf', params)
+    np.save(tmp_path / 'rows.npy', refs)
+    b = ApproximateIndex.build(FileRows(tmp_path / 'rows.npy'), 'ivf', params)
+    unit = queries[:5] / np.linalg.norm(queries[:5], axis=1, keepdims=True)
+    np.testing.assert_array_equal(a.search(unit, 10), b.search(unit, 10))

@@ -2,8 +2,9 @@
 
 References: the 3576 real Nordland summer descriptors of the default network (all maps, 3360
 values) first, then references made from them: each a blend ``w s_i + (1 - w) s_j`` of two
-random summer places (``w`` uniform in 0.2..0.8) times per-value log-normal noise (sigma
-0.25), so that no two are alike and none is a copy of a real one. Queries: 100 real winter
+random summer places (``w`` uniform in 0.2..0.8) times a row of per-value log-normal noise
+(sigma 0.25, one of 8192 drawn rows), so that no two are alike and none is a copy of a real
+one. Queries: 100 real winter
 frames spread over the route. The unit float16 references are written once, as a .npy file
 under the work folder (never the repository), and each size is a prefix of it; the file is
 removed at the end.
@@ -58,10 +59,16 @@ def nordland(cache_dir: str | Path, backbone: str = DEFAULT_BACKBONE) -> tuple[n
 
 
 def write_references(real: np.ndarray, n: int, path: str | Path, seed: int = 0,
-                     block: int = 8192) -> Path:
-    """Write ``n`` unit float16 references (``real`` first, then blends) to ``path`` (.npy)."""
+                     block: int = 8192, noise_rows: int = 8192) -> Path:
+    """Write ``n`` unit float16 references (``real`` first, then blends) to ``path`` (.npy).
+
+    Blend ``k`` is ``(w s_i + (1 - w) s_j) * e_k`` with ``e_k`` one of ``noise_rows`` drawn
+    log-normal rows (sigma 0.25): drawing 3.4e9 fresh values for a million references
+    would take minutes, and the (i, j, w, e) quadruples are distinct anyway.
+    """
     rng = np.random.default_rng(seed)
     real = np.asarray(real, dtype=np.float32)
+    noise = np.exp(0.25 * rng.standard_normal((noise_rows, real.shape[1]), dtype=np.float32))
     out = np.lib.format.open_memmap(path, mode='w+', dtype=np.float16,
                                     shape=(n, real.shape[1]))
     for start in range(0, n, block):
@@ -74,9 +81,8 @@ def write_references(real: np.ndarray, n: int, path: str | Path, seed: int = 0,
         if m:
             i, j = rng.integers(0, real.shape[0], (2, m))
             w = rng.uniform(0.2, 0.8, (m, 1)).astype(np.float32)
-            mixed = w * real[i] + (1 - w) * real[j]
-            noise = rng.standard_normal(mixed.shape, dtype=np.float32)
-            rows[real_part:] = mixed * np.exp(0.25 * noise)
+            e = noise[rng.integers(0, noise_rows, m)]
+            rows[real_part:] = (w * real[i] + (1 - w) * real[j]) * e
         rows /= np.maximum(np.linalg.norm(rows, axis=1, keepdims=True), 1e-12)
         out[start:stop] = rows
     out.flush()

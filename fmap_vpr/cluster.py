@@ -11,12 +11,14 @@ again (``max_restarts`` / ``max_task_retries``); a batch that still fails raises
 caller writes nothing (databases are written only whole, atomically).
 
 ``address`` is ``'local'`` (a Ray cluster of ``workers`` CPUs started for the run and
-stopped after it) or the address of a running cluster (``ray start --head`` on one machine,
+stopped after it; a process already connected to Ray uses that one) or the address of a
+running cluster (``ray start --head`` on one machine,
 ``ray start --address HEAD:6379`` on the others; docs/cluster.md).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -80,7 +82,13 @@ class RayDescriber:
                 ray.init(address=address, logging_level='warning', log_to_driver=False)
             self._started = True
         self._extractor = factory()
-        count = workers or max(1, int(ray.cluster_resources().get('CPU', 1) // cpus_per_worker))
+        free = ray.available_resources().get('CPU', 0.0)
+        count = workers or max(1, int(free // cpus_per_worker))
+        if count * cpus_per_worker > free:  # the workers would wait for CPUs for ever
+            self.workers = []
+            self.close()
+            raise FmapVprError(f'the Ray cluster has {free:g} free CPUs, {count} workers of '
+                               f'{cpus_per_worker:g} CPUs need {count * cpus_per_worker:g}')
         actor = ray.remote(num_cpus=cpus_per_worker, max_restarts=RETRIES,
                            max_task_retries=RETRIES)(_Worker)
         self.workers = [actor.remote(factory) for _ in range(count)]
@@ -165,7 +173,9 @@ class RayDescriber:
             while pending:
                 yield ray.get(pending.popleft())
         except ray.exceptions.RayError as exc:
-            raise FmapVprError(f'a Ray worker failed {RETRIES + 1} times: {exc}') from None
-        finally:
+            raise FmapVprError(f'a Ray worker could not describe a batch (a lost worker is '
+                               f'retried {RETRIES} times): {exc}') from None
+        finally:  # a failed or abandoned run: drop the batches still queued
             for ref in pending:
-                ray.cancel(ref, force=True)
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref)

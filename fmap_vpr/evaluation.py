@@ -17,6 +17,7 @@ from numpy.typing import ArrayLike
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.groundtruth import GroundTruth
+from fmap_vpr.index import resolve_kind
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Matcher, topk_rows
 from fmap_vpr.metrics import PRCurve, pr_curve, standard_figures, summarise
@@ -74,7 +75,7 @@ class EvaluationResult:
 def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: ArrayLike,
                   kept: ArrayLike | None, window: int,
                   soft_rows: ArrayLike | None = None, sequence: SequenceParams | None = None,
-                  stamps: ArrayLike | None = None) -> RunScores:
+                  stamps: ArrayLike | None = None, index: str = 'exact') -> RunScores:
     """Match every query with maps ``kept`` and return the matches and the figures.
 
     ``gt_rows`` (M, N) is the hard ground truth of the queries, ``soft_rows`` the soft one
@@ -86,15 +87,24 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     standard metrics use S = -(sequence scores), references x queries (higher = more
     similar; ends without a valid line get the lowest finite value). ``match_ms`` then
     includes the single-frame similarities.
+
+    ``index`` is the matcher's search (:class:`~fmap_vpr.matching.Matcher`): with an
+    approximate one the best references and qualities are the index's (single frames); the
+    standard metrics and the top-k still come from the exact similarity matrix.
     """
-    matcher = Matcher(flatten_descriptors(ref_pooled, kept), window)
+    matcher = Matcher(flatten_descriptors(ref_pooled, kept), window, index=index)
     queries = flatten_descriptors(query_pooled, kept)
     run = None
     t0 = time.perf_counter()
     if sequence is None:
-        units, sims = matcher.batch_similarities(queries)
-        best, quality = matcher.match_similarities(units, sims)
-        match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
+        if matcher.index is not None:
+            best, quality = matcher.match_batch(queries)
+            match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
+            sims = matcher.batch_similarities(queries)[1]
+        else:
+            units, sims = matcher.batch_similarities(queries)
+            best, quality = matcher.match_similarities(units, sims)
+            match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
         topk = topk_rows(sims, 10)
         similarity = sims.T
     else:
@@ -158,7 +168,8 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
                          vote_fraction: float = 0.66, pair_tolerance: float | None = None,
                          soft_gt: GroundTruth | None = None, allow_overlap: bool = False,
                          mask: FeatureMask | None = None,
-                         sequence: SequenceParams | None = None) -> EvaluationResult:
+                         sequence: SequenceParams | None = None,
+                         index: str = 'exact') -> EvaluationResult:
     """Calibrate on ``calibration_indices`` queries, evaluate baseline vs filtered on the rest.
 
     ``query_pooled`` (Q, C, 5); ``gt`` has shape (Q, len(db)); ``calibration_references``
@@ -170,7 +181,8 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
     :func:`fmap_vpr.autotune.choose_calibration`) no calibration runs here. With
     ``sequence``, the test frames are also matched as one sequence (stamps = their query
     frame numbers, so a strided test slice has a period of its stride) and the report gets
-    a ``sequence`` block (README: "Sequence matching").
+    a ``sequence`` block (README: "Sequence matching"). ``index``: the single-frame search
+    (:func:`score_queries`; ``report['index']`` says which was used).
     """
     query_pooled = np.asarray(query_pooled, dtype=np.float32)
     calibration_indices = np.asarray(calibration_indices, dtype=np.int64)
@@ -205,10 +217,12 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
     calib_ms = (time.perf_counter() - t0) * 1e3
     rows = gt.matrix[test_indices]
     soft = None if soft_gt is None else soft_gt.matrix[test_indices]
-    base = score_queries(db.descriptors, query_pooled[test_indices], rows, None, window, soft)
+    base = score_queries(db.descriptors, query_pooled[test_indices], rows, None, window, soft,
+                         index=index)
     filt = score_queries(db.descriptors, query_pooled[test_indices], rows, mask.kept, window,
-                         soft)
+                         soft, index=index)
     report = _report(db, mask, base, filt, test_indices, calibration_indices, pairs, calib_ms)
+    report['index'] = resolve_kind(index, len(db), mask.kept.size * 5)
     result = EvaluationResult(report, mask, base, filt, test_indices)
     if sequence is not None:
         add_sequence_scores(result, db, query_pooled, db, query_pooled, mask.kept, rows,

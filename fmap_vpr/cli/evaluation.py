@@ -31,6 +31,7 @@ from fmap_vpr.feml import calibrate_early
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import list_images, read_image
+from fmap_vpr.index import KINDS
 from fmap_vpr.pipeline import calibrate_against_database
 from fmap_vpr.plots import plot_pr_curves
 from fmap_vpr.positions import load_positions_csv, load_positions_with_frame
@@ -81,6 +82,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--calibration', default='0:50', help='query slice A:B[:S]')
     p.add_argument('--test', default='50:', help='query slice A:B[:S]')
     p.add_argument('--window', type=int, default=10, help='quality window Rwindow')
+    p.add_argument('--index', default='exact', choices=KINDS,
+                   help='single-frame search: exact (default), ivf (approximate index, '
+                        'shortlist re-ranked exactly) or auto (docs/large_maps.md)')
     add_sequence_args(p)
     p.add_argument('--json', default=None, help='write the report as JSON')
     p.add_argument('--plot', default=None, help='write the PR curves as PNG')
@@ -236,7 +240,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         mask, db = choice.mask, db.for_layer(choice.chosen.layer)
     result = evaluate_descriptors(db, query[db.layer], proto.gt, calib_idx, test_idx,
                                   proto.calibration_references, mask=mask,
-                                  sequence=sequence, **kwargs,
+                                  sequence=sequence, index=args.index, **kwargs,
                                   **calibration_kwargs(args))
     report = result.report
     report['timing_ms']['extract_per_image'] = extractor.last_ms_per_image

@@ -92,7 +92,12 @@ def open_bag(bag_path: str | Path) -> Iterator[Reader | Ros1Reader]:
     except BagError:
         raise
     except Exception as exc:  # rosbags raises ReaderError, KeyError, struct errors, ...
-        raise BagError(f'cannot open bag {path}: {exc}') from exc
+        hint = ''
+        if 'end magic' in str(exc) or 'metadata.yaml' in str(exc):
+            hint = (' (a recording cut short? `fmap-vpr reindex '
+                    f'{path.parent if path.is_file() else path}` recovers its complete '
+                    'chunks)')
+        raise BagError(f'cannot open bag {path}: {exc}{hint}') from exc
     try:
         yield reader
     finally:

@@ -8,10 +8,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from fmap_vpr.cli import bags, database, demo, evaluation, models, ros
+from fmap_vpr.cli import bags, database, demo, evaluation, models, record, ros
 from fmap_vpr.errors import FmapVprError
 
-GROUPS = (evaluation, database, models, demo, bags, ros)
+GROUPS = (evaluation, database, models, demo, bags, record, ros)
 
 
 def build_parser() -> argparse.ArgumentParser:

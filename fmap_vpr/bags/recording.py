@@ -136,7 +136,7 @@ class RecordingWriter:
 
 
 def _stream_records(path: Path) -> tuple[list, str]:
-    """The records of an MCAP file up to where it is cut; and why reading stopped ('')."""
+    """Return the records of an MCAP file up to its cut, and why reading stopped ('')."""
     records: list = []
     with open(path, 'rb') as f:
         try:
@@ -150,7 +150,7 @@ def _stream_records(path: Path) -> tuple[list, str]:
 
 
 def _offered_qos(text: str) -> list[Qos]:
-    """A channel's recorded offered QoS (none when absent or unreadable)."""
+    """Return a channel's recorded offered QoS (none when absent or unreadable)."""
     if not text.strip() or text.strip() == '[]':
         return []
     try:

@@ -11,7 +11,7 @@ topic's offered QoS, so ``fmap-vpr play`` offers the same again.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -36,7 +36,7 @@ RECORD_DEPTH = 100
 
 
 def subscription_qos(publishers: Sequence) -> QoSProfile:
-    """The QoS that receives from every publisher of ``publishers`` (TopicEndpointInfo)."""
+    """Return the QoS receiving from every publisher of ``publishers`` (endpoint infos)."""
     profiles = [p.qos_profile for p in publishers]
     reliable = bool(profiles) and all(
         q.reliability == ReliabilityPolicy.RELIABLE for q in profiles)
@@ -50,7 +50,7 @@ def subscription_qos(publishers: Sequence) -> QoSProfile:
 
 
 def offered_qos(profile: QoSProfile) -> Qos:
-    """A publisher's rclpy QoS as rosbags records it in the bag's metadata."""
+    """Return a publisher's rclpy QoS as rosbags records it in the bag's metadata."""
     return Qos(
         history=(QosHistory.KEEP_ALL if profile.history == HistoryPolicy.KEEP_ALL
                  else QosHistory.KEEP_LAST),
@@ -74,7 +74,7 @@ class TopicRecorder:
     """
 
     def __init__(self, node: Node, writer: RecordingWriter, topics: Sequence[str] | None,
-                 discovery_period: float = 0.2, log=print) -> None:
+                 discovery_period: float = 0.2, log: Callable[[str], object] = print) -> None:
         """Start discovering and the chunk-flush timer on ``node``."""
         self.node = node
         self.writer = writer

@@ -36,6 +36,7 @@ setup(
             'fmap-vpr = fmap_vpr.cli:main',
             'calibration_node = fmap_vpr.ros.calibration_node:main',
             'recognition_node = fmap_vpr.ros.recognition_node:main',
+            'mapping_node = fmap_vpr.ros.mapping_node:main',
         ],
     },
 )

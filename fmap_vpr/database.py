@@ -39,7 +39,9 @@ class ReferenceDatabase:
 
     ``positions`` are in ``position_frame`` (route indices, ENU at an origin, UTM, or a
     metric frame of the user's); ``indices`` are the frames' indices in their full source
-    sequence (the bag's order when the bag does not record them).
+    sequence (the bag's order when the bag does not record them). ``sessions`` names the
+    teach run of each reference ('' for a database of one unnamed run); the rows of one
+    session are contiguous (:func:`append_session`).
     """
 
     descriptors: np.ndarray
@@ -50,6 +52,7 @@ class ReferenceDatabase:
     position_frame: PositionFrame = field(default_factory=PositionFrame.route)
     extra: dict = field(default_factory=dict)
     other_layers: dict[str, np.ndarray] = field(default_factory=dict)
+    sessions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         """Check shapes and fill defaults."""
@@ -86,6 +89,11 @@ class ReferenceDatabase:
             self.other_layers[layer] = values
         if self.stamps.shape != (n,) or self.indices.shape != (n,):
             raise FmapVprError('stamps and indices must have one entry per reference')
+        self.sessions = (np.full(n, '', dtype='<U1') if self.sessions is None
+                         else np.asarray(self.sessions, dtype=str))
+        if self.sessions.shape != (n,):
+            raise FmapVprError(f'sessions must have one entry per reference ({n}), got '
+                               f'{self.sessions.shape}')
 
     def __len__(self) -> int:
         """Return the number of references."""
@@ -95,6 +103,16 @@ class ReferenceDatabase:
     def num_maps(self) -> int:
         """Return the number of feature maps C of the layer."""
         return int(self.descriptors.shape[1])
+
+    @property
+    def session_names(self) -> list[str]:
+        """Return the sessions (teach runs) in the order of their rows."""
+        return list(dict.fromkeys(self.sessions.tolist()))
+
+    def session_ids(self) -> np.ndarray:
+        """Return each reference's session as an integer (its place in session_names)."""
+        names = {name: k for k, name in enumerate(self.session_names)}
+        return np.array([names[s] for s in self.sessions.tolist()], dtype=np.int64)
 
     @property
     def backbone(self) -> str:
@@ -132,7 +150,8 @@ class ReferenceDatabase:
         meta = dict(self.metadata, layer=layer, fingerprint=self.fingerprint,
                     num_maps=int(self.other_layers[layer].shape[1]))
         return ReferenceDatabase(self.other_layers[layer], meta, self.stamps, self.indices,
-                                 self.positions, self.position_frame, dict(self.extra), others)
+                                 self.positions, self.position_frame, dict(self.extra), others,
+                                 self.sessions)
 
     @property
     def fingerprint(self) -> str:
@@ -152,6 +171,8 @@ class ReferenceDatabase:
             source = {k: v for k, v in (self.metadata.get('source') or {}).items()
                       if not k.endswith('path')}
             arrays = [self.stamps, self.indices, self.positions]
+            if (self.sessions != '').any():  # one unnamed session keeps the fingerprint it had
+                arrays.append(self.sessions)
             if not source:
                 arrays.append(self.descriptors)
             for array in arrays:
@@ -183,6 +204,8 @@ class ReferenceDatabase:
         }
         if self.positions is not None:
             arrays['positions'] = self.positions
+        if (self.sessions != '').any():
+            arrays['sessions'] = self.sessions
         for layer, values in self.other_layers.items():
             arrays[f'{OTHER_LAYER_PREFIX}{layer}'] = values
         with atomic_path(path, suffix='.npz') as tmp:
@@ -204,7 +227,8 @@ class ReferenceDatabase:
                           if name.startswith(OTHER_LAYER_PREFIX)}
                 db = cls(z['descriptors'], {}, z['stamps'], z['indices'],
                          z['positions'] if 'positions' in z.files else None,
-                         other_layers=others)
+                         other_layers=others,
+                         sessions=z['sessions'] if 'sessions' in z.files else None)
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
             raise FmapVprError(f'{path} is not a reference database: {exc}') from None
         frame_id = meta.pop('frame_id', ROUTE_FRAME)
@@ -259,3 +283,50 @@ class ReferenceDatabase:
             raise DatabaseMismatchError(
                 'the reference database was built with ' + '; '.join(problems)
                 + ': rebuild it with `fmap-vpr build-db` (or load the matching weights)')
+
+
+def append_session(db: ReferenceDatabase, new: ReferenceDatabase,
+                   session: str) -> ReferenceDatabase:
+    """Return ``db`` with the references of ``new`` added as teach run ``session``.
+
+    Refused (:class:`DatabaseMismatchError`, with the reason) unless both were described
+    alike (extractor metadata and layers), both have positions or neither, and their
+    positions are in one frame (:meth:`~fmap_vpr.positions.PositionFrame.compatible`:
+    describe the new run ``into`` the database's frame), and ``session`` is a new name.
+    The result records every run's source; its fingerprint is that of all its references.
+    """
+    if not session:
+        raise DatabaseMismatchError('name the new session (teach run): a database of several '
+                                    'runs tells them apart by name')
+    if session in db.session_names:
+        raise DatabaseMismatchError(f'the database holds session {session!r} already '
+                                    f'(sessions: {", ".join(map(repr, db.session_names))})')
+    db.check_extractor(new.metadata)
+    if set(db.layers) != set(new.layers):
+        raise DatabaseMismatchError(f'the database holds layers {", ".join(db.layers)}, the '
+                                    f'new session {", ".join(new.layers)}')
+    if (db.positions is None) != (new.positions is None):
+        have = 'has' if db.positions is not None else 'has no'
+        raise DatabaseMismatchError(f'the database {have} positions, the new session '
+                                    f'{"has none" if new.positions is None else "has"}: the '
+                                    'sessions of one database share one kind of position')
+    if db.positions is not None and not db.position_frame.compatible(new.position_frame):
+        raise DatabaseMismatchError(
+            f'the new session\'s positions are in the {new.position_frame.describe()}, the '
+            f'database\'s in the {db.position_frame.describe()}: the sessions of one map must '
+            'share one frame (GPS fixes are converted into it; poses must carry its frame id)')
+    sessions = db.sessions.copy()
+    if not (sessions != '').any():
+        sessions = np.full(len(db), db.metadata.get('session') or 'session0')
+    meta = {k: v for k, v in db.metadata.items() if k not in ('fingerprint', 'source')}
+    sources = list((db.metadata.get('source') or {}).get('sessions') or [
+        dict(db.metadata.get('source') or {}, session=str(sessions[0]) if len(db) else '')])
+    sources.append(dict(new.metadata.get('source') or {}, session=session))
+    meta['source'] = {'kind': 'sessions', 'sessions': sources}
+    others = {k: np.concatenate([v, new.other_layers[k]]) for k, v in db.other_layers.items()}
+    return ReferenceDatabase(
+        np.concatenate([db.descriptors, new.descriptors]), meta,
+        np.concatenate([db.stamps, new.stamps]), np.concatenate([db.indices, new.indices]),
+        None if db.positions is None else np.concatenate([db.positions, new.positions]),
+        db.position_frame, dict(db.extra), others,
+        np.concatenate([sessions.astype(str), np.full(len(new), session)]))

@@ -29,13 +29,16 @@ from rclpy.parameter import Parameter
 
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.ros.calibration_node import CalibrationNode
+from fmap_vpr.ros.mapping_node import MappingNode
 from fmap_vpr.ros.recognition_node import RecognitionNode
 
 #: Node kinds this package provides: console script name -> module and class.
 NODE_MODULES = {'calibration_node': 'fmap_vpr.ros.calibration_node',
-                'recognition_node': 'fmap_vpr.ros.recognition_node'}
+                'recognition_node': 'fmap_vpr.ros.recognition_node',
+                'mapping_node': 'fmap_vpr.ros.mapping_node'}
 NODE_CLASSES: dict[str, type[Node]] = {'calibration_node': CalibrationNode,
-                                       'recognition_node': RecognitionNode}
+                                       'recognition_node': RecognitionNode,
+                                       'mapping_node': MappingNode}
 #: Log line layout of node processes: the time is parsed by :meth:`NodeProcess.log_times`.
 LOG_FORMAT = '[{severity}] [{time}] [{name}]: {message}'
 

@@ -1,0 +1,283 @@
+"""Building a reference database while the robot drives: keyframes and incremental writing.
+
+ROS-free (the mapping node feeds it). :class:`KeyframeSelector` decides, frame by frame,
+which frames become references: one every ``spacing`` metres of travelled path when frames
+have positions, else one every ``period`` seconds or every ``every``-th frame.
+:class:`MapBuilder` collects the described keyframes of one teach run (a *session*) and
+writes the database atomically whenever asked; started on an existing database it continues
+that session (frames no newer than its last keyframe are skipped, so a bag played again
+from its start after a crash adds only what was lost) or appends a new one
+(:func:`fmap_vpr.database.append_session`). The database equals what
+:func:`fmap_vpr.bags.describe.describe_bag` makes of a bag holding the same keyframes.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fmap_vpr.database import ReferenceDatabase, append_session
+from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
+from fmap_vpr.positions import PositionFrame
+
+#: Why a frame was not made a keyframe (the counters' names).
+SKIP_REASONS = ('spacing', 'period', 'every', 'mapped_already')
+
+
+@dataclass
+class KeyframeRule:
+    """When a frame becomes a keyframe.
+
+    With positions: once ``spacing`` metres of path (frames of a ``route`` frame) were
+    travelled since the last keyframe (0: every frame). Without: once ``period`` seconds
+    passed since the last keyframe, or (``period`` 0) every ``every``-th frame.
+    """
+
+    spacing: float = 2.0
+    period: float = 0.0
+    every: int = 1
+
+    def __post_init__(self) -> None:
+        """Check the values."""
+        if self.spacing < 0 or self.period < 0 or self.every < 1:
+            raise FmapVprError(f'keyframe spacing and period must be >= 0 and every >= 1, got '
+                               f'{self.spacing}, {self.period}, {self.every}')
+
+
+@dataclass
+class KeyframeSelector:
+    """The keyframe decision over a stream of (stamp, position) frames.
+
+    ``travelled`` is the path length since the last keyframe, ``distance`` the path length
+    through the keyframes so far (the distance mapped); ``skipped`` counts frames left out
+    by reason (:data:`SKIP_REASONS`).
+    """
+
+    rule: KeyframeRule
+    last_stamp: float | None = None
+    last_position: np.ndarray | None = None
+    previous: np.ndarray | None = None
+    travelled: float = 0.0
+    frames_since: int = 0
+    distance: float = 0.0
+    skipped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SKIP_REASONS, 0))
+
+    def resume(self, stamp: float, position: np.ndarray | None, distance: float) -> None:
+        """Continue after a stored keyframe (stamp, position) with ``distance`` mapped."""
+        self.last_stamp = float(stamp)
+        self.last_position = self.previous = (None if position is None
+                                              else np.asarray(position, dtype=np.float64))
+        self.travelled, self.frames_since, self.distance = 0.0, 0, float(distance)
+
+    def offer(self, stamp: float, position: np.ndarray | None) -> str:
+        """Return '' if the frame is a keyframe, else why not (and count it)."""
+        stamp = float(stamp)
+        if self.last_stamp is not None and stamp <= self.last_stamp:
+            return self._skip('mapped_already')
+        self.frames_since += 1
+        if position is not None:
+            position = np.asarray(position, dtype=np.float64)
+            if self.previous is not None:
+                self.travelled += float(np.linalg.norm(position - self.previous))
+            self.previous = position
+            if self.last_stamp is not None and self.travelled < self.rule.spacing:
+                return self._skip('spacing')
+            if self.last_position is not None:
+                self.distance += float(np.linalg.norm(position - self.last_position))
+        elif self.last_stamp is not None:
+            if self.rule.period > 0:
+                if stamp - self.last_stamp < self.rule.period:
+                    return self._skip('period')
+            elif self.frames_since < self.rule.every:
+                return self._skip('every')
+        self.last_stamp, self.last_position = stamp, position
+        self.travelled, self.frames_since = 0.0, 0
+        return ''
+
+    def _skip(self, reason: str) -> str:
+        self.skipped[reason] += 1
+        return reason
+
+
+def path_length(positions: np.ndarray | None) -> float:
+    """Return the length of the polyline through ``positions`` (0 for none)."""
+    if positions is None or len(positions) < 2:
+        return 0.0
+    return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
+
+
+class MapBuilder:
+    """The database being built: earlier sessions (if any) plus this run's keyframes.
+
+    ``metadata`` is the extractor's (:meth:`~fmap_vpr.extractor.FeatureExtractor.metadata`)
+    with the run's ``source``; ``frame`` the frame of this run's positions (None: no
+    positions). ``existing`` is the database on disk: when ``session`` is its last session
+    (or both are unnamed) this run continues it, else it appends ``session`` to it. Thread
+    safe: the worker adds, the executor saves.
+    """
+
+    def __init__(self, metadata: dict, frame: PositionFrame | None, session: str = '',
+                 existing: ReferenceDatabase | None = None) -> None:
+        """Check that ``existing`` can be continued or appended to; DatabaseMismatchError."""
+        self.metadata = dict(metadata)
+        self.session = session
+        self.frame = frame
+        self._lock = threading.Lock()
+        self._rows: list[np.ndarray] = []
+        self._stamps: list[float] = []
+        self._indices: list[int] = []
+        self._positions: list[np.ndarray] = []
+        self._dirty = False
+        self.base: ReferenceDatabase | None = None     # earlier sessions, kept as they are
+        self.continued: ReferenceDatabase | None = None  # this session's stored part
+        if existing is None:
+            return
+        existing.check_extractor(metadata)
+        if (existing.positions is None) != (frame is None):
+            raise DatabaseMismatchError(
+                f'{"the existing database has no positions" if frame is not None else "this run has no positions"}'  # noqa: E501
+                f', {"this run has" if frame is not None else "the existing database has"} '
+                'them: the sessions of one database share one kind of position')
+        if frame is not None and not existing.position_frame.compatible(frame):
+            raise DatabaseMismatchError(
+                f'this run\'s positions are in the {frame.describe()}, the existing '
+                f'database\'s in the {existing.position_frame.describe()}: the sessions of '
+                'one map must share one frame')
+        last = existing.sessions[-1] if len(existing) else ''
+        if session == last:
+            rows = existing.sessions == last
+            if rows.all():
+                self.continued = existing
+            else:
+                first = int(np.flatnonzero(rows)[0])
+                self.base = _rows(existing, slice(0, first))
+                self.continued = _rows(existing, slice(first, None))
+        elif session in existing.session_names:
+            raise DatabaseMismatchError(
+                f'session {session!r} is in the database already but not its last '
+                f'({", ".join(map(repr, existing.session_names))}): only the last session '
+                'can be continued')
+        else:
+            self.base = existing
+        if frame is not None:
+            self.frame = existing.position_frame
+
+    @property
+    def last_keyframe(self) -> tuple[float, np.ndarray | None, int] | None:
+        """Return (stamp, position, index) of this session's newest keyframe (None: none)."""
+        with self._lock:
+            if self._stamps:
+                return (self._stamps[-1], self._positions[-1] if self._positions else None,
+                        self._indices[-1])
+        c = self.continued
+        if c is None or not len(c):
+            return None
+        return (float(c.stamps[-1]), None if c.positions is None else c.positions[-1],
+                int(c.indices[-1]))
+
+    @property
+    def stored_distance(self) -> float:
+        """Return the path length through this session's stored keyframes."""
+        return path_length(None if self.continued is None else self.continued.positions)
+
+    def __len__(self) -> int:
+        """Return the number of references of the whole database."""
+        with self._lock:
+            added = len(self._rows)
+        return added + sum(len(d) for d in (self.base, self.continued) if d is not None)
+
+    @property
+    def added(self) -> int:
+        """Return the keyframes added by this run."""
+        with self._lock:
+            return len(self._rows)
+
+    @property
+    def dirty(self) -> bool:
+        """Return True when keyframes were added since the last save."""
+        with self._lock:
+            return self._dirty
+
+    def add(self, pooled: np.ndarray, stamp: float, index: int,
+            position: np.ndarray | None) -> None:
+        """Add one described keyframe (pooled (C, 5))."""
+        pooled = np.asarray(pooled, dtype=np.float32)
+        if (self.frame is None) != (position is None):
+            raise FmapVprError('a keyframe of this run must have a position' if self.frame
+                               is not None else 'this run has no positions')
+        with self._lock:
+            self._rows.append(pooled)
+            self._stamps.append(float(stamp))
+            self._indices.append(int(index))
+            if position is not None:
+                self._positions.append(np.asarray(position, dtype=np.float64))
+            self._dirty = True
+
+    def database(self) -> ReferenceDatabase | None:
+        """Return the whole database now (None while it has no reference)."""
+        with self._lock:
+            rows, stamps = list(self._rows), list(self._stamps)
+            indices, positions = list(self._indices), list(self._positions)
+        run = None
+        if rows:
+            run = ReferenceDatabase(
+                np.stack(rows), dict(self.metadata), np.asarray(stamps),
+                np.asarray(indices, dtype=np.int64),
+                np.stack(positions) if positions else None,
+                position_frame=self.frame or PositionFrame.route(),
+                sessions=np.full(len(rows), self.session))
+        if self.continued is not None:
+            run = self.continued if run is None else _concatenate(self.continued, run)
+        if self.base is None:
+            return run
+        if run is None:
+            return self.base
+        return append_session(self.base, run, self.session or 'session1')
+
+    def save(self, path: str | os.PathLike) -> ReferenceDatabase | None:
+        """Write the database atomically to ``path`` if keyframes were added; return it."""
+        with self._lock:
+            if not self._dirty:
+                return None
+            self._dirty = False
+        try:
+            db = self.database()
+            if db is not None:
+                db.save(Path(path))
+        except BaseException:
+            with self._lock:
+                self._dirty = True
+            raise
+        return db
+
+
+def _rows(db: ReferenceDatabase, rows: slice) -> ReferenceDatabase:
+    """Return rows of ``db`` as a database of their own (its metadata, fingerprint dropped)."""
+    meta = {k: v for k, v in db.metadata.items() if k != 'fingerprint'}
+    sources = (meta.get('source') or {}).get('sessions')
+    if sources:
+        names = dict.fromkeys(db.sessions[rows].tolist())
+        kept = [s for s in sources if s.get('session') in names]
+        meta['source'] = (kept[0] if len(kept) == 1 else {'kind': 'sessions',
+                                                           'sessions': kept})
+    return ReferenceDatabase(
+        db.descriptors[rows], meta, db.stamps[rows], db.indices[rows],
+        None if db.positions is None else db.positions[rows], db.position_frame,
+        dict(db.extra), {k: v[rows] for k, v in db.other_layers.items()}, db.sessions[rows])
+
+
+def _concatenate(stored: ReferenceDatabase, run: ReferenceDatabase) -> ReferenceDatabase:
+    """Return ``stored`` continued by ``run`` (one session; the stored metadata)."""
+    meta = {k: v for k, v in stored.metadata.items() if k != 'fingerprint'}
+    return ReferenceDatabase(
+        np.concatenate([stored.descriptors, run.descriptors]), meta,
+        np.concatenate([stored.stamps, run.stamps]),
+        np.concatenate([stored.indices, run.indices]),
+        None if stored.positions is None else np.concatenate([stored.positions,
+                                                              run.positions]),
+        stored.position_frame, dict(stored.extra), {},
+        np.concatenate([stored.sessions, run.sessions]))

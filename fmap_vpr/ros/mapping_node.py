@@ -1,0 +1,482 @@
+"""mapping_node: build the reference database on the robot while it drives the route.
+
+Subscribes ``image`` (``sensor_msgs/Image``, or ``CompressedImage`` on ``<image>/compressed``,
+as the recognition node) and a position source as the calibration node does
+(``position_source`` navsat / pose / pose_cov / odometry on ``position_topic``, each image
+given the position interpolated between its two bracketing samples at most
+``max_position_gap`` s apart, :mod:`fmap_vpr.ros.sync`; images in gaps or before the first
+sample are refused and counted), or ``none`` (no positions). Keyframes
+(:class:`fmap_vpr.mapping.KeyframeSelector`): one every ``keyframe_spacing`` m of travelled
+path; without positions one every ``keyframe_period`` s or every ``keyframe_every``-th
+frame. Each keyframe is described on a worker thread (never on the executor) with the
+extractor settings of the database (``backbone``, ``layer``, ``crop``, ``runtime``; an
+existing ``output_db``'s own when they are unset).
+
+``output_db`` is written atomically every ``save_period`` s, on ``~/save``
+(``std_srvs/Trigger``) and at shutdown (SIGINT / SIGTERM), so a SIGKILL loses at most one
+period and the file always loads. Started on an existing ``output_db`` the node continues
+its last session when ``session`` names it (or both are unnamed): frames no newer than the
+last stored keyframe are skipped, so replaying the teach bag after a crash completes the
+map. Another ``session`` appends a new teach run; its positions must be in the map's frame
+(fixes are converted into it, poses must carry its frame id). ``/diagnostics`` reports the
+keyframes, the distance mapped, the frames skipped and why, and the position gaps.
+``--managed`` (or :class:`ManagedMappingNode`) gives a lifecycle node.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+import traceback
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from sensor_msgs.msg import CompressedImage, Image
+from std_srvs.srv import Trigger
+
+from fmap_vpr.backbones import DEFAULT_BACKBONE
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.errors import FmapVprError, StartupError
+from fmap_vpr.extractor import FeatureExtractor
+from fmap_vpr.image_messages import image_message_to_rgb
+from fmap_vpr.mapping import SKIP_REASONS, KeyframeRule, KeyframeSelector, MapBuilder
+from fmap_vpr.position_messages import POSITION_SOURCES, PositionConverter, fix_of, pose_of
+from fmap_vpr.positions import MAX_POSITION_GAP_S, ROUTE_FRAME, PositionFrame
+from fmap_vpr.ros import diagnostics as diag
+from fmap_vpr.ros.calibration_node import POSITION_MESSAGES
+from fmap_vpr.ros.images import subscribe_images
+from fmap_vpr.ros.lifecycle import ManagedNode, PlainNode
+from fmap_vpr.ros.parameters import IMAGE_TYPES, NodeParameters
+from fmap_vpr.ros.qos import CALIBRATION_IMAGE_QOS, POSITION_QOS
+from fmap_vpr.ros.startup import EXECUTORS, run_node
+from fmap_vpr.ros.sync import InterpolatingSynchroniser, Pair, stamp_to_sec
+from fmap_vpr.runtime import RUNTIMES
+from fmap_vpr.threads import limit_threads, thread_budget
+
+NODE_NAME = 'mapping_node'
+#: ``position_source`` values: the calibration node's, and none (keyframes by time/count).
+POSITION_SOURCE_CHOICES = (*POSITION_MESSAGES, 'none')
+#: Keyframes waiting to be described; beyond this the newest are dropped (counted).
+MAX_PENDING_KEYFRAMES = 64
+
+
+class MappingLogic:
+    """The mapping node's behaviour, shared by the plain and the managed node."""
+
+    # ----------------------------------------------------------------- parameters
+    def _declare(self) -> None:
+        params = self.params = NodeParameters(self)
+        d = params.declare
+        d('output_db', '', 'Reference database (.npz) written (and continued when it exists); '
+          'a relative path is relative to the working directory of the node process')
+        d('session', '', 'Name of this teach run: the last session of output_db is continued, '
+          'another name is appended as a new session; empty = one unnamed session')
+        d('backbone', '', f'Backbone; empty = output_db\'s, else {DEFAULT_BACKBONE}')
+        d('layer', '', 'Layer (name or alias); empty = output_db\'s, else the backbone\'s')
+        d('weights', '', 'Weights file for the backbone; empty = default lookup')
+        d('crop', 'int[]', '[top, bottom] px cropped before resizing; unset = output_db\'s, '
+          'else none')
+        d('num_threads', 0, 'CPU threads of the network; 0 = all cores', minimum=0)
+        d('runtime', 'auto', 'Where the network runs: auto, openvino or torch',
+          choices=RUNTIMES)
+        d('executor', 'single_threaded', 'How the process waits for messages',
+          choices=EXECUTORS)
+        d('image_type', 'raw', 'raw = sensor_msgs/Image on image, compressed = '
+          'sensor_msgs/CompressedImage on image + compressed_suffix', choices=IMAGE_TYPES)
+        d('compressed_suffix', '/compressed', 'image_transport suffix of compressed images')
+        d('position_source', 'pose', 'navsat = sensor_msgs/NavSatFix, pose = '
+          'geometry_msgs/PoseStamped, pose_cov = geometry_msgs/PoseWithCovarianceStamped, '
+          'odometry = nav_msgs/Odometry, none = no positions (keyframes by time or count)',
+          choices=POSITION_SOURCE_CHOICES)
+        d('position_topic', 'position', 'Topic of the position source')
+        d('navsat_origin', 'float[]', '[lat, lon(, alt)]: fixes in ENU at this origin; unset = '
+          'output_db\'s frame, else ENU at the first fix (as build-db --bag)')
+        d('require_pose_frame', True, 'Poses must all carry one frame_id (the map\'s); false '
+          '= use them as they are, with one warning')
+        d('max_position_gap', MAX_POSITION_GAP_S, 'Largest gap (s) between the two position '
+          'samples an image is interpolated between', minimum=0.0)
+        d('keyframe_spacing', 2.0, 'With positions: a keyframe every this many metres of '
+          'travelled path (frames for route poses); 0 = every frame', minimum=0.0)
+        d('keyframe_period', 0.0, 'Without positions: a keyframe every this many seconds; '
+          '0 = by keyframe_every', minimum=0.0)
+        d('keyframe_every', 1, 'Without positions and keyframe_period 0: every N-th frame',
+          minimum=1)
+        d('save_period', 10.0, 'Seconds between writes of output_db (also on ~/save and at '
+          'shutdown): what a crash can lose', minimum=0.1)
+        d('diagnostics_period', 1.0, 'Seconds between /diagnostics messages', minimum=0.01)
+        self._p = params.values
+
+    # ----------------------------------------------------------------- lifecycle steps
+    def _configure(self) -> None:
+        """Load the extractor and any existing map, create the worker, timers, service."""
+        p = self._p
+        if not p['output_db']:
+            raise StartupError('parameter output_db is not set (the database to write)')
+        self._path = Path(p['output_db'])
+        existing = None
+        if self._path.exists():
+            try:
+                existing = ReferenceDatabase.load(self._path)
+            except FmapVprError as exc:
+                raise StartupError(f'output_db {self._path} exists but cannot be continued: '
+                                   f'{exc}') from None
+            if existing.other_layers:
+                raise StartupError(f'output_db {self._path} holds layers '
+                                   f'{", ".join(existing.layers)}: the mapping node writes '
+                                   'one layer')
+        self._existing = existing
+        self.extractor = self._make_extractor(p, existing)
+        self._lock = threading.Lock()
+        self._counts = dict(images_in=0, positions_in=0, rejected_positions=0,
+                            rejected_images=0, dropped_keyframes=0, duplicate_frames=0,
+                            failures=0, saves=0)
+        self._last_error = self._last_position_error = self._last_failure = ''
+        self._last_save = ''
+        self._camera_frame = ''
+        self._last_image_stamp: float | None = None
+        self._image_count = 0
+        self._warned_frame = False
+        self._selector = KeyframeSelector(KeyframeRule(
+            p['keyframe_spacing'], p['keyframe_period'], p['keyframe_every']))
+        self._sync = InterpolatingSynchroniser(p['max_position_gap'])
+        self._source = {'kind': 'live', 'node': self.get_fully_qualified_name(),
+                        'session': p['session'], 'position_source': p['position_source']}
+        self._converter: PositionConverter | None = None
+        self.builder: MapBuilder | None = None
+        frame = self._known_frame(p, existing)
+        if p['position_source'] == 'none' or frame is not None:
+            self._start_map(frame)
+        self._jobs: queue.Queue = queue.Queue()
+        self._worker = threading.Thread(target=self._work, name='fmap_vpr_mapping',
+                                        daemon=True)
+        self._worker.start()
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._srv = self.create_service(Trigger, '~/save', self._on_save)
+        self._save_timer = self.create_timer(p['save_period'], lambda: self.save('period'))
+        self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
+        self._image_sub = self._pos_sub = None
+        self._configured = True
+
+    def _activate(self) -> None:
+        p = self._p
+        self._image_sub = subscribe_images(self, p['image_type'], p['compressed_suffix'],
+                                           self._on_image, CALIBRATION_IMAGE_QOS)
+        where = 'no positions'
+        if p['position_source'] != 'none':
+            self._pos_sub = self.create_subscription(
+                POSITION_MESSAGES[p['position_source']], p['position_topic'],
+                self._on_position, POSITION_QOS)
+            where = (f'{p["position_source"]} ({POSITION_SOURCES[p["position_source"]]}) on '
+                     f'{self._pos_sub.topic_name}')
+        rule = self._selector.rule
+        every = (f'{rule.spacing:g} m of path' if p['position_source'] != 'none' else
+                 f'{rule.period:g} s' if rule.period > 0 else f'{rule.every} frame(s)')
+        self.get_logger().info(
+            f'ready: mapping images on {self._image_sub.topic_name} with {where}, a keyframe '
+            f'every {every}, into {self._path.resolve()} ({self._map_state()}), saved every '
+            f'{p["save_period"]:g} s, on ~/save and at shutdown')
+
+    def _deactivate(self) -> None:
+        for sub in (getattr(self, '_image_sub', None), getattr(self, '_pos_sub', None)):
+            if sub is not None:
+                self.destroy_subscription(sub)
+        self._image_sub = self._pos_sub = None
+
+    def _cleanup(self) -> None:
+        """Describe the keyframes in hand, write the map, free everything."""
+        self._deactivate()
+        worker = getattr(self, '_worker', None)
+        if worker is not None:
+            self._jobs.put(None)
+            if worker.is_alive() and threading.current_thread() is not worker:
+                worker.join(timeout=60.0)
+            self._worker = None
+        self.save('shutdown')
+        for name in ('_save_timer', '_diag_timer'):
+            timer = getattr(self, name, None)
+            if timer is not None:
+                self.destroy_timer(timer)
+                setattr(self, name, None)
+        if getattr(self, '_srv', None) is not None:
+            self.destroy_service(self._srv)
+            self._srv = None
+        self._configured = False
+
+    # ----------------------------------------------------------------- set-up helpers
+    def _make_extractor(self, p: dict, existing: ReferenceDatabase | None
+                        ) -> FeatureExtractor:
+        meta = existing.metadata if existing is not None else {}
+        crop = p['crop'] if p['crop'] is not None else meta.get('crop', (0, 0))
+        threads = limit_threads(thread_budget(p['num_threads']))
+        try:
+            extractor = FeatureExtractor(
+                p['backbone'] or meta.get('backbone') or DEFAULT_BACKBONE,
+                p['layer'] or meta.get('layer') or None, weights=p['weights'] or None,
+                crop=tuple(int(v) for v in crop),
+                overlap=bool(meta.get('overlap', True)), batch_size=1, runtime=p['runtime'],
+                num_threads=threads)
+            if existing is not None:
+                existing.check_extractor(extractor.metadata())
+        except FmapVprError as exc:
+            raise StartupError(str(exc)) from None
+        h, w = extractor.input_size  # warm up: the first keyframe is not slower
+        extractor.describe([np.zeros((h + sum(extractor.crop), w, 3), dtype=np.uint8)])
+        self.get_logger().info(
+            f'describing keyframes with {extractor.backbone}/{extractor.layer} '
+            f'({extractor.num_maps} maps), crop {tuple(extractor.crop)}, runtime '
+            f'{extractor.runtime.name} ({threads} threads)')
+        return extractor
+
+    def _known_frame(self, p: dict, existing: ReferenceDatabase | None
+                     ) -> PositionFrame | None:
+        """Return the frame of this run's positions if known before the first (else None)."""
+        source = p['position_source']
+        if source == 'none':
+            return None
+        origin = p['navsat_origin']
+        if source == 'navsat' and origin is not None:
+            if len(origin) not in (2, 3):
+                raise StartupError(f'navsat_origin must be [lat, lon(, alt)], got {origin}')
+            frame = PositionFrame.enu(*(float(v) for v in origin[:3]))
+            if existing is not None and existing.has_positions and \
+                    not existing.position_frame.compatible(frame):
+                raise StartupError(f'navsat_origin {origin} gives the {frame.describe()}, the '
+                                   f'map {self._path} is in the '
+                                   f'{existing.position_frame.describe()}: the sessions of '
+                                   'one map share one frame')
+            return frame
+        if existing is None:
+            return None
+        if not existing.has_positions:
+            raise StartupError(f'output_db {self._path} has no positions, position_source is '
+                               f'{source}: the sessions of one map share one kind of position '
+                               '(position_source none, or a new output_db)')
+        frame = existing.position_frame
+        if source == 'navsat' and not frame.is_geodetic:
+            raise StartupError(f'position_source navsat: the map {self._path} is in the '
+                               f'{frame.describe()}, GPS fixes cannot be placed in it')
+        return frame
+
+    def _start_map(self, frame: PositionFrame | None) -> None:
+        """Create the converter and the map builder once the frame is known."""
+        p = self._p
+        try:
+            if frame is not None:
+                self._converter = PositionConverter(frame, p['position_source'],
+                                                    p['require_pose_frame'])
+            self.builder = MapBuilder(dict(self.extractor.metadata(), source=self._source),
+                                      frame, p['session'], self._existing)
+        except FmapVprError as exc:
+            raise StartupError(f'output_db {self._path}: {exc}') from None
+        last = self.builder.last_keyframe
+        if last is not None and self.builder.continued is not None:
+            # Frame indices go on from the stream's count or after the last stored one,
+            # whichever is later: a replay from the start keeps its indices.
+            self._selector.resume(last[0], last[1], self.builder.stored_distance)
+
+    def _map_state(self) -> str:
+        if self.builder is None:
+            return 'a new map, in the frame of the first position'
+        if self._existing is None:
+            return 'a new map'
+        if self.builder.continued is not None:
+            return (f'continuing session {self._p["session"] or "(unnamed)"} after '
+                    f'{len(self.builder.continued)} stored keyframes')
+        return (f'appending session {self._p["session"]!r} to {len(self._existing)} '
+                f'references of sessions {", ".join(self._existing.session_names)}')
+
+    # ----------------------------------------------------------------- callbacks
+    def _on_image(self, msg: Image | CompressedImage) -> None:
+        stamp = stamp_to_sec(msg.header.stamp)
+        with self._lock:
+            self._counts['images_in'] += 1
+            self._camera_frame = msg.header.frame_id
+            if stamp == self._last_image_stamp:
+                self._counts['duplicate_frames'] += 1
+                return
+            self._last_image_stamp = stamp
+            index = self._image_count
+            self._image_count += 1
+            if self._p['position_source'] == 'none':
+                self._offer(stamp, (index, msg), None)
+            else:
+                self._offer_pairs(self._sync.add_image(stamp, (index, msg)))
+
+    def _on_position(self, msg: Any) -> None:
+        try:
+            if self._converter is None:
+                self._start_map(self._first_frame(msg))
+            position = self._converter(msg)
+        except (FmapVprError, StartupError) as exc:
+            with self._lock:
+                self._counts['rejected_positions'] += 1
+                self._last_position_error = str(exc)
+            self.get_logger().warning(f'position ignored: {exc}', throttle_duration_sec=5.0)
+            return
+        with self._lock:
+            self._counts['positions_in'] += 1
+            warn = bool(self._converter.other_frames) and not self._warned_frame
+            self._warned_frame = self._warned_frame or warn
+            self._offer_pairs(self._sync.add_position(stamp_to_sec(msg.header.stamp),
+                                                      position))
+        if warn:
+            self.get_logger().warning(
+                f'poses in frame {next(iter(self._converter.other_frames))!r}, the map in '
+                f'{self._converter.frame.frame_id!r}: used as they are (require_pose_frame '
+                'false)')
+
+    def _first_frame(self, msg: Any) -> PositionFrame:
+        """Return the frame a new map takes from its first position (as build-db --bag)."""
+        if self._p['position_source'] == 'navsat':
+            lat, lon, alt = fix_of(msg)
+            frame = PositionFrame.enu(lat, lon, alt if np.isfinite(alt) else 0.0)
+        else:
+            frame_id, _ = pose_of(msg)
+            frame = (PositionFrame.route() if frame_id in (ROUTE_FRAME, '')
+                     else PositionFrame.metric(frame_id))
+        self.get_logger().info(f'new map in the {frame.describe()}')
+        return frame
+
+    def _offer_pairs(self, pairs: Iterable[Pair]) -> None:
+        # The lock is held.
+        for pair in pairs:
+            self._offer(pair.stamp, pair.image, pair.position)
+
+    def _offer(self, stamp: float, item: tuple[int, Any], position: np.ndarray | None) -> None:
+        # The lock is held: the keyframe decision is cheap, the description is the worker's.
+        if self._selector.offer(stamp, position):
+            return
+        if self._jobs.qsize() >= MAX_PENDING_KEYFRAMES:
+            self._counts['dropped_keyframes'] += 1
+            return
+        index, msg = item
+        last = self.builder.last_keyframe if self.builder is not None else None
+        if last is not None:
+            index = max(index, last[2] + 1)
+        self._jobs.put((stamp, index, msg, position))
+
+    # ----------------------------------------------------------------- worker
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            stamp, index, msg, position = job
+            try:
+                pooled = self.extractor.describe_one(image_message_to_rgb(msg))
+                self.builder.add(pooled, stamp, index, position)
+            except FmapVprError as exc:
+                with self._lock:
+                    self._counts['rejected_images'] += 1
+                    self._last_error = str(exc)
+                self.get_logger().warning(f'keyframe rejected: {exc}',
+                                          throttle_duration_sec=1.0)
+            except Exception as exc:  # noqa: BLE001 - a fault must not end the worker
+                where = traceback.extract_tb(exc.__traceback__)[-1:]
+                text = (f'{type(exc).__name__} while describing a keyframe: {exc}'
+                        + (f' (at {where[0].filename}:{where[0].lineno})' if where else ''))
+                with self._lock:
+                    self._counts['failures'] += 1
+                    self._last_failure = text
+                self.get_logger().error(text)
+
+    # ----------------------------------------------------------------- saving
+    def save(self, why: str) -> str:
+        """Write output_db if keyframes were added; return what happened (one line)."""
+        builder = self.builder
+        if builder is None:
+            return 'nothing to save yet (no position received, so no frame for the map)'
+        try:
+            db = builder.save(self._path)
+        except (OSError, FmapVprError) as exc:
+            self.get_logger().error(f'cannot write {self._path}: {exc}')
+            return f'cannot write {self._path}: {exc}'
+        if db is None:
+            return f'{self._path} is up to date ({len(builder)} references)'
+        with self._lock:
+            self._counts['saves'] += 1
+            self._last_save = f'{time.strftime("%H:%M:%S")} ({why})'
+        text = (f'saved {self._path} ({why}): {len(db)} references, {builder.added} keyframes '
+                f'this run, {self._selector.distance:.1f} {db.position_frame.units} mapped, '
+                f'fingerprint {db.fingerprint}')
+        self.get_logger().info(text)
+        return text
+
+    def _on_save(self, request: Trigger.Request, response: Trigger.Response
+                 ) -> Trigger.Response:
+        response.message = self.save('service')
+        response.success = not response.message.startswith('cannot')
+        return response
+
+    # ----------------------------------------------------------------- diagnostics
+    def status(self) -> dict:
+        """Return the counters, keyframes, distance and skips (also for tests)."""
+        with self._lock:
+            values = dict(self._counts)
+            values.update({f'skipped_{k}': v for k, v in self._selector.skipped.items()})
+            stats = self._sync.stats
+            values.update(unpaired_gap=stats.gap, unpaired_before_positions=stats.before_track,
+                          pending_keyframes=self._jobs.qsize(),
+                          distance_mapped=round(self._selector.distance, 3),
+                          last_save=self._last_save, last_error=self._last_error,
+                          last_position_error=self._last_position_error,
+                          last_failure=self._last_failure)
+        builder = self.builder
+        values['keyframes_this_run'] = builder.added if builder is not None else 0
+        values['references'] = len(builder) if builder is not None else 0
+        values['session'] = self._p['session']
+        return values
+
+    def diagnostic_status(self) -> tuple[int, str, dict]:
+        """Return (level, message, values) of the node's state now."""
+        v = self.status()
+        skipped = ', '.join(f'{v[f"skipped_{k}"]} {k}' for k in SKIP_REASONS
+                            if v[f'skipped_{k}'])
+        message = (f'{v["references"]} references ({v["keyframes_this_run"]} this run), '
+                   f'{v["distance_mapped"]:g} mapped; skipped: {skipped or "none"}; '
+                   f'{v["unpaired_gap"]} frames in position gaps')
+        level = diag.OK
+        if v['failures'] or v['last_error'].startswith('cannot write'):
+            level = diag.ERROR
+        elif (v['images_in'] and self._p['position_source'] != 'none'
+              and not v['positions_in']):
+            level, message = diag.WARN, (f'no positions on {self._pos_sub.topic_name if self._pos_sub else self._p["position_topic"]}: '  # noqa: E501
+                                         f'nothing mapped ({v["rejected_positions"]} refused)')
+        elif v['dropped_keyframes'] or v['rejected_images']:
+            level = diag.WARN
+        return level, message, v
+
+    def _publish_diagnostics(self) -> None:
+        level, message, values = self.diagnostic_status()
+        status = diag.make_status(diag.status_name(self, 'mapping'), self._camera_frame, level,
+                                  message, values)
+        self._diag_pub.publish(diag.make_array(self.get_clock().now().to_msg(), status))
+
+
+class MappingNode(MappingLogic, PlainNode):
+    """Build a reference database live (keyword arguments go to :class:`rclpy.node.Node`)."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        """Declare the parameters, configure and activate."""
+        super().__init__(node_name, **kwargs)
+
+
+class ManagedMappingNode(MappingLogic, ManagedNode):
+    """The same as a lifecycle (managed) node."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        """Declare the parameters; configure/activate come as lifecycle transitions."""
+        super().__init__(node_name, **kwargs)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``mapping_node [--managed]``."""
+    return run_node(MappingNode, NODE_NAME, args, managed=ManagedMappingNode)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,205 @@
+"""Mapping: keyframes, incremental maps of several sessions, and the mapping node."""
+
+import cv2
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from fmap_vpr.bags import messages as m
+from fmap_vpr.bags.describe import describe_bag
+from fmap_vpr.bags.metadata import FRAME_INDICES_KEY, encode_frame_indices
+from fmap_vpr.bags.writer import BagWriter
+from fmap_vpr.database import ReferenceDatabase, append_session
+from fmap_vpr.errors import DatabaseMismatchError
+from fmap_vpr.extractor import FeatureExtractor
+from fmap_vpr.mapping import KeyframeRule, KeyframeSelector, MapBuilder
+from fmap_vpr.positions import PositionFrame
+from fmap_vpr.ros.mapping_node import MappingNode
+from fmap_vpr.ros.player import BagPlayer
+
+from node_testing import TEST_BACKBONE, TEST_LAYER, gardens_point_images, spin_until
+
+N = 24
+T0 = 100 * 10**9
+DT = 10**8           # 10 Hz camera
+STEP = 1.0           # metres per frame
+
+
+# --------------------------------------------------------------------------- core
+def test_keyframes_every_spacing_metres_of_path():
+    sel = KeyframeSelector(KeyframeRule(spacing=2.5))
+    picked = [i for i in range(12) if not sel.offer(i * 0.1, np.array([i * 1.0, 0, 0]))]
+    assert picked == [0, 3, 6, 9]
+    assert sel.skipped['spacing'] == 8
+    assert sel.distance == pytest.approx(9.0)
+    # A stationary robot adds nothing; frames at or before the last keyframe are skipped.
+    assert sel.offer(1.2, np.array([11.0, 0, 0])) == 'spacing'
+    assert sel.offer(0.5, np.array([20.0, 0, 0])) == 'mapped_already'
+
+
+def test_keyframes_by_time_or_count_without_positions():
+    by_time = KeyframeSelector(KeyframeRule(period=0.25))
+    assert [i for i in range(10) if not by_time.offer(i * 0.1, None)] == [0, 3, 6, 9]
+    by_count = KeyframeSelector(KeyframeRule(every=4))
+    assert [i for i in range(10) if not by_count.offer(i * 0.1, None)] == [0, 4, 8]
+
+
+def _db(n, x0=0.0, frame=None, meta=None, session=''):
+    rng = np.random.default_rng(n)
+    pos = np.column_stack([x0 + np.arange(n), np.zeros(n), np.zeros(n)])
+    return ReferenceDatabase(rng.random((n, 4, 5), dtype=np.float32),
+                             meta or {'backbone': 'b', 'layer': 'l', 'num_maps': 4},
+                             np.arange(n) * 1.0, np.arange(n), pos,
+                             frame or PositionFrame.metric('map'),
+                             sessions=np.full(n, session))
+
+
+def test_append_session_keeps_each_reference_and_refuses_another_frame(tmp_path):
+    teach = _db(5)
+    both = append_session(teach, _db(3, 100.0), 'evening')
+    assert both.session_names == ['session0', 'evening']
+    assert both.session_ids().tolist() == [0] * 5 + [1] * 3
+    both.save(tmp_path / 'db.npz')
+    back = ReferenceDatabase.load(tmp_path / 'db.npz')
+    assert back.sessions.tolist() == ['session0'] * 5 + ['evening'] * 3
+    assert back.positions[5:, 0].tolist() == [100.0, 101.0, 102.0]
+    assert back.fingerprint == both.fingerprint != teach.fingerprint
+    with pytest.raises(DatabaseMismatchError, match="metric frame 'odom'"):
+        append_session(teach, _db(3, frame=PositionFrame.metric('odom')), 'night')
+    with pytest.raises(DatabaseMismatchError, match='ENU'):
+        append_session(_db(2, frame=PositionFrame.enu(-27.5, 153.0)),
+                       _db(2, frame=PositionFrame.enu(-27.6, 153.0)), 'night')
+    with pytest.raises(DatabaseMismatchError, match='already'):
+        append_session(both, _db(1), 'evening')
+    # A database of one unnamed session keeps the fingerprint it had before sessions.
+    plain = _db(5)
+    plain.sessions = None
+    plain.__post_init__()
+    assert plain.fingerprint == teach.fingerprint
+
+
+def test_builder_continues_the_last_session_and_appends_a_new_one(tmp_path):
+    meta = {'backbone': 'b', 'layer': 'l', 'num_maps': 4}
+    frame = PositionFrame.metric('map')
+    path = tmp_path / 'map.npz'
+    first = MapBuilder(meta, frame, 'day')
+    rows = np.random.default_rng(0).random((6, 4, 5), dtype=np.float32)
+    for i in range(3):
+        first.add(rows[i], i * 1.0, i, np.array([i, 0.0, 0.0]))
+    first.save(path)
+    assert first.save(path) is None            # nothing new: not written again
+    again = MapBuilder(meta, frame, 'day', ReferenceDatabase.load(path))
+    assert again.last_keyframe[0] == 2.0 and again.stored_distance == 2.0
+    for i in range(3, 6):
+        again.add(rows[i], i * 1.0, i, np.array([i, 0.0, 0.0]))
+    again.save(path)
+    night = MapBuilder(meta, frame, 'night', ReferenceDatabase.load(path))
+    night.add(rows[0], 50.0, 0, np.array([0.0, 1.0, 0.0]))
+    db = night.save(path)
+    assert db.sessions.tolist() == ['day'] * 6 + ['night']
+    np.testing.assert_array_equal(db.descriptors[:6], rows)
+    with pytest.raises(DatabaseMismatchError, match='share one frame'):
+        MapBuilder(meta, PositionFrame.metric('odom'), 'rain', ReferenceDatabase.load(path))
+    with pytest.raises(DatabaseMismatchError, match='only the last session'):
+        MapBuilder(meta, frame, 'day', ReferenceDatabase.load(path))
+
+
+# --------------------------------------------------------------------------- node
+@pytest.fixture(scope='module')
+def teach_bag(gp, tmp_path_factory):
+    """Real frames (Gardens Point day, 320x180) with poses 1 m apart in 'map', 10 Hz."""
+    out = tmp_path_factory.mktemp('mapping') / 'teach'
+    frames = [cv2.resize(f, (320, 180), interpolation=cv2.INTER_AREA)
+              for f in gardens_point_images(gp / 'day_right', range(N))]
+    with BagWriter(out) as writer:
+        writer.add_topic('/camera/image_raw', m.IMAGE)
+        writer.add_topic('/pose', m.POSE_STAMPED)
+        for i, rgb in enumerate(frames):
+            writer.write('/camera/image_raw', T0 + i * DT, m.image_msg(rgb, T0 + i * DT))
+            writer.write('/pose', T0 + i * DT + 1, m.pose_msg((i * STEP, 0.5 * i, 0.0),
+                                                              T0 + i * DT, 'map'))
+    return out, frames
+
+
+def _map(context, bag, output, stop_after=None, **params):
+    """Play ``bag`` into a mapping node, stop the node; return its status at the end."""
+    overrides = {'output_db': str(output), 'backbone': TEST_BACKBONE, 'layer': TEST_LAYER,
+                 'position_topic': '/pose', 'keyframe_spacing': 2.5, 'save_period': 60.0,
+                 'num_threads': 1, **params}
+    node = MappingNode(context=context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in overrides.items()])
+    player_node = rclpy.create_node('mapping_test_player', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(player_node)
+    try:
+        player = BagPlayer(bag, player_node, rate=0.0, qos_depth=0, duration=stop_after,
+                           remap={'/camera/image_raw': '/image'}, wait_for_subscribers=20.0)
+        player.start()
+        spin_until(executor, lambda: player.done, timeout=60)
+
+        def received():
+            s = node.status()
+            return s['images_in'] + s['positions_in'] + s['rejected_positions'] == \
+                player.published
+        spin_until(executor, received, timeout=60)
+    finally:
+        executor.shutdown()
+        node.destroy_node()          # describes what is in hand and writes output_db
+        player_node.destroy_node()
+    return node.status()
+
+
+def test_node_map_equals_build_db_of_the_same_keyframes(context, teach_bag, tmp_path):
+    bag, frames = teach_bag
+    status = _map(context, bag, tmp_path / 'live.npz')
+    live = ReferenceDatabase.load(tmp_path / 'live.npz')
+    picked = [int(i) for i in live.indices]
+    assert picked == list(range(0, N, 3))       # 1.118 m of path per frame, 2.5 m spacing
+    assert status['skipped_spacing'] == N - len(picked)
+    assert status['distance_mapped'] == pytest.approx(np.hypot(21, 10.5), abs=1e-3)
+    # A bag of exactly those keyframes (and the whole pose track) through build-db --bag.
+    kept = tmp_path / 'keyframes'
+    with BagWriter(kept) as writer:
+        writer.add_topic('/camera/image_raw', m.IMAGE)
+        writer.add_topic('/pose', m.POSE_STAMPED)
+        writer.set_custom_data(FRAME_INDICES_KEY, encode_frame_indices(picked))
+        for i in range(N):
+            if i in picked:
+                writer.write('/camera/image_raw', T0 + i * DT,
+                             m.image_msg(frames[i], T0 + i * DT))
+            writer.write('/pose', T0 + i * DT + 1, m.pose_msg((i * STEP, 0.5 * i, 0.0),
+                                                              T0 + i * DT, 'map'))
+    describe_bag(FeatureExtractor(TEST_BACKBONE, TEST_LAYER), kept,
+                 progress=False).save(tmp_path / 'built.npz')
+    built = ReferenceDatabase.load(tmp_path / 'built.npz')
+    np.testing.assert_array_equal(live.stamps, built.stamps)
+    np.testing.assert_array_equal(live.indices, built.indices)
+    np.testing.assert_allclose(live.positions, built.positions, rtol=0, atol=1e-9)
+    assert live.position_frame == built.position_frame == PositionFrame.metric('map')
+    np.testing.assert_allclose(live.descriptors, built.descriptors, rtol=1e-5, atol=1e-6)
+    strip = ('source', 'fingerprint')
+    assert {k: v for k, v in live.metadata.items() if k not in strip} == \
+        {k: v for k, v in built.metadata.items() if k not in strip}
+
+
+def test_node_restarted_on_its_map_continues_it(context, teach_bag, tmp_path):
+    bag, _ = teach_bag
+    whole = tmp_path / 'whole.npz'
+    _map(context, bag, whole)
+    parts = tmp_path / 'parts.npz'
+    _map(context, bag, parts, stop_after=1.15)  # frames 0..11, then the node stops
+    first = ReferenceDatabase.load(parts)
+    assert first.indices.tolist() == [0, 3, 6, 9]
+    status = _map(context, bag, parts)          # the whole bag again, from its start
+    assert status['skipped_mapped_already'] == 10   # frames 0..9 were mapped already
+    a, b = ReferenceDatabase.load(whole), ReferenceDatabase.load(parts)
+    np.testing.assert_array_equal(a.indices, b.indices)
+    np.testing.assert_array_equal(a.stamps, b.stamps)
+    np.testing.assert_allclose(a.descriptors, b.descriptors, rtol=1e-6, atol=1e-7)
+    # Another session appends; a session in another pose frame is refused at its first pose.
+    status = _map(context, bag, parts, session='second')
+    c = ReferenceDatabase.load(parts)
+    assert c.session_names == ['session0', 'second'] and len(c) == 2 * len(a)

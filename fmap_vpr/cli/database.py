@@ -5,9 +5,12 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
+
 from fmap_vpr.backbones import get_spec
 from fmap_vpr.bags.describe import describe_bag
 from fmap_vpr.cli.common import add_backbone_args, make_extractor
+from fmap_vpr.database import ReferenceDatabase, append_session
 from fmap_vpr.describe import database_from_images
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.mask import FeatureMask
@@ -30,6 +33,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                         f'seconds apart (default {MAX_POSITION_GAP_S:g}); images without '
                         'one are left out')
     p.add_argument('--out', required=True, help='output database (.npz)')
+    p.add_argument('--append', action='store_true',
+                   help='add the bag as a new session (teach run) of the existing --out '
+                        'database, its positions in that database\'s frame')
+    p.add_argument('--session', default='', help='name of this session (teach run); '
+                   'needed with --append')
     add_backbone_args(p)
     p.add_argument('--layers', nargs='+', default=None, metavar='LAYER',
                    help='store several layers (names or aliases; the first is the '
@@ -57,6 +65,14 @@ def run_build_db(args: argparse.Namespace) -> int:
         args.layer = args.layers[0]
         spec = get_spec(args.backbone)
         layers = list(dict.fromkeys(spec.resolve_layer(layer) for layer in args.layers))
+    existing = None
+    if args.append:
+        if args.bag is None or layers or zeroed:
+            raise FmapVprError('--append adds a bag to a database of one layer (no --images, '
+                               '--layers or --feml-mask)')
+        existing = ReferenceDatabase.load(args.out)
+        args.backbone, args.layer = existing.backbone, existing.layer
+        args.crop = tuple(existing.metadata.get('crop', (0, 0)))
     extractor = make_extractor(args, zeroed=zeroed)
     t0 = time.perf_counter()
     if args.images is not None:
@@ -65,13 +81,24 @@ def run_build_db(args: argparse.Namespace) -> int:
     else:
         db = describe_bag(extractor, args.bag, args.topic, args.position_topic,
                           progress=not args.quiet, max_position_gap=args.max_position_gap,
-                          log=print, layers=layers)
+                          log=print, layers=layers,
+                          into=existing.position_frame if existing is not None
+                          and existing.has_positions else None)
+    described = len(db)
+    if existing is not None:
+        db = append_session(existing, db, args.session)
+    elif args.session:
+        db.sessions = np.full(len(db), args.session)
     seconds = time.perf_counter() - t0
     db.save(args.out)
     where = db.position_frame.describe() if db.has_positions else 'no'
     print(f'wrote {args.out}: {len(db)} references x {db.num_maps} maps '
           f'({db.backbone} {", ".join(db.layers)}, positions: {where}, fingerprint '
           f'{db.fingerprint})')
-    print(f'described {len(db)} images in {seconds:.2f} s: {len(db) / seconds:.1f} images/s '
+    if existing is not None:
+        print('sessions: ' + ', '.join(f'{name} {int((db.sessions == name).sum())}'
+                                        for name in db.session_names))
+    print(f'described {described} images in {seconds:.2f} s: {described / seconds:.1f} '
+          'images/s '
           f'(runtime {extractor.runtime.name}, batch {extractor.batch_size})')
     return 0

@@ -203,3 +203,29 @@ def test_node_restarted_on_its_map_continues_it(context, teach_bag, tmp_path):
     status = _map(context, bag, parts, session='second')
     c = ReferenceDatabase.load(parts)
     assert c.session_names == ['session0', 'second'] and len(c) == 2 * len(a)
+
+
+def test_build_db_append_adds_a_session_and_refuses_another_frame(teach_bag, tmp_path,
+                                                                  capsys):
+    from fmap_vpr.cli import main
+    bag, frames = teach_bag
+    out = str(tmp_path / 'db.npz')
+    common = ['--backbone', TEST_BACKBONE, '--layer', TEST_LAYER, '--quiet']
+    assert main(['build-db', '--bag', str(bag), '--out', out, '--session', 'day', *common]) == 0
+    assert main(['build-db', '--bag', str(bag), '--out', out, '--append', '--session',
+                 'dusk', '--quiet']) == 0
+    db = ReferenceDatabase.load(out)
+    assert db.sessions.tolist() == ['day'] * N + ['dusk'] * N
+    np.testing.assert_array_equal(db.descriptors[:N], db.descriptors[N:])
+    assert 'sessions: day 24, dusk 24' in capsys.readouterr().out
+    odom = tmp_path / 'odom'
+    with BagWriter(odom) as writer:
+        writer.add_topic('/camera/image_raw', m.IMAGE)
+        writer.add_topic('/pose', m.POSE_STAMPED)
+        for i in range(3):
+            writer.write('/camera/image_raw', T0 + i * DT, m.image_msg(frames[i], T0 + i * DT))
+            writer.write('/pose', T0 + i * DT, m.pose_msg((i, 0.0, 0.0), T0 + i * DT, 'odom'))
+    assert main(['build-db', '--bag', str(odom), '--out', out, '--append', '--session',
+                 'night', '--quiet']) == 1
+    assert "metric frame 'odom'" in capsys.readouterr().err
+    assert len(ReferenceDatabase.load(out)) == 2 * N      # nothing lost

@@ -33,11 +33,16 @@ from fmap_vpr.fileio import fsync_path, replace_directory
 STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 
 
-def make_qos(latched: bool = False, depth: int = 10) -> Qos:
-    """QoS offered by our recorded topics: reliable, volatile (or transient-local if latched)."""
+def make_qos(latched: bool = False, depth: int = 10, best_effort: bool = False,
+             keep_all: bool = False) -> Qos:
+    """QoS offered by a recorded topic: reliable, volatile (or transient-local if latched).
+
+    ``best_effort`` and ``keep_all`` record a publisher that offers those (a live recording).
+    """
     return Qos(
-        history=QosHistory.KEEP_LAST, depth=1 if latched else depth,
-        reliability=QosReliability.RELIABLE,
+        history=QosHistory.KEEP_ALL if keep_all else QosHistory.KEEP_LAST,
+        depth=1 if latched else depth,
+        reliability=QosReliability.BEST_EFFORT if best_effort else QosReliability.RELIABLE,
         durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
         deadline=QosTime(0, 0), lifespan=QosTime(0, 0), liveliness=QosLiveliness.AUTOMATIC,
         liveliness_lease_duration=QosTime(0, 0), avoid_ros_namespace_conventions=False)

@@ -16,16 +16,10 @@ from collections.abc import Callable, Sequence
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
-from rosbags.interfaces import (
-    Qos,
-    QosDurability,
-    QosHistory,
-    QosLiveliness,
-    QosReliability,
-    QosTime,
-)
+from rosbags.interfaces import Qos
 
 from fmap_vpr.bags.recording import RecordingWriter
+from fmap_vpr.bags.writer import make_qos
 from fmap_vpr.errors import BagError
 from fmap_vpr.ros.player import message_class
 
@@ -51,18 +45,10 @@ def subscription_qos(publishers: Sequence) -> QoSProfile:
 
 def offered_qos(profile: QoSProfile) -> Qos:
     """Return a publisher's rclpy QoS as rosbags records it in the bag's metadata."""
-    return Qos(
-        history=(QosHistory.KEEP_ALL if profile.history == HistoryPolicy.KEEP_ALL
-                 else QosHistory.KEEP_LAST),
-        depth=int(profile.depth),
-        reliability=(QosReliability.BEST_EFFORT
-                     if profile.reliability == ReliabilityPolicy.BEST_EFFORT
-                     else QosReliability.RELIABLE),
-        durability=(QosDurability.TRANSIENT_LOCAL
-                    if profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
-                    else QosDurability.VOLATILE),
-        deadline=QosTime(0, 0), lifespan=QosTime(0, 0), liveliness=QosLiveliness.AUTOMATIC,
-        liveliness_lease_duration=QosTime(0, 0), avoid_ros_namespace_conventions=False)
+    latched = profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    return make_qos(latched, int(profile.depth) if not latched else 1,
+                    best_effort=profile.reliability == ReliabilityPolicy.BEST_EFFORT,
+                    keep_all=profile.history == HistoryPolicy.KEEP_ALL)
 
 
 class TopicRecorder:

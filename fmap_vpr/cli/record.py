@@ -60,6 +60,7 @@ def run_record(args: argparse.Namespace) -> int:
     stop = StopRequest()
     stop.flag_on_signals()
     node = recorder = None
+    missing: list[str] = []
     executor = SingleThreadedExecutor(context=context)
     t0 = time.monotonic()
     try:
@@ -75,6 +76,7 @@ def run_record(args: argparse.Namespace) -> int:
     finally:
         stop.restore()
         if recorder is not None:
+            missing = recorder.missing
             recorder.close()
         writer.close()
         executor.shutdown()
@@ -84,8 +86,8 @@ def run_record(args: argparse.Namespace) -> int:
     counts = ', '.join(f'{t} {n}' for t, n in sorted(writer.stats.counts.items())) or 'none'
     print(f'wrote {args.out}: {writer.stats.messages} messages in '
           f'{time.monotonic() - t0:.1f} s ({counts})', file=sys.stderr)
-    if recorder is not None and recorder.missing:
-        print(f'never advertised: {", ".join(recorder.missing)}', file=sys.stderr)
+    if missing:
+        print(f'never advertised: {", ".join(missing)}', file=sys.stderr)
     return 0
 
 

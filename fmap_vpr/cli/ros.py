@@ -17,7 +17,10 @@ def add_parsers(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         'experiment', help='replay a query bag through the nodes and score the matches',
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument('--reference-bag', required=True, help='reference traverse (rosbag2)')
+    ref = p.add_mutually_exclusive_group(required=True)
+    ref.add_argument('--reference-bag', help='reference traverse (rosbag2)')
+    ref.add_argument('--reference-db', help='reference database instead (e.g. made by '
+                     'mapping_node)')
     p.add_argument('--query-bag', required=True, help='query traverse (rosbag2)')
     p.add_argument('--config', required=True, help='params file, e.g. config/nordland.yaml')
     p.add_argument('--out', default='out/experiment', help='output folder')
@@ -66,7 +69,7 @@ def run_experiment_command(args: argparse.Namespace) -> int:
                             overrides={'tolerance': args.tolerance,
                                        'test_start': args.test_start,
                                        'test_stop': args.test_stop},
-                            node_params=parse_sets(args.set))
+                            node_params=parse_sets(args.set), reference_db=args.reference_db)
     print(format_experiment(report))
     print(f'report: {args.out}/experiment.json, PR curves: {args.out}/experiment_pr.png')
     return 0

@@ -168,19 +168,26 @@ def _figures_from_hypotheses(results: dict, stamps: list[int], gt_rows: np.ndarr
     return summarise(quality, best, gt_rows, topk if k >= 10 else None)
 
 
-def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str | Path,
-                   out_dir: str | Path, processes: bool = False,
+def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
+                   config: str | Path, out_dir: str | Path, processes: bool = False,
                    overrides: dict | None = None, node_params: dict | None = None,
-                   plot: bool = True, log: Callable[[str], object] = print) -> dict:
-    """Run the whole replay experiment; returns (and writes) the JSON report."""
+                   plot: bool = True, log: Callable[[str], object] = print,
+                   reference_db: str | Path | None = None) -> dict:
+    """Run the whole replay experiment; returns (and writes) the JSON report.
+
+    ``reference_db`` (a database built otherwise, e.g. by mapping_node) is used instead of
+    one built from ``reference_bag``.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = ExperimentConfig.from_yaml(config, overrides, node_params)
     rec = cfg.recognition
     t0 = time.monotonic()
-    db_path = build_or_load_db(reference_bag, out_dir, rec.get('backbone') or None,
-                               rec.get('layer') or None, rec.get('weights') or None,
-                               rec.get('crop') or (0, 0))
+    if (reference_bag is None) == (reference_db is None):
+        raise FmapVprError('give a reference bag or a reference database, not both')
+    db_path = Path(reference_db) if reference_db is not None else build_or_load_db(
+        reference_bag, out_dir, rec.get('backbone') or None, rec.get('layer') or None,
+        rec.get('weights') or None, rec.get('crop') or (0, 0))
     db = ReferenceDatabase.load(db_path)
     if not db.has_positions:
         raise FmapVprError('the reference bag has no positions (/ground_truth/pose or GPS)')
@@ -225,7 +232,8 @@ def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str
                                                     for s in record.test_stamps])),
     }
     report = {
-        'reference_bag': str(reference_bag), 'query_bag': str(query_bag),
+        'reference_bag': str(reference_bag), 'reference_db': str(db_path),
+        'query_bag': str(query_bag),
         'config': str(config), 'mode': 'processes' if processes else 'in-process',
         'backbone': db.backbone, 'layer': db.layer, 'maps_total': db.num_maps,
         'maps_kept': int(mask.kept.size), 'num_references': len(db),

@@ -33,7 +33,8 @@ class PlaceMatch:
     reference's (x, y, z) when the database has positions. ``reference_stamp`` (seconds,
     when the reference frame was recorded) and ``reference_frame`` (its index in the source
     sequence) let a pose graph find its keyframe. The matcher, the recogniser and the
-    ``place_match`` topic codec all use this one type.
+    ``place_match`` topic codec all use this one type. ``session`` is the reference's
+    teach run (its place in :attr:`fmap_vpr.database.ReferenceDatabase.session_names`).
     """
 
     reference_index: int
@@ -43,6 +44,7 @@ class PlaceMatch:
     position: tuple[float, float, float] | None = None
     reference_stamp: float | None = None
     reference_frame: int | None = None
+    session: int | None = None
 
 
 def normalise_distances(d: np.ndarray, obs_threshold: float = OBS_THRESHOLD) -> np.ndarray:
@@ -119,11 +121,14 @@ class Matcher:
     ``store`` is how the unit-norm references are kept: ``float32`` (default) or
     ``float16`` (half the memory; similarities lose about 3 decimal digits, see
     docs/benchmarks.md for the effect on recall). The few similarities a quality needs are
-    always recomputed exactly (float64) from the stored rows.
+    always recomputed exactly (float64) from the stored rows. ``segments`` (N,) labels runs
+    of rows that are one traverse (a database's sessions): the window around a candidate
+    never reaches into another run, whose rows are other drives, not neighbours.
     """
 
     def __init__(self, reference_descriptors: ArrayLike, window: int,
-                 obs_threshold: float = OBS_THRESHOLD, store: str = 'float32') -> None:
+                 obs_threshold: float = OBS_THRESHOLD, store: str = 'float32',
+                 segments: ArrayLike | None = None) -> None:
         """Store unit-norm references (N, D) once."""
         if store not in STORES:
             raise FmapVprError(f'store must be one of {", ".join(STORES)}, got {store!r}')
@@ -144,6 +149,29 @@ class Matcher:
             self._torch_refs = torch.from_numpy(self._refs)
         self.window = _check_window(window)
         self.obs_threshold = float(obs_threshold)
+        self._bounds = segment_bounds(segments, self._refs.shape[0])
+
+    def restricted(self, rows: ArrayLike, segments: ArrayLike | None = None) -> Matcher:
+        """Return a matcher over the references ``rows`` only (sorted indices), sharing dtype.
+
+        The prior-gated search: candidates' ``reference_index`` are positions in ``rows``.
+        ``segments`` labels the rows' runs (e.g. session, and a new label at every gap in
+        ``rows``), so that the window stays within one stretch of one traverse.
+        """
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.ndim != 1 or rows.size < 1:
+            raise FmapVprError('a restricted search needs at least one reference row')
+        view = object.__new__(Matcher)
+        view._refs = self._refs[rows]
+        view.store = self.store
+        view._torch_refs = None
+        if self._torch_refs is not None:
+            import torch
+
+            view._torch_refs = torch.from_numpy(view._refs)
+        view.window, view.obs_threshold = self.window, self.obs_threshold
+        view._bounds = segment_bounds(segments, rows.size)
+        return view
 
     @property
     def nbytes(self) -> int:
@@ -223,7 +251,9 @@ class Matcher:
         """
         if s_max - s_min <= 0:
             return 1.0
-        lo, hi = max(0, idx - self.window), min(sims.shape[0], idx + self.window + 1)
+        first, end = ((0, sims.shape[0]) if self._bounds is None
+                      else (int(self._bounds[0][idx]), int(self._bounds[1][idx])))
+        lo, hi = max(first, idx - self.window), min(end, idx + self.window + 1)
         o_idx = (self._exact(idx, q64) - s_min) / (s_max - s_min) - FLOOR
         o_idx = o_idx if o_idx >= self.obs_threshold else FLOOR
         o_out = FLOOR
@@ -305,6 +335,26 @@ class Matcher:
     def topk_batch(self, query_descriptors: ArrayLike, k: int) -> np.ndarray:
         """Return (M, k) indices of the k most similar references per query, best first."""
         return topk_rows(self.batch_similarities(query_descriptors)[1], k)
+
+
+def segment_bounds(segments: ArrayLike | None, n: int
+                   ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Return per row the first row and the end (exclusive) of its run of equal labels.
+
+    None for no labels or a single run (the window is then clipped at the ends only).
+    """
+    if segments is None:
+        return None
+    labels = np.asarray(segments).ravel()
+    if labels.shape[0] != n:
+        raise FmapVprError(f'segments must label all {n} references, got {labels.shape[0]}')
+    change = np.flatnonzero(labels[1:] != labels[:-1]) + 1
+    if change.size == 0:
+        return None
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [n]])
+    run = np.repeat(np.arange(starts.size), ends - starts)
+    return starts[run], ends[run]
 
 
 def topk_rows(sims: np.ndarray, k: int) -> np.ndarray:

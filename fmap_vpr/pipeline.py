@@ -196,7 +196,7 @@ class PlaceRecognizer:
         kept = (np.arange(view.num_maps) if mask is None or mask.extraction_layer
                 else mask.kept)
         matcher = Matcher(flatten_descriptors(view.descriptors, kept), self.window,
-                          store=self.store)
+                          store=self.store, segments=view.session_ids())
         self.db, self.mask, self._matcher = view, mask, matcher
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(matcher, self.sequence_params)
@@ -227,29 +227,45 @@ class PlaceRecognizer:
         """
         db = self.db
         positions = db.positions if db.has_positions else None
+        sessions = db.session_ids()
         return [replace(c, reference_stamp=float(db.stamps[c.reference_index]),
                         reference_frame=int(db.indices[c.reference_index]),
+                        session=int(sessions[c.reference_index]),
                         position=(c.position if positions is None else
                                   tuple(float(v) for v in positions[c.reference_index])))
                 for c in candidates]
 
-    def recognise(self, pooled: ArrayLike) -> list[PlaceMatch]:
+    def recognise(self, pooled: ArrayLike, rows: ArrayLike | None = None
+                  ) -> list[PlaceMatch]:
         """Return the top-K candidate places of one frame on its own, best first.
 
         Single-frame matching (also when a sequence matcher is configured: it is not fed).
-        Candidates are annotated (:meth:`annotate`).
+        Candidates are annotated (:meth:`annotate`). ``rows`` (sorted reference indices,
+        e.g. those near a position prior) restricts the search to them; the window then
+        stays within each unbroken stretch of them.
         """
-        return self.annotate(self._matcher.candidates(self.describe_query(pooled),
-                                                            self.top_k, self.threshold))
+        query = self.describe_query(pooled)
+        if rows is None:
+            return self.annotate(self._matcher.candidates(query, self.top_k,
+                                                          self.threshold))
+        rows = np.asarray(rows, dtype=np.int64)
+        stretches = np.cumsum(np.concatenate([[0], np.diff(rows) != 1]))
+        segments = stretches * (len(self.db.session_names) + 1) + self.db.session_ids()[rows]
+        found = self._matcher.restricted(rows, segments).candidates(query, self.top_k,
+                                                                     self.threshold)
+        return self.annotate([replace(c, reference_index=int(rows[c.reference_index]))
+                              for c in found])
 
-    def recognise_frame(self, pooled: ArrayLike, stamp: float) -> Recognition:
+    def recognise_frame(self, pooled: ArrayLike, stamp: float,
+                        rows: ArrayLike | None = None) -> Recognition:
         """Match the next frame of the stream, taken at ``stamp`` (seconds).
 
-        Single-frame matching without sequence settings; otherwise the frame is added to the
-        sequence and the candidates come from sequence matching.
+        Single-frame matching without sequence settings (restricted to ``rows`` if given,
+        see :meth:`recognise`); otherwise the frame is added to the sequence and the
+        candidates come from sequence matching (over every reference).
         """
         if self._sequence is None:
-            return Recognition(self.recognise(pooled))
+            return Recognition(self.recognise(pooled, rows))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
                                       self.threshold)
         return Recognition(self.annotate(result.candidates), result)

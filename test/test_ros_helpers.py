@@ -95,14 +95,14 @@ def test_bad_compressed():
 def test_place_match_round_trip_with_positions():
     positions = np.array([[i * 1e4 + 0.125, -i * 2e3 + 0.5, 2.0] for i in range(10)])
     cands = [PlaceMatch(3, 0.9, 0.01, True, tuple(positions[3]), 1234.25, 103),
-             PlaceMatch(7, 0.5, 0.3, False, tuple(positions[7]), 1236.5, 107)]
+             PlaceMatch(7, 0.5, 0.3, False, tuple(positions[7]), 1236.5, 107, session=2)]
     msg = encode_place_match(header(12.5), cands, 'vpr_map', 'c0ffee12deadbeef')
     assert isinstance(msg, PointCloud2)
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (12, 500000000)
     assert msg.header.frame_id == 'vpr_map' and msg.width == 2 and msg.height == 1
     assert [f.name for f in msg.fields] == ['x', 'y', 'z', 'reference_index',
                                            'reference_stamp', 'reference_frame', 'similarity',
-                                           'quality', 'mask_id', 'accepted']
+                                           'quality', 'mask_id', 'accepted', 'session']
     # RViz2 and PCL need FLOAT32 x/y/z
     assert [f.datatype for f in msg.fields[:3]] == [PointField.FLOAT32] * 3
     assert msg.fields[4].datatype == PointField.FLOAT64  # stamps keep microseconds
@@ -114,6 +114,7 @@ def test_place_match_round_trip_with_positions():
     assert out[1].similarity == pytest.approx(0.5) and out[0].quality == pytest.approx(0.01)
     assert (out[0].reference_stamp, out[0].reference_frame) == (1234.25, 103)
     assert (out[1].reference_stamp, out[1].reference_frame) == (1236.5, 107)
+    assert [h.session for h in out] == [0, 2]   # the teach run of each reference
     points = place_match_points(msg)
     assert list(points['mask_id']) == [0xc0ffee12] * 2 == [mask_id('c0ffee12deadbeef')] * 2
 

@@ -18,6 +18,8 @@ field                  type     offset  meaning
 ``mask_id``            uint32   36      first 8 hex digits of the feature mask's
                                         fingerprint as a number (0 = all maps, no mask)
 ``accepted``           uint8    40      1 when quality <= the node's threshold
+``session``            uint16   42      the reference's teach run: its place in the
+                                        database's ``session_names`` (0 for one run)
 =====================  =======  ======  ===================================================
 
 x, y, z are FLOAT32 so RViz2 and PCL display the cloud; positions are local (ENU at an
@@ -49,6 +51,7 @@ _FIELDS = (  # name, PointField datatype, numpy type, offset
     ('quality', PointField.FLOAT32, '<f4', 32),
     ('mask_id', PointField.UINT32, '<u4', 36),
     ('accepted', PointField.UINT8, 'u1', 40),
+    ('session', PointField.UINT16, '<u2', 42),
 )
 POINT_STEP = 48
 POINT_DTYPE = np.dtype({'names': [f[0] for f in _FIELDS], 'formats': [f[2] for f in _FIELDS],
@@ -100,6 +103,7 @@ def encode_place_match(header: Header, matches: Sequence[PlaceMatch],
         points[i]['similarity'] = c.similarity
         points[i]['quality'] = c.quality
         points[i]['accepted'] = 1 if c.accepted else 0
+        points[i]['session'] = 0 if c.session is None else c.session
     points['mask_id'] = mask_id(mask_fingerprint)
     msg = PointCloud2()
     msg.header.stamp = header.stamp
@@ -154,7 +158,7 @@ def decode_place_match(msg: PointCloud2) -> list[PlaceMatch]:
     return [PlaceMatch(int(p['reference_index']), float(p['similarity']), float(p['quality']),
                        bool(p['accepted']), (float(p['x']), float(p['y']), float(p['z'])),
                        None if np.isnan(p['reference_stamp']) else float(p['reference_stamp']),
-                       int(p['reference_frame']))
+                       int(p['reference_frame']), int(p['session']))
             for p in place_match_points(msg)]
 
 

@@ -56,6 +56,7 @@ from fmap_vpr.ros.lifecycle import ManagedNode, PlainNode
 from fmap_vpr.ros.mask_msg import msg_to_mask
 from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
 from fmap_vpr.ros.place_match import encode_place_match
+from fmap_vpr.ros.prior import PriorInput, declare_prior_parameters
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
 from fmap_vpr.ros.startup import (
     load_reference_database,
@@ -96,6 +97,7 @@ class RecognitionLogic:
     def _declare(self) -> None:
         params = self.params = NodeParameters(self)
         declare_input_parameters(params)
+        declare_prior_parameters(params)
         d = params.declare
         d('mask_file', '', 'Mask file (YAML/JSON) to start from; empty = none. Relative '
           'paths are relative to the working directory of the node process')
@@ -187,6 +189,7 @@ class RecognitionLogic:
         except FmapVprError as exc:
             raise StartupError(str(exc)) from None
         self.extractor = extractor
+        self._prior = PriorInput(self, self.db, p.values)
         self._load_initial_mask(p['mask_file'], p['wait_for_mask'])
         publisher = self.create_lifecycle_publisher if self._lifecycle else self.create_publisher
         self._match_pub = publisher(PointCloud2, 'place_match', OUTPUT_QOS)
@@ -215,6 +218,7 @@ class RecognitionLogic:
                                            self._on_image)
         self._mask_sub = self.create_subscription(UInt8MultiArray, 'feature_mask',
                                                   self._on_mask, MASK_QOS)
+        self._prior.subscribe()
         seq = self._sequence_params
         self.get_logger().info(
             f'ready: {p["image_type"]} images on {self._image_sub.topic_name}, top '
@@ -230,6 +234,8 @@ class RecognitionLogic:
             if sub is not None:
                 self.destroy_subscription(sub)
         self._image_sub = self._mask_sub = None
+        if getattr(self, '_prior', None) is not None:
+            self._prior.unsubscribe()
 
     def _cleanup(self) -> None:
         """Stop the workers and free the database, the networks and the publishers."""
@@ -421,7 +427,8 @@ class RecognitionLogic:
         recognizer, extractor = active
         rgb = image_message_to_rgb(msg)
         pooled = extractor.describe_one(rgb)
-        result = recognizer.recognise_frame(pooled, stamp_seconds(msg.header))
+        stamp = stamp_seconds(msg.header)
+        result = recognizer.recognise_frame(pooled, stamp, self._prior.rows(stamp))
         if self._frames.stopping:
             return False
         self._publish(msg.header, recognizer, result)
@@ -561,7 +568,7 @@ class RecognitionLogic:
                       mask_source=source, reference_db=self.params['reference_db'],
                       database_fingerprint=self.db.fingerprint, backbone=self.db.backbone,
                       layer=active[0].layer if active is not None else self.db.layer,
-                      references=len(self.db), last_error=problem)
+                      references=len(self.db), last_error=problem, **self._prior.status())
         if self._sequence_params is not None:
             values.update(sequence_length=self._sequence_params.length,
                           sequence_frames_used=seq.frames_used if seq else 0,

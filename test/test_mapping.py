@@ -1,10 +1,13 @@
 """Mapping: keyframes, incremental maps of several sessions, and the mapping node."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 
 from fmap_vpr.bags import messages as m
@@ -16,7 +19,7 @@ from fmap_vpr.errors import DatabaseMismatchError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.mapping import KeyframeRule, KeyframeSelector, MapBuilder
 from fmap_vpr.positions import PositionFrame
-from fmap_vpr.ros.mapping_node import MappingNode
+from fmap_vpr.ros.mapping_node import ManagedMappingNode, MappingNode
 from fmap_vpr.ros.player import BagPlayer
 
 from node_testing import TEST_BACKBONE, TEST_LAYER, gardens_point_images, spin_until
@@ -123,13 +126,17 @@ def teach_bag(gp, tmp_path_factory):
     return out, frames
 
 
-def _map(context, bag, output, stop_after=None, **params):
+def _map(context, bag, output, stop_after=None, node_class=MappingNode, **params):
     """Play ``bag`` into a mapping node, stop the node; return its status at the end."""
     overrides = {'output_db': str(output), 'backbone': TEST_BACKBONE, 'layer': TEST_LAYER,
                  'position_topic': '/pose', 'keyframe_spacing': 2.5, 'save_period': 60.0,
                  'num_threads': 1, **params}
-    node = MappingNode(context=context, parameter_overrides=[
+    node = node_class(context=context, parameter_overrides=[
         Parameter(k, value=v) for k, v in overrides.items()])
+    if node_class is ManagedMappingNode:
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node._image_sub is None and node.builder is None   # inactive, no frame yet
+        assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
     player_node = rclpy.create_node('mapping_test_player', context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
@@ -145,6 +152,11 @@ def _map(context, bag, output, stop_after=None, **params):
             return s['images_in'] + s['positions_in'] + s['rejected_positions'] == \
                 player.published
         spin_until(executor, received, timeout=60)
+        if node_class is ManagedMappingNode:
+            assert node.trigger_deactivate() == TransitionCallbackReturn.SUCCESS
+            assert node._image_sub is None
+            assert node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS  # writes it
+            assert output.is_file() and not node._configured
     finally:
         executor.shutdown()
         node.destroy_node()          # describes what is in hand and writes output_db
@@ -229,3 +241,66 @@ def test_build_db_append_adds_a_session_and_refuses_another_frame(teach_bag, tmp
                  'night', '--quiet']) == 1
     assert "metric frame 'odom'" in capsys.readouterr().err
     assert len(ReferenceDatabase.load(out)) == 2 * N      # nothing lost
+
+
+def test_managed_node_maps_between_activate_and_cleanup(context, teach_bag, tmp_path):
+    out = tmp_path / 'managed.npz'
+    _map(context, teach_bag[0], out, node_class=ManagedMappingNode)
+    assert ReferenceDatabase.load(out).indices.tolist() == list(range(0, N, 3))
+
+
+def test_node_process_killed_and_restarted_completes_the_map(teach_bag, tmp_path):
+    """mapping_node with the shipped St Lucia config, fed by `fmap-vpr play` processes."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from fmap_vpr.ros.launcher import NodeProcess
+    _, frames = teach_bag
+    bag = tmp_path / 'gps_teach'
+    with BagWriter(bag) as writer:
+        writer.add_topic('/camera/image_raw', m.IMAGE)
+        writer.add_topic('/gps/fix', m.NAVSAT_FIX)
+        for i, rgb in enumerate(frames):
+            t = T0 + i * DT
+            writer.write('/camera/image_raw', t, m.image_msg(rgb, t))
+            writer.write('/gps/fix', t + 1, m.navsat_msg(-27.5 + i / 111_320, 153.0, 0.0, t))
+    out = tmp_path / 'map.npz'
+    config = Path(__file__).resolve().parents[1] / 'config' / 'st_lucia.yaml'
+    args = ['--params-file', str(config), '-p', f'output_db:={out}',
+            '-p', f'backbone:={TEST_BACKBONE}', '-p', f'layer:={TEST_LAYER}',
+            '-p', 'keyframe_spacing:=2.5', '-p', 'save_period:=0.2', '-p', 'num_threads:=1',
+            '-r', 'image:=/camera/image_raw']
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+
+    def play(rate):
+        return subprocess.Popen(
+            [sys.executable, '-m', 'fmap_vpr.cli', 'play', str(bag), '--rate', str(rate),
+             '--topics', '/camera/image_raw', '/gps/fix', '--wait-for-subscribers', '60'],
+            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    first = NodeProcess('mapping_node', args)
+    try:
+        first.wait_for_line('ready: mapping')
+        player = play(0.5)
+        first.wait_for_line(f'saved {out} (period)')
+        first.proc.send_signal(signal.SIGKILL)
+        first.wait(30)
+        player.wait(120)
+    finally:
+        first.stop()
+    kept = ReferenceDatabase.load(out)           # the file on disk always loads
+    assert 1 <= len(kept) <= N // 3 + 1
+    second = NodeProcess('mapping_node', args)
+    try:
+        second.wait_for_line('continuing session (unnamed) after')
+        assert play(2.0).wait(120) == 0
+        second.wait_for_line(f'saved {out} (period): {N // 3} references')
+    finally:
+        assert second.stop() == 0
+    final = ReferenceDatabase.load(out)
+    assert final.indices.tolist() == list(range(0, N, 3))
+    np.testing.assert_array_equal(final.descriptors[:len(kept)], kept.descriptors)
+    assert final.position_frame == PositionFrame.enu(-27.5, 153.0, 0.0)
+    np.testing.assert_allclose(final.positions[:, 1], final.indices, rtol=0.01)  # ~1 m north

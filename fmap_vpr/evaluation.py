@@ -74,7 +74,8 @@ class EvaluationResult:
 def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: ArrayLike,
                   kept: ArrayLike | None, window: int,
                   soft_rows: ArrayLike | None = None, sequence: SequenceParams | None = None,
-                  stamps: ArrayLike | None = None) -> RunScores:
+                  stamps: ArrayLike | None = None,
+                  segments: ArrayLike | None = None) -> RunScores:
     """Match every query with maps ``kept`` and return the matches and the figures.
 
     ``gt_rows`` (M, N) is the hard ground truth of the queries, ``soft_rows`` the soft one
@@ -85,9 +86,10 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     default 0, 1, 2, ...): best, quality and top-k come from sequence matching, and the
     standard metrics use S = -(sequence scores), references x queries (higher = more
     similar; ends without a valid line get the lowest finite value). ``match_ms`` then
-    includes the single-frame similarities.
+    includes the single-frame similarities. ``segments`` labels the references' sessions
+    (the window stays within one, as in the node).
     """
-    matcher = Matcher(flatten_descriptors(ref_pooled, kept), window)
+    matcher = Matcher(flatten_descriptors(ref_pooled, kept), window, segments=segments)
     queries = flatten_descriptors(query_pooled, kept)
     run = None
     t0 = time.perf_counter()

@@ -222,9 +222,11 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
         num_negatives=int(p.get('num_negatives', 1)),
         negative_candidates=negative_candidates(db, p.get('negative_frames') or None))
     window = int(rec.get('window', 20))
-    off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window)
+    sessions = db.session_ids()
+    off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window,
+                             segments=sessions)
     off_filt = score_queries(db.descriptors, q_pooled[test_idx], rows, offline_mask.kept,
-                             window)
+                             window, segments=sessions)
     same_best = {
         'baseline': float(np.mean(off_base.best == [record.baseline[s][0].reference_index
                                                     for s in record.test_stamps])),

@@ -19,8 +19,9 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Matcher, topk_rows
+from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
 from fmap_vpr.metrics import PRCurve, pr_curve, standard_figures, summarise
-from fmap_vpr.pipeline import MIN_CALIBRATION_PAIRS, calibrate_against_database
+from fmap_vpr.pipeline import MIN_CALIBRATION_PAIRS
 from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.sequence import SequenceParams, SequenceRun, match_sequence
 from fmap_vpr.triplets import TrueReferences
@@ -197,11 +198,11 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
                  'used': int(calibration_indices.size)}
     t0 = time.perf_counter()
     if mask is None:
-        mask = calibrate_against_database(
-            query_pooled[calibration_indices], calibration_references, db, seed=seed,
-            delta=delta, delta_mode=delta_mode, exclusion=exclusion, exclusion_m=exclusion_m,
-            num_negatives=num_negatives, stop_rule=stop_rule, vote_rule=vote_rule,
-            vote_fraction=vote_fraction)
+        settings = MethodSettings('paper', delta, delta_mode, stop_rule, vote_rule,
+                                  vote_fraction, seed, exclusion, exclusion_m, num_negatives)
+        calibration = CalibrationPairs({db.layer: query_pooled[calibration_indices]},
+                                       calibration_references)
+        mask = calibrate_paper(calibration, db, settings).mask
     calib_ms = (time.perf_counter() - t0) * 1e3
     rows = gt.matrix[test_indices]
     soft = None if soft_gt is None else soft_gt.matrix[test_indices]

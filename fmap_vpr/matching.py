@@ -100,10 +100,11 @@ def match(query_descriptor: ArrayLike, reference_descriptors: ArrayLike, window:
 
     Returns ``(best_index, quality)``; quality <= threshold means the match is accepted.
     """
+    window = _check_window(window)
     d = cosine_distances(query_descriptor, reference_descriptors)
     o = normalise_distances(d, obs_threshold)
     best = int(np.argmax(o))
-    return best, quality_at(o, best, int(window))
+    return best, quality_at(o, best, window)
 
 
 def _check_window(window: int) -> int:

@@ -46,8 +46,11 @@ def references_from_ground_truth(gt_matrix: ArrayLike, query_indices: ArrayLike)
     return found.indices
 
 
-#: How a calibration frame finds its true reference.
+#: How a calibration frame finds its true reference: nearest frame index, nearest position,
+#: or a ground-truth matrix.
 TRUE_REFERENCE_MODES = ('index', 'position', 'ground_truth')
+#: The modes of a stream of frames with positions (no ground-truth matrix online).
+STREAM_TRUE_REFERENCE_MODES = tuple(m for m in TRUE_REFERENCE_MODES if m != 'ground_truth')
 
 
 @dataclass(frozen=True)

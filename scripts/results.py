@@ -37,7 +37,6 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get('FMAP_VPR_SHARED', REPO.parent / 'shared')) / 'datasets'
 sys.path.insert(0, str(REPO))
 
-from fmap_vpr.autotune import choose_calibration  # noqa: E402
 from fmap_vpr.backbones import DEFAULT_BACKBONE, get_spec  # noqa: E402
 from fmap_vpr.database import ReferenceDatabase  # noqa: E402
 from fmap_vpr.evaluation import (  # noqa: E402
@@ -46,9 +45,14 @@ from fmap_vpr.evaluation import (  # noqa: E402
     select_calibration_pairs,
 )
 from fmap_vpr.extractor import FeatureExtractor  # noqa: E402
-from fmap_vpr.feml import calibrate_early  # noqa: E402
 from fmap_vpr.groundtruth import GroundTruth  # noqa: E402
 from fmap_vpr.images import list_images, read_image  # noqa: E402
+from fmap_vpr.methods import (  # noqa: E402
+    CalibrationPairs,
+    MethodSettings,
+    calibrate_auto,
+    calibrate_feml,
+)
 from fmap_vpr.sequence import SequenceParams  # noqa: E402
 from fmap_vpr.triplets import TrueReferences, find_true_references  # noqa: E402
 
@@ -362,9 +366,12 @@ def beyond_paper(default: dict, cache: Path, log=print) -> dict:
         multi = ReferenceDatabase(ref[auto_layers[0]], {**meta, 'layer': auto_layers[0]},
                                   other_layers={k: ref[k] for k in auto_layers[1:]})
         frames, refs, pairs = select_calibration_pairs(calib, found, tolerance)
-        choice = choose_calibration({k: qry[k][frames] for k in auto_layers}, multi, refs,
-                                    gt.matrix[frames], p.window, seed=0,
-                                    exclusion=common['exclusion'])
+        pairs = CalibrationPairs({k: qry[k][frames] for k in auto_layers}, refs,
+                                 truth=gt.matrix[frames])
+        auto = calibrate_auto(pairs, multi, MethodSettings(
+            'auto', seed=0, exclusion=common['exclusion'], window=p.window,
+            layers=auto_layers))
+        choice = auto.auto
         chosen = choice.chosen.layer
         for seq_label, seq in SEQUENCES.items():
             res = evaluate_descriptors(multi.for_layer(chosen), qry[chosen], gt, calib, test,
@@ -377,9 +384,11 @@ def beyond_paper(default: dict, cache: Path, log=print) -> dict:
             rows += part if seq_label == 'seq10' else part[1:]
         # Filter Early, Match Late
         filter_db = ReferenceDatabase(ref[filter_layer], {**meta, 'layer': filter_layer})
-        mask = calibrate_early(qry[filter_layer][frames], refs, filter_db, extraction_layer,
-                               seed=0, delta=SCALE_FREE_DELTA, delta_mode='relative',
-                               exclusion=common['exclusion'])
+        mask = calibrate_feml(CalibrationPairs({filter_layer: qry[filter_layer][frames]}, refs),
+                              filter_db, MethodSettings(
+                                  'feml', delta=SCALE_FREE_DELTA, delta_mode='relative', seed=0,
+                                  exclusion=common['exclusion'],
+                                  layers=(filter_layer, extraction_layer))).mask
         zeroed = zeroed_descriptors(backbone, mask, [p.reference, p.query], cache, log)
         plain_meta = {**meta, 'layer': extraction_layer,
                       'num_maps': int(ref[extraction_layer].shape[1])}

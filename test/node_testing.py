@@ -59,6 +59,19 @@ def executor_with(context: Context, *nodes, executor_type=SingleThreadedExecutor
             node.destroy_node()
 
 
+def declared_parameters(node_class: type) -> set[str]:
+    """Return the names of the parameters a (managed) node class declares.
+
+    A managed node only declares its parameters at construction (no database needed).
+    """
+    with private_context() as context:
+        node = node_class(context=context)
+        try:
+            return set(node.params.values)
+        finally:
+            node.destroy_node()
+
+
 def spin_until(executor: Executor, condition: Callable[[], bool], timeout: float = 20.0,
                what: str = 'condition') -> None:
     """Spin ``executor`` until ``condition()`` holds; raise ``TimeoutError`` after ``timeout``.

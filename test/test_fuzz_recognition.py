@@ -27,6 +27,7 @@ from fmap_vpr.matching import Matcher, match
 from fmap_vpr.pipeline import PlaceRecognizer
 from fmap_vpr.ros.mask_msg import msg_to_mask
 from fmap_vpr.ros.recognition_node import RecognitionNode
+from fmap_vpr.ros.recognizers import MaskRequest
 
 from node_testing import executor_with, spin_until
 
@@ -58,7 +59,7 @@ def ready_node(context, databases):
         Parameter('reference_db', value=str(databases['route'])),
         Parameter('wait_for_mask', value=False)])
     with executor_with(context, node) as ex:
-        spin_until(ex, lambda: node._active is not None or node._pending is not None,
+        spin_until(ex, lambda: node.next_recognizer is not None,
                    what='the recognizer')
         yield node
 
@@ -108,7 +109,8 @@ mask_messages = st.builds(
 @given(msg=mask_messages)
 def test_any_mask_message_is_taken_or_refused_with_a_reason(ready_node, msg):
     def take() -> None:
-        ready_node._prepare_mask(('topic feature_mask', msg_to_mask(msg)), time.monotonic())
+        ready_node._prepare_mask(MaskRequest('topic feature_mask', msg_to_mask(msg)),
+                                 time.monotonic())
     _answered_or_refused(take)
 
 

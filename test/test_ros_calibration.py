@@ -19,7 +19,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import StartupError
 from fmap_vpr.feml import calibrate_early
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.pipeline import calibrate_against_database
+from fmap_vpr.methods import calibrate
 from fmap_vpr.ros import calibration_node as calibration_module
 from fmap_vpr.ros.calibration_node import CalibrationNode, ManagedCalibrationNode
 from fmap_vpr.ros.images import rgb_to_image
@@ -123,6 +123,35 @@ def test_filter_early_match_late_in_the_node(context, two_layers, night, extract
             reference_db=str(two_layers), method='feml', feml_layers=['conv3', 'conv4']))
 
 
+@pytest.mark.parametrize('method, settings, first, second', [
+    ('paper', {}, range(3), range(10, 13)),
+    ('auto', {'pair_tolerance': 2.0, 'window': 5}, range(10), range(10, 20)),
+    ('feml', {'feml_layers': ['conv1', 'conv2'], 'delta': 1.0, 'delta_mode': 'relative'},
+     range(6), range(10, 16)),
+])
+def test_recalibrate_after_each_method(context, two_layers, night, method, settings, first,
+                                       second):
+    """A second collection after ~/recalibrate calibrates on its own pairs only."""
+    calib = CalibrationNode(context=context, parameter_overrides=_params(
+        reference_db=str(two_layers), method=method, num_pairs=len(first), stride=1,
+        exclusion=5, **settings))
+    feeder, image_pub, pose_pub, masks = _feeder(context)
+    with executor_with(context, calib, feeder) as ex:
+        _discovered(ex, image_pub, pose_pub)
+        _feed(ex, calib, image_pub, pose_pub, night, first)
+        wait_for(ex, masks.future(1), timeout=120, what='the first mask')
+        client = feeder.create_client(Trigger, '/calibration_node/recalibrate')
+        assert client.wait_for_service(timeout_sec=10)
+        assert wait_for(ex, client.call_async(Trigger.Request()), what='recalibrate').success
+        _feed(ex, calib, image_pub, pose_pub, night, second, start=300.0)
+        got = msg_to_mask(wait_for(ex, masks.future(2), timeout=120, what='the second mask'))
+        status = calib.status()
+    assert (status['state'], status['calibrations'], status['failures']) == ('done', 2, 0)
+    assert calib.mask.fingerprint == got.fingerprint
+    assert calib.mask.pair_stamps == pytest.approx([300.0 + k / 15.0 for k in
+                                                    range(len(second))])
+
+
 def test_faults_are_errors_and_the_node_keeps_serving(context, databases, night,
                                                       monkeypatch):
     calib = CalibrationNode(context=context, parameter_overrides=_params(
@@ -150,7 +179,7 @@ def test_faults_are_errors_and_the_node_keeps_serving(context, databases, night,
         # a fault in the calibration itself: state failed, ERROR, ~/recalibrate still works
         def broken(*args, **kwargs):
             raise ValueError('simulated fault in the calibration')
-        monkeypatch.setattr(calibration_module, 'calibrate_against_database', broken)
+        monkeypatch.setattr(calibration_module, 'calibrate', broken)
         client = feeder.create_client(Trigger, '/calibration_node/recalibrate')
         assert client.wait_for_service(timeout_sec=10)
         assert wait_for(ex, client.call_async(Trigger.Request()), what='recalibrate').success
@@ -158,8 +187,7 @@ def test_faults_are_errors_and_the_node_keeps_serving(context, databases, night,
         spin_until(ex, lambda: calib.status()['state'] == 'failed', what='the failure')
         level, message, values = calib.diagnostic_status()
         assert level == DiagnosticStatus.ERROR and 'ValueError while calibrating' in message
-        monkeypatch.setattr(calibration_module, 'calibrate_against_database',
-                            calibrate_against_database)
+        monkeypatch.setattr(calibration_module, 'calibrate', calibrate)
         assert wait_for(ex, client.call_async(Trigger.Request()), what='recalibrate').success
         _feed(ex, calib, image_pub, pose_pub, night, range(3), start=300.0)
         wait_for(ex, masks.future(2), timeout=60, what='the mask after recalibrating')

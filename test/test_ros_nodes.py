@@ -285,6 +285,19 @@ def test_missing_or_incompatible_database_fails_at_startup(context, databases, o
     (CalibrationNode, 'num_pairs', 0, 'num_pairs must be >= '),
     (CalibrationNode, 'stride', 0, 'stride must be >= 1, got 0'),
     (CalibrationNode, 'method', 'magic', 'method'),
+    (RecognitionNode, 'position_sigma', 0.0, 'position_sigma must be > 0, got 0.0'),
+    (RecognitionNode, 'yaw_sigma', 0, 'yaw_sigma must be > 0, got 0.0'),
+    # the static_transform_publisher habit: x y z yaw pitch roll
+    (RecognitionNode, 'camera_offset', [0.5, 0.0, 1.2, 0.0, 0.0, 0.0],
+     'parameter camera_offset must hold 3 values, got 6: [0.5, 0.0, 1.2, 0.0, 0.0, 0.0]'),
+    (RecognitionNode, 'camera_offset', ['a', 'b', 'c'],
+     "parameter camera_offset must be a list of numbers, got ['a', 'b', 'c']"),
+    (RecognitionNode, 'crop', [10], 'parameter crop must hold 2 values, got 1: [10]'),
+    (RecognitionNode, 'crop', [1.5, 2.0], 'parameter crop must be a list of integers'),
+    (CalibrationNode, 'navsat_origin', [-27.0], 'navsat_origin must hold 2 or 3 values'),
+    (CalibrationNode, 'negative_frames', [1, 2, 3], 'negative_frames must hold 2 values'),
+    (CalibrationNode, 'feml_layers', ['conv2'], 'feml_layers must hold 2 values'),
+    (CalibrationNode, 'auto_layers', [1, 2], 'auto_layers must be a list of strings'),
 ])
 def test_out_of_range_parameters_are_refused_at_startup(context, databases, node_class, name,
                                                        value, reason):
@@ -402,7 +415,7 @@ def test_pose_sources_must_be_in_the_database_frame(context, databases, night, s
             spin_until(ex, lambda k=k: calib.status()['images_in'] > k, what=f'frame {q}')
         wait_for(ex, masks.future(1), timeout=60, what='the mask')
     assert calib.mask.params['true_indices'] == [4, 14]
-    assert "pose in frame 'odom'" in calib._last_position_error
+    assert "pose in frame 'odom'" in calib.collection.last_position_error
 
 
 def test_stalled_collection_says_why(context, databases, night):
@@ -456,9 +469,10 @@ def test_navsat_needs_a_geodetic_database_frame(context, databases):
             reference_db=str(databases['map']), position_source='navsat'))
     node = CalibrationNode(context=context, parameter_overrides=_params(
         reference_db=str(databases['map']), position_source='navsat',
-        navsat_origin=[-27.47, 153.03],  # the old way: an origin given by hand
+        navsat_origin=[-27, 153],  # an origin given by hand, integers as YAML gives them
         pair_tolerance=50, max_position_gap=2))  # integers, as `-p name:=50` gives them
     assert node._converter.frame.kind == 'enu'
+    assert node.params['navsat_origin'] == [-27.0, 153.0]
     assert (node.params['pair_tolerance'], node.params['max_position_gap']) == (50.0, 2.0)
     assert isinstance(node.params['pair_tolerance'], float)
     node.destroy_node()

@@ -15,7 +15,13 @@ from fmap_vpr.ros.images import rgb_to_image
 from fmap_vpr.ros.launcher import NodeProcess
 from fmap_vpr.ros.startup import EXECUTORS
 
-from node_testing import executor_with, header, recognition_client, spin_until
+from node_testing import (
+    declared_parameters,
+    executor_with,
+    header,
+    recognition_client,
+    spin_until,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config'
@@ -164,16 +170,6 @@ def test_calibration_node_sigterm_is_clean_and_mask_file_intact(small_db, tmp_pa
     assert not [f for f in tmp_path.iterdir() if f.name.endswith('.tmp')]
 
 
-def _declared(module) -> set:
-    """Parameter names a node module declares, with those of ``declare_input_parameters``."""
-    import inspect
-    import re
-
-    from fmap_vpr.ros import parameters
-    source = inspect.getsource(module) + inspect.getsource(parameters.declare_input_parameters)
-    return set(re.findall(r"(?:declare\((?:self|node), |\bd\()'([a-z_]+)'", source))
-
-
 @pytest.mark.parametrize('config', sorted(p.name for p in CONFIG.glob('*.yaml')))
 def test_shipped_configs_load(config):
     """Each config parses with rcl's parser and sets only parameters the nodes declare."""
@@ -181,9 +177,10 @@ def test_shipped_configs_load(config):
     import yaml
     from rclpy.context import Context
 
-    from fmap_vpr.ros import calibration_node, recognition_node
-    declared = {'recognition_node': _declared(recognition_node),
-                'calibration_node': _declared(calibration_node)}
+    from fmap_vpr.ros.calibration_node import ManagedCalibrationNode
+    from fmap_vpr.ros.recognition_node import ManagedRecognitionNode
+    declared = {'recognition_node': declared_parameters(ManagedRecognitionNode),
+                'calibration_node': declared_parameters(ManagedCalibrationNode)}
     data = yaml.safe_load((CONFIG / config).read_text())
     # One wildcard section for the nodes, so that -p overrides it; the replay experiment's
     # own settings may sit beside it under a name no node has.

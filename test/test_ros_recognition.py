@@ -6,6 +6,8 @@ computed offline with the core library.
 
 import os
 import shutil
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -96,7 +98,8 @@ def test_live_parameters_change_matching_and_bad_values_are_refused(context, dat
                                     ('top_k', 0, 'out of range'),
                                     ('threshold', 'high', 'must be a float'),
                                     ('reference_db', '/elsewhere.npz', 'read-only'),
-                                    ('sequence_length', 5, 'read-only')):
+                                    ('sequence_length', 5, 'read-only'),
+                                    ('position_sigma', 0.0, 'must be > 0')):
             (result,) = node.set_parameters([Parameter(name, value=value)])
             assert not result.successful and reason in result.reason, (name, result.reason)
         assert (node.params['threshold'], node.params['top_k']) == (1.0, 2)
@@ -254,8 +257,10 @@ def test_sequence_matching_in_the_node(context, databases, night, night_pooled):
     assert values['sequence_frames_used'] == 2  # two frames since the restart
 
 
-def test_filter_early_match_late_mask_redescribes_the_references(context, gp, tmp_path,
-                                                                 night):
+@pytest.fixture(scope='module')
+def feml(gp, tmp_path_factory):
+    """A DB that records its image folder, a FEML mask for it, the zeroed references."""
+    tmp_path = tmp_path_factory.mktemp('feml')
     folder = tmp_path / 'references'
     folder.mkdir()
     for i in range(40):
@@ -267,10 +272,15 @@ def test_filter_early_match_late_mask_redescribes_the_references(context, gp, tm
                        extraction_layer=LAYER, database_fingerprint=db.fingerprint)
     zeroed = FeatureExtractor('mobilenet_v2', LAYER, zeroed=mask.zeroed_maps())
     feml_db = database_from_images(zeroed, folder, progress=False)
+    return tmp_path / 'db.npz', db, mask, zeroed, feml_db
+
+
+def test_filter_early_match_late_mask_redescribes_the_references(context, feml, night):
+    db_path, db, mask, zeroed, feml_db = feml
     offline = PlaceRecognizer(ReferenceDatabase(feml_db.descriptors, feml_db.metadata), 5,
                               mask=None)
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(tmp_path / 'db.npz'), window=5))
+        reference_db=str(db_path), window=5))
     client, pub, mask_pub, matches = recognition_client(context)
     with executor_with(context, node, client) as ex:
         spin_until(ex, lambda: pub.get_subscription_count() > 0
@@ -283,3 +293,122 @@ def test_filter_early_match_late_mask_redescribes_the_references(context, gp, tm
     _same(decode_place_match(msg), offline.recognise(zeroed.describe_one(night[9])))
     cached = list(Path(os.environ['FMAP_VPR_CACHE_DIR']).glob('feml-*.npz'))
     assert any(db.fingerprint in p.name and mask.fingerprint in p.name for p in cached)
+
+
+@pytest.mark.slow
+def test_feml_mask_file_is_prepared_in_the_background(context, feml, night, tmp_path,
+                                                      monkeypatch):
+    """Configure returns while the references are described; diagnostics say so."""
+    from fmap_vpr.bags import describe as bags_describe
+    db_path, db, mask, zeroed, feml_db = feml
+    mask.save(tmp_path / 'feml_mask.yaml')
+    monkeypatch.setenv('FMAP_VPR_CACHE_DIR', str(tmp_path / 'cache'))
+    release, started = threading.Event(), threading.Event()
+
+    def slow_redescribe(database, extractor, progress=False):
+        started.set()
+        assert release.wait(60), 'the test never released the description'
+        return feml_db
+
+    monkeypatch.setattr(bags_describe, 'redescribe_database', slow_redescribe)
+    node = RecognitionNode(context=context, parameter_overrides=_params(
+        reference_db=str(db_path), window=5, mask_file=str(tmp_path / 'feml_mask.yaml')))
+    client, pub, mask_pub, matches = recognition_client(context)
+    with executor_with(context, node, client) as ex:
+        assert started.wait(30)  # the node is up while its worker describes the references
+        level, message, values = node.diagnostic_status()
+        assert 'preparing describing 40 references with 96 maps of features.7.conv.0 ' \
+            'zeroed' in message
+        assert values['mask'] == f'all 384 maps of {LAYER}'  # wait_for_mask false meanwhile
+        release.set()
+        spin_until(ex, lambda: node.next_recognizer.zeroed == mask.zeroed_maps(),
+                   what='the FEML recognizer')
+        spin_until(ex, lambda: pub.get_subscription_count() > 0, what='discovery')
+        msg = _publish_and_get(ex, pub, matches, night[9], 9.0)
+        assert node.diagnostic_status()[2]['mask_source'] == \
+            f'file {tmp_path / "feml_mask.yaml"}'
+    offline = PlaceRecognizer(ReferenceDatabase(feml_db.descriptors, feml_db.metadata), 5)
+    _same(decode_place_match(msg), offline.recognise(zeroed.describe_one(night[9])))
+
+
+def test_a_mask_arriving_during_a_live_change_is_the_one_used(context, databases,
+                                                              night_pooled, monkeypatch):
+    from fmap_vpr.pipeline import calibrate_against_database
+    db = ReferenceDatabase.load(databases['route'])
+    mask = calibrate_against_database(night_pooled[:5], np.arange(5), db, exclusion=5)
+    node = RecognitionNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['route']), wait_for_mask=False, window=5))
+    build, release = node._build_recognizer, threading.Event()
+
+    def held(m):  # the new mask is still being prepared while the parameter changes
+        assert release.wait(30)
+        return build(m)
+
+    monkeypatch.setattr(node, '_build_recognizer', held)
+    node._on_mask(mask_to_msg(mask))
+    (result,) = node.set_parameters([Parameter('window', value=7)])
+    assert result.successful
+    release.set()
+    deadline = time.monotonic() + 30
+    while not node.prepared and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert node.prepared
+    recognizer = node.next_recognizer
+    assert recognizer.mask is not None and recognizer.mask.fingerprint == mask.fingerprint
+    assert recognizer.window == 7
+    node.destroy_node()
+
+
+def test_nothing_is_written_after_cleanup(context, databases, night_pooled, monkeypatch):
+    from fmap_vpr.pipeline import calibrate_against_database
+    from fmap_vpr.ros import recognition_node
+    db = ReferenceDatabase.load(databases['route'])
+    mask = calibrate_against_database(night_pooled[:5], np.arange(5), db, exclusion=5)
+    node = ManagedRecognitionNode(context=context, parameter_overrides=_params(
+        reference_db=str(databases['route'])))
+    node.trigger_configure()
+    build, release, entered = node._build_recognizer, threading.Event(), threading.Event()
+
+    def held(m):
+        entered.set()
+        assert release.wait(30)
+        return build(m)
+
+    monkeypatch.setattr(node, '_build_recognizer', held)
+    monkeypatch.setattr(recognition_node, 'WORKER_STOP_TIMEOUT_S', 0.1)
+    node._on_mask(mask_to_msg(mask))
+    assert entered.wait(30)
+    node.trigger_cleanup()  # the mask worker is still busy: cleanup gives up waiting
+    worker = node._masks._thread
+    release.set()
+    worker.join(30)
+    assert not worker.is_alive()
+    assert node._slots.pending is None and node._slots.active is None
+    assert node.counts()['masks_received'] == 0
+    node.destroy_node()
+
+
+@pytest.mark.slow
+def test_configure_cleanup_cycles_leave_nothing_behind(context, databases):
+    """20 configure/cleanup cycles: the same publishers, timers, services and threads."""
+    from fmap_vpr.ros.calibration_node import ManagedCalibrationNode
+    nodes = [ManagedRecognitionNode(context=context, parameter_overrides=_params(
+                 reference_db=str(databases['route']))),
+             ManagedCalibrationNode(context=context, parameter_overrides=_params(
+                 reference_db=str(databases['route'])))]
+
+    def handles():
+        return [(len(list(n.publishers)), len(list(n.timers)), len(list(n.services)))
+                for n in nodes] + [threading.active_count()]
+
+    for node in nodes:
+        node.trigger_configure()
+        node.trigger_cleanup()
+    before = handles()
+    for _ in range(20):
+        for node in nodes:
+            node.trigger_configure()
+            node.trigger_cleanup()
+    assert handles() == before
+    for node in nodes:
+        node.destroy_node()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -15,6 +16,7 @@ from fmap_vpr.describe import describe_paths
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.images import list_images
+from fmap_vpr.methods import MethodSettings
 from fmap_vpr.runtime import RUNTIMES
 
 
@@ -79,11 +81,17 @@ def add_calibration_args(p: argparse.ArgumentParser) -> None:
 
 
 def calibration_kwargs(args: argparse.Namespace) -> dict:
-    """Keyword arguments of :func:`fmap_vpr.pipeline.calibrate_against_database`."""
+    """Return the calibration options as :class:`fmap_vpr.methods.MethodSettings` fields."""
     return {'seed': args.seed, 'delta': args.delta,
             'delta_mode': 'relative' if args.scale_free else 'absolute',
             'num_negatives': args.num_negatives, 'stop_rule': args.stop_rule,
             'vote_rule': args.vote_rule, 'vote_fraction': args.vote_fraction}
+
+
+def method_settings(args: argparse.Namespace, method: str = 'paper',
+                    **settings: Any) -> MethodSettings:
+    """Return the settings of ``method`` from the calibration options (and ``settings``)."""
+    return MethodSettings(method, **{**calibration_kwargs(args), **settings})
 
 
 def make_extractor(args: argparse.Namespace, layer: str | None = None,

@@ -8,7 +8,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fmap_vpr.autotune import choose_calibration
 from fmap_vpr.backbones import get_spec
 from fmap_vpr.cli.common import (
     add_backbone_args,
@@ -16,6 +15,7 @@ from fmap_vpr.cli.common import (
     calibration_kwargs,
     describe_folder,
     make_extractor,
+    method_settings,
 )
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.describe import describe_paths, describe_stream_layers
@@ -27,11 +27,16 @@ from fmap_vpr.evaluation import (
     select_calibration_pairs,
 )
 from fmap_vpr.extractor import FeatureExtractor
-from fmap_vpr.feml import calibrate_early
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import list_images, read_image
-from fmap_vpr.pipeline import calibrate_against_database
+from fmap_vpr.methods import (
+    CalibrationPairs,
+    MethodSettings,
+    calibrate_auto,
+    calibrate_feml,
+    calibrate_paper,
+)
 from fmap_vpr.plots import plot_pr_curves
 from fmap_vpr.positions import load_positions_csv, load_positions_with_frame
 from fmap_vpr.sequence import SequenceParams, parse_velocities
@@ -228,12 +233,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.auto:
         frames, refs, _ = select_calibration_pairs(calib_idx, proto.calibration_references,
                                                    proto.tolerance)
-        choice = choose_calibration({k: v[frames] for k, v in query.items()}, db, refs,
-                                    proto.gt.matrix[frames], args.window,
-                                    exclusion=proto.exclusion, exclusion_m=proto.exclusion_m,
-                                    seed=args.seed, num_negatives=args.num_negatives)
-        print(f'self-tuning chose {choice.why}')
-        mask, db = choice.mask, db.for_layer(choice.chosen.layer)
+        pairs = CalibrationPairs({k: v[frames] for k, v in query.items()}, refs,
+                                 truth=proto.gt.matrix[frames])
+        settings = MethodSettings('auto', seed=args.seed, num_negatives=args.num_negatives,
+                                  exclusion=proto.exclusion, exclusion_m=proto.exclusion_m,
+                                  window=args.window, layers=layers)
+        choice = calibrate_auto(pairs, db, settings)
+        print(choice.why)
+        mask, db = choice.mask, db.for_layer(choice.mask.params['auto']['chosen_layer'])
     result = evaluate_descriptors(db, query[db.layer], proto.gt, calib_idx, test_idx,
                                   proto.calibration_references, mask=mask,
                                   sequence=sequence, **kwargs,
@@ -279,11 +286,10 @@ def _run_feml(args: argparse.Namespace, extractor: FeatureExtractor, layers: lis
                                                    proto.tolerance)
     filter_db = ReferenceDatabase(ref[filter_layer], {**extractor.metadata(),
                                                       'layer': filter_layer})
-    mask = calibrate_early(query[filter_layer][frames], refs, filter_db, extraction_layer,
-                           seed=args.seed, delta=args.delta,
-                           delta_mode='relative' if args.scale_free else 'absolute',
-                           stop_rule=args.stop_rule, exclusion=proto.exclusion,
-                           exclusion_m=proto.exclusion_m)
+    settings = method_settings(args, 'feml', exclusion=proto.exclusion,
+                               exclusion_m=proto.exclusion_m, layers=layers)
+    mask = calibrate_feml(CalibrationPairs({filter_layer: query[filter_layer][frames]}, refs),
+                          filter_db, settings).mask
     zeroed = make_extractor(args, extraction_layer, mask.zeroed_maps())
     zeroed_ref = describe_folder(zeroed, args.reference, args, 'reference, zeroed')[1]
     zeroed_query = describe_folder(zeroed, args.query, args, 'query, zeroed')[1]
@@ -400,10 +406,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
             raise FmapVprError('frame-aligned calibration needs query frames that are '
                                'reference frames of the database')
         true_refs = found.indices
-    mask = calibrate_against_database(
-        pooled, true_refs, db,
-        exclusion=args.exclusion if args.exclusion is not None else args.window,
-        **calibration_kwargs(args))
+    settings = method_settings(
+        args, exclusion=args.exclusion if args.exclusion is not None else args.window)
+    mask = calibrate_paper(CalibrationPairs({db.layer: pooled}, true_refs), db, settings).mask
     mask.save(args.out)
     print(f'wrote {args.out}: {mask.kept.size}/{mask.num_maps} maps kept ({mask.label})')
     return 0

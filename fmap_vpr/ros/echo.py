@@ -13,11 +13,12 @@ from sensor_msgs.msg import PointCloud2
 from fmap_vpr.ros.dds import apply_shm_profile
 from fmap_vpr.ros.place_match import decode_place_match
 from fmap_vpr.ros.qos import OUTPUT_QOS
+from fmap_vpr.ros.sync import stamp_to_sec
 
 
 def format_place_match(msg: PointCloud2) -> str:
     """Return one line: stamp, frame and every candidate (index, position, s, q, accepted)."""
-    stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+    stamp = stamp_to_sec(msg.header.stamp)
     items = ', '.join(
         f'#{h.reference_index} ({h.position[0]:.1f},{h.position[1]:.1f}) '
         f's={h.similarity:.4f} q={h.quality:.4f}{" ACCEPTED" if h.accepted else ""}'

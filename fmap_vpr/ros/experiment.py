@@ -30,8 +30,9 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.mask import FeatureMask
+from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
 from fmap_vpr.metrics import summarise
-from fmap_vpr.pipeline import calibrate_against_database, negative_candidates
+from fmap_vpr.pipeline import negative_candidates
 from fmap_vpr.plots import plot_pr_curves
 from fmap_vpr.ros.replay import QueryBag, Replay
 
@@ -207,13 +208,14 @@ def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str
     # The same frames offline: same calibration pairs (by stamp), same negatives' seed.
     pair_idx = np.array([index_of[int(round(s * 1e9))] for s in mask.pair_stamps])
     p = cfg.calibration
-    offline_mask = calibrate_against_database(
-        q_pooled[pair_idx], np.asarray(mask.params['true_indices']), db,
+    settings = MethodSettings(
         seed=int(p.get('seed', 0)), delta=float(p.get('delta', 0.1)),
         delta_mode=str(p.get('delta_mode', 'absolute')),
         exclusion=int(mask.params['exclusion']), exclusion_m=mask.params.get('exclusion_m'),
         num_negatives=int(p.get('num_negatives', 1)),
         negative_candidates=negative_candidates(db, p.get('negative_frames') or None))
+    pairs = CalibrationPairs({db.layer: q_pooled[pair_idx]}, mask.params['true_indices'])
+    offline_mask = calibrate_paper(pairs, db, settings).mask
     window = int(rec.get('window', 20))
     off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window)
     off_filt = score_queries(db.descriptors, q_pooled[test_idx], rows, offline_mask.kept,

@@ -1,28 +1,60 @@
 """Plain and managed (lifecycle) hosts for the nodes' behaviour.
 
-A node's behaviour is a mixin with four steps: ``_declare`` (parameters), ``_configure``
-(load the database and the network, create publishers and workers; raises
+A node's behaviour is a :class:`NodeLogic` with five steps: ``_declare`` (parameters),
+``_configure`` (load the database and the network, create publishers and workers; raises
 :class:`~fmap_vpr.errors.FmapVprError` on unusable settings), ``_activate`` (subscribe),
-``_deactivate`` (unsubscribe) and ``_cleanup`` (stop workers, free), and a ``_configured``
-flag. :class:`PlainNode` runs all steps at construction; :class:`ManagedNode` maps them to
-the lifecycle transitions (configure / activate / deactivate / cleanup / shutdown), with
-lifecycle publishers (``_lifecycle = True``) that publish only while active.
+``_deactivate`` (unsubscribe) and ``_cleanup`` (stop workers, destroy what configure
+made). :class:`PlainNode` runs the steps at construction; :class:`ManagedNode` maps them to
+the lifecycle transitions, with lifecycle publishers that publish only while active.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.node import Node
+from rclpy.publisher import Publisher
+from rclpy.qos import QoSProfile
 
 from fmap_vpr.errors import FmapVprError
 
+# The behaviour is written against rclpy's Node (its publishers, timers, logger); at run
+# time it is mixed in front of a Node or a LifecycleNode.
+_Base = Node if TYPE_CHECKING else object
 
-class PlainNode(Node):
+
+class NodeLogic(_Base):
+    """A node's behaviour: the lifecycle steps and how it makes its output publishers."""
+
+    _configured = False
+
+    def _declare(self) -> None:
+        raise NotImplementedError
+
+    def _configure(self) -> None:
+        raise NotImplementedError
+
+    def _activate(self) -> None:
+        raise NotImplementedError
+
+    def _deactivate(self) -> None:
+        raise NotImplementedError
+
+    def _cleanup(self) -> None:
+        raise NotImplementedError
+
+    def _publisher(self, msg_type: Any, topic: str, qos: QoSProfile) -> Publisher:
+        """Create an output publisher (a lifecycle one in a managed node)."""
+        raise NotImplementedError
+
+    def _destroy_publisher(self, publisher: Publisher) -> None:
+        """Destroy a publisher made by :meth:`_publisher`."""
+        raise NotImplementedError
+
+
+class PlainNode(NodeLogic, Node):
     """An rclpy node that declares, configures and activates itself at construction."""
-
-    _lifecycle = False
 
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         """Create the node; StartupError (an FmapVprError) when it cannot be configured."""
@@ -31,22 +63,32 @@ class PlainNode(Node):
         self._configure()
         self._activate()
 
+    def _publisher(self, msg_type: Any, topic: str, qos: QoSProfile) -> Publisher:
+        return self.create_publisher(msg_type, topic, qos)
+
+    def _destroy_publisher(self, publisher: Publisher) -> None:
+        self.destroy_publisher(publisher)
+
     def destroy_node(self) -> None:
         """Stop the workers and free everything, then destroy the node."""
-        if getattr(self, '_configured', False):
+        if self._configured:
             self._cleanup()
         super().destroy_node()
 
 
-class ManagedNode(LifecycleNode):
+class ManagedNode(NodeLogic, LifecycleNode):
     """A lifecycle node: parameters at construction, the rest as transitions."""
-
-    _lifecycle = True
 
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         """Declare the parameters; configure/activate come as lifecycle transitions."""
         super().__init__(node_name, **kwargs)
         self._declare()
+
+    def _publisher(self, msg_type: Any, topic: str, qos: QoSProfile) -> Publisher:
+        return self.create_lifecycle_publisher(msg_type, topic, qos)
+
+    def _destroy_publisher(self, publisher: Publisher) -> None:
+        self.destroy_lifecycle_publisher(publisher)
 
     def on_configure(self, state: State) -> TransitionCallbackReturn:
         """Load the database and the network; a failure leaves the node unconfigured."""
@@ -54,7 +96,7 @@ class ManagedNode(LifecycleNode):
             self._configure()
         except FmapVprError as exc:
             self.get_logger().error(f'cannot configure: {exc}')
-            if getattr(self, '_configured', False):
+            if self._configured:
                 self._cleanup()
             return TransitionCallbackReturn.FAILURE
         return TransitionCallbackReturn.SUCCESS
@@ -77,12 +119,12 @@ class ManagedNode(LifecycleNode):
 
     def on_shutdown(self, state: State) -> TransitionCallbackReturn:
         """Free everything."""
-        if getattr(self, '_configured', False):
+        if self._configured:
             self._cleanup()
         return TransitionCallbackReturn.SUCCESS
 
     def destroy_node(self) -> None:
         """Stop the workers, then destroy the node."""
-        if getattr(self, '_configured', False):
+        if self._configured:
             self._cleanup()
         super().destroy_node()

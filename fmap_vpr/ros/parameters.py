@@ -30,8 +30,8 @@ IMAGE_TYPES = ('raw', 'compressed')
 
 _TYPE_OF = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
             float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
-_UNSET_TYPES = {'int[]': Parameter.Type.INTEGER_ARRAY, 'float[]': Parameter.Type.DOUBLE_ARRAY,
-                'str[]': Parameter.Type.STRING_ARRAY}
+#: Array parameters (unset unless given): the element type of each.
+_ARRAYS: dict[str, type] = {'int[]': int, 'float[]': float, 'str[]': str}
 
 
 @dataclass
@@ -44,6 +44,7 @@ class ParameterSpec:
     minimum: float | None = None
     maximum: float | None = None
     live: bool = False
+    positive: bool = False
 
     def check(self, value: Any) -> tuple[Any, str | None]:
         """Return ``(value coerced to the parameter's type, None)`` or ``(value, reason)``.
@@ -64,7 +65,34 @@ class ParameterSpec:
                 return value, f'parameter {self.name} must be >= {self.minimum}, got {value}'
             if self.maximum is not None and value > self.maximum:
                 return value, f'parameter {self.name} must be <= {self.maximum}, got {value}'
+            if self.positive and not value > 0:
+                return value, f'parameter {self.name} must be > 0, got {value}'
         return value, None
+
+
+def check_array(name: str, kind: str, value: Any,
+                length: Sequence[int] | None = None) -> list | None:
+    """Return array parameter ``value`` as a list of ``kind`` (``'float[]'``...); None if unset.
+
+    Integers are accepted for ``float[]`` (YAML ``[1, 2]``); raises StartupError with the
+    reason otherwise, and when the list has none of the ``length`` sizes.
+    """
+    if value is None:
+        return None
+    element = _ARRAYS[kind]
+    noun = {int: 'integers', float: 'numbers', str: 'strings'}[element]
+    items = list(value) if isinstance(value, list | tuple) or hasattr(value, 'tolist') else None
+    ok = items is not None and all(
+        isinstance(v, element) and not isinstance(v, bool)
+        or element is float and isinstance(v, int) and not isinstance(v, bool)
+        for v in items)
+    if not ok or items is None:
+        raise StartupError(f'parameter {name} must be a list of {noun}, got {value!r}')
+    if length and len(items) not in length:
+        sizes = ' or '.join(str(n) for n in length)
+        raise StartupError(f'parameter {name} must hold {sizes} values, got {len(items)}: '
+                           f'{items}')
+    return [element(v) for v in items]
 
 
 class NodeParameters:
@@ -90,16 +118,20 @@ class NodeParameters:
 
     def declare(self, name: str, default: bool | int | float | str, description: str, *,
                 live: bool = False, choices: Sequence[str] | None = None,
-                minimum: float | None = None, maximum: float | None = None) -> Any:
+                minimum: float | None = None, maximum: float | None = None,
+                positive: bool = False, length: Sequence[int] | None = None) -> Any:
         """Declare a parameter with a descriptor and return its (checked) value.
 
         ``default`` is a bool/int/float/str, or one of ``'int[]'``, ``'float[]'``,
-        ``'str[]'`` for an array parameter that is unset (None) unless given.
+        ``'str[]'`` for an array parameter that is unset (None) unless given, with
+        ``length`` its allowed sizes. ``positive``: the value must be > 0.
         """
         value = declare(self.node, name, default, description, read_only=not live,
-                        choices=choices, minimum=minimum, maximum=maximum)
-        if not (isinstance(default, str) and default in _UNSET_TYPES):
-            self.specs[name] = ParameterSpec(name, default, choices, minimum, maximum, live)
+                        choices=choices, minimum=minimum, maximum=maximum, positive=positive,
+                        length=length)
+        if not (isinstance(default, str) and default in _ARRAYS):
+            self.specs[name] = ParameterSpec(name, default, choices, minimum, maximum, live,
+                                             positive)
         self.values[name] = value
         return value
 
@@ -144,23 +176,30 @@ class NodeParameters:
 
 def declare(node: Node, name: str, default: bool | int | float | str, description: str, *,
             read_only: bool = True, choices: Sequence[str] | None = None,
-            minimum: float | None = None, maximum: float | None = None) -> Any:
+            minimum: float | None = None, maximum: float | None = None,
+            positive: bool = False, length: Sequence[int] | None = None) -> Any:
     """Declare a parameter with a descriptor and return its value.
 
     ``default`` is a bool/int/float/str, or one of ``'int[]'``, ``'float[]'``, ``'str[]'``
-    for an array parameter that is unset (None) unless given. ``choices`` and
+    for an array parameter that is unset (None) unless given (checked by
+    :func:`check_array`, so YAML integers are accepted for ``float[]``). ``choices`` and
     ``minimum``/``maximum`` become the descriptor's constraints and are checked. A float
     parameter is declared with dynamic typing so that an int (``-p sigma:=30``) is
     accepted at start-up; it is checked here and returned as a float (and stored as one
     unless read-only).
     """
     desc = ParameterDescriptor(description=description, read_only=read_only)
-    if isinstance(default, str) and default in _UNSET_TYPES:
+    if isinstance(default, str) and default in _ARRAYS:
+        # Dynamic typing: rclpy refuses an INTEGER_ARRAY for a DOUBLE_ARRAY parameter;
+        # check_array takes it and says what is wrong in our words.
+        desc.dynamic_typing = True
+        desc.additional_constraints = f'{default}' + (
+            f' of {" or ".join(str(n) for n in length)} values' if length else '')
         try:
-            value = node.declare_parameter(name, _UNSET_TYPES[default], desc).value
+            value = node.declare_parameter(name, None, desc).value
         except rclpy.exceptions.ParameterException as exc:
             raise StartupError(f'parameter {name}: {exc}') from None
-        return None if value is None else list(value)
+        return check_array(name, default, value, length)
     desc.type = _TYPE_OF[type(default)]
     if choices:
         desc.additional_constraints = 'one of: ' + ', '.join(choices)
@@ -185,13 +224,13 @@ def declare(node: Node, name: str, default: bool | int | float | str, descriptio
         # run time, from the value given (rclpy keeps the overrides in a private dict).
         override = getattr(node, '_parameter_overrides', {}).get(name)
         if override is not None and (minimum is not None or maximum is not None):
-            _, reason = ParameterSpec(name, default, choices, minimum, maximum).check(
-                override.value)
+            _, reason = ParameterSpec(name, default, choices, minimum, maximum,
+                                      positive=positive).check(override.value)
             if reason:  # the range in our words, not the descriptor's
                 raise StartupError(reason) from None
         raise StartupError(f'parameter {name}: {exc}') from None
-    value, reason = ParameterSpec(name, default, choices, minimum, maximum).check(
-        declared.value)
+    value, reason = ParameterSpec(name, default, choices, minimum, maximum,
+                                  positive=positive).check(declared.value)
     if reason:
         raise StartupError(reason)
     if isinstance(default, float) and declared.type_ != Parameter.Type.DOUBLE and not read_only:
@@ -209,7 +248,8 @@ def declare_input_parameters(target: NodeParameters | Node) -> dict:
     d('layer', '', 'Layer (name or alias) to match at, one of the DB\'s; empty = the DB\'s '
       'first')
     d('weights', '', 'Weights file for the backbone; empty = default lookup')
-    d('crop', 'int[]', 'Expected [top, bottom] crop in px of the DB; unset = the DB\'s')
+    d('crop', 'int[]', 'Expected [top, bottom] crop in px of the DB; unset = the DB\'s',
+      length=(2,))
     d('num_threads', 0, 'CPU threads of the network and the resize (runtime, torch); 0 = all '
       'cores. The matcher\'s BLAS always gets 1 (its idle threads spin)', minimum=0)
     d('runtime', 'auto', 'Where the network runs: auto (OpenVINO on CPU when installed, else '

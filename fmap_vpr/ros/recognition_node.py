@@ -1,31 +1,11 @@
 """recognition_node: camera images in, place hypotheses out.
 
-Subscribes ``image`` (``sensor_msgs/Image`` or, with ``image_type: compressed``,
-``sensor_msgs/CompressedImage`` on ``<image>/compressed``, the image_transport convention;
-sensor-data QoS) and ``feature_mask``
-(``std_msgs/UInt8MultiArray``, reliable + transient local, depth 1). Publishes, stamped with
-the query image's stamp:
-
-- ``place_match`` (``sensor_msgs/PointCloud2``, FLOAT32 x/y/z, reference stamp and frame,
-  quality, mask id; see :mod:`fmap_vpr.ros.place_match`), every processed frame;
-- ``~/candidates`` (``geometry_msgs/PoseArray``): the same candidates as poses, for RViz;
-- ``place_pose`` (``geometry_msgs/PoseWithCovarianceStamped``) for an accepted best match
-  when the database has positions, in ``map_frame``, covariance from the candidates' spread
-  and the quality (:mod:`fmap_vpr.place_pose`);
-- ``/diagnostics`` about once a second.
-
-Frames are never queued: the subscription callback only puts the newest message in a
-one-slot buffer (:class:`~fmap_vpr.ros.worker.NewestItemWorker`); a worker thread describes
-(CNN) and matches the newest one. ``frames_in = processed + dropped + rejected + failed +
-waiting_for_mask`` (+ at most two: one waiting, one being processed). A new mask is
-prepared on a second thread (a Filter Early, Match Late mask may need the references
-described again) while matching goes on with the previous one, and is used from the first
-frame after it is ready.
-
-``threshold``, ``top_k``, ``window``, ``position_sigma`` and ``wait_for_mask`` change at run
-time (``ros2 param set``), checked; the other parameters are read-only. ``--managed`` (or
-:class:`ManagedRecognitionNode`) gives a lifecycle node: configure loads the database and
-the network, activate subscribes, deactivate stops publishing, cleanup frees.
+Frames are never queued: the image callback hands the newest one to a worker thread
+(:class:`~fmap_vpr.ros.worker.NewestItemWorker`) that describes and matches it and publishes
+``place_match``, ``~/candidates`` and ``place_pose``. A new mask, or a live parameter
+change, is prepared on a second worker (:class:`~fmap_vpr.ros.recognizers.RecognizerSlots`)
+while matching goes on with the previous one. Topics, parameters and diagnostics are in
+docs/ros_nodes.md.
 """
 
 from __future__ import annotations
@@ -47,32 +27,48 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import image_message_to_rgb
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import STORES, PlaceMatch
-from fmap_vpr.pipeline import PlaceRecognizer, Recognition
+from fmap_vpr.pipeline import PlaceRecognizer, Recognition, matching_database
 from fmap_vpr.place_pose import estimate_pose, track_headings
 from fmap_vpr.positions import ROUTE_FRAME
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
-from fmap_vpr.ros.lifecycle import ManagedNode, PlainNode
+from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
 from fmap_vpr.ros.mask_msg import msg_to_mask
 from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
 from fmap_vpr.ros.place_match import encode_place_match
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
+from fmap_vpr.ros.recognizers import (
+    BoundedCache,
+    MaskRequest,
+    PreparedRecognizer,
+    RecognizerSlots,
+    prune_files,
+)
 from fmap_vpr.ros.startup import (
-    load_reference_database,
+    load_database_and_extractor,
     load_torch_after_start,
     make_query_extractor,
     run_node,
 )
+from fmap_vpr.ros.sync import stamp_to_sec
 from fmap_vpr.ros.worker import NewestItemWorker
 from fmap_vpr.runtime import cache_dir
 from fmap_vpr.sequence import RESET_REASONS, SequenceParams
-from fmap_vpr.threads import limit_threads, thread_budget
 
 NODE_NAME = 'recognition_node'
 #: Default name of the frame of the reference positions (not ``map``: that is the robot's).
 MAP_FRAME_DEFAULT = 'vpr_map'
 #: Parameters that change at run time.
 LIVE_PARAMETERS = ('threshold', 'top_k', 'window', 'position_sigma', 'wait_for_mask')
+#: Query extractors kept (one per layer and set of zeroed maps, least recently used go).
+MAX_EXTRACTORS = 3
+#: Filter Early, Match Late reference databases kept in memory, and as feml-*.npz files in
+#: the cache folder (the oldest files are deleted).
+MAX_FEML_DATABASES = 2
+MAX_FEML_CACHE_FILES = 4
+#: Seconds cleanup waits for each worker to finish the item in hand.
+WORKER_STOP_TIMEOUT_S = 10.0
+ALL_MAPS = 'all maps (no mask yet)'
 
 
 def metric_positions(db: ReferenceDatabase) -> bool:
@@ -80,17 +76,14 @@ def metric_positions(db: ReferenceDatabase) -> bool:
     return db.has_positions and db.frame_id != ROUTE_FRAME
 
 
-def stamp_seconds(header: Header) -> float:
-    """Return a header's stamp in seconds."""
-    return header.stamp.sec + header.stamp.nanosec * 1e-9
+def extractor_key(db: ReferenceDatabase) -> tuple:
+    """Return what tells query extractors apart: the layer and the zeroed maps."""
+    zeroed = db.metadata.get('zeroed')
+    return db.layer, None if not zeroed else (zeroed['layer'], tuple(zeroed['maps']))
 
 
-class RecognitionLogic:
-    """The recognition node's behaviour, shared by the plain and the managed node.
-
-    Mixed into an rclpy ``Node`` or ``LifecycleNode``: :meth:`_declare` in ``__init__``, then
-    :meth:`_configure` / :meth:`_activate` / :meth:`_deactivate` / :meth:`_cleanup`.
-    """
+class RecognitionLogic(NodeLogic):
+    """The recognition node's ROS wiring, shared by the plain and the managed node."""
 
     # ----------------------------------------------------------------- parameters
     def _declare(self) -> None:
@@ -109,14 +102,15 @@ class RecognitionLogic:
         d('threshold', 0.1, 'Accept a match when quality <= threshold', live=True,
           minimum=0.0)
         d('position_sigma', 10.0, 'place_pose 1-sigma position error (m) of a correct match '
-          '(grows with the candidates\' spread and the quality)', live=True, minimum=0.0)
+          '(grows with the candidates\' spread and the quality)', live=True, minimum=0.0,
+          positive=True)
         d('yaw_sigma', 0.3, 'place_pose 1-sigma yaw error (rad) where headings are known',
-          minimum=0.0)
+          minimum=0.0, positive=True)
         d('map_frame', MAP_FRAME_DEFAULT, 'Frame id of place_match, ~/candidates and '
           'place_pose when the database has positions (a frame of its own, not the robot\'s '
           'map: publish a static transform map -> map_frame)')
         d('camera_offset', 'float[]', '[x, y, yaw] of the camera in base_link: place_pose is '
-          'then base_link\'s pose; unset = the camera\'s')
+          'then base_link\'s pose; unset = the camera\'s', length=(3,))
         d('diagnostics_period', 1.0, 'Seconds between /diagnostics messages', minimum=0.01)
         defaults = SequenceParams()
         d('sequence_length', 0, 'Frames matched as one sequence (SeqSLAM-style); 0 = single '
@@ -141,6 +135,9 @@ class RecognitionLogic:
           'cannot serve: describe the references again from the source the database records '
           '(cached under $FMAP_VPR_CACHE_DIR)')
         self._sequence_params = self._make_sequence_params()
+        self._image_sub: Any = None
+        self._mask_sub: Any = None
+        self._slots = RecognizerSlots()
         params.on_change(self._on_live_change)
 
     def _make_sequence_params(self) -> SequenceParams | None:
@@ -163,50 +160,44 @@ class RecognitionLogic:
     def _configure(self) -> None:
         """Load the database, the network and the initial mask; create publishers."""
         p = self.params
+        loaded = load_database_and_extractor(
+            self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
+            p['num_threads'], p['runtime'])
+        self.db, self.extractor, self._threads = loaded.db, loaded.extractor, loaded.threads
         self._lock = threading.Lock()
-        self._threads = limit_threads(thread_budget(p['num_threads']))
-        self.db = load_reference_database(p['reference_db'], p['backbone'], p['layer'],
-                                          p['crop'])
-        self._extractors: dict[tuple, FeatureExtractor] = {}
-        self._feml_dbs: dict[str, ReferenceDatabase] = {}
+        self._extractors: BoundedCache[tuple, FeatureExtractor] = BoundedCache(MAX_EXTRACTORS)
+        self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
+        self._feml_dbs: BoundedCache[str, ReferenceDatabase] = BoundedCache(MAX_FEML_DATABASES)
         self._headings = (track_headings(self.db.positions) if metric_positions(self.db)
                           else None)
-        self._active: tuple[PlaceRecognizer, FeatureExtractor] | None = None
-        self._pending: tuple[PlaceRecognizer, FeatureExtractor, str] | None = None
-        self._mask_source = 'none'
+        self._slots = RecognizerSlots()
         self._preparing = ''
+        self._preparing_since = 0.0
         self._counts = dict(waiting_for_mask=0, masks_received=0, masks_decode_rejected=0)
         self._resets = dict.fromkeys(RESET_REASONS, 0)
         self._latency = diag.LatencyStats()
         self._rates = diag.RateWindow()
         self._camera_frame = ''
         self._last_stamp_age = float('nan')
-        self._last_sequence = None
-        try:
-            extractor = self._extractor_for(self.db)
-        except FmapVprError as exc:
-            raise StartupError(str(exc)) from None
-        self.extractor = extractor
-        self._load_initial_mask(p['mask_file'], p['wait_for_mask'])
-        publisher = self.create_lifecycle_publisher if self._lifecycle else self.create_publisher
-        self._match_pub = publisher(PointCloud2, 'place_match', OUTPUT_QOS)
-        self._candidates_pub = publisher(PoseArray, '~/candidates', OUTPUT_QOS)
-        self._pose_pub = publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS)
-        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
-        self._frames = NewestItemWorker(self._process_frame, 'fmap_vpr_recognition',
-                                        self._frame_problem)
+        self._last_sequence: Any = None
         self._masks = NewestItemWorker(self._prepare_mask, 'fmap_vpr_mask',
                                        self._mask_problem)
-        self._image_sub = self._mask_sub = None
+        self._frames = NewestItemWorker(self._process_frame, 'fmap_vpr_recognition',
+                                        self._frame_problem)
+        try:
+            self._load_initial_mask(p['mask_file'], p['wait_for_mask'])
+        except FmapVprError:
+            self._stop_workers()
+            raise
+        self._match_pub = self._publisher(PointCloud2, 'place_match', OUTPUT_QOS)
+        self._candidates_pub = self._publisher(PoseArray, '~/candidates', OUTPUT_QOS)
+        self._pose_pub = self._publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
         self._configured = True
-        positions = (f'positions in {self.db.frame_id!r}, published as {p["map_frame"]!r}'
-                     if metric_positions(self.db) else 'no metric positions (route indices)')
-        self.get_logger().info(
-            f'reference database {p["reference_db"]}: {len(self.db)} places x '
-            f'{self.db.num_maps} maps of {self.db.backbone}/{self.db.layer} (layers '
-            f'{", ".join(self.db.layers)}), {positions}, fingerprint {self.db.fingerprint}; '
-            f'runtime {extractor.runtime.name} ({self._threads} threads)')
+        if metric_positions(self.db):
+            self.get_logger().info(f'positions in {self.db.frame_id!r} are published as '
+                                   f'{p["map_frame"]!r}')
 
     def _activate(self) -> None:
         """Subscribe to images and masks."""
@@ -226,30 +217,28 @@ class RecognitionLogic:
 
     def _deactivate(self) -> None:
         """Unsubscribe (no more input, so nothing is published)."""
-        for sub in (getattr(self, '_image_sub', None), getattr(self, '_mask_sub', None)):
+        for sub in (self._image_sub, self._mask_sub):
             if sub is not None:
                 self.destroy_subscription(sub)
         self._image_sub = self._mask_sub = None
 
     def _cleanup(self) -> None:
-        """Stop the workers and free the database, the networks and the publishers."""
+        """Stop the workers; destroy the timer and the publishers; free DB and networks."""
         self._deactivate()
-        for worker in (getattr(self, '_frames', None), getattr(self, '_masks', None)):
-            if worker is not None:
-                worker.stop()
-        timer = getattr(self, '_diag_timer', None)
-        if timer is not None:
-            self.destroy_timer(timer)
-            self._diag_timer = None
-        if self._lifecycle:
-            for pub in ('_match_pub', '_candidates_pub', '_pose_pub'):
-                if getattr(self, pub, None) is not None:
-                    self.destroy_lifecycle_publisher(getattr(self, pub))
-                    setattr(self, pub, None)
+        self._stop_workers()
+        self.destroy_timer(self._diag_timer)
+        for pub in (self._match_pub, self._candidates_pub, self._pose_pub):
+            self._destroy_publisher(pub)
+        self.destroy_publisher(self._diag_pub)
+        self._extractors.clear()
+        self._feml_dbs.clear()
         self._configured = False
-        self._active = self._pending = None
-        self._extractors = {}
-        self._feml_dbs = {}
+
+    def _stop_workers(self) -> None:
+        # Closed first: a worker still busy after the timeout can no longer hand anything in.
+        self._slots.close()
+        for worker in (self._frames, self._masks):
+            worker.stop(WORKER_STOP_TIMEOUT_S)
 
     # ----------------------------------------------------------------- masks
     def _load_initial_mask(self, mask_file: str, wait_for_mask: bool) -> None:
@@ -264,40 +253,68 @@ class RecognitionLogic:
                 self.get_logger().warning(f'mask file {Path(mask_file).resolve()} does not '
                                           f'exist (yet): {until} until a mask arrives on '
                                           'feature_mask')
-        if mask is not None:
+        if mask is not None and not self._needs_redescription(mask):
             try:
-                recognizer = self._build_recognizer(mask)
-                self._active = (recognizer, self._extractor_for(recognizer.db))
+                self._slots.set_active(self._prepare(MaskRequest(f'file {mask_file}', mask)))
             except FmapVprError as exc:
                 raise StartupError(f'mask file {mask_file}: {exc}') from None
-            self._mask_source = f'file {mask_file}'
-        elif not wait_for_mask:
-            self._active = (self._build_recognizer(None), self.extractor)
-            self._mask_source = 'all maps (no mask yet)'
+            return
+        if not wait_for_mask:
+            self._slots.set_active(self._prepare(MaskRequest(ALL_MAPS, None)))
+        if mask is not None:
+            # Describing the references takes minutes: on the mask worker, not in configure.
+            self.get_logger().info(f'mask file {mask_file}: the references are described '
+                                   'again in the background (progress on /diagnostics)')
+            self._submit(MaskRequest(f'file {mask_file}', mask))
+
+    def _needs_redescription(self, mask: FeatureMask) -> bool:
+        """Return True for a Filter Early, Match Late mask whose references must be described."""
+        if not mask.extraction_layer or not self.params['redescribe_references']:
+            return False
+        if mask.database_fingerprint and mask.database_fingerprint != self.db.fingerprint:
+            return False  # refused at once, by the recognizer
+        try:
+            matching_database(self.db, mask)
+        except DatabaseMismatchError:
+            return True
+        return False
+
+    def _prepare(self, request: MaskRequest) -> PreparedRecognizer:
+        """Build the recognizer (and extractor) of ``request`` with the current parameters."""
+        mask = request.mask
+        self._preparing = f'mask {mask.label}' if mask is not None else 'all maps'
+        self._preparing_since = time.monotonic()
+        try:
+            recognizer = self._build_recognizer(mask)
+            extractor = self._extractor_for(recognizer.db)
+        finally:
+            self._preparing = ''
+        return PreparedRecognizer(recognizer, extractor, request)
 
     def _build_recognizer(self, mask: FeatureMask | None) -> PlaceRecognizer:
         """Return a recognizer for ``mask``; for FEML, describe the references if needed."""
         p = self.params
-        kwargs = dict(mask=mask, top_k=p['top_k'], threshold=p['threshold'],
-                      store=p['reference_store'], sequence=self._sequence_params)
+        kwargs: dict[str, Any] = dict(mask=mask, top_k=p['top_k'], threshold=p['threshold'],
+                                      store=p['reference_store'],
+                                      sequence=self._sequence_params)
         try:
             return PlaceRecognizer(self.db, p['window'], **kwargs)
         except DatabaseMismatchError:
             if mask is None or not mask.extraction_layer or not p['redescribe_references']:
                 raise
-        return PlaceRecognizer(self._feml_database(mask), p['window'], **kwargs)
-
-    def _feml_database(self, mask: FeatureMask) -> ReferenceDatabase:
-        """Return the references described by the mask's zeroed network (cached)."""
         key = f'{self.db.fingerprint}-{mask.fingerprint}'
-        if key in self._feml_dbs:
-            return self._feml_dbs[key]
-        path = cache_dir() / f'feml-{key}.npz'
+        db = self._feml_dbs.get(key, lambda: self._feml_database(key, mask))
+        return PlaceRecognizer(db, p['window'], **kwargs)
+
+    def _feml_database(self, key: str, mask: FeatureMask) -> ReferenceDatabase:
+        """Return the references described by the mask's zeroed network (cached on disk)."""
+        folder = cache_dir()
+        path = folder / f'feml-{key}.npz'
         if path.is_file():
             try:
                 db = ReferenceDatabase.load(path)
+                path.touch()  # used now: pruned last
                 self.get_logger().info(f'Filter Early, Match Late references from {path}')
-                self._feml_dbs[key] = db
                 return db
             except FmapVprError as exc:
                 self.get_logger().warning(f'ignoring cached {path}: {exc}')
@@ -305,11 +322,14 @@ class RecognitionLogic:
         template = ReferenceDatabase(
             self.db.descriptors, dict(self.db.metadata, layer=mask.extraction_layer,
                                       zeroed={'layer': zeroed[0], 'maps': zeroed[1]}))
-        extractor = self._extractor_for(template, check=False)
-        self._preparing = (f'describing {len(self.db)} references with {len(zeroed[1])} maps '
-                           f'of {zeroed[0]} zeroed (mask {mask.label})')
-        self.get_logger().info(f'Filter Early, Match Late: {self._preparing}')
+        p = self.params
+        extractor = make_query_extractor(template, p['weights'], p['runtime'], self._threads,
+                                         batch_size=16, check=False)
         t0 = time.monotonic()
+        what = (f'describing {len(self.db)} references with {len(zeroed[1])} maps of '
+                f'{zeroed[0]} zeroed (mask {mask.label})')
+        self._preparing = what
+        self.get_logger().info(f'Filter Early, Match Late: {what}')
         # Imported here: the bag readers (rosbags, mcap) cost every start 0.35 s, and only
         # a Filter Early, Match Late mask needs them.
         from fmap_vpr.bags.describe import redescribe_database
@@ -318,28 +338,20 @@ class RecognitionLogic:
                                f'cached as {path}')
         try:
             db.save(path)
+            prune_files(folder, 'feml-*.npz', MAX_FEML_CACHE_FILES)
         except OSError as exc:
             self.get_logger().warning(f'cannot cache {path}: {exc}')
-        self._feml_dbs[key] = db
         return db
 
-    def _extractor_for(self, db: ReferenceDatabase, check: bool = True) -> FeatureExtractor:
+    def _extractor_for(self, db: ReferenceDatabase) -> FeatureExtractor:
         """Return (building once) the extractor that describes queries as ``db`` does."""
-        zeroed = db.metadata.get('zeroed')
-        key = (db.layer, None if not zeroed else (zeroed['layer'], tuple(zeroed['maps'])))
-        if key not in self._extractors:
-            p = self.params
-            if check:
-                self._extractors[key] = make_query_extractor(db, p['weights'], p['runtime'],
-                                                             self._threads)
-            else:
-                crop = tuple(int(v) for v in db.metadata.get('crop', (0, 0)))
-                self._extractors[key] = FeatureExtractor(
-                    db.backbone, db.layer, weights=p['weights'] or None, crop=crop,
-                    overlap=bool(db.metadata.get('overlap', True)), batch_size=16,
-                    runtime=p['runtime'], num_threads=self._threads,
-                    zeroed=None if key[1] is None else (key[1][0], list(key[1][1])))
-        return self._extractors[key]
+        p = self.params
+        return self._extractors.get(extractor_key(db), lambda: make_query_extractor(
+            db, p['weights'], p['runtime'], self._threads))
+
+    def _submit(self, request: MaskRequest) -> None:
+        self._slots.request(request)
+        self._masks.submit(request)
 
     def _on_mask(self, msg: UInt8MultiArray) -> None:
         try:
@@ -349,26 +361,26 @@ class RecognitionLogic:
                 self._counts['masks_decode_rejected'] += 1
             self._mask_problem('rejected', str(exc))
             return
-        self._masks.submit(('topic feature_mask', mask))
+        self._submit(MaskRequest('topic feature_mask', mask))
 
-    def _prepare_mask(self, item: tuple[str, FeatureMask | None], received: float) -> bool:
-        """Build the recognizer (and extractor) of a new mask or new parameters."""
-        source, mask = item
-        self._preparing = f'mask {mask.label}' if mask is not None else 'all maps'
+    def _prepare_mask(self, request: MaskRequest, received: float) -> bool:
+        """Prepare the recognizer of a new mask or new parameters (mask worker)."""
         try:
-            recognizer = self._build_recognizer(mask)
-            extractor = self._extractor_for(recognizer.db)
-        finally:
-            self._preparing = ''
-        with self._lock:
-            self._pending = (recognizer, extractor, source)
-            if source.startswith('topic'):
+            prepared = self._prepare(request)
+        except Exception:
+            self._slots.refused(request)
+            raise
+        if not self._slots.offer(prepared):
+            return False  # cleaned up meanwhile
+        mask = request.mask
+        if request.source.startswith('topic'):
+            with self._lock:
                 self._counts['masks_received'] += 1
         if mask is not None:
             self.get_logger().info(
-                f'new feature mask {mask.label} ({source}): {mask.kept.size}/'
-                f'{mask.num_maps} maps kept, matching at {recognizer.layer}, used from the '
-                'next frame')
+                f'new feature mask {mask.label} ({request.source}): {mask.kept.size}/'
+                f'{mask.num_maps} maps kept, matching at {prepared.recognizer.layer}, used '
+                'from the next frame')
         return True
 
     def _mask_problem(self, kind: str, message: str) -> None:
@@ -377,25 +389,23 @@ class RecognitionLogic:
 
     # ----------------------------------------------------------------- live parameters
     def _on_live_change(self, changed: dict[str, Any]) -> None:
-        if not getattr(self, '_configured', False):  # used when it is configured
+        if not self._configured:  # used when it is configured
             return
-        with self._lock:
-            for entry in (self._active, self._pending):
-                if entry is not None:
-                    recognizer = entry[0]
-                    recognizer.top_k = self.params['top_k']
-                    recognizer.threshold = self.params['threshold']
-            active = self._active
+        for entry in self._slots.entries():
+            entry.recognizer.top_k = self.params['top_k']
+            entry.recognizer.threshold = self.params['threshold']
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{k}={v}' for k, v in changed.items()))
-        if 'window' in changed and active is not None:
-            self._masks.submit(('window changed', active[0].mask))
+        # The newest request, not the recognizer in use: a mask that arrived a moment
+        # earlier and is still being prepared must not be replaced by the older one.
+        requested = self._slots.requested
+        if 'window' in changed and requested is not None:
+            self._submit(MaskRequest('window changed', requested.mask))
         if 'wait_for_mask' in changed:
-            if not changed['wait_for_mask'] and active is None:
-                self._masks.submit(('all maps (no mask yet)', None))
-            elif changed['wait_for_mask'] and active is not None and active[0].mask is None:
-                with self._lock:
-                    self._active = None
+            if not changed['wait_for_mask'] and requested is None:
+                self._submit(MaskRequest(ALL_MAPS, None))
+            elif changed['wait_for_mask']:
+                self._slots.drop_all_maps()
 
     # ----------------------------------------------------------------- frames
     def _on_image(self, msg: Image | CompressedImage) -> None:
@@ -407,21 +417,17 @@ class RecognitionLogic:
             f'frame {kind}: {message}', throttle_duration_sec=1.0)
 
     def _process_frame(self, msg: Image | CompressedImage, received: float) -> bool:
+        active = self._slots.take()
+        stamp = stamp_to_sec(msg.header.stamp)
         with self._lock:
-            if self._pending is not None:
-                recognizer, extractor, self._mask_source = self._pending
-                self._active, self._pending = (recognizer, extractor), None
-            active = self._active
             self._camera_frame = msg.header.frame_id
-            self._last_stamp_age = (self.get_clock().now().nanoseconds * 1e-9
-                                    - stamp_seconds(msg.header))
+            self._last_stamp_age = self.get_clock().now().nanoseconds * 1e-9 - stamp
             if active is None:
                 self._counts['waiting_for_mask'] += 1
                 return False
-        recognizer, extractor = active
-        rgb = image_message_to_rgb(msg)
-        pooled = extractor.describe_one(rgb)
-        result = recognizer.recognise_frame(pooled, stamp_seconds(msg.header))
+        recognizer = active.recognizer
+        pooled = active.extractor.describe_one(image_message_to_rgb(msg))
+        result = recognizer.recognise_frame(pooled, stamp)
         if self._frames.stopping:
             return False
         self._publish(msg.header, recognizer, result)
@@ -433,6 +439,7 @@ class RecognitionLogic:
                     self._resets[result.sequence.reset] += 1
         return True
 
+    # ----------------------------------------------------------------- publishing
     def _publish(self, header: Header, recognizer: PlaceRecognizer,
                  result: Recognition) -> None:
         candidates = result.candidates
@@ -489,10 +496,10 @@ class RecognitionLogic:
 
     # ----------------------------------------------------------------- diagnostics
     def _mask_label(self) -> str:
-        active = self._active
+        active = self._slots.active
         if active is None:
             return 'none (waiting for feature_mask)'
-        r = active[0]
+        r = active.recognizer
         if r.mask is None:
             return f'all {r.db.num_maps} maps of {r.layer}'
         return f'{r.mask.label} {r.mask.kept.size}/{r.mask.num_maps} maps'
@@ -505,8 +512,14 @@ class RecognitionLogic:
     @property
     def recognizer(self) -> PlaceRecognizer | None:
         """Return the recognizer in use (None while waiting for a mask)."""
-        active = self._active
-        return None if active is None else active[0]
+        active = self._slots.active
+        return None if active is None else active.recognizer
+
+    @property
+    def next_recognizer(self) -> PlaceRecognizer | None:
+        """Return the recognizer the next frame is matched with (None: it waits for a mask)."""
+        entries = self._slots.entries()
+        return entries[-1].recognizer if entries else None
 
     def counts(self) -> dict:
         """Return a snapshot of the frame and mask counters."""
@@ -525,11 +538,11 @@ class RecognitionLogic:
         counts = self.counts()
         self._rates.sample(counts)
         rates, window = self._rates.rates(), self._rates.increase()
+        active = self._slots.active
         with self._lock:
             mean, p95 = self._latency.mean, self._latency.p95
-            mask, source = self._mask_label(), self._mask_source
-            seq, active = self._last_sequence, self._active
-            age = self._last_stamp_age
+            seq, age = self._last_sequence, self._last_stamp_age
+        mask = self._mask_label()
         problem = self._frames.last_problem
         recent = (self._frames.last_problem_time is not None
                   and time.monotonic() - self._frames.last_problem_time < diag.RATE_WINDOW_S)
@@ -549,18 +562,21 @@ class RecognitionLogic:
         elif counts['frames_in'] and frames_window == 0 and self._rates.span_s >= 2.0:
             level, message = diag.WARN, 'no images in the last ' \
                 f'{self._rates.span_s:.0f} s'
-        if self._preparing:
-            message += f'; preparing {self._preparing}'
+        preparing = self._preparing
+        if preparing:
+            preparing += f' ({time.monotonic() - self._preparing_since:.0f} s so far)'
+            message += f'; preparing {preparing}'
         values = dict(counts, input_rate_hz=rates.get('frames_in', float('nan')),
                       processed_rate_hz=rates.get('processed', float('nan')),
                       drop_fraction_window=drop_fraction,
                       rate_window_s=self._rates.span_s, stamp_age_ms=age * 1e3,
                       latency_mean_ms=mean * 1e3, latency_p95_ms=p95 * 1e3, mask=mask,
-                      mask_fingerprint=('' if active is None or active[0].mask is None
-                                        else active[0].mask.fingerprint),
-                      mask_source=source, reference_db=self.params['reference_db'],
+                      mask_fingerprint=('' if active is None or active.mask is None
+                                        else active.mask.fingerprint),
+                      mask_source='none' if active is None else active.request.source,
+                      preparing=preparing, reference_db=self.params['reference_db'],
                       database_fingerprint=self.db.fingerprint, backbone=self.db.backbone,
-                      layer=active[0].layer if active is not None else self.db.layer,
+                      layer=active.recognizer.layer if active is not None else self.db.layer,
                       references=len(self.db), last_error=problem)
         if self._sequence_params is not None:
             values.update(sequence_length=self._sequence_params.length,

@@ -7,6 +7,7 @@ import faulthandler
 import signal
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import rclpy
@@ -62,20 +63,25 @@ def database_crop(db: ReferenceDatabase) -> tuple[int, int]:
 
 
 def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str = 'auto',
-                         num_threads: int = 1) -> FeatureExtractor:
+                         num_threads: int = 1, *, batch_size: int = 1,
+                         check: bool = True) -> FeatureExtractor:
     """Build (and warm up) the extractor that describes queries as ``db`` was described.
 
     Backbone, layer, crop, overlap and zeroed maps (Filter Early, Match Late) are the DB's
     (for a multi-layer DB: the layer of this view); raises FmapVprError if the result would
-    describe otherwise (weights, map count).
+    describe otherwise (weights, map count). ``check=False`` (describing the references
+    again for a new mask, in batches) neither checks against ``db`` nor warms up.
     """
     zeroed = db.metadata.get('zeroed')
     crop = database_crop(db)
     extractor = FeatureExtractor(db.backbone, db.layer, weights=weights or None, crop=crop,
-                                 overlap=bool(db.metadata.get('overlap', True)), batch_size=1,
-                                 runtime=runtime, num_threads=num_threads,
+                                 overlap=bool(db.metadata.get('overlap', True)),
+                                 batch_size=batch_size, runtime=runtime,
+                                 num_threads=num_threads,
                                  zeroed=None if not zeroed else (zeroed['layer'],
-                                                                 zeroed['maps']))
+                                                                 list(zeroed['maps'])))
+    if not check:
+        return extractor
     db.check_extractor(extractor.metadata())
     # Warm up (lazy allocations, first-call kernels) so the first camera frame is not
     # several times slower than the rest and does not push later frames out.
@@ -84,10 +90,19 @@ def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str 
     return extractor
 
 
+@dataclass(frozen=True)
+class LoadedDatabase:
+    """What a node starts from: the reference DB, its query extractor, the CPU threads."""
+
+    db: ReferenceDatabase
+    extractor: FeatureExtractor
+    threads: int
+
+
 def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str,
                                 weights: str, crop: Sequence[int] | None,
                                 num_threads: int = 0, runtime: str = 'auto'
-                                ) -> tuple[ReferenceDatabase, FeatureExtractor]:
+                                ) -> LoadedDatabase:
     """Load the reference DB and the extractor it was built with; raise StartupError.
 
     See :func:`load_reference_database` and :func:`make_query_extractor`; limits torch and
@@ -107,7 +122,7 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
         f'positions '
         f'{"in frame " + repr(db.frame_id) if db.has_positions else "none (route indices)"}, '
         f'fingerprint {db.fingerprint}')
-    return db, extractor
+    return LoadedDatabase(db, extractor, threads)
 
 
 def load_torch_after_start(node: Node, threads: int) -> None:

@@ -28,6 +28,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/python -m mypy
 	$(BIN)/python -m pytest -q test
 
 # Opt-in load test (a few minutes): FMAP_VPR_SOAK_S seconds at twice the sustainable rate.
@@ -36,6 +37,7 @@ soak: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/python -m mypy
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py --out $(OUT)/bench --report docs/benchmarks.md

@@ -31,6 +31,7 @@ answered frame) and memory of each node process come from ``/proc/<pid>``.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
 import os
@@ -267,10 +268,8 @@ class Client:
         self._watching = False
 
     def _spin(self) -> None:
-        try:
+        with contextlib.suppress(ExternalShutdownException, RuntimeError):
             self.executor.spin()
-        except (ExternalShutdownException, RuntimeError):
-            pass
 
     def watch_diagnostics(self) -> None:
         """Keep the name and key/values of every ``/diagnostics`` status from now on."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -59,7 +60,7 @@ class Trial:
     mean_reciprocal_rank: float
     maps_kept: float
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         """Return a JSON/YAML-serialisable form."""
         return {'layer': self.layer, 'rule': self.rule.label,
                 'recall_at_1': round(self.recall_at_1, 4),
@@ -97,7 +98,7 @@ def choose_calibration(queries: Mapping[str, ArrayLike], db: ReferenceDatabase,
                        true_indices: ArrayLike, truth: ArrayLike, window: int, *,
                        layers: Sequence[str] | None = None,
                        rules: Sequence[Rule] = DEFAULT_RULES, folds: int = 5,
-                       **calibration: object) -> AutoTuneResult:
+                       **calibration: Any) -> AutoTuneResult:
     """Choose layer and rule by cross-validation over the calibration pairs; calibrate.
 
     ``queries`` maps each candidate layer to the calibration frames' pooled descriptors
@@ -164,7 +165,7 @@ def choose_calibration(queries: Mapping[str, ArrayLike], db: ReferenceDatabase,
 
 
 def _calibrate(queries: np.ndarray, true_indices: np.ndarray, db: ReferenceDatabase,
-               rule: Rule, calibration: Mapping[str, object]) -> FeatureMask:
+               rule: Rule, calibration: Mapping[str, Any]) -> FeatureMask:
     return calibrate_against_database(queries, true_indices, db, delta=rule.delta,
                                       delta_mode=rule.delta_mode, stop_rule=rule.stop_rule,
                                       **calibration)

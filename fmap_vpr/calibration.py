@@ -8,6 +8,7 @@ literal per-map recomputation kept as the executable specification for tests.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -29,7 +30,7 @@ class CalibrationResult:
     remaining_counts: np.ndarray
     removed: np.ndarray
     delta: float
-    params: dict = field(default_factory=dict)
+    params: dict[str, Any] = field(default_factory=dict)
 
     @property
     def num_maps(self) -> int:
@@ -85,11 +86,11 @@ def resolve_delta(reference: ArrayLike, negative: ArrayLike, delta: float,
     if n.ndim == 3:
         n = n[:, None]
     dist = np.sqrt(((r[:, None] - n) ** 2).sum(axis=(-2, -1))).mean()
-    return float(delta) * float(dist) / r.shape[1]
+    return float(delta) * float(dist) / int(r.shape[1])
 
 
 def _params(delta: float, delta_mode: str, abs_delta: float, stop_rule: str, vote_rule: str,
-            vote_fraction: float, n: np.ndarray) -> dict:
+            vote_fraction: float, n: np.ndarray) -> dict[str, Any]:
     return {'delta': float(delta), 'delta_mode': delta_mode, 'delta_absolute': abs_delta,
             'stop_rule': stop_rule, 'vote_rule': vote_rule, 'vote_fraction': vote_fraction,
             'num_triplets': int(n.shape[0]), 'num_negatives': int(n.shape[1])}

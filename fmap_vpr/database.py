@@ -185,9 +185,8 @@ class ReferenceDatabase:
             arrays['positions'] = self.positions
         for layer, values in self.other_layers.items():
             arrays[f'{OTHER_LAYER_PREFIX}{layer}'] = values
-        with atomic_path(path, suffix='.npz') as tmp:
-            with open(tmp, 'wb') as f:
-                np.savez(f, **arrays)
+        with atomic_path(path, suffix='.npz') as tmp, open(tmp, 'wb') as f:
+            np.savez(f, **arrays)
         return path
 
     @classmethod

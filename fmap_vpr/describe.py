@@ -107,9 +107,8 @@ def describe_paths(extractor: Describer, paths: Sequence[str | Path], desc: str 
                              progress)
     if cache_file is not None:
         os.makedirs(cache_file.parent, exist_ok=True)
-        with atomic_path(cache_file, suffix='.npy') as tmp:
-            with open(tmp, 'wb') as f:
-                np.save(f, pooled)
+        with atomic_path(cache_file, suffix='.npy') as tmp, open(tmp, 'wb') as f:
+            np.save(f, pooled)
     return pooled
 
 

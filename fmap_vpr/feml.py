@@ -13,6 +13,8 @@ re-run of the network per candidate map.
 
 from __future__ import annotations
 
+from typing import Any
+
 from numpy.typing import ArrayLike
 
 from fmap_vpr.database import ReferenceDatabase
@@ -29,7 +31,7 @@ NUM_NEGATIVES = 5
 
 
 def calibrate_early(query_pooled: ArrayLike, true_indices: ArrayLike, db: ReferenceDatabase,
-                    extraction_layer: str, **calibration: object) -> FeatureMask:
+                    extraction_layer: str, **calibration: Any) -> FeatureMask:
     """Calibrate the filter layer (``db``'s layer) for matching at ``extraction_layer``.
 
     ``query_pooled`` are the calibration frames' descriptors at the filter layer. Returns

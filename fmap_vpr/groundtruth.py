@@ -99,14 +99,14 @@ class GroundTruth:
         else:
             raise FmapVprError(f'unsupported ground-truth format {suffix!r} '
                                '(use .csv, .npy, .npz or .mat)')
-        if num_queries is not None and num_references is not None:
-            if gt.shape != (num_queries, num_references):
-                if gt.shape == (num_references, num_queries):
-                    gt = cls(gt.matrix.T)  # MATLAB files are often (references, queries)
-                else:
-                    raise FmapVprError(
-                        f'ground truth {p} is {gt.shape[0]}x{gt.shape[1]}, expected '
-                        f'{num_queries} queries x {num_references} references')
+        if (num_queries is not None and num_references is not None
+                and gt.shape != (num_queries, num_references)):
+            if gt.shape == (num_references, num_queries):
+                gt = cls(gt.matrix.T)  # MATLAB files are often (references, queries)
+            else:
+                raise FmapVprError(
+                    f'ground truth {p} is {gt.shape[0]}x{gt.shape[1]}, expected '
+                    f'{num_queries} queries x {num_references} references')
         return gt
 
     @classmethod

@@ -61,7 +61,7 @@ def _load(then: Callable[[], None] | None) -> None:
     global load_seconds, load_error
     start = time.monotonic()
     try:
-        import torch  # noqa: F401
+        import torch
         import torch.nn.functional  # noqa: F401
     except BaseException as exc:  # noqa: BLE001 - kept for whoever needs torch
         load_error = exc

@@ -91,12 +91,6 @@ class MethodSettings:
             raise FmapVprError(f'method must be one of {", ".join(METHODS)}, got '
                                f'{self.method!r}')
 
-    def negatives(self) -> dict[str, object]:
-        """Keyword arguments of the negative draw shared by every method."""
-        return {'seed': self.seed, 'exclusion': self.exclusion,
-                'exclusion_m': self.exclusion_m,
-                'negative_candidates': self.negative_candidates}
-
 
 @dataclass
 class MethodResult:
@@ -114,8 +108,9 @@ def calibrate_paper(pairs: CalibrationPairs, db: ReferenceDatabase,
         pairs.queries[db.layer], pairs.true_indices, db, delta=settings.delta,
         delta_mode=settings.delta_mode, stop_rule=settings.stop_rule,
         vote_rule=settings.vote_rule, vote_fraction=settings.vote_fraction,
-        num_negatives=settings.num_negatives, pair_stamps=pairs.stamps,
-        **settings.negatives())
+        num_negatives=settings.num_negatives, pair_stamps=pairs.stamps, seed=settings.seed,
+        exclusion=settings.exclusion, exclusion_m=settings.exclusion_m,
+        negative_candidates=settings.negative_candidates)
     return MethodResult(mask)
 
 
@@ -129,7 +124,10 @@ def calibrate_auto(pairs: CalibrationPairs, db: ReferenceDatabase,
                                 pairs.truth_for(len(db)), settings.window,
                                 layers=list(settings.layers) or None,
                                 num_negatives=settings.num_negatives,
-                                pair_stamps=pairs.stamps, **settings.negatives())
+                                pair_stamps=pairs.stamps, seed=settings.seed,
+                                exclusion=settings.exclusion,
+                                exclusion_m=settings.exclusion_m,
+                                negative_candidates=settings.negative_candidates)
     choice.mask.database_fingerprint = db.fingerprint
     return MethodResult(choice.mask, f'self-tuning chose {choice.why}', choice)
 
@@ -144,7 +142,9 @@ def calibrate_feml(pairs: CalibrationPairs, db: ReferenceDatabase,
     mask = calibrate_early(pairs.queries[filter_layer], pairs.true_indices,
                            db.for_layer(filter_layer), extraction_layer, delta=settings.delta,
                            delta_mode=settings.delta_mode, stop_rule=settings.stop_rule,
-                           pair_stamps=pairs.stamps, **settings.negatives())
+                           pair_stamps=pairs.stamps, seed=settings.seed,
+                           exclusion=settings.exclusion, exclusion_m=settings.exclusion_m,
+                           negative_candidates=settings.negative_candidates)
     return MethodResult(mask, f'Filter Early, Match Late: matching at {extraction_layer}')
 
 

@@ -7,10 +7,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use('Agg')
-import matplotlib.pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt  # after choosing the non-interactive backend
+import numpy as np
 
-from fmap_vpr.metrics import PRCurve  # noqa: E402
+from fmap_vpr.metrics import PRCurve
 
 
 def plot_pr_curves(curves: dict[str, PRCurve], path: str | Path, title: str = '') -> None:

@@ -78,7 +78,7 @@ def test_registry_names_and_errors():
     for name in names:
         spec = get_spec(name)
         assert spec.default_layer in spec.layers
-        assert 4 <= len(spec.layers) and spec.preprocessing
+        assert len(spec.layers) >= 4 and spec.preprocessing
         assert all(target in spec.layers for target in spec.aliases.values())
     paper = {'hybridnet': [384, 384, 256, 256], 'amosnet': [384, 384, 256, 256]}
     for name, channels in paper.items():

@@ -45,7 +45,7 @@ def _bench_script():
 
 
 def _timing_ok(t):
-    return TIMING_KEYS <= set(t) and t['min_ms'] <= t['median_ms'] <= t['max_ms'] and t['runs']
+    return set(t) >= TIMING_KEYS and t['min_ms'] <= t['median_ms'] <= t['max_ms'] and t['runs']
 
 
 def test_calibration_smoke():
@@ -62,7 +62,7 @@ def test_sequence_benchmark_smoke():
     # span 4: the integer advance 4 only; the 0.1 grid rounds to 3 distinct patterns
     assert [r['num_velocities'] for r in rows] == [1, 3]
     for r in rows:
-        assert TIMING_KEYS <= set(r) and r['cpu_median_ms'] >= 0
+        assert set(r) >= TIMING_KEYS and r['cpu_median_ms'] >= 0
         assert r['buffer_mib'] == pytest.approx(5 * 50 * 4 / 2**20)
 
 
@@ -320,7 +320,7 @@ def test_ros_e2e_smoke(ros_inputs, shm_env):
     [sequence_row] = res['sequence_rates']
     _check_rate_row(sequence_row, 5)
     assert res['sequence_startup_s'] > 0
-    assert res['startup_cache'] == 'warm' and 0 < res['startup_cold_s']
+    assert res['startup_cache'] == 'warm' and res['startup_cold_s'] > 0
     assert res['startup_s'] > 0 and res['torch_startup_s'] > 0
     assert any((out / 'node_model_cache').rglob('*.xml')) == openvino_available()
     assert res['max_sustained_hz'] == (20 if row['drops'] == 0 else 0)

@@ -140,7 +140,7 @@ def test_huge_images_are_refused_before_any_buffer_is_allocated():
                        if bomb[i] == 0xFF and bomb[i + 1] in (0xC0, 0xC2))
             bomb[sof + 5:sof + 9] = (20_000).to_bytes(2, 'big') * 2
         assert compressed_image_size(bytes(bomb)) == (20_000, 20_000)
-        assert 20_000 * 20_000 > MAX_IMAGE_PIXELS
+        assert MAX_IMAGE_PIXELS < 20_000 * 20_000
         with pytest.raises(ImageMessageError, match='too large: 20000x20000'):
             image_message_to_rgb(CompressedImage(format=field, data=bytes(bomb)))
     # A header the parser does not know (GIF) is left to OpenCV and its own limit.

@@ -115,9 +115,9 @@ def test_managed_argument_reaches_the_nodes(description):
     (expression,) = node.kwargs['arguments']
     parts = expression.args[0]
     text = ''.join(p if isinstance(p, str) else 'true' for p in parts)
-    assert eval(text) == '--managed'  # noqa: S307 - the launch file's own expression
+    assert eval(text) == '--managed'  # the launch file's own expression
     text = ''.join(p if isinstance(p, str) else 'false' for p in parts)
-    assert eval(text) == ''  # noqa: S307 - run_node ignores the empty argument
+    assert eval(text) == ''  # run_node ignores the empty argument
 
 
 def _declared(module) -> set:

@@ -284,7 +284,6 @@ def test_duplicate_frames_are_skipped(context, databases, night):
     feeder, image_pub, pose_pub, masks = _feeder(context)
     with executor_with(context, calib, feeder) as ex:
         _discovered(ex, image_pub, pose_pub)
-        seen = 0
         for k, i in enumerate((4, 4, 5, 6, 6, 6)):  # frames 4 and 6 repeated by the driver
             stamp = 100.0 + (i - 4) / 15.0
             pose = PoseStamped(header=header(stamp, 'route'))
@@ -292,8 +291,7 @@ def test_duplicate_frames_are_skipped(context, databases, night):
             if k == 0 or i != (4, 4, 5, 6, 6, 6)[k - 1]:
                 pose_pub.publish(pose)
             image_pub.publish(rgb_to_image(night[i], header(stamp)))
-            seen += 1
-            spin_until(ex, lambda s=seen: calib.status()['images_in'] >= s, what=f'frame {k}')
+            spin_until(ex, lambda s=k + 1: calib.status()['images_in'] >= s, what=f'frame {k}')
         pose = PoseStamped(header=header(101.0, 'route'))  # brackets the last image
         pose.pose.position.x = 7.0
         pose_pub.publish(pose)

@@ -77,7 +77,7 @@ def read_torch_file(path: Path, backbone: str) -> Any:
 
     try:
         return torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any failure means unusable weights
+    except Exception as exc:  # any failure means unusable weights
         raise WeightsError(f'cannot read {backbone} weights {path}: {exc}') from exc
 
 

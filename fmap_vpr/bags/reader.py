@@ -157,12 +157,11 @@ def custom_data(reader: Reader | Ros1Reader) -> dict[str, str]:
         return dict(metadata.custom)
     path = Path(reader.path)
     if path.is_file() and path.suffix == '.mcap':
-        with contextlib.suppress(Exception):
-            with open(path, 'rb') as f:
-                for record in make_reader(f).iter_metadata():
-                    if record.name == 'rosbag2':
-                        meta = yaml.safe_load(record.metadata['serialized_metadata'])
-                        return dict(meta.get('custom_data') or {})
+        with contextlib.suppress(Exception), open(path, 'rb') as f:
+            for record in make_reader(f).iter_metadata():
+                if record.name == 'rosbag2':
+                    meta = yaml.safe_load(record.metadata['serialized_metadata'])
+                    return dict(meta.get('custom_data') or {})
     if path.is_file() and path.suffix == '.db3':
         with contextlib.suppress(Exception):
             with contextlib.closing(sqlite3.connect(f'file:{path}?mode=ro', uri=True)) as db:

@@ -277,8 +277,8 @@ class CalibrationLogic(NodeLogic):
                 if frame.is_geodetic:
                     self.get_logger().warning(
                         f'navsat_origin {origin} replaces the DB\'s own {frame.describe()}')
-                frame = PositionFrame.enu(*(float(v) for v in origin[:3]),
-                                          frame_id=frame.frame_id)
+                lat, lon, alt = [*(float(v) for v in origin), 0.0][:3]
+                frame = PositionFrame.enu(lat, lon, alt, frame_id=frame.frame_id)
             elif not frame.is_geodetic:
                 raise StartupError(
                     f'position_source navsat: the reference positions of {p["reference_db"]} '

@@ -74,8 +74,10 @@ class References:
         """Serve ``db``."""
         self.db = db
         self.by_index = by_index
+        positions = db.positions if db.positions is not None else np.zeros((len(db), 3))
         route_db = db.has_positions and db.position_frame.kind == 'route'
-        self._frames = db.positions[:, 0] if route_db else db.indices
+        self._positions = positions
+        self._frames = positions[:, 0] if route_db else np.asarray(db.indices)
         self.units = 'frames' if by_index else db.position_frame.units
 
     def nearest(self, position: np.ndarray) -> tuple[int, float]:
@@ -85,7 +87,7 @@ class References:
                                          reference_frames=self._frames)
         else:
             found = find_true_references('position', query_positions=position[None],
-                                         reference_positions=self.db.positions)
+                                         reference_positions=self._positions)
         return int(found.indices[0]), float(found.distances[0])
 
     def truth(self, true_indices: np.ndarray, positions: np.ndarray,
@@ -97,7 +99,7 @@ class References:
             if self.by_index:
                 truth |= np.abs(self._frames[None, :] - positions[:, :1]) <= tolerance
             else:
-                d = np.linalg.norm(self.db.positions[None, :, :] - positions[:, None, :],
+                d = np.linalg.norm(self._positions[None, :, :] - positions[:, None, :],
                                    axis=2)
                 truth |= d <= tolerance
         return truth

@@ -20,8 +20,9 @@ def format_place_match(msg: PointCloud2) -> str:
     """Return one line: stamp, frame and every candidate (index, position, s, q, accepted)."""
     stamp = stamp_to_sec(msg.header.stamp)
     items = ', '.join(
-        f'#{h.reference_index} ({h.position[0]:.1f},{h.position[1]:.1f}) '
-        f's={h.similarity:.4f} q={h.quality:.4f}{" ACCEPTED" if h.accepted else ""}'
+        f'#{h.reference_index} '
+        + (f'({h.position[0]:.1f},{h.position[1]:.1f}) ' if h.position is not None else '')
+        + f's={h.similarity:.4f} q={h.quality:.4f}{" ACCEPTED" if h.accepted else ""}'
         for h in decode_place_match(msg))
     return f'[{stamp:.3f} {msg.header.frame_id}] {items}'
 

@@ -68,9 +68,9 @@ class ExperimentConfig:
 
         def section(name: str) -> dict:
             for key in (name, f'/{name}', '/**', '**'):
-                if isinstance(data.get(key), dict) and 'ros__parameters' in data[key]:
-                    if key in (name, f'/{name}'):
-                        return dict(data[key]['ros__parameters'])
+                if (isinstance(data.get(key), dict) and 'ros__parameters' in data[key]
+                        and key in (name, f'/{name}')):
+                    return dict(data[key]['ros__parameters'])
             return dict(data.get('/**', {}).get('ros__parameters', {}))
 
         common = dict(data.get('/**', {}).get('ros__parameters', {}))
@@ -103,9 +103,9 @@ def build_or_load_db(reference_bag: str | Path, out_dir: Path, backbone: str | N
     key = {'bag': stat, 'extractor': extractor.metadata()}
     db_path = out_dir / 'reference_db.npz'
     key_path = out_dir / 'reference_db.key.json'
-    if db_path.is_file() and key_path.is_file():
-        if json.loads(key_path.read_text()) == json.loads(json.dumps(key, default=str)):
-            return db_path
+    if (db_path.is_file() and key_path.is_file()
+            and json.loads(key_path.read_text()) == json.loads(json.dumps(key, default=str))):
+        return db_path
     describe_bag(extractor, bag, progress=progress).save(db_path)
     key_path.write_text(json.dumps(key, default=str))
     return db_path

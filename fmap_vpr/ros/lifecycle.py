@@ -10,9 +10,9 @@ the lifecycle transitions, with lifecycle publishers that publish only while act
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
-from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleNode, LifecyclePublisher, State, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile
@@ -21,7 +21,10 @@ from fmap_vpr.errors import FmapVprError
 
 # The behaviour is written against rclpy's Node (its publishers, timers, logger); at run
 # time it is mixed in front of a Node or a LifecycleNode.
-_Base = Node if TYPE_CHECKING else object
+if TYPE_CHECKING:
+    _Base = Node
+else:
+    _Base = object
 
 
 class NodeLogic(_Base):
@@ -88,7 +91,7 @@ class ManagedNode(NodeLogic, LifecycleNode):
         return self.create_lifecycle_publisher(msg_type, topic, qos)
 
     def _destroy_publisher(self, publisher: Publisher) -> None:
-        self.destroy_lifecycle_publisher(publisher)
+        self.destroy_lifecycle_publisher(cast(LifecyclePublisher, publisher))
 
     def on_configure(self, state: State) -> TransitionCallbackReturn:
         """Load the database and the network; a failure leaves the node unconfigured."""

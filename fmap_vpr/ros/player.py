@@ -253,7 +253,7 @@ class BagPlayer:
         def run() -> None:
             try:
                 self.play()
-            except BaseException as exc:  # reported by wait_done
+            except BaseException as exc:  # noqa: BLE001 - reported by wait_done
                 self.error = exc
 
         self._thread = threading.Thread(target=run, name='fmap_vpr_bag_player', daemon=True)

@@ -168,8 +168,9 @@ class RecognitionLogic(NodeLogic):
         self._extractors: BoundedCache[tuple, FeatureExtractor] = BoundedCache(MAX_EXTRACTORS)
         self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
         self._feml_dbs: BoundedCache[str, ReferenceDatabase] = BoundedCache(MAX_FEML_DATABASES)
-        self._headings = (track_headings(self.db.positions) if metric_positions(self.db)
-                          else None)
+        positions = self.db.positions
+        self._headings = (track_headings(positions) if positions is not None
+                          and metric_positions(self.db) else None)
         self._slots = RecognizerSlots()
         self._preparing = ''
         self._preparing_since = 0.0

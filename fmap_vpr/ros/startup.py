@@ -59,7 +59,8 @@ def load_reference_database(path: str, backbone: str = '', layer: str = '',
 
 def database_crop(db: ReferenceDatabase) -> tuple[int, int]:
     """Return the [top, bottom] crop the database's images were described with."""
-    return tuple(int(v) for v in db.metadata.get('crop', (0, 0)))
+    top, bottom = (int(v) for v in db.metadata.get('crop', (0, 0)))
+    return top, bottom
 
 
 def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str = 'auto',
@@ -118,7 +119,9 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
     node.get_logger().info(
         f'reference database {path}: {len(db)} places x {db.num_maps} maps of '
         f'{db.backbone}/{db.layer} (layers: {", ".join(db.layers)}), crop '
-        f'{database_crop(db)}, runtime {extractor.runtime.name} ({threads} threads), '
+        f'{database_crop(db)}, runtime '
+        f'{extractor.runtime.name if extractor.runtime is not None else runtime} '
+        f'({threads} threads), '
         f'positions '
         f'{"in frame " + repr(db.frame_id) if db.has_positions else "none (route indices)"}, '
         f'fingerprint {db.fingerprint}')
@@ -230,7 +233,7 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
         print(f'{name}: unknown arguments {unknown} (use --ros-args -p name:=value'
               + (', or --managed' if managed is not None else '') + ')', file=sys.stderr)
         return 2
-    if '--managed' in user_args:
+    if '--managed' in user_args and managed is not None:
         factory = managed
     node = executor = None
     stop = StopRequest()

@@ -85,7 +85,7 @@ class NewestItemWorker:
             with self._cond:
                 while self._slot is None and not self._stopping:
                     self._cond.wait()
-                if self._stopping:
+                if self._stopping or self._slot is None:
                     return
                 (item, received), self._slot = self._slot, None
                 self._busy = True

@@ -147,10 +147,11 @@ class MapBuilder:
                 f'this run\'s positions are in the {frame.describe()}, the existing '
                 f'database\'s in the {existing.position_frame.describe()}: the sessions of '
                 'one map must share one frame')
-        last = existing.sessions[-1] if len(existing) else ''
+        sessions = np.asarray(existing.sessions)   # filled by the database (never None)
+        last = str(sessions[-1]) if len(existing) else ''
         if session == last:
-            rows = existing.sessions == last
-            if rows.all():
+            rows = sessions == last
+            if bool(rows.all()):
                 self.continued = existing
             else:
                 first = int(np.flatnonzero(rows)[0])
@@ -176,8 +177,9 @@ class MapBuilder:
         c = self.continued
         if c is None or not len(c):
             return None
-        return (float(c.stamps[-1]), None if c.positions is None else c.positions[-1],
-                int(c.indices[-1]))
+        return (float(np.asarray(c.stamps)[-1]),
+                None if c.positions is None else c.positions[-1],
+                int(np.asarray(c.indices)[-1]))
 
     @property
     def stored_distance(self) -> float:
@@ -259,15 +261,16 @@ def _rows(db: ReferenceDatabase, rows: slice) -> ReferenceDatabase:
     """Return rows of ``db`` as a database of their own (its metadata, fingerprint dropped)."""
     meta = {k: v for k, v in db.metadata.items() if k != 'fingerprint'}
     sources = (meta.get('source') or {}).get('sessions')
+    sessions = np.asarray(db.sessions)
     if sources:
-        names = dict.fromkeys(db.sessions[rows].tolist())
+        names = dict.fromkeys(sessions[rows].tolist())
         kept = [s for s in sources if s.get('session') in names]
         meta['source'] = (kept[0] if len(kept) == 1 else {'kind': 'sessions',
                                                            'sessions': kept})
     return ReferenceDatabase(
-        db.descriptors[rows], meta, db.stamps[rows], db.indices[rows],
+        db.descriptors[rows], meta, np.asarray(db.stamps)[rows], np.asarray(db.indices)[rows],
         None if db.positions is None else db.positions[rows], db.position_frame,
-        dict(db.extra), {k: v[rows] for k, v in db.other_layers.items()}, db.sessions[rows])
+        dict(db.extra), {k: v[rows] for k, v in db.other_layers.items()}, sessions[rows])
 
 
 def _concatenate(stored: ReferenceDatabase, run: ReferenceDatabase) -> ReferenceDatabase:

@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.service import Service
+from rclpy.subscription import Subscription
 from sensor_msgs.msg import CompressedImage, Image
 from std_srvs.srv import Trigger
 
@@ -49,7 +51,7 @@ from fmap_vpr.positions import MAX_POSITION_GAP_S, ROUTE_FRAME, PositionFrame
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.calibration_node import POSITION_MESSAGES
 from fmap_vpr.ros.images import subscribe_images
-from fmap_vpr.ros.lifecycle import ManagedNode, PlainNode
+from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
 from fmap_vpr.ros.parameters import IMAGE_TYPES, NodeParameters
 from fmap_vpr.ros.qos import CALIBRATION_IMAGE_QOS, POSITION_QOS
 from fmap_vpr.ros.startup import EXECUTORS, run_node
@@ -64,7 +66,7 @@ POSITION_SOURCE_CHOICES = (*POSITION_MESSAGES, 'none')
 MAX_PENDING_KEYFRAMES = 64
 
 
-class MappingLogic:
+class MappingLogic(NodeLogic):
     """The mapping node's behaviour, shared by the plain and the managed node."""
 
     # ----------------------------------------------------------------- parameters
@@ -151,32 +153,33 @@ class MappingLogic:
         if p['position_source'] == 'none' or frame is not None:
             self._start_map(frame)
         self._jobs: queue.Queue = queue.Queue()
-        self._worker = threading.Thread(target=self._work, name='fmap_vpr_mapping',
-                                        daemon=True)
+        self._worker: threading.Thread | None = threading.Thread(
+            target=self._work, name='fmap_vpr_mapping', daemon=True)
         self._worker.start()
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._srv = self.create_service(Trigger, '~/save', self._on_save)
+        self._srv: Service | None = self.create_service(Trigger, '~/save', self._on_save)
         self._save_timer = self.create_timer(p['save_period'], lambda: self.save('period'))
         self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
-        self._image_sub = self._pos_sub = None
+        self._image_sub: Subscription | None = None
+        self._pos_sub: Subscription | None = None
         self._configured = True
 
     def _activate(self) -> None:
         p = self._p
-        self._image_sub = subscribe_images(self, p['image_type'], p['compressed_suffix'],
-                                           self._on_image, CALIBRATION_IMAGE_QOS)
+        images = self._image_sub = subscribe_images(
+            self, p['image_type'], p['compressed_suffix'], self._on_image, CALIBRATION_IMAGE_QOS)
         where = 'no positions'
         if p['position_source'] != 'none':
-            self._pos_sub = self.create_subscription(
+            positions = self._pos_sub = self.create_subscription(
                 POSITION_MESSAGES[p['position_source']], p['position_topic'],
                 self._on_position, POSITION_QOS)
             where = (f'{p["position_source"]} ({POSITION_SOURCES[p["position_source"]]}) on '
-                     f'{self._pos_sub.topic_name}')
+                     f'{positions.topic_name}')
         rule = self._selector.rule
         every = (f'{rule.spacing:g} m of path' if p['position_source'] != 'none' else
                  f'{rule.period:g} s' if rule.period > 0 else f'{rule.every} frame(s)')
         self.get_logger().info(
-            f'ready: mapping images on {self._image_sub.topic_name} with {where}, a keyframe '
+            f'ready: mapping images on {images.topic_name} with {where}, a keyframe '
             f'every {every}, into {self._path.resolve()} ({self._map_state()}), saved every '
             f'{p["save_period"]:g} s, on ~/save and at shutdown')
 
@@ -201,8 +204,9 @@ class MappingLogic:
             if timer is not None:
                 self.destroy_timer(timer)
                 setattr(self, name, None)
-        if getattr(self, '_srv', None) is not None:
-            self.destroy_service(self._srv)
+        srv = getattr(self, '_srv', None)
+        if srv is not None:
+            self.destroy_service(srv)
             self._srv = None
         self._configured = False
 
@@ -216,7 +220,7 @@ class MappingLogic:
             extractor = FeatureExtractor(
                 p['backbone'] or meta.get('backbone') or DEFAULT_BACKBONE,
                 p['layer'] or meta.get('layer') or None, weights=p['weights'] or None,
-                crop=tuple(int(v) for v in crop),
+                crop=(int(crop[0]), int(crop[1])),
                 overlap=bool(meta.get('overlap', True)), batch_size=1, runtime=p['runtime'],
                 num_threads=threads)
             if existing is not None:
@@ -228,7 +232,7 @@ class MappingLogic:
         self.get_logger().info(
             f'describing keyframes with {extractor.backbone}/{extractor.layer} '
             f'({extractor.num_maps} maps), crop {tuple(extractor.crop)}, runtime '
-            f'{extractor.runtime.name} ({threads} threads)')
+            f'{getattr(extractor.runtime, "name", "torch")} ({threads} threads)')
         return extractor
 
     def _known_frame(self, p: dict, existing: ReferenceDatabase | None
@@ -241,7 +245,8 @@ class MappingLogic:
         if source == 'navsat' and origin is not None:
             if len(origin) not in (2, 3):
                 raise StartupError(f'navsat_origin must be [lat, lon(, alt)], got {origin}')
-            frame = PositionFrame.enu(*(float(v) for v in origin[:3]))
+            lat, lon, *alt = (float(v) for v in origin)
+            frame = PositionFrame.enu(lat, lon, alt[0] if alt else 0.0)
             if existing is not None and existing.has_positions and \
                     not existing.position_frame.compatible(frame):
                 raise StartupError(f'navsat_origin {origin} gives the {frame.describe()}, the '
@@ -310,7 +315,9 @@ class MappingLogic:
         try:
             if self._converter is None:
                 self._start_map(self._first_frame(msg))
-            position = self._converter(msg)
+            converter = self._converter
+            assert converter is not None, 'the map starts with its first position'
+            position = converter(msg)
         except (FmapVprError, StartupError) as exc:
             with self._lock:
                 self._counts['rejected_positions'] += 1
@@ -319,14 +326,14 @@ class MappingLogic:
             return
         with self._lock:
             self._counts['positions_in'] += 1
-            warn = bool(self._converter.other_frames) and not self._warned_frame
+            warn = bool(converter.other_frames) and not self._warned_frame
             self._warned_frame = self._warned_frame or warn
             self._offer_pairs(self._sync.add_position(stamp_to_sec(msg.header.stamp),
                                                       position))
         if warn:
             self.get_logger().warning(
-                f'poses in frame {next(iter(self._converter.other_frames))!r}, the map in '
-                f'{self._converter.frame.frame_id!r}: used as they are (require_pose_frame '
+                f'poses in frame {next(iter(converter.other_frames))!r}, the map in '
+                f'{converter.frame.frame_id!r}: used as they are (require_pose_frame '
                 'false)')
 
     def _first_frame(self, msg: Any) -> PositionFrame:
@@ -366,9 +373,11 @@ class MappingLogic:
             if job is None:
                 return
             stamp, index, msg, position = job
+            builder = self.builder
+            assert builder is not None, 'keyframes are selected once the map has begun'
             try:
                 pooled = self.extractor.describe_one(image_message_to_rgb(msg))
-                self.builder.add(pooled, stamp, index, position)
+                builder.add(pooled, stamp, index, position)
             except FmapVprError as exc:
                 with self._lock:
                     self._counts['rejected_images'] += 1
@@ -416,7 +425,7 @@ class MappingLogic:
     def status(self) -> dict:
         """Return the counters, keyframes, distance and skips (also for tests)."""
         with self._lock:
-            values = dict(self._counts)
+            values: dict[str, Any] = dict(self._counts)
             values.update({f'skipped_{k}': v for k, v in self._selector.skipped.items()})
             stats = self._sync.stats
             values.update(unpaired_gap=stats.gap, unpaired_before_positions=stats.before_track,

@@ -18,6 +18,7 @@ import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
+from rclpy.subscription import Subscription
 
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError, StartupError
@@ -61,11 +62,11 @@ class PriorInput:
         self.counts = dict(priors_in=0, priors_rejected=0, frames_gated=0, frames_global=0)
         self.last_reason = 'off' if not self.topic else 'global: no prior received'
         self.last_rejection = ''
-        self.gate = None
-        self._sub = None
+        self.gate: PriorGate | None = None
+        self._sub: Subscription | None = None
         if not self.topic:
             return
-        if not db.has_positions or not db.position_frame.is_metric:
+        if db.positions is None or not db.has_positions or not db.position_frame.is_metric:
             raise StartupError(f'prior_topic {self.topic}: the database has no metric '
                                'positions to gate by')
         try:

@@ -11,6 +11,7 @@ topic's offered QoS, so ``fmap-vpr play`` offers the same again.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 
 from rclpy.node import Node
@@ -105,8 +106,7 @@ class TopicRecorder:
                 continue
             qos = subscription_qos(publishers)
             self.subscriptions[topic] = self.node.create_subscription(
-                msg_class, topic, lambda data, topic=topic: self._on_message(topic, data),
-                qos, raw=True)
+                msg_class, topic, functools.partial(self._on_message, topic), qos, raw=True)
             self.log(f'recording {topic} ({types[0]}, {len(publishers)} publisher(s), '
                      f'{qos.reliability.name.lower()}, {qos.durability.name.lower()})')
 

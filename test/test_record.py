@@ -212,3 +212,23 @@ def test_subscription_qos_matches_publishers():
     assert subscription_qos([Info(latched), Info(reliable)]).durability == \
         DurabilityPolicy.VOLATILE
     assert offered_qos(latched).durability.name == 'TRANSIENT_LOCAL'
+
+
+def test_record_all_takes_every_advertised_topic_but_the_graph_s(source_bag, tmp_path):
+    out = tmp_path / 'rec'
+    rec = subprocess.Popen(_cli('record', str(out), '--all'), env=_env(),
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    player = subprocess.Popen(_cli('play', str(source_bag), '--wait-for-subscribers', '60',
+                                   '--qos-depth', '0', '--topics', '/gps/fix', '/pose'),
+                              env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True)
+    lines = _wait_subscribed(rec, 2)
+    assert player.wait(120) == 0
+    time.sleep(1.0)
+    rec.send_signal(signal.SIGINT)
+    text = ''.join(lines) + rec.communicate(timeout=60)[0]
+    assert rec.returncode == 0, text
+    got = _read(out)
+    assert {'/gps/fix', '/pose'} <= set(got) and '/rosout' not in got
+    sent = _read(source_bag)
+    assert got['/gps/fix'] == sent['/gps/fix'] and got['/pose'] == sent['/pose']

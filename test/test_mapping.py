@@ -142,8 +142,10 @@ def _map(context, bag, output, stop_after=None, node_class=MappingNode, **params
     executor.add_node(node)
     executor.add_node(player_node)
     try:
+        topics = ['/camera/image_raw'] if params.get('position_source') == 'none' else None
         player = BagPlayer(bag, player_node, rate=0.0, qos_depth=0, duration=stop_after,
-                           remap={'/camera/image_raw': '/image'}, wait_for_subscribers=20.0)
+                           topics=topics, remap={'/camera/image_raw': '/image'},
+                           wait_for_subscribers=20.0)
         player.start()
         spin_until(executor, lambda: player.done, timeout=60)
 
@@ -304,3 +306,11 @@ def test_node_process_killed_and_restarted_completes_the_map(teach_bag, tmp_path
     np.testing.assert_array_equal(final.descriptors[:len(kept)], kept.descriptors)
     assert final.position_frame == PositionFrame.enu(-27.5, 153.0, 0.0)
     np.testing.assert_allclose(final.positions[:, 1], final.indices, rtol=0.01)  # ~1 m north
+
+
+def test_node_without_positions_takes_every_nth_frame(context, teach_bag, tmp_path):
+    out = tmp_path / 'route.npz'
+    status = _map(context, teach_bag[0], out, position_source='none', keyframe_every=5)
+    db = ReferenceDatabase.load(out)
+    assert db.indices.tolist() == [0, 5, 10, 15, 20] and db.positions is None
+    assert status['skipped_every'] == N - 5 and status['positions_in'] == 0

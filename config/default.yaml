@@ -15,6 +15,8 @@
     weights: ""             # "" = default weights lookup
     image_type: raw         # raw (sensor_msgs/Image on image) | compressed (CompressedImage
     compressed_suffix: /compressed  # on <image>/compressed, the image_transport convention)
+    bit_depth: 0            # 16-bit images: 10 / 12 for such sensors (data in the low bits);
+                            # 0 = the stream's range; 16 = the top byte
     num_threads: 0          # network and resize threads (the matcher's BLAS: 1); 0 = all cores
     runtime: auto           # auto (OpenVINO on CPU if installed, else torch) | openvino | torch
     executor: single_threaded  # | events (rclpy's experimental EventsExecutor: less CPU per

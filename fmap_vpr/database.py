@@ -164,6 +164,37 @@ class ReferenceDatabase:
         return str(value)
 
     @property
+    def source_image(self) -> dict | None:
+        """Return the source images' ``{'size': [width, height], 'crop': [top, bottom]}``.
+
+        Recorded by ``build-db`` (the first reference image's size; the crop the extractor
+        cut before resizing); None for a database written before it was recorded.
+        """
+        value = self.metadata.get('source_image')
+        return dict(value) if isinstance(value, dict) and value.get('size') else None
+
+    def image_size_mismatch(self, width: int, height: int) -> str:
+        """Return why a ``width`` x ``height`` query is not like the references ('' if it is).
+
+        Matching still works (every image is cropped and resized to the network's input
+        alike) but a query of another aspect is stretched otherwise, and one of another size
+        sees the scene at another scale: both lower the similarities.
+        """
+        source = self.source_image
+        if source is None:
+            return ''
+        ref_w, ref_h = (int(v) for v in source['size'])
+        if (ref_w, ref_h) == (int(width), int(height)):
+            return ''
+        aspect, ref_aspect = width / height, ref_w / ref_h
+        what = ('another aspect' if abs(aspect / ref_aspect - 1) > 0.01
+                else 'the same aspect at another size')
+        return (f'query images are {width}x{height} (aspect {aspect:.2f}), the references '
+                f'{ref_w}x{ref_h} (aspect {ref_aspect:.2f}, crop {source.get("crop")}): '
+                f'{what}; matching goes on as offline would, with both resized to the '
+                f'network\'s input, but similarities may be lower')
+
+    @property
     def has_positions(self) -> bool:
         """Return True when every reference has a known position."""
         return self.positions is not None and bool(np.isfinite(self.positions).all())

@@ -141,8 +141,16 @@ def database_from_images(extractor: Describer, folder: str | Path,
             raise FmapVprError(f'{positions_csv} has {len(positions)} rows for {len(paths)} '
                                f'images in {folder}')
     names = hashlib.sha256('\n'.join(p.name for p in paths).encode()).hexdigest()
+    height, width = read_image(paths[0]).shape[:2]
     source = {'kind': 'images', 'path': str(Path(folder).resolve()), 'names_sha256': names,
               'positions_path': (str(Path(positions_csv).resolve()) if positions_csv
                                  else None)}
-    return ReferenceDatabase(pooled, dict(extractor.metadata(), source=source),
+    return ReferenceDatabase(pooled, source_metadata(extractor, source, width, height),
                              positions=positions, position_frame=frame, other_layers=others)
+
+
+def source_metadata(extractor: Describer, source: dict, width: int, height: int) -> dict:
+    """Return a database's metadata: the extractor's, ``source`` and the source image size."""
+    meta = extractor.metadata()
+    return dict(meta, source=source, source_image={'size': [int(width), int(height)],
+                                                   'crop': meta.get('crop')})

@@ -10,6 +10,7 @@ reason.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -21,8 +22,10 @@ from fmap_vpr.errors import FmapVprError
 #: OpenCV's convention (BGR order), as cv_bridge does.
 _LAYOUTS: dict[str, tuple[int, int]] = {
     'rgb8': (3, 1), 'bgr8': (3, 1), 'rgba8': (4, 1), 'bgra8': (4, 1),
+    'rgb16': (3, 2), 'bgr16': (3, 2), 'rgba16': (4, 2), 'bgra16': (4, 2),
     'mono8': (1, 1), 'mono16': (1, 2),
-    '8uc1': (1, 1), '8uc3': (3, 1), '8uc4': (4, 1), '16uc1': (1, 2),
+    '8uc1': (1, 1), '8uc3': (3, 1), '8uc4': (4, 1), '16uc1': (1, 2), '16uc3': (3, 2),
+    '16uc4': (4, 2),
 }
 #: Bayer encodings: the pattern names the top-left 2x2 block (row by row).
 BAYER_PATTERNS = ('rggb', 'bggr', 'gbrg', 'grbg')
@@ -31,15 +34,26 @@ BAYER_PATTERNS = ('rggb', 'bggr', 'gbrg', 'grbg')
 _YUV422: dict[str, int] = {'uyvy': cv2.COLOR_YUV2RGB_UYVY, 'yuv422': cv2.COLOR_YUV2RGB_UYVY,
                            'yuyv': cv2.COLOR_YUV2RGB_YUY2,
                            'yuv422_yuy2': cv2.COLOR_YUV2RGB_YUY2}
+#: Planar YUV 4:2:0 (1.5 bytes per pixel, a full-size Y plane then quarter-size chroma):
+#: encoding -> OpenCV conversion to RGB. NV12 interleaves U V, NV21 V U (Jetson, Android
+#: cameras); I420 (GStreamer's name; ``yuv420``, ``iyuv``) has a U plane then a V plane.
+_YUV420: dict[str, int] = {'nv12': cv2.COLOR_YUV2RGB_NV12, 'nv21': cv2.COLOR_YUV2RGB_NV21,
+                           'i420': cv2.COLOR_YUV2RGB_I420, 'yuv420': cv2.COLOR_YUV2RGB_I420,
+                           'iyuv': cv2.COLOR_YUV2RGB_I420}
+#: Depths (bits) 16-bit data may really have: 10/12-bit sensors fill the low bits only.
+BIT_DEPTHS = (8, 10, 12, 14, 16)
 for _pattern in BAYER_PATTERNS:
     _LAYOUTS[f'bayer_{_pattern}8'] = (1, 1)
     _LAYOUTS[f'bayer_{_pattern}16'] = (1, 2)
 for _name in _YUV422:
     _LAYOUTS[_name] = (2, 1)
+for _name in _YUV420:
+    _LAYOUTS[_name] = (1, 1)  # the Y plane; the chroma rows follow it
 #: Encodings :func:`image_message_to_rgb` accepts (case does not matter).
 SUPPORTED_ENCODINGS: tuple[str, ...] = (
-    'rgb8', 'bgr8', 'rgba8', 'bgra8', 'mono8', 'mono16', '8UC1', '8UC3', '8UC4', '16UC1',
-    *(f'bayer_{p}{bits}' for bits in (8, 16) for p in BAYER_PATTERNS), *_YUV422)
+    'rgb8', 'bgr8', 'rgba8', 'bgra8', 'rgb16', 'bgr16', 'rgba16', 'bgra16', 'mono8',
+    'mono16', '8UC1', '8UC3', '8UC4', '16UC1', '16UC3', '16UC4',
+    *(f'bayer_{p}{bits}' for bits in (8, 16) for p in BAYER_PATTERNS), *_YUV422, *_YUV420)
 #: Compressed formats :func:`encode_compressed` writes.
 COMPRESSED_FORMATS: tuple[str, ...] = ('jpeg', 'png')
 #: Largest image decoded (pixels): 8K UHD is 33 MP; a larger frame (or a compressed one whose
@@ -54,26 +68,64 @@ class ImageMessageError(FmapVprError):
     """An image message cannot be turned into an RGB array (the reason is the message)."""
 
 
+@dataclass
+class BitDepth:
+    """How many bits 16-bit camera data really has, so 10/12-bit pixels are not black.
+
+    A 12-bit sensor sends values 0..4095 in 16-bit words; keeping the top byte would leave
+    them 0..15. ``fixed`` (8..16) says the depth outright (the nodes' ``bit_depth``
+    parameter); 0 reads it from the stream's range: the fewest of :data:`BIT_DEPTHS` that
+    hold the brightest value seen so far in this stream (one object per stream), so a
+    dark frame after bright ones keeps the stream's scale instead of being stretched.
+    """
+
+    fixed: int = 0
+    seen: int = BIT_DEPTHS[0]
+
+    def __post_init__(self) -> None:
+        """Check ``fixed``."""
+        if self.fixed and not 8 <= self.fixed <= 16:
+            raise ImageMessageError(f'bit_depth must be 0 (the stream\'s range) or 8..16, got '
+                                    f'{self.fixed}')
+
+    def bits(self, peak: int) -> int:
+        """Return the depth to scale a frame whose largest value is ``peak`` by."""
+        if self.fixed:
+            return self.fixed
+        need = next((d for d in BIT_DEPTHS if peak < 1 << d), BIT_DEPTHS[-1])
+        self.seen = max(self.seen, need)
+        return self.seen
+
+    def to_8bit(self, pixels: np.ndarray) -> np.ndarray:
+        """Scale 16-bit ``pixels`` to uint8 (a value above the depth saturates at 255)."""
+        shift = self.bits(int(pixels.max(initial=0))) - 8
+        if shift == 8:
+            return (pixels >> 8).astype(np.uint8)
+        return np.minimum(pixels >> shift, 255).astype(np.uint8)
+
+
 def is_compressed(msg: Any) -> bool:
     """Whether ``msg`` is a ``CompressedImage`` (it has ``format`` and no ``encoding``)."""
     return hasattr(msg, 'format') and not hasattr(msg, 'encoding')
 
 
-def image_message_to_rgb(msg: Any) -> np.ndarray:
+def image_message_to_rgb(msg: Any, depth: BitDepth | None = None) -> np.ndarray:
     """Return the image of an ``Image`` or ``CompressedImage`` message as uint8 (H, W, 3) RGB.
 
-    Raw images: rgb8, bgr8, rgba8, bgra8, mono8, mono16 (and 8UC1/8UC3/8UC4/16UC1 as
-    mono8/bgr8/bgra8/mono16); bayer_rggb8/bggr8/gbrg8/grbg8 and their 16-bit forms
-    (demosaiced, OpenCV bilinear); uyvy/yuv422 and yuyv/yuv422_yuy2 (YUV 4:2:2, BT.601);
-    16-bit images keep their top byte; ``step`` padding is skipped. Compressed images:
-    anything OpenCV decodes (JPEG, PNG, ...).
+    Raw images: rgb8, bgr8, rgba8, bgra8, mono8 and their 16-bit forms rgb16, bgr16,
+    rgba16, bgra16, mono16 (and 8UC1/8UC3/8UC4/16UC1/16UC3/16UC4 as mono/bgr/bgra);
+    bayer_rggb8/bggr8/gbrg8/grbg8 and their 16-bit forms (demosaiced, OpenCV bilinear);
+    uyvy/yuv422 and yuyv/yuv422_yuy2 (YUV 4:2:2) and nv12, nv21, i420/yuv420/iyuv (YUV
+    4:2:0), BT.601 limited range; ``step`` padding is skipped. 16-bit data is scaled by its
+    real depth (``depth``: fixed, or the stream's range; default: this frame's range, see
+    :class:`BitDepth`). Compressed images: anything OpenCV decodes (JPEG, PNG, ...).
     """
     if is_compressed(msg):
         return compressed_to_rgb(msg.data, str(msg.format))
-    return raw_to_rgb(msg)
+    return raw_to_rgb(msg, depth)
 
 
-def raw_to_rgb(msg: Any) -> np.ndarray:
+def raw_to_rgb(msg: Any, depth: BitDepth | None = None) -> np.ndarray:
     """Decode a raw ``sensor_msgs/Image``-shaped message (see :func:`image_message_to_rgb`)."""
     encoding = str(msg.encoding)
     layout = _LAYOUTS.get(encoding.lower())
@@ -92,11 +144,13 @@ def raw_to_rgb(msg: Any) -> np.ndarray:
     buf = np.frombuffer(msg.data, dtype=np.uint8)
     if buf.size == 0:
         raise ImageMessageError(f'empty image data ({w}x{h} {encoding})')
+    kind = encoding.lower()
+    if kind in _YUV420:
+        return _yuv420_to_rgb(buf, h, w, step, kind)
     if buf.size < step * h:
         raise ImageMessageError(f'truncated image data: {buf.size} B, need step x height = '
                                 f'{step} x {h} = {step * h} B')
     pixels = buf[:step * h].reshape(h, step)[:, :row_bytes]
-    kind = encoding.lower()
     if kind in _YUV422:
         if w % 2:
             raise ImageMessageError(f'{encoding} needs an even width, got {w}')
@@ -104,9 +158,10 @@ def raw_to_rgb(msg: Any) -> np.ndarray:
     if itemsize == 2:
         wide = np.dtype('>u2' if msg.is_bigendian else '<u2')
         pixels = np.ascontiguousarray(pixels).view(wide)
-        if kind.startswith('bayer_'):  # demosaic at full depth, then keep the top byte
-            return (demosaic(pixels.astype(np.uint16), kind[6:10]) >> 8).astype(np.uint8)
-        pixels = (pixels >> 8).astype(np.uint8)
+        depth = depth if depth is not None else BitDepth()
+        if kind.startswith('bayer_'):  # demosaic at full depth, then scale
+            return depth.to_8bit(demosaic(pixels.astype(np.uint16), kind[6:10]))
+        pixels = depth.to_8bit(pixels)
     if kind.startswith('bayer_'):
         return demosaic(np.ascontiguousarray(pixels), kind[6:10])
     img = pixels.reshape(h, w, channels)
@@ -115,6 +170,27 @@ def raw_to_rgb(msg: Any) -> np.ndarray:
     if encoding.lower().startswith('rgb'):
         return np.ascontiguousarray(img[:, :, :3])
     return np.ascontiguousarray(img[:, :, 2::-1])  # bgr8, bgra8, 8UC3, 8UC4
+
+
+def _yuv420_to_rgb(buf: np.ndarray, h: int, w: int, step: int, kind: str) -> np.ndarray:
+    """Decode YUV 4:2:0 planes whose rows are ``step`` bytes (chroma rows: half of it in I420)."""
+    if w % 2 or h % 2:
+        raise ImageMessageError(f'{kind} needs an even width and height, got {w}x{h}')
+    chroma_step = step if kind.startswith('nv') else step // 2
+    need = step * h + chroma_step * h // 2 * (1 if kind.startswith('nv') else 2)
+    if buf.size < need:
+        raise ImageMessageError(f'truncated image data: {buf.size} B, need {need} B for '
+                                f'{w}x{h} {kind} (Y plane of step x height = {step} x {h} B, '
+                                'then the chroma)')
+    y = buf[:step * h].reshape(h, step)[:, :w]
+    if kind.startswith('nv'):  # one interleaved chroma plane, h/2 rows of w bytes
+        chroma = buf[step * h:need].reshape(h // 2, step)[:, :w]
+        planes = np.concatenate([y, chroma])
+    else:  # U then V, each h/2 rows of w/2 bytes, which OpenCV wants end to end
+        u, v = (buf[start:start + chroma_step * h // 2].reshape(h // 2, chroma_step)[:, :w // 2]
+                for start in (step * h, step * h + chroma_step * h // 2))
+        planes = np.concatenate([y.ravel(), u.ravel(), v.ravel()]).reshape(h * 3 // 2, w)
+    return cv2.cvtColor(np.ascontiguousarray(planes), _YUV420[kind])
 
 
 def bayer_code(pattern: str) -> int:
@@ -192,11 +268,20 @@ def compressed_image_size(head: bytes) -> tuple[int, int] | None:
     return None
 
 
-def pack_raw(image: np.ndarray, encoding: str | None = None) -> tuple[int, int, str, int, bytes]:
+#: Encodings :func:`pack_raw` writes.
+WRITABLE_ENCODINGS: tuple[str, ...] = ('rgb8', 'bgr8', 'mono8', 'rgb16', 'bgr16', 'rgba16',
+                                       'bgra16', 'mono16', 'nv12', 'nv21', 'i420')
+
+
+def pack_raw(image: np.ndarray, encoding: str | None = None, bit_depth: int = 16
+             ) -> tuple[int, int, str, int, bytes]:
     """Lay out an RGB (H, W, 3) or grey (H, W) uint8 image as ``Image`` fields.
 
-    ``encoding`` is rgb8 (default for colour), bgr8 or mono8 (default for grey; colour is
-    converted). Returns ``(height, width, encoding, step, data)``.
+    ``encoding`` is one of :data:`WRITABLE_ENCODINGS`: rgb8 (default for colour), bgr8,
+    mono8 (default for grey; colour is converted), the 16-bit forms with values of
+    ``bit_depth`` bits in the low bits (little endian; 255 becomes ``2**bit_depth - 1``),
+    or YUV 4:2:0 (nv12, nv21, i420: BT.601 limited range, even width and height, as a
+    Jetson or GStreamer camera sends them). Returns ``(height, width, encoding, step, data)``.
     """
     image = np.asarray(image)
     if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3
@@ -205,17 +290,39 @@ def pack_raw(image: np.ndarray, encoding: str | None = None) -> tuple[int, int, 
                                 f'{image.shape}')
     if encoding is None:
         encoding = 'mono8' if image.ndim == 2 else 'rgb8'
-    if encoding == 'mono8':
-        pixels = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    elif encoding in ('rgb8', 'bgr8') and image.ndim == 3:
-        pixels = image if encoding == 'rgb8' else image[:, :, ::-1]
-    else:
+    if encoding not in WRITABLE_ENCODINGS or (image.ndim == 2
+                                              and not encoding.startswith('mono')):
         raise ImageMessageError(f'cannot write a {image.shape} image as {encoding!r} '
-                                '(rgb8, bgr8 or mono8)')
+                                f'(one of {", ".join(WRITABLE_ENCODINGS)}; grey: mono8, '
+                                'mono16)')
+    if encoding.startswith('mono') and image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    height, width = image.shape[:2]
+    if encoding in _YUV420:
+        if width % 2 or height % 2:
+            raise ImageMessageError(f'{encoding} needs an even width and height, got '
+                                    f'{width}x{height}')
+        planes = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2YUV_I420)
+        if encoding != 'i420':
+            u, v = (planes[height + i * height // 4:height + (i + 1) * height // 4]
+                    .reshape(height // 2, width // 2) for i in (0, 1))
+            pair = (u, v) if encoding == 'nv12' else (v, u)
+            planes = np.concatenate([planes[:height],
+                                     np.stack(pair, axis=-1).reshape(height // 2, width)])
+        return height, width, encoding, width, planes.tobytes()
+    pixels = image
+    if encoding[:3] == 'bgr':
+        pixels = pixels[:, :, ::-1]
+    if encoding.endswith('16'):
+        if not 8 <= bit_depth <= 16:
+            raise ImageMessageError(f'bit_depth must be 8..16, got {bit_depth}')
+        if encoding in ('rgba16', 'bgra16'):
+            pixels = np.dstack([pixels, np.full((height, width), 255, np.uint8)])
+        top = (1 << bit_depth) - 1
+        pixels = ((pixels.astype(np.uint32) * top + 127) // 255).astype('<u2')
     pixels = np.ascontiguousarray(pixels)
-    height, width = pixels.shape[:2]
-    step = width * (1 if pixels.ndim == 2 else 3)
-    return height, width, encoding, step, pixels.tobytes()
+    channels = 1 if pixels.ndim == 2 else pixels.shape[2]
+    return height, width, encoding, width * channels * pixels.itemsize, pixels.tobytes()
 
 
 def encode_compressed(image: np.ndarray, fmt: str = 'jpeg', quality: int = 90

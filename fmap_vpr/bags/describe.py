@@ -15,6 +15,7 @@ from fmap_vpr.describe import (
     database_from_images,
     describe_stream,
     describe_stream_layers,
+    source_metadata,
 )
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.positions import MAX_POSITION_GAP_S, PositionFrame
@@ -49,6 +50,7 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
     indices: list[int] = []
     positions: list[np.ndarray | None] = []
     has_track = len(track) > 0
+    size: list[int] = []
 
     def images() -> Iterator[np.ndarray]:
         for frame in read_bag_frames(bag, image_topic, position_topic, max_position_gap,
@@ -59,6 +61,8 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
             stamps.append(frame.stamp)
             indices.append(frame.source_index)
             positions.append(frame.position)
+            if not size:
+                size.extend(frame.image.shape[1::-1])
             yield frame.image
 
     total, desc = max(counts) if counts else None, f'describe {bag}'
@@ -88,7 +92,7 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
               'position_topic': position_topic, 'max_position_gap': max_position_gap}
     if into is not None:
         source['into'] = into.to_dict()
-    return ReferenceDatabase(pooled, dict(extractor.metadata(), source=source),
+    return ReferenceDatabase(pooled, source_metadata(extractor, source, *size),
                              np.asarray(stamps), np.asarray(indices), pos, position_frame=frame,
                              extra=extra, other_layers=by_layer)
 

@@ -28,7 +28,7 @@ from rosbags.rosbag2 import Reader
 from fmap_vpr.bags import messages as m
 from fmap_vpr.bags.metadata import recorded_frame_indices, recorded_position_frame
 from fmap_vpr.errors import BagError, FmapVprError
-from fmap_vpr.image_messages import image_message_to_rgb
+from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.position_messages import PositionMessageError, fix_of, pose_of
 from fmap_vpr.positions import (
     MAX_POSITION_GAP_S,
@@ -346,6 +346,7 @@ def read_bag_frames(bag_path: str | Path, image_topic: str | None = None,
         count = reader.topics[img_conns[0].topic].msgcount
         sources = recorded_frame_indices(custom_data(reader), count)
         index = -1
+        depth = BitDepth()  # 16-bit images: the bag's range
         for index, (conn, _, raw) in enumerate(iter_raw(reader, img_conns)):
             msg = m.deserialize(raw, conn.msgtype)
             stamp = m.stamp_ns_of(msg)
@@ -357,7 +358,7 @@ def read_bag_frames(bag_path: str | Path, image_topic: str | None = None,
                 got, ok = gps.at(stamp, max_position_gap, gps.latlon)
                 navsat = tuple(float(v) for v in got[0]) if ok[0] else None
             source = int(sources[index]) if sources is not None else index
-            yield Frame(stamp / 1e9, index, image_message_to_rgb(msg), position, navsat,
+            yield Frame(stamp / 1e9, index, image_message_to_rgb(msg, depth), position, navsat,
                         source)
         if index < 0:
             raise BagError(f'bag {bag_path} has no images on {img_conns[0].topic}')

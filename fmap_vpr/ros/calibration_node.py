@@ -57,7 +57,7 @@ from fmap_vpr.autotune import choose_calibration
 from fmap_vpr.calibration import DELTA_MODES
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.feml import calibrate_early
-from fmap_vpr.image_messages import image_message_to_rgb
+from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pipeline import calibrate_against_database, matching_database, negative_candidates
 from fmap_vpr.position_messages import POSITION_SOURCES, PositionConverter
@@ -101,6 +101,7 @@ class CalibrationLogic:
         # from the first frame, so that no calibration pair is lost to a slow start (the
         # start itself is not urgent here: the node waits for 50 pairs).
         import torch  # noqa: F401
+        self._depth = BitDepth(p['bit_depth'])
         self.db, self.extractor = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
             p['num_threads'], p['runtime'])
@@ -508,7 +509,7 @@ class CalibrationLogic:
                 f'pair_tolerance {tolerance:g} {self._units}', throttle_duration_sec=2.0)
             return None
         try:
-            rgb = image_message_to_rgb(pair.image)
+            rgb = image_message_to_rgb(pair.image, self._depth)
             if self._layers == [self.extractor.layer]:
                 pooled = {self.extractor.layer: self.extractor.describe_one(rgb)}
             else:

@@ -41,12 +41,16 @@ def subscribe_images(node: Node, image_type: str, compressed_suffix: str,
 
 
 def rgb_to_image(rgb: np.ndarray, header: Header | None = None,
-                 encoding: str = 'rgb8') -> Image:
-    """Build an ``Image`` from a uint8 (H, W, 3) RGB array (encoding rgb8, bgr8 or mono8)."""
+                 encoding: str = 'rgb8', bit_depth: int = 16) -> Image:
+    """Build an ``Image`` from a uint8 (H, W, 3) RGB array.
+
+    ``encoding``: any :func:`~fmap_vpr.image_messages.pack_raw` writes (16-bit ones with
+    values of ``bit_depth`` bits).
+    """
     msg = Image()
     if header is not None:
         msg.header = header
-    msg.height, msg.width, msg.encoding, msg.step, msg.data = pack_raw(rgb, encoding)
+    msg.height, msg.width, msg.encoding, msg.step, msg.data = pack_raw(rgb, encoding, bit_depth)
     msg.is_bigendian = 0
     return msg
 

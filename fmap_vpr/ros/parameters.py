@@ -225,7 +225,11 @@ def declare_input_parameters(target: NodeParameters | Node) -> dict:
       'compressed the node subscribes <image>/compressed (image resolved first, so -r '
       'image:=/cam/image_raw gives /cam/image_raw/compressed); "" = CompressedImage on image '
       'itself (the earlier behaviour)')
+    d('bit_depth', 0, 'Bits of 16-bit images (rgb16, mono16, bayer_*16, ...): 10 or 12 for '
+      'such sensors\' data in the low bits; 0 = the stream\'s range (the fewest of 8, 10, '
+      '12, 14, 16 bits that hold the brightest value so far); 16 = keep the top byte',
+      minimum=0, maximum=16)
     return {name: params[name] for name in ('reference_db', 'backbone', 'layer', 'weights',
                                             'crop', 'num_threads', 'runtime', 'executor',
                                             'image_type',
-                                            'compressed_suffix')}
+                                            'compressed_suffix', 'bit_depth')}

@@ -12,6 +12,8 @@ the query image's stamp:
 - ``place_pose`` (``geometry_msgs/PoseWithCovarianceStamped``) for an accepted best match
   when the database has positions, in ``map_frame``, covariance from the candidates' spread
   and the quality (:mod:`fmap_vpr.place_pose`);
+- ``~/match_image`` (``sensor_msgs/Image``): the query beside its best reference, drawn
+  only while subscribed (:mod:`fmap_vpr.ros.match_image`);
 - ``/diagnostics`` about once a second.
 
 Frames are never queued: the subscription callback only puts the newest message in a
@@ -44,7 +46,7 @@ from std_msgs.msg import Header, UInt8MultiArray
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
-from fmap_vpr.image_messages import image_message_to_rgb
+from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import STORES, PlaceMatch
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition
@@ -54,6 +56,7 @@ from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, PlainNode
 from fmap_vpr.ros.mask_msg import msg_to_mask
+from fmap_vpr.ros.match_image import MatchImagePublisher
 from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
 from fmap_vpr.ros.place_match import encode_place_match
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
@@ -165,6 +168,7 @@ class RecognitionLogic:
         p = self.params
         self._lock = threading.Lock()
         self._threads = limit_threads(thread_budget(p['num_threads']))
+        self._depth = BitDepth(p['bit_depth'])
         self.db = load_reference_database(p['reference_db'], p['backbone'], p['layer'],
                                           p['crop'])
         self._extractors: dict[tuple, FeatureExtractor] = {}
@@ -182,6 +186,8 @@ class RecognitionLogic:
         self._camera_frame = ''
         self._last_stamp_age = float('nan')
         self._last_sequence = None
+        self._query_size: tuple[int, int] | None = None
+        self._size_warning = ''
         try:
             extractor = self._extractor_for(self.db)
         except FmapVprError as exc:
@@ -192,6 +198,7 @@ class RecognitionLogic:
         self._match_pub = publisher(PointCloud2, 'place_match', OUTPUT_QOS)
         self._candidates_pub = publisher(PoseArray, '~/candidates', OUTPUT_QOS)
         self._pose_pub = publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS)
+        self._match_image = MatchImagePublisher(self, self.db, publisher)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
         self._frames = NewestItemWorker(self._process_frame, 'fmap_vpr_recognition',
@@ -246,6 +253,9 @@ class RecognitionLogic:
                 if getattr(self, pub, None) is not None:
                     self.destroy_lifecycle_publisher(getattr(self, pub))
                     setattr(self, pub, None)
+            if getattr(self, '_match_image', None) is not None:
+                self.destroy_lifecycle_publisher(self._match_image.publisher)
+                self._match_image = None
         self._configured = False
         self._active = self._pending = None
         self._extractors = {}
@@ -419,12 +429,14 @@ class RecognitionLogic:
                 self._counts['waiting_for_mask'] += 1
                 return False
         recognizer, extractor = active
-        rgb = image_message_to_rgb(msg)
+        rgb = image_message_to_rgb(msg, self._depth)
+        self._check_size(rgb)
         pooled = extractor.describe_one(rgb)
         result = recognizer.recognise_frame(pooled, stamp_seconds(msg.header))
         if self._frames.stopping:
             return False
         self._publish(msg.header, recognizer, result)
+        self._match_image.publish(msg.header, rgb, recognizer, result)  # after the answer
         with self._lock:
             self._latency.add(time.monotonic() - received)
             if result.sequence is not None:
@@ -432,6 +444,15 @@ class RecognitionLogic:
                 if result.sequence.reset:
                     self._resets[result.sequence.reset] += 1
         return True
+
+    def _check_size(self, rgb: np.ndarray) -> None:
+        """Warn once per query size unlike the references' (matching goes on)."""
+        size = (int(rgb.shape[1]), int(rgb.shape[0]))
+        if size != self._query_size:
+            self._query_size = size
+            self._size_warning = self.db.image_size_mismatch(*size)
+            if self._size_warning:
+                self.get_logger().warning(self._size_warning)
 
     def _publish(self, header: Header, recognizer: PlaceRecognizer,
                  result: Recognition) -> None:
@@ -561,7 +582,11 @@ class RecognitionLogic:
                       mask_source=source, reference_db=self.params['reference_db'],
                       database_fingerprint=self.db.fingerprint, backbone=self.db.backbone,
                       layer=active[0].layer if active is not None else self.db.layer,
-                      references=len(self.db), last_error=problem)
+                      references=len(self.db), last_error=problem,
+                      query_image_size='x'.join(map(str, self._query_size or ())),
+                      reference_image_size='x'.join(
+                          map(str, (self.db.source_image or {}).get('size', ()))),
+                      image_size_warning=self._size_warning)
         if self._sequence_params is not None:
             values.update(sequence_length=self._sequence_params.length,
                           sequence_frames_used=seq.frames_used if seq else 0,

@@ -17,7 +17,8 @@ Sections (``--only`` picks some):
 - ``ros-two-nodes``: two cameras (``/cam0``, ``/cam1``), a node each, at 30 Hz, with each
   executor;
 - ``calibration-node``: 50th pair -> mask;
-- ``sequence``: one frame of sequence matching at 1442 / 10k / 100k references, N = 5 and 10.
+- ``sequence``: one frame of sequence matching at 1442 / 10k / 100k references, N = 5 and 10;
+- ``match-image``: the recognition node's ``~/match_image`` per frame, watched and unwatched.
 
 Every timing is the median of repeated runs after warm-up, printed with min and max;
 figures whose ratio is a target are timed round-robin in one run. The targets are reported
@@ -77,7 +78,7 @@ from fmap_vpr.images import list_images  # noqa: E402
 from fmap_vpr.runtime import CACHE_DIR_ENV, resolve_runtime  # noqa: E402
 
 SECTIONS = ('calibration', 'matching', 'extraction', 'ros', 'ros-two-nodes',
-            'calibration-node', 'sequence')
+            'calibration-node', 'sequence', 'match-image')
 #: Sequence matching's own share of a frame at 100k references, N = 10 (on top of matching).
 SEQUENCE_TARGET_MS = 5.0
 PAPER = {'match_1442_full_ms': 68.0, 'match_1442_filtered_ms': 43.9}
@@ -678,10 +679,26 @@ def run_sequence(args: argparse.Namespace) -> dict:
             + f'\n  {note}'}
 
 
+def run_match_image(args: argparse.Namespace) -> dict:
+    """~/match_image per frame: unwatched (the default) and watched."""
+    from benchmarks.match_image import bench_match_image
+    res = bench_match_image(repeats=30 if args.quick else 100, domain_id=args.domain_id)
+    targets = [target('match_image unwatched', 'report (no target)',
+                      f'{res["rows"]["unwatched"]["median_ms"]:.3f} ms', 'info')]
+    lines = [[name, mmm(t), t['runs']] for name, t in res['rows'].items()]
+    note = (f'MatchImagePublisher.publish as the node calls it after place_match, '
+            f'{res["query_size"]} day_left queries, day_right references from the folder; '
+            f'picture {res["picture"]}; {res["received"]} pictures reached the viewer')
+    return {**res, 'targets': targets,
+            'table': table('match_image per frame', ['case', 'ms median (min..max)', 'runs'],
+                           lines, targets) + f'\n  {note}'}
+
+
 RUNNERS: dict[str, Callable[[argparse.Namespace], dict]] = {
     'calibration': run_calibration, 'matching': run_matching, 'extraction': run_extraction,
     'ros': run_ros, 'ros-two-nodes': run_ros_two_nodes,
-    'calibration-node': run_calibration_node, 'sequence': run_sequence}
+    'calibration-node': run_calibration_node, 'sequence': run_sequence,
+    'match-image': run_match_image}
 
 
 # ------------------------------------------------------------------------------ before/after

@@ -30,6 +30,9 @@ BORDER = 4
 ACCEPTED_RGB = (40, 200, 60)
 REJECTED_RGB = (220, 50, 40)
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
+#: JPEG decoding at 1/2, 1/4, 1/8 scale (the DCT does it: far cheaper than a full decode).
+_REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
 @dataclass(frozen=True)
@@ -168,7 +171,12 @@ class ReferenceImages:
             if len(self._paths) != len(self.db):
                 raise FmapVprError(f'{self.source["path"]} holds {len(self._paths)} images, '
                                    f'the database {len(self.db)}')
-        return fit_height(read_image(self._paths[row]), self.height)
+        size = (self.db.source_image or {}).get('size') or (0, 0)
+        reduce = next((r for r in (8, 4, 2) if int(size[1]) // r >= self.height), 1)
+        path = self._paths[row]
+        bgr = cv2.imread(str(path), _REDUCED[reduce]) if reduce > 1 else None
+        image = read_image(path) if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return fit_height(image, self.height)
 
     def _from_bag(self, row: int) -> np.ndarray | None:
         if self._loader is None:

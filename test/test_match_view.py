@@ -72,7 +72,9 @@ def test_references_from_the_databases_image_folder(folder_db):
     assert images.problem == ''
     for row in (0, 7, 3):
         want = fit_height(read_image(folder / f'Image{row:03d}.jpg'), PANEL_HEIGHT)
-        np.testing.assert_array_equal(images.get(row), want)
+        got = images.get(row)  # decoded at half scale (the JPEG's DCT), then scaled
+        assert got.shape == want.shape and np.abs(got.astype(int) - want).mean() < 3
+        assert np.abs(images.get((row + 5) % 10).astype(int) - want).mean() > 10
     plain = ReferenceDatabase(db.descriptors, {k: v for k, v in db.metadata.items()
                                                if k != 'source'})
     none = ReferenceImages(plain)
@@ -150,7 +152,7 @@ def test_the_node_draws_match_image_only_while_subscribed(context, folder_db, tm
         want = fit_height(read_image(folder / f'Image{best.reference_index:03d}.jpg'),
                           PANEL_HEIGHT)
         right = pic[30:PANEL_HEIGHT - 8, width + 8:-8].astype(int)
-        assert np.abs(right - want[30:-8, 8:-8]).mean() < 1  # the matched reference
+        assert np.abs(right - want[30:-8, 8:-8]).mean() < 3  # the matched reference
         colour = ACCEPTED_RGB if best.accepted else REJECTED_RGB
         assert tuple(pic[PANEL_HEIGHT // 2, width + 1]) == colour
         assert np.abs(pic[30:PANEL_HEIGHT, :width].astype(int)

@@ -2,7 +2,9 @@
 
 The publisher exists from configure on (so RViz2, rqt_image_view and Foxglove find the
 topic); a frame is drawn (:func:`fmap_vpr.match_view.draw_match`) only when the publisher
-has a subscriber, so an unwatched node pays one ``get_subscription_count`` per frame.
+has a subscriber, so an unwatched node pays one ``get_subscription_count`` per frame. The
+picture is drawn on a thread of its own (newest frame only), so a watched node answers the
+next frame as soon as it would unwatched; a viewer may see every other frame at high rates.
 Reliable, keep last 1: viewers subscribing reliable or best effort both connect, and a slow
 viewer holds at most one picture.
 """
@@ -21,6 +23,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.match_view import MaskView, ReferenceImages, draw_match
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition
 from fmap_vpr.ros.images import rgb_to_image
+from fmap_vpr.ros.worker import NewestItemWorker
 
 TOPIC = '~/match_image'
 MATCH_IMAGE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -38,6 +41,8 @@ class MatchImagePublisher:
         self.publisher = create_publisher(Image, TOPIC, MATCH_IMAGE_QOS)
         self.references = ReferenceImages(db, log=node.get_logger().warning)
         self.drawn = 0
+        self._worker = NewestItemWorker(lambda item, _: self.draw(*item), 'fmap_vpr_match_image',
+                                        self._problem)
 
     @property
     def watched(self) -> bool:
@@ -46,9 +51,23 @@ class MatchImagePublisher:
 
     def publish(self, header: Header, query: np.ndarray, recognizer: PlaceRecognizer,
                 result: Recognition) -> bool:
-        """Draw and publish the picture of ``result`` if watched; return whether it did."""
+        """Hand the frame to the drawing thread if watched; return whether it did."""
         if not self.watched or not result.candidates:
             return False
+        self._worker.submit((header, query, recognizer, result))
+        return True
+
+    def stop(self) -> None:
+        """Stop the drawing thread (after the picture in hand)."""
+        self._worker.stop()
+
+    def _problem(self, kind: str, message: str) -> None:
+        self.node.get_logger().error(f'match_image {kind}: {message}',
+                                     throttle_duration_sec=5.0)
+
+    def draw(self, header: Header, query: np.ndarray, recognizer: PlaceRecognizer,
+             result: Recognition) -> bool:
+        """Draw and publish the picture of ``result`` now (the drawing thread's work)."""
         best = result.candidates[0]
         mask = recognizer.mask
         if mask is None:

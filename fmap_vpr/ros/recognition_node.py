@@ -253,9 +253,11 @@ class RecognitionLogic:
                 if getattr(self, pub, None) is not None:
                     self.destroy_lifecycle_publisher(getattr(self, pub))
                     setattr(self, pub, None)
-            if getattr(self, '_match_image', None) is not None:
+        if getattr(self, '_match_image', None) is not None:
+            self._match_image.stop()
+            if self._lifecycle:
                 self.destroy_lifecycle_publisher(self._match_image.publisher)
-                self._match_image = None
+            self._match_image = None
         self._configured = False
         self._active = self._pending = None
         self._extractors = {}

@@ -217,13 +217,28 @@ def test_qos_profiles():
 
 def test_apply_shm_profile_environment():
     env = {}
-    path = dds.apply_shm_profile(env)
-    assert path.is_file() and path.name == 'fastdds_shm.xml'
+    setup = dds.apply_shm_profile(env)
+    path = setup.profile
+    assert setup.shipped and path.is_file() and path.name == 'fastdds_shm.xml'
     assert env['FASTDDS_DEFAULT_PROFILES_FILE'] == env['FASTRTPS_DEFAULT_PROFILES_FILE'] == str(
         path)
+    assert 'shipped shared-memory profile' in setup.reason and str(path) in setup.reason
     user = {'FASTRTPS_DEFAULT_PROFILES_FILE': '/etc/my_profile.xml'}
-    assert dds.apply_shm_profile(user) == Path('/etc/my_profile.xml')
+    setup = dds.apply_shm_profile(user)
+    assert setup.profile == Path('/etc/my_profile.xml') and not setup.shipped
     assert 'FASTDDS_DEFAULT_PROFILES_FILE' not in user  # the user's choice is left alone
+    assert 'yours (FASTRTPS_DEFAULT_PROFILES_FILE=/etc/my_profile.xml)' in setup.reason
+    # the user's own Fast DDS set-up: nothing set, the log says why
+    for name, value in (('FASTDDS_BUILTIN_TRANSPORTS', 'LARGE_DATA'),
+                        ('ROS_DISCOVERY_SERVER', '127.0.0.1:11811'),
+                        ('RMW_IMPLEMENTATION', 'rmw_cyclonedds_cpp')):
+        user = {name: value}
+        setup = dds.apply_shm_profile(user)
+        assert user == {name: value} and setup.profile is None and not setup.shipped
+        assert f'{name}={value}' in setup.reason and 'not' in setup.reason
+    assert dds.apply_shm_profile({'RMW_IMPLEMENTATION': 'rmw_fastrtps_cpp'}).shipped
+    again = dds.apply_shm_profile(dict(env))  # set by a parent process: still ours
+    assert again.shipped and 'already set' in again.reason
     assert os.environ is not env
 
 

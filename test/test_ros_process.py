@@ -11,6 +11,7 @@ import pytest
 
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.mask import FeatureMask
+from fmap_vpr.ros.dds import PROFILE_VARIABLES
 from fmap_vpr.ros.images import rgb_to_image
 from fmap_vpr.ros.launcher import NodeProcess
 from fmap_vpr.ros.startup import EXECUTORS
@@ -42,9 +43,12 @@ def test_missing_database_exits_non_zero_with_clear_error(module, tmp_path):
 
 
 def test_recognition_node_ctrl_c_is_clean(small_db, tmp_path):
+    # a user's own Fast DDS transports: the node leaves them and says so
     p = NodeProcess('recognition_node', ['--params-file', str(CONFIG / 'default.yaml'),
-                                         '-p', f'reference_db:={small_db}'], cwd=tmp_path)
+                                         '-p', f'reference_db:={small_db}'], cwd=tmp_path,
+                    unset=PROFILE_VARIABLES, env={'FASTDDS_BUILTIN_TRANSPORTS': 'LARGE_DATA'})
     p.wait_for_line('ready:')
+    p.wait_for_line('FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA: Fast DDS\'s built-in transports')
     p.send_signal(signal.SIGUSR1)  # where each thread is (what a hung node is asked)
     p.wait_for_line('most recent call first')
     p.wait_for_line('in run_node')  # the main thread, spinning
@@ -79,6 +83,7 @@ def test_recognition_node_answers_frames_with_each_executor(executor, small_db, 
     assert code == 0, p.output
     assert 'Traceback' not in p.output
     assert f'spinning with the {executor} executor' in p.output
+    assert 'Fast DDS profile: the shipped shared-memory profile' in p.output
 
 
 def test_recognition_node_starts_without_torch_and_answers_alike(small_db, context, tmp_path):

@@ -205,7 +205,7 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
     while constructing the node is logged as one line and gives exit code 1; Ctrl-C and
     SIGTERM end the node cleanly with code 0.
     """
-    apply_shm_profile()
+    dds = apply_shm_profile()
     # `kill -USR1 <pid>` prints every thread's stack (where a hung node waits).
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     argv = list(sys.argv if args is None else args)
@@ -238,6 +238,7 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
                 else EXECUTORS[0])
         executor = make_executor(kind)
         executor.add_node(node)
+        node.get_logger().info(dds.reason)
         node.get_logger().info(f'spinning with the {kind} executor')
         while not stop.requested and rclpy.ok():
             executor.spin_once(timeout_sec=SIGNAL_POLL_S)

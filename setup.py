@@ -16,6 +16,8 @@ setup(
         ('share/' + package_name + '/config',
          glob('config/*.yaml') + ['fmap_vpr/data/fastdds_shm.xml']),
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+        # RViz2 config and Foxglove layout (docs/ros_nodes.md)
+        ('share/' + package_name + '/integration', glob('integration/*')),
     ],
     package_data={package_name: ['py.typed', 'data/*.xml']},
     # rclpy and the message packages come from ROS 2 (apt, or the ros-jazzy-* PyPI wheels:

@@ -55,6 +55,8 @@ class RunScores:
     curve: PRCurve
     match_ms: float
     sequence: SequenceRun | None = None
+    #: S, references x queries (higher = more similar): what the standard metrics score.
+    similarity: np.ndarray | None = None
 
 
 @dataclass
@@ -110,7 +112,7 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     figures = summarise(quality, best, gt_rows, topk)
     soft = None if soft_rows is None else np.asarray(soft_rows, dtype=bool).T
     figures['standard'] = standard_figures(similarity, gt_rows.T, soft)
-    return RunScores(best, quality, topk, figures, curve, match_ms, run)
+    return RunScores(best, quality, topk, figures, curve, match_ms, run, similarity)
 
 
 def sequence_report(params: SequenceParams, base: RunScores, filt: RunScores) -> dict:

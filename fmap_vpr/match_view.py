@@ -134,10 +134,16 @@ class ReferenceImages:
         self.problem = '' if self.source.get('kind') in ('images', 'bag') else \
             'the database records no image folder or bag'
 
-    def get(self, row: int) -> np.ndarray | None:
-        """Return reference ``row`` as uint8 RGB of :attr:`height` rows, or None."""
+    def get(self, row: int, wait: bool = False) -> np.ndarray | None:
+        """Return reference ``row`` as uint8 RGB of :attr:`height` rows, or None.
+
+        ``wait``: from a bag, wait until it is read (a figure, not a node's frame).
+        """
         if self.problem:
             return None
+        if wait and self.source['kind'] == 'bag':
+            self._from_bag(row)
+            self._loader.join()
         if row in self._recent:
             return self._recent[row]
         try:

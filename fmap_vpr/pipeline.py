@@ -22,6 +22,8 @@ from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
 from fmap_vpr.triplets import draw_negatives
 
 MIN_CALIBRATION_PAIRS = 2
+#: Accept a match when its quality is at most this (the recognition node's default).
+DEFAULT_THRESHOLD = 0.1
 
 
 def negative_candidates(db: ReferenceDatabase,
@@ -149,7 +151,7 @@ class PlaceRecognizer:
     """
 
     def __init__(self, db: ReferenceDatabase, window: int, mask: FeatureMask | None = None,
-                 top_k: int = 5, threshold: float = 0.1, store: str = 'float32',
+                 top_k: int = 5, threshold: float = DEFAULT_THRESHOLD, store: str = 'float32',
                  sequence: SequenceParams | None = None) -> None:
         """Prepare the matcher for ``db`` with ``mask`` (None = all maps).
 

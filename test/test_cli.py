@@ -1,6 +1,7 @@
 import json
 import os
 
+import cv2
 import numpy as np
 import pytest
 
@@ -55,6 +56,8 @@ def test_evaluate_report_matches_direct_computation(gp_subset, tmp_path, capsys)
         'requested': 20, 'used': 20, 'rejected_without_true_reference': 0,
         'rejected_beyond_tolerance': 0}
     assert (tmp_path / 'pr.png').stat().st_size > 1000
+    for name in ('pr_similarity.png', 'pr_matches.jpg'):  # beside the PR curves
+        assert cv2.imread(str(tmp_path / name)) is not None, name
     cached = sorted((gp_subset / 'cache').glob('*.npy'), key=lambda p: p.stat().st_mtime)
     ref, qry = (np.load(p) for p in cached[:2])
     assert ref.shape == (40, report['maps_total'], 5)

@@ -12,7 +12,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE_FILES = ('setup.py', 'setup.cfg', 'package.xml', 'resource', 'fmap_vpr', 'config',
-                 'launch')
+                 'launch', 'integration')
 NODES = ('calibration_node', 'recognition_node')
 
 
@@ -62,6 +62,8 @@ def test_install_layout_for_ros2_run(workspace):
         assert (config / name).is_file(), name
     # where `ros2 launch fmap_vpr fmap_vpr.launch.py` looks
     assert (prefix / 'share' / 'fmap_vpr' / 'launch' / 'fmap_vpr.launch.py').is_file()
+    for name in ('fmap_vpr.rviz', 'fmap_vpr.foxglove.json'):  # RViz2 and Foxglove
+        assert (prefix / 'share' / 'fmap_vpr' / 'integration' / name).is_file(), name
 
 
 def test_installed_package_finds_its_dds_profile(workspace, tmp_path):

@@ -3,6 +3,7 @@
 import json
 import os
 
+import cv2
 import numpy as np
 import pytest
 
@@ -67,6 +68,11 @@ def test_replay_experiment_agrees_with_offline(gp_bags, shared_datasets, tmp_pat
             assert report[part][key] == pytest.approx(report['offline'][part][key])
     assert json.loads((out / 'experiment.json').read_text())['maps_kept'] == \
         report['maps_kept']
+    # the figures beside the PR curves: the matrices, and matches with images from the bags
+    assert set(report['figures']) == {'similarity', 'matches'}
+    for path in report['figures'].values():
+        image = cv2.imread(path)
+        assert image is not None and image.shape[0] > 300 and image.std() > 20, path
 
     # Independent path: the image files themselves through the offline CLI give the same
     # database descriptors and the same mask as the nodes fed from the bags.

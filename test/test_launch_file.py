@@ -17,6 +17,7 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH_FILE = REPO / 'launch' / 'fmap_vpr.launch.py'
+PKG = 'fmap_vpr'
 
 
 class Recorded:
@@ -76,10 +77,12 @@ def _console_scripts() -> set:
 
 def test_launch_file_starts_installed_executables_with_real_parameters(description):
     (actions,) = description.args
-    nodes = [a for a in actions if type(a).__name__ == 'Node']
+    from fmap_vpr.ros.launcher import NODE_MODULES
+    nodes = [a for a in actions if type(a).__name__ == 'Node' and a.kwargs['package'] == PKG]
     arguments = {a.args[0]: a.kwargs for a in actions
                  if type(a).__name__ == 'DeclareLaunchArgument'}
-    assert [n.kwargs['executable'] for n in nodes] == ['calibration_node', 'recognition_node']
+    # every node of the package's node table, each by its console script
+    assert [n.kwargs['executable'] for n in nodes] == list(NODE_MODULES)
     assert {n.kwargs['executable'] for n in nodes} <= _console_scripts()
     assert all(n.kwargs['package'] == 'fmap_vpr' for n in nodes)
     # the default parameters file is one the package installs (setup.py: config/*.yaml)
@@ -90,8 +93,7 @@ def test_launch_file_starts_installed_executables_with_real_parameters(descripti
     from fmap_vpr.ros import calibration_node, recognition_node
     for node in nodes:
         _, overrides = node.kwargs['parameters']
-        module = {'calibration_node': calibration_node,
-                  'recognition_node': recognition_node}[node.kwargs['executable']]
+        module = importlib.import_module(NODE_MODULES[node.kwargs['executable']])
         declared = _declared(module)
         assert set(overrides) <= declared, set(overrides) - declared
         # remapped names are topics the node subscribes to (the camera via ros/images.py)
@@ -107,6 +109,52 @@ def test_launch_file_starts_installed_executables_with_real_parameters(descripti
     data = yaml.safe_load((REPO / 'config' / 'default.yaml').read_text())
     given = set(data['/**']['ros__parameters'])
     assert given <= _declared(calibration_node) | _declared(recognition_node)
+
+
+def _value(expression, values: dict) -> object:
+    """Evaluate a recorded PythonExpression with launch arguments ``values``."""
+    text = ''.join(p if isinstance(p, str) else values[p.args[0]] for p in expression.args[0])
+    return eval(text)  # noqa: S307 - the launch file's own expression
+
+
+def test_the_nodes_argument_starts_any_node_of_the_table(description):
+    (actions,) = description.args
+    nodes = {a.kwargs['executable']: a.kwargs['condition'].args[0] for a in actions
+             if type(a).__name__ == 'Node' and a.kwargs['package'] == PKG}
+    arguments = {a.args[0]: a.kwargs.get('default_value') for a in actions
+                 if type(a).__name__ == 'DeclareLaunchArgument'}
+
+    def started(**given) -> set:
+        values = dict(arguments, **given)
+        return {name for name, cond in nodes.items() if _value(cond, values)}
+
+    assert started() == {'calibration_node', 'recognition_node'}  # the defaults
+    assert started(calibrate='false') == {'recognition_node'}
+    for name in nodes:  # each node alone
+        assert started(nodes=name) == {name}
+    assert started(nodes=' recognition_node , calibration_node') == {
+        'calibration_node', 'recognition_node'}
+    assert started(nodes=','.join(nodes)) == set(nodes)
+    assert started(nodes='recognition') == set()  # names, not prefixes
+
+
+def test_static_map_transform_argument(description):
+    (actions,) = description.args
+    (tf,) = [a for a in actions if type(a).__name__ == 'Node'
+             and a.kwargs['package'] == 'tf2_ros']
+    assert tf.kwargs['executable'] == 'static_transform_publisher'
+    assert tf.kwargs['condition'].args[0].args[0] == 'map_transform'
+    args = tf.kwargs['arguments']
+    pairs = dict(zip(args[::2], args[1::2]))
+    assert pairs['--frame-id'] == 'map'
+    named = {k: v.args[0] for k, v in pairs.items() if not isinstance(v, str)}
+    assert named == {'--x': 'map_x', '--y': 'map_y', '--z': 'map_z', '--yaw': 'map_yaw',
+                     '--child-frame-id': 'map_frame'}
+    arguments = {a.args[0]: a.kwargs.get('default_value') for a in actions
+                 if type(a).__name__ == 'DeclareLaunchArgument'}
+    assert arguments['map_transform'] == 'false'
+    from fmap_vpr.ros.recognition_node import MAP_FRAME_DEFAULT
+    assert arguments['map_frame'] == MAP_FRAME_DEFAULT
 
 
 def test_managed_argument_reaches_the_nodes(description):

@@ -31,8 +31,8 @@ from fmap_vpr.feml import calibrate_early
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import list_images, read_image
-from fmap_vpr.pipeline import calibrate_against_database
-from fmap_vpr.plots import plot_pr_curves
+from fmap_vpr.pipeline import DEFAULT_THRESHOLD, calibrate_against_database
+from fmap_vpr.plots import plot_pr_curves, write_match_figures
 from fmap_vpr.positions import load_positions_csv, load_positions_with_frame
 from fmap_vpr.sequence import SequenceParams, parse_velocities
 from fmap_vpr.triplets import (
@@ -83,7 +83,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--window', type=int, default=10, help='quality window Rwindow')
     add_sequence_args(p)
     p.add_argument('--json', default=None, help='write the report as JSON')
-    p.add_argument('--plot', default=None, help='write the PR curves as PNG')
+    p.add_argument('--plot', default=None,
+                   help='write the PR curves as PNG, and beside it PLOT_similarity.png (the '
+                        'similarity matrices, decisions marked) and PLOT_matches.png (correct '
+                        'and wrong matches: query | matched | true reference)')
+    p.add_argument('--threshold', type=float, default=DEFAULT_THRESHOLD,
+                   help='the figures\' decisions: accepted when quality <= this (default: '
+                        'the recognition node\'s)')
     p.set_defaults(func=run_evaluate)
 
     p = sub.add_parser('calibrate', help='calibrate a feature-map mask against a database')
@@ -254,9 +260,23 @@ def run_evaluate(args: argparse.Namespace) -> int:
         if sequence is not None:
             curves[f'baseline, sequence {sequence.length}'] = result.baseline_sequence.curve
             curves[f'filtered, sequence {sequence.length}'] = result.filtered_sequence.curve
-        plot_pr_curves(curves, args.plot, f'{report["backbone"]} {report["layer"]}: '
-                       f'{report["maps_kept"]}/{report["maps_total"]} maps kept')
+        title = (f'{report["backbone"]} {report["layer"]}: '
+                 f'{report["maps_kept"]}/{report["maps_total"]} maps kept')
+        plot_pr_curves(curves, args.plot, title)
         print(f'plot: {args.plot}')
+        runs = [('baseline', result.baseline), ('filtered', result.filtered)]
+        if sequence is not None:
+            runs = [(f'{k}, sequence {sequence.length}', v) for k, v in
+                    (('baseline', result.baseline_sequence),
+                     ('filtered', result.filtered_sequence))]
+        q_paths, r_paths = list_images(args.query), list_images(args.reference)
+        test = result.test_indices
+        written = write_match_figures(
+            {k: (r.similarity, r.best, r.quality) for k, r in runs},
+            proto.gt.matrix[test], args.threshold, args.plot,
+            lambda row: read_image(q_paths[test[row]]), lambda j: read_image(r_paths[j]),
+            test, title)
+        print('figures: ' + ', '.join(str(p) for p in written.values()))
     return 0
 
 

@@ -30,9 +30,10 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.mask import FeatureMask
+from fmap_vpr.match_view import ReferenceImages
 from fmap_vpr.metrics import summarise
-from fmap_vpr.pipeline import calibrate_against_database, negative_candidates
-from fmap_vpr.plots import plot_pr_curves
+from fmap_vpr.pipeline import DEFAULT_THRESHOLD, calibrate_against_database, negative_candidates
+from fmap_vpr.plots import plot_pr_curves, write_match_figures
 from fmap_vpr.ros.replay import QueryBag, Replay
 
 EXPERIMENT_KEY = 'fmap_vpr_experiment'
@@ -240,9 +241,17 @@ def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str
     }
     write_text_atomic(out_dir / 'experiment.json', json.dumps(report, indent=1))
     if plot:
+        title = f'{db.backbone} {db.layer}: {mask.kept.size}/{db.num_maps} maps'
         plot_pr_curves({'baseline': off_base.curve, 'filtered': off_filt.curve},
-                       out_dir / 'experiment_pr.png',
-                       f'{db.backbone} {db.layer}: {mask.kept.size}/{db.num_maps} maps')
+                       out_dir / 'experiment_pr.png', title)
+        queries, references = ReferenceImages(query), ReferenceImages(db)
+        report['figures'] = {k: str(v) for k, v in write_match_figures(
+            {k: (r.similarity, r.best, r.quality) for k, r in
+             (('baseline', off_base), ('filtered', off_filt))},
+            rows, float(rec.get('threshold', DEFAULT_THRESHOLD)), out_dir / 'experiment_pr.png',
+            lambda row: queries.get(int(test_idx[row]), wait=True),
+            lambda j: references.get(j, wait=True), test_idx, title).items()}
+        write_text_atomic(out_dir / 'experiment.json', json.dumps(report, indent=1))
     return report
 
 

@@ -75,6 +75,14 @@ def test_bayer16(pattern, bigendian):
     assert out.dtype == np.uint8
     for got, colour in zip(interiors(out), COLOURS):
         assert (got == colour).all(), (pattern, got[0, 0], colour)
+    # a 12-bit raw sensor (values in the low bits): demosaiced at full depth, then scaled
+    low = mosaic_by_hand(wide_by_hand(PICTURE, 12), pattern).astype('>u2' if bigendian
+                                                                   else '<u2')
+    for depth in (None, BitDepth(12)):
+        out = image_message_to_rgb(message(low, f'bayer_{pattern}16', bigendian=bigendian),
+                                   depth)
+        for got, colour in zip(interiors(out), COLOURS):
+            assert (got == colour).all(), (pattern, depth, got[0, 0], colour)
 
 
 def yuv601(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

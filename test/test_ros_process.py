@@ -265,3 +265,48 @@ def test_shm_profile_carries_640x360_frames_between_processes(tmp_path):
     assert 'received 20 intact 20' in sub.output, sub.output
     for out in (sub.output, pub.output):
         assert 'XMLPARSER' not in out and 'Error' not in out, out
+
+
+def test_camera_formats_from_another_process_match_as_rgb8(gp, tmp_path, context):
+    """A user's 12-bit / YUV camera: the node process (default.yaml, ``bit_depth:=12``)
+    answers real night frames sent as nv12, i420, rgb16 and mono16 (12-bit values in the low
+    bits) with the best matches it gives them in rgb8; the query size unlike the
+    references' is warned about once."""
+    import os
+
+    from fmap_vpr.describe import database_from_images
+    from fmap_vpr.extractor import FeatureExtractor
+    from fmap_vpr.ros.place_match import decode_place_match
+
+    from node_testing import gardens_point_images
+    refs = tmp_path / 'refs'
+    refs.mkdir()
+    for i in range(30):
+        os.symlink(gp / 'day_right' / f'Image{i:03d}.jpg', refs / f'Image{i:03d}.jpg')
+    db_path = database_from_images(FeatureExtractor(), refs, progress=False).save(
+        tmp_path / 'db.npz')
+    frames = gardens_point_images(gp / 'night_right', range(0, 30, 5))
+    p = NodeProcess('recognition_node', ['--params-file', str(CONFIG / 'default.yaml'),
+                                         '-p', f'reference_db:={db_path}',
+                                         '-p', 'bit_depth:=12'], cwd=tmp_path)
+    best: dict[str, list[int]] = {}
+    try:
+        p.wait_for_line('ready:')
+        client, image_pub, _, matches = recognition_client(context)
+        with executor_with(context, client) as spinning:
+            spin_until(spinning, lambda: image_pub.get_subscription_count() > 0)
+            for encoding in ('rgb8', 'nv12', 'i420', 'rgb16', 'mono16'):
+                start = len(matches.messages)
+                for i, rgb in enumerate(frames):
+                    image_pub.publish(rgb_to_image(rgb, header(float(i)), encoding, 12))
+                    spin_until(spinning, lambda n=start + i + 1: len(matches.messages) >= n,
+                               timeout=30)
+                best[encoding] = [decode_place_match(m)[0].reference_index
+                                  for m in matches.messages[start:]]
+    finally:
+        code = p.stop()
+    assert code == 0, p.output
+    assert sum(abs(b - i) <= 2 for b, i in zip(best['rgb8'], range(0, 30, 5))) >= 3
+    for encoding, got in best.items():
+        assert got == best['rgb8'], (encoding, got, best['rgb8'])
+    assert p.output.count('query images are 640x360') == 1  # one WARN for the stream

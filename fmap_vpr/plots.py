@@ -199,7 +199,8 @@ def write_match_figures(runs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray
                            title)
     label, (sim, best, quality) = list(runs.items())[-1]
     examples = pick_examples(best, quality, gt_rows, sim, threshold)
+    wrong = sum(not correct for *_, correct, _ in examples)
     plot_match_sheet(examples, query_image, reference_image, paths['matches'],
                      query_indices, f'{title}{": " if title else ""}{label} matches '
-                     f'(threshold {threshold:g})')
+                     f'(threshold {threshold:g})' + ('' if wrong else '; no wrong match'))
     return {k: v for k, v in paths.items() if k != 'pr'}

@@ -69,4 +69,7 @@ def run_experiment_command(args: argparse.Namespace) -> int:
                             node_params=parse_sets(args.set))
     print(format_experiment(report))
     print(f'report: {args.out}/experiment.json, PR curves: {args.out}/experiment_pr.png')
+    figures = report.get('figures', {})
+    if figures:
+        print(f'similarity matrices: {figures["similarity"]}, matches: {figures["matches"]}')
     return 0

@@ -290,3 +290,28 @@ class ReferenceDatabase:
             raise DatabaseMismatchError(
                 'the reference database was built with ' + '; '.join(problems)
                 + ': rebuild it with `fmap-vpr build-db` (or load the matching weights)')
+
+
+@dataclass
+class QuerySizeCheck:
+    """A query stream's image size against the references': one warning per new size."""
+
+    db: ReferenceDatabase
+    size: tuple[int, int] | None = None
+    warning: str = ''
+
+    def update(self, width: int, height: int) -> str:
+        """Note a frame's size; return the warning if the size is new and unlike the DB's."""
+        size = (int(width), int(height))
+        if size == self.size:
+            return ''
+        self.size = size
+        self.warning = self.db.image_size_mismatch(*size)
+        return self.warning
+
+    def values(self) -> dict[str, str]:
+        """Return the diagnostics values: query and reference sizes, the warning."""
+        reference = (self.db.source_image or {}).get('size', ())
+        return {'query_image_size': 'x'.join(map(str, self.size or ())),
+                'reference_image_size': 'x'.join(map(str, reference)),
+                'image_size_warning': self.warning}

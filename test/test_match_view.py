@@ -107,6 +107,17 @@ def test_the_database_records_its_source_size_and_crop(folder_db, tmp_path):
     assert '640x360' in scaled and '960x540' in scaled and 'same aspect' in scaled
     assert 'another aspect' in db.image_size_mismatch(640, 480)
     assert ReferenceDatabase.load(db.save(tmp_path / 'db.npz')).source_image == db.source_image
+    from fmap_vpr.database import QuerySizeCheck
+    check = QuerySizeCheck(db)
+    assert check.update(960, 540) == '' and check.values()['image_size_warning'] == ''
+    assert 'another aspect' in check.update(640, 480)  # a new size: warned
+    assert check.update(640, 480) == ''                 # the same stream: not again
+    assert check.values() == {'query_image_size': '640x480',
+                              'reference_image_size': '960x540',
+                              'image_size_warning': check.warning} and check.warning
+    old = ReferenceDatabase(db.descriptors, {k: v for k, v in db.metadata.items()
+                                             if k != 'source_image'})
+    assert QuerySizeCheck(old).update(640, 480) == ''  # size not recorded: nothing to say
 
 
 def test_the_node_draws_match_image_only_while_subscribed(context, folder_db, tmp_path, gp):

@@ -43,7 +43,7 @@ from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
-from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.database import QuerySizeCheck, ReferenceDatabase
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
@@ -186,8 +186,7 @@ class RecognitionLogic:
         self._camera_frame = ''
         self._last_stamp_age = float('nan')
         self._last_sequence = None
-        self._query_size: tuple[int, int] | None = None
-        self._size_warning = ''
+        self._sizes = QuerySizeCheck(self.db)
         try:
             extractor = self._extractor_for(self.db)
         except FmapVprError as exc:
@@ -432,7 +431,8 @@ class RecognitionLogic:
                 return False
         recognizer, extractor = active
         rgb = image_message_to_rgb(msg, self._depth)
-        self._check_size(rgb)
+        if self._sizes.update(rgb.shape[1], rgb.shape[0]):  # once per new size
+            self.get_logger().warning(self._sizes.warning)
         pooled = extractor.describe_one(rgb)
         result = recognizer.recognise_frame(pooled, stamp_seconds(msg.header))
         if self._frames.stopping:
@@ -446,15 +446,6 @@ class RecognitionLogic:
                 if result.sequence.reset:
                     self._resets[result.sequence.reset] += 1
         return True
-
-    def _check_size(self, rgb: np.ndarray) -> None:
-        """Warn once per query size unlike the references' (matching goes on)."""
-        size = (int(rgb.shape[1]), int(rgb.shape[0]))
-        if size != self._query_size:
-            self._query_size = size
-            self._size_warning = self.db.image_size_mismatch(*size)
-            if self._size_warning:
-                self.get_logger().warning(self._size_warning)
 
     def _publish(self, header: Header, recognizer: PlaceRecognizer,
                  result: Recognition) -> None:
@@ -584,11 +575,7 @@ class RecognitionLogic:
                       mask_source=source, reference_db=self.params['reference_db'],
                       database_fingerprint=self.db.fingerprint, backbone=self.db.backbone,
                       layer=active[0].layer if active is not None else self.db.layer,
-                      references=len(self.db), last_error=problem,
-                      query_image_size='x'.join(map(str, self._query_size or ())),
-                      reference_image_size='x'.join(
-                          map(str, (self.db.source_image or {}).get('size', ()))),
-                      image_size_warning=self._size_warning)
+                      references=len(self.db), last_error=problem, **self._sizes.values())
         if self._sequence_params is not None:
             values.update(sequence_length=self._sequence_params.length,
                           sequence_frames_used=seq.frames_used if seq else 0,

@@ -143,7 +143,8 @@ class ReferenceImages:
             return None
         if wait and self.source['kind'] == 'bag':
             self._from_bag(row)
-            self._loader.join()
+            if self._loader is not None:
+                self._loader.join()
         if row in self._recent:
             return self._recent[row]
         try:
@@ -189,17 +190,16 @@ class ReferenceImages:
             self._loader = threading.Thread(target=self._load_bag, name='fmap_vpr_references',
                                             daemon=True)
             self._loader.start()
-        data = self._thumbs.get(round(float(self.db.stamps[row]), 6))
-        if data is None:
-            return None
-        return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR),
-                            cv2.COLOR_BGR2RGB)
+        data = self._thumbs.get(round(float(np.asarray(self.db.stamps)[row]), 6))
+        bgr = None if data is None else cv2.imdecode(np.frombuffer(data, np.uint8),
+                                                     cv2.IMREAD_COLOR)
+        return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
     def _load_bag(self) -> None:
         # Imported here: the bag readers cost a node's start 0.35 s, and only a subscribed
         # match_image of a bag-built database needs them.
         from fmap_vpr.bags.reader import read_bag_frames
-        wanted = {round(float(s), 6) for s in self.db.stamps}
+        wanted = {round(float(s), 6) for s in np.asarray(self.db.stamps)}
         try:
             for frame in read_bag_frames(self.source['path'], self.source.get('topic')):
                 key = round(float(frame.stamp), 6)

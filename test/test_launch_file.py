@@ -114,7 +114,7 @@ def test_launch_file_starts_installed_executables_with_real_parameters(descripti
 def _value(expression, values: dict) -> object:
     """Evaluate a recorded PythonExpression with launch arguments ``values``."""
     text = ''.join(p if isinstance(p, str) else values[p.args[0]] for p in expression.args[0])
-    return eval(text)  # noqa: S307 - the launch file's own expression
+    return eval(text)
 
 
 def test_the_nodes_argument_starts_any_node_of_the_table(description):
@@ -163,9 +163,9 @@ def test_managed_argument_reaches_the_nodes(description):
     (expression,) = node.kwargs['arguments']
     parts = expression.args[0]
     text = ''.join(p if isinstance(p, str) else 'true' for p in parts)
-    assert eval(text) == '--managed'  # noqa: S307 - the launch file's own expression
+    assert eval(text) == '--managed'  # the launch file's own expression
     text = ''.join(p if isinstance(p, str) else 'false' for p in parts)
-    assert eval(text) == ''  # noqa: S307 - run_node ignores the empty argument
+    assert eval(text) == ''  # run_node ignores the empty argument
 
 
 def _declared(module) -> set:

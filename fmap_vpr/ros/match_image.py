@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
@@ -36,7 +37,7 @@ class MatchImagePublisher:
     """
 
     def __init__(self, node: Node, db: ReferenceDatabase,
-                 create_publisher: Callable[..., object]) -> None:
+                 create_publisher: Callable[..., Publisher]) -> None:
         self.node = node
         self.publisher = create_publisher(Image, TOPIC, MATCH_IMAGE_QOS)
         self.references = ReferenceImages(db, log=node.get_logger().warning)

@@ -28,7 +28,7 @@ from std_srvs.srv import Trigger
 
 from fmap_vpr.calibration import DELTA_MODES
 from fmap_vpr.errors import FmapVprError, StartupError
-from fmap_vpr.image_messages import image_message_to_rgb
+from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.methods import METHODS, CalibrationPairs, MethodSettings, calibrate
 from fmap_vpr.pipeline import matching_database, negative_candidates
@@ -139,6 +139,7 @@ class CalibrationLogic(NodeLogic):
         # from the first frame, so that no calibration pair is lost to a slow start (the
         # start itself is not urgent here: the node waits for 50 pairs).
         import torch  # noqa: F401
+        self._depth = BitDepth(p['bit_depth'])
         loaded = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
             p['num_threads'], p['runtime'])
@@ -417,7 +418,7 @@ class CalibrationLogic(NodeLogic):
                 throttle_duration_sec=2.0)
             return None
         try:
-            rgb = image_message_to_rgb(pair.image)
+            rgb = image_message_to_rgb(pair.image, self._depth)
             if self._layers == [self.extractor.layer]:
                 pooled = {self.extractor.layer: self.extractor.describe_one(rgb)}
             else:

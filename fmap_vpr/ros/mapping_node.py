@@ -42,6 +42,7 @@ from std_srvs.srv import Trigger
 
 from fmap_vpr.backbones import DEFAULT_BACKBONE
 from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.describe import source_metadata
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import image_message_to_rgb
@@ -376,7 +377,11 @@ class MappingLogic(NodeLogic):
             builder = self.builder
             assert builder is not None, 'keyframes are selected once the map has begun'
             try:
-                pooled = self.extractor.describe_one(image_message_to_rgb(msg))
+                rgb = image_message_to_rgb(msg)
+                if 'source_image' not in builder.metadata:  # as build-db records it
+                    builder.metadata = source_metadata(self.extractor, self._source,
+                                                       rgb.shape[1], rgb.shape[0])
+                pooled = self.extractor.describe_one(rgb)
                 builder.add(pooled, stamp, index, position)
             except FmapVprError as exc:
                 with self._lock:

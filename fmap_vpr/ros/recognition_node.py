@@ -2,7 +2,8 @@
 
 Frames are never queued: the image callback hands the newest one to a worker thread
 (:class:`~fmap_vpr.ros.worker.NewestItemWorker`) that describes and matches it and publishes
-``place_match``, ``~/candidates`` and ``place_pose``. A new mask, or a live parameter
+``place_match``, ``~/candidates`` and ``place_pose`` (and, while watched, ``~/match_image``:
+:mod:`fmap_vpr.ros.match_image`). A new mask, or a live parameter
 change, is prepared on a second worker (:class:`~fmap_vpr.ros.recognizers.RecognizerSlots`)
 while matching goes on with the previous one. Topics, parameters and diagnostics are in
 docs/ros_nodes.md.
@@ -21,10 +22,10 @@ from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
-from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.database import QuerySizeCheck, ReferenceDatabase
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
-from fmap_vpr.image_messages import image_message_to_rgb
+from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import STORES, PlaceMatch
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition, matching_database
@@ -34,6 +35,7 @@ from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
 from fmap_vpr.ros.mask_msg import msg_to_mask
+from fmap_vpr.ros.match_image import MatchImagePublisher
 from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
 from fmap_vpr.ros.place_match import encode_place_match
 from fmap_vpr.ros.prior import PriorInput, declare_prior_parameters
@@ -167,6 +169,8 @@ class RecognitionLogic(NodeLogic):
             p['num_threads'], p['runtime'])
         self.db, self.extractor, self._threads = loaded.db, loaded.extractor, loaded.threads
         self._lock = threading.Lock()
+        self._depth = BitDepth(p['bit_depth'])
+        self._sizes = QuerySizeCheck(self.db)
         self._extractors: BoundedCache[tuple, FeatureExtractor] = BoundedCache(MAX_EXTRACTORS)
         self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
         self._feml_dbs: BoundedCache[str, ReferenceDatabase] = BoundedCache(MAX_FEML_DATABASES)
@@ -196,6 +200,7 @@ class RecognitionLogic(NodeLogic):
         self._match_pub = self._publisher(PointCloud2, 'place_match', OUTPUT_QOS)
         self._candidates_pub = self._publisher(PoseArray, '~/candidates', OUTPUT_QOS)
         self._pose_pub = self._publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS)
+        self._match_image = MatchImagePublisher(self, self.db, self._publisher)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
         self._configured = True
@@ -234,7 +239,9 @@ class RecognitionLogic(NodeLogic):
         self._deactivate()
         self._stop_workers()
         self.destroy_timer(self._diag_timer)
-        for pub in (self._match_pub, self._candidates_pub, self._pose_pub):
+        self._match_image.stop()
+        for pub in (self._match_pub, self._candidates_pub, self._pose_pub,
+                    self._match_image.publisher):
             self._destroy_publisher(pub)
         self.destroy_publisher(self._diag_pub)
         self._extractors.clear()
@@ -433,11 +440,15 @@ class RecognitionLogic(NodeLogic):
                 self._counts['waiting_for_mask'] += 1
                 return False
         recognizer = active.recognizer
-        pooled = active.extractor.describe_one(image_message_to_rgb(msg))
+        rgb = image_message_to_rgb(msg, self._depth)
+        if self._sizes.update(rgb.shape[1], rgb.shape[0]):  # once per new size
+            self.get_logger().warning(self._sizes.warning)
+        pooled = active.extractor.describe_one(rgb)
         result = recognizer.recognise_frame(pooled, stamp, self._prior.rows(stamp))
         if self._frames.stopping:
             return False
         self._publish(msg.header, recognizer, result)
+        self._match_image.publish(msg.header, rgb, recognizer, result)  # after the answer
         with self._lock:
             self._latency.add(time.monotonic() - received)
             if result.sequence is not None:
@@ -584,7 +595,8 @@ class RecognitionLogic(NodeLogic):
                       preparing=preparing, reference_db=self.params['reference_db'],
                       database_fingerprint=self.db.fingerprint, backbone=self.db.backbone,
                       layer=active.recognizer.layer if active is not None else self.db.layer,
-                      references=len(self.db), last_error=problem, **self._prior.status())
+                      references=len(self.db), last_error=problem, **self._sizes.values(),
+                      **self._prior.status())
         if self._sequence_params is not None:
             values.update(sequence_length=self._sequence_params.length,
                           sequence_frames_used=seq.frames_used if seq else 0,

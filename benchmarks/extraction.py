@@ -67,7 +67,7 @@ FRAME_SIZE = (960, 540)
 #: Backbones with real weights in the environment (pip weight packages).
 REAL_WEIGHT_BACKBONES = ('mobilenet_v2', 'efficientnet_lite0')
 RANDOM_LABEL = 'random weights (timing only)'
-#: Targets of issue 10: describe_one <= 1.5x the bare OpenVINO forward (default layer,
+#: Targets: describe_one <= 1.5x the bare OpenVINO forward (default layer,
 #: 1 thread); preprocessing under 1 ms per 960x540 frame.
 TARGET_RATIO = 1.5
 TARGET_PREPROCESS_MS = 1.0

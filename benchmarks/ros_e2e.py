@@ -75,7 +75,7 @@ DEFAULT_RATES = (30, 60, 90)
 PLAY_SECONDS = 10.0
 #: Frames in the query bag: 10 s at the highest rate.
 BAG_FRAMES = 900
-#: Targets of issue 10 (one node at 60 Hz; two nodes at 30 Hz).
+#: Latency targets: one node at 60 Hz, two nodes at 30 Hz.
 TARGET_HZ = 60.0
 TWO_NODES_HZ = 30.0
 TARGET_ANSWERED_PERCENT = 98.0

@@ -1,4 +1,4 @@
-"""`make bench`: speed and scale of fmap_vpr, with the targets of issue 10 -> bench.json + tables.
+"""`make bench`: speed and scale of fmap_vpr, with its targets -> bench.json + tables.
 
 Sections (``--only`` picks some):
 
@@ -23,7 +23,7 @@ Every timing is the median of repeated runs after warm-up, printed with min and 
 figures whose ratio is a target are timed round-robin in one run. The targets are reported
 as MET / NOT MET and never asserted: on a shared or loaded machine the figures are noisy
 (the load average before and after each section is recorded). "Before" figures: the torch
-runtime in this run, and :data:`BEFORE` (the docs before issue 10 and the issue's own).
+runtime in this run, and :data:`BEFORE` (the figures of the docs before the OpenVINO runtime).
 """
 
 from __future__ import annotations
@@ -81,21 +81,21 @@ SECTIONS = ('calibration', 'matching', 'extraction', 'ros', 'ros-two-nodes',
 #: Sequence matching's own share of a frame at 100k references, N = 10 (on top of matching).
 SEQUENCE_TARGET_MS = 5.0
 PAPER = {'match_1442_full_ms': 68.0, 'match_1442_filtered_ms': 43.9}
-#: Figures before issue 10 (torch eager runtime): docs/benchmarks.md as of commit d63bd87
-#: (2026-12-13: 640x360 night frames, torch 2 threads unless said) and issue 10's own
+#: Figures before the OpenVINO runtime (torch eager runtime): docs/benchmarks.md as of commit d63bd87
+#: (2026-12-13: 640x360 night frames, torch 2 threads unless said) and earlier measurements
 #: measurements (960x540 frames, 1 thread).
 BEFORE = {
-    'describe_one_ms': (15.9, 'issue 10: 960x540, 1 thread'),
-    'preprocess_ms': (3.1, 'issue 10: 960x540 resize + normalise'),
-    'forward_ms': (11.6, 'issue 10: torch eager, 224x224, 1 thread'),
+    'describe_one_ms': (15.9, '960x540, 1 thread'),
+    'preprocess_ms': (3.1, '960x540 resize + normalise'),
+    'forward_ms': (11.6, 'torch eager, 224x224, 1 thread'),
     'batch16_images_per_s': (84.9, 'old docs: 11.785 ms/img, 640x360, 2 threads'),
-    'node_60hz_answered_percent': (72.0, 'issue 10: 960x540 at 60 Hz'),
-    'node_60hz_p95_ms': (44.0, 'issue 10: 960x540 at 60 Hz'),
-    'node_30hz_p95_ms': (31.0, 'issue 10: 960x540 (old docs, 640x360: 27.2)'),
+    'node_60hz_answered_percent': (72.0, '960x540 at 60 Hz'),
+    'node_60hz_p95_ms': (44.0, '960x540 at 60 Hz'),
+    'node_30hz_p95_ms': (31.0, '960x540 (old docs, 640x360: 27.2)'),
     'node_max_drop_free_hz': (30.0, 'old docs: 640x360, rates 5..40 Hz'),
     'node_startup_s': (1.7, 'old docs: torch, 640x360'),
 }
-#: A node starts in under this many seconds with a warm model cache (issue 10).
+#: A node starts in under this many seconds with a warm model cache.
 TARGET_STARTUP_S = 2.0
 #: Pairings of the float16 R@1 table in --quick runs (Nordland's 7152 frames left out).
 QUICK_RECALL = ('gardens_point day_right->night_right', 'gardens_point day_left->night_right',
@@ -686,7 +686,7 @@ RUNNERS: dict[str, Callable[[argparse.Namespace], dict]] = {
 
 # ------------------------------------------------------------------------------ before/after
 def before_after(sections: dict) -> dict:
-    """Before (old docs / issue 10; torch runtime in this run) vs after (auto runtime)."""
+    """Before (old docs; torch runtime in this run) vs after (auto runtime)."""
     auto = auto_runtime()
     rows: list[list] = []
 
@@ -742,10 +742,10 @@ def before_after(sections: dict) -> dict:
             ros['max_sustained_hz'], 0)
         add('node start-up, warm model cache (s)', 'node_startup_s',
             ros.get('torch_startup_s'), ros.get('startup_s'), 2)
-    header = ['figure', 'before (old docs / issue 10)', 'before: torch, this run',
+    header = ['figure', 'before (old docs)', 'before: torch, this run',
               f'after: auto ({auto}), this run']
     return {'rows': rows, 'before': BEFORE,
-            'table': table('Before / after issue 10', header, rows) if rows else ''}
+            'table': table('Before / after the OpenVINO runtime', header, rows) if rows else ''}
 
 
 # ------------------------------------------------------------------------------ report
@@ -779,7 +779,7 @@ def write_markdown(report: dict, path: Path, args: argparse.Namespace) -> None:
     ba = report.get('before_after', {})
     if ba.get('rows'):
         lines += ['', '## Before / after', '',
-                  md_row(['figure', 'before (old docs / issue 10)',
+                  md_row(['figure', 'before (old docs)',
                           'before: torch runtime, this run', 'after: auto runtime, this run']),
                   '|---|---|---|---|']
         lines += [md_row(row) for row in ba['rows']]

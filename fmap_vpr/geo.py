@@ -25,7 +25,6 @@ from fmap_vpr.errors import FmapVprError
 WGS84_A = 6378137.0                      # semi-major axis (m)
 WGS84_F = 1.0 / 298.257223563            # flattening
 WGS84_E2 = WGS84_F * (2.0 - WGS84_F)     # first eccentricity squared
-EARTH_RADIUS_M = WGS84_A                 # kept for callers of the old name
 
 UTM_K0 = 0.9996
 UTM_FALSE_EASTING = 500_000.0

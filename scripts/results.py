@@ -92,7 +92,7 @@ PAIRINGS = {
 #: The filtered configurations: (label, delta mode, delta).
 RULES = (('abs', 'absolute', 0.1), ('rel', 'relative', SCALE_FREE_DELTA))
 #: The paper's own figures (Hausler et al. 2018): Oxford RobotCar night vs day.
-#: Sequence settings compared (issue 14): N frames, contrast normalisation window.
+#: Sequence settings compared: N frames, contrast normalisation window.
 SEQUENCES = {'seq10': SequenceParams(length=10, contrast_window=0),
              'seq10-lcn': SequenceParams(length=10, contrast_window=10)}
 #: Candidate layers of self-tuning, as `evaluate --auto`.

@@ -23,6 +23,9 @@ from fmap_vpr.extractor import FeatureExtractor, layers_table
 from fmap_vpr.images import resize_image
 from fmap_vpr.pooling import pool5
 
+# Real networks on real frames, both runtimes: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 CAT = {281, 282, 285}  # tabby, tiger cat, Egyptian cat
 COFFEE = {967, 968, 504}  # espresso, cup, coffee mug
 

@@ -16,6 +16,9 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.image_messages import demosaic
 from fmap_vpr.positions import PositionFrame
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 QUIET = ConvertOptions(progress=False)
 T0_US = 1418132416000000  # 2014-12-09 13:40:16 UTC
 COLOURS = [(200, 100, 30), (30, 200, 100), (100, 30, 200), (250, 250, 10), (5, 60, 120),

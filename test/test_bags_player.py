@@ -19,6 +19,9 @@ from fmap_vpr.bags.sources import FrameAlignedFolder, SourceFrame
 from fmap_vpr.bags.writer import BagWriter
 from fmap_vpr.ros.player import BagPlayer
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 N = 20
 T0 = 10**9
 LOSSLESS = QoSProfile(history=HistoryPolicy.KEEP_ALL)

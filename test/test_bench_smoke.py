@@ -29,6 +29,9 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.runtime import openvino_available
 from scripts.results import Pairing, pairing_inputs
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 TIMING_KEYS = {'median_ms', 'min_ms', 'max_ms', 'runs'}
 

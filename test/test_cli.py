@@ -39,6 +39,7 @@ def naive_match(query, refs, window):
     return best, float(np.log(o[best]) / np.log(max(outside)))
 
 
+@pytest.mark.slow
 def test_evaluate_report_matches_direct_computation(gp_subset, tmp_path, capsys):
     out = tmp_path / 'report.json'
     rc = main(['evaluate', '--reference', str(gp_subset / 'ref'), '--query',
@@ -150,6 +151,7 @@ def test_evaluate_refuses_overlap_and_rejects_far_pairs(gp_subset, tmp_path, cap
     assert '6 rejected beyond tolerance' in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_build_db_and_calibrate(gp_subset, tmp_path):
     db_path = tmp_path / 'db.npz'
     assert main(['build-db', '--images', str(gp_subset / 'ref'), '--out', str(db_path),
@@ -209,6 +211,7 @@ def test_layers_lists_default_backbone(capsys):
     assert 'features.11.conv.0' in out and '384' in out
 
 
+@pytest.mark.slow
 def test_build_db_with_several_layers_and_self_tuning(gp_subset, tmp_path, capsys):
     db_path = tmp_path / 'multi.npz'
     assert main(['build-db', '--images', str(gp_subset / 'ref'), '--out', str(db_path),
@@ -239,6 +242,7 @@ def test_build_db_with_several_layers_and_self_tuning(gp_subset, tmp_path, capsy
              and t['rule'] == auto['chosen_rule'])['mean_reciprocal_rank'])
 
 
+@pytest.mark.slow
 def test_filter_early_match_late(gp_subset, tmp_path, capsys):
     out = tmp_path / 'feml.json'
     assert main(['evaluate', '--reference', str(gp_subset / 'ref'), '--query',
@@ -268,6 +272,7 @@ def test_filter_early_match_late(gp_subset, tmp_path, capsys):
     assert report['sequence']['warmup_queries'] == 2
 
 
+@pytest.mark.slow
 def test_build_db_for_a_filter_early_match_late_mask(gp_subset, tmp_path, capsys):
     from fmap_vpr.bags.describe import redescribe_database
     plain_path, feml_path = tmp_path / 'plain.npz', tmp_path / 'feml.npz'

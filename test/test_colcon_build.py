@@ -10,6 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE_FILES = ('setup.py', 'setup.cfg', 'package.xml', 'resource', 'fmap_vpr', 'config',
                  'launch')

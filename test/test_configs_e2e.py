@@ -38,10 +38,13 @@ from scripts.dataset_layouts import (
 )
 from scripts.user_flow import UserFlow, wait_until
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config'
 QUIET = ['--no-progress']
-#: Where the transcripts go (for the report in the issue): one JSON per config.
+#: Where the transcripts go (for a report): one JSON per config.
 TRANSCRIPTS = 'transcripts'
 
 

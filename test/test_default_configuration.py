@@ -14,6 +14,9 @@ import pytest
 
 from fmap_vpr.cli import main
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 #: The default backbone and layer (chosen by the protocol in docs/results.md).
 DEFAULT = ('efficientnet_lite0', '_blocks.9._act1')
 #: The pinned figures: (paper max F1, paper R@1, standard single-match AUC-PR, standard

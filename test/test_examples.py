@@ -18,6 +18,9 @@ from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.ros.launcher import NodeProcess
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 PLACES = 40
 

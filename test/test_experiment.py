@@ -13,6 +13,9 @@ from fmap_vpr.mask import FeatureMask
 from fmap_vpr.ros.experiment import ExperimentConfig, run_experiment
 from scripts.dataset_layouts import rosbag2_to_ros1
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 CONFIG = os.path.join(os.path.dirname(__file__), '..', 'config', 'gardens_point.yaml')
 N = 70  # frames per traverse: calibration 0..19, scored 20..69
 

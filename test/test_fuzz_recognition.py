@@ -31,6 +31,9 @@ from fmap_vpr.ros.recognizers import MaskRequest
 
 from node_testing import executor_with, spin_until
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 SETTINGS = settings(max_examples=120, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.function_scoped_fixture,
                                            HealthCheck.too_slow])

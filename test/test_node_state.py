@@ -170,6 +170,9 @@ def test_stall_reasons_name_the_cause():
     c.add_position(0.5, np.zeros(3))
     assert '1 frames have no reference within pair_tolerance 2 frames (nearest 7.5 frames)' \
         in c.stall_reason(30.0, '/image', '/position', 'x')
+    c.counts.dropped_frames = 4
+    assert '4 selected frames dropped: describing them lags behind the camera' \
+        in c.stall_reason(30.0, '/image', '/position', 'x')
 
 
 def test_true_reference_mode():

@@ -29,6 +29,9 @@ from fmap_vpr.ros.recognition_node import RecognitionNode
 
 from node_testing import Collector, executor_with, header, spin_until, wait_for
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 CONV1, CONV2 = 'features.7.conv.0', 'features.11.conv.0'
 
 

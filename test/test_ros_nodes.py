@@ -41,6 +41,9 @@ from node_testing import (
     wait_for,
 )
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 
 def _params(**kwargs):
     return [Parameter(k, value=v) for k, v in kwargs.items()]

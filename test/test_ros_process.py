@@ -23,6 +23,9 @@ from node_testing import (
     spin_until,
 )
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config'
 

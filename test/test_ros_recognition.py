@@ -43,6 +43,9 @@ from node_testing import (
     wait_for,
 )
 
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 LAYER = 'features.11.conv.0'
 
 
@@ -295,7 +298,6 @@ def test_filter_early_match_late_mask_redescribes_the_references(context, feml, 
     assert any(db.fingerprint in p.name and mask.fingerprint in p.name for p in cached)
 
 
-@pytest.mark.slow
 def test_feml_mask_file_is_prepared_in_the_background(context, feml, night, tmp_path,
                                                       monkeypatch):
     """Configure returns while the references are described; diagnostics say so."""
@@ -388,7 +390,6 @@ def test_nothing_is_written_after_cleanup(context, databases, night_pooled, monk
     node.destroy_node()
 
 
-@pytest.mark.slow
 def test_configure_cleanup_cycles_leave_nothing_behind(context, databases):
     """20 configure/cleanup cycles: the same publishers, timers, services and threads."""
     from fmap_vpr.ros.calibration_node import ManagedCalibrationNode

@@ -14,6 +14,9 @@ from fmap_vpr.images import list_images, read_image
 from fmap_vpr.pipeline import calibrate_against_database
 from fmap_vpr.runtime import cache_dir, resolve_runtime
 
+# Real networks on real frames, both runtimes: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 #: conv1..conv5 and (None) each backbone's default layer.
 DEFAULT_LAYERS = ('conv1', 'conv2', 'conv3', 'conv4', 'conv5', None)
 

@@ -25,7 +25,8 @@ from fmap_vpr.ros.launcher import NodeProcess
 
 from node_testing import executor_with, spin_until
 
-pytestmark = pytest.mark.soak
+# Opt-in (make soak); slow too, so that `-m "not slow"` (which replaces addopts' -m) skips it.
+pytestmark = [pytest.mark.soak, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[1]
 SOAK_S = float(os.environ.get('FMAP_VPR_SOAK_S', '180'))
 FPS = 10.0

@@ -320,6 +320,9 @@ class CalibrationCollection:
                            f'{self.last_position_error})')
         if c.rejected_images:
             reasons.append(f'{c.rejected_images} images undecodable ({self.last_error})')
+        if c.dropped_frames:
+            reasons.append(f'{c.dropped_frames} selected frames dropped: describing them lags '
+                           'behind the camera (raise stride, or calibrate fewer layers)')
         if self.sync.pending:
             reasons.append(f'{self.sync.pending} frames wait for a position stamped after '
                            'them (positions behind the images?)')

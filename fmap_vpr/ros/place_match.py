@@ -157,9 +157,3 @@ def decode_place_match(msg: PointCloud2) -> list[PlaceMatch]:
                        int(p['reference_frame']))
             for p in place_match_points(msg)]
 
-
-if __name__ == '__main__':  # deprecated spelling of `fmap-vpr echo place_match`
-    import sys
-
-    from fmap_vpr.ros.echo import main
-    raise SystemExit(main(sys.argv[1:]))

@@ -81,8 +81,8 @@ SECTIONS = ('calibration', 'matching', 'extraction', 'ros', 'ros-two-nodes',
 #: Sequence matching's own share of a frame at 100k references, N = 10 (on top of matching).
 SEQUENCE_TARGET_MS = 5.0
 PAPER = {'match_1442_full_ms': 68.0, 'match_1442_filtered_ms': 43.9}
-#: Figures before the OpenVINO runtime (torch eager runtime): docs/benchmarks.md as of commit d63bd87
-#: (2026-12-13: 640x360 night frames, torch 2 threads unless said) and earlier measurements
+#: Figures before the OpenVINO runtime (torch eager): docs/benchmarks.md as of commit d63bd87
+#: (2026-12-13: 640x360 night frames, torch 2 threads unless said) and earlier
 #: measurements (960x540 frames, 1 thread).
 BEFORE = {
     'describe_one_ms': (15.9, '960x540, 1 thread'),

@@ -15,9 +15,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
@@ -36,6 +35,7 @@ from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
 from fmap_vpr.ros.mask_msg import msg_to_mask
 from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
 from fmap_vpr.ros.place_match import encode_place_match
+from fmap_vpr.ros.place_messages import candidates_pose_array, heading_of, pose_message
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
 from fmap_vpr.ros.recognizers import (
     BoundedCache,
@@ -450,50 +450,19 @@ class RecognitionLogic(NodeLogic):
         mask = recognizer.mask
         self._match_pub.publish(encode_place_match(
             header, candidates, frame, None if mask is None else mask.fingerprint))
-        self._candidates_pub.publish(self._pose_array(header, candidates, frame))
+        self._candidates_pub.publish(candidates_pose_array(header, candidates, frame,
+                                                           self._headings))
         if metric and candidates[0].accepted:
             self._pose_pub.publish(self._pose(header, candidates, recognizer))
-
-    def _pose_array(self, header: Header, candidates: list[PlaceMatch],
-                    frame: str) -> PoseArray:
-        msg = PoseArray()
-        msg.header.stamp, msg.header.frame_id = header.stamp, frame
-        for c in candidates:
-            pose = Pose()
-            if c.position is not None:
-                pose.position.x, pose.position.y, pose.position.z = c.position
-            else:
-                pose.position.x = float(c.reference_index)
-            heading = self._heading(c.reference_index)
-            if heading is not None:
-                pose.orientation.z, pose.orientation.w = np.sin(heading / 2), np.cos(heading / 2)
-            else:
-                pose.orientation.w = 1.0
-            msg.poses.append(pose)
-        return msg
-
-    def _heading(self, index: int) -> float | None:
-        if self._headings is None or not np.isfinite(self._headings[index]):
-            return None
-        return float(self._headings[index])
 
     def _pose(self, header: Header, candidates: list[PlaceMatch],
               recognizer: PlaceRecognizer) -> PoseWithCovarianceStamped:
         p = self.params
-        estimate = estimate_pose(candidates, sigma=p['position_sigma'],
-                                 threshold=recognizer.threshold,
-                                 heading=self._heading(candidates[0].reference_index),
-                                 yaw_sigma=p['yaw_sigma'],
-                                 camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0))
-        pose = PoseWithCovarianceStamped()
-        pose.header.stamp = header.stamp
-        pose.header.frame_id = p['map_frame']
-        position = pose.pose.pose.position
-        position.x, position.y, position.z = estimate.position
-        o = pose.pose.pose.orientation
-        o.x, o.y, o.z, o.w = estimate.quaternion
-        pose.pose.covariance = estimate.covariance.ravel().tolist()
-        return pose
+        estimate = estimate_pose(
+            candidates, sigma=p['position_sigma'], threshold=recognizer.threshold,
+            heading=heading_of(self._headings, candidates[0].reference_index),
+            yaw_sigma=p['yaw_sigma'], camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0))
+        return pose_message(header, estimate, p['map_frame'])
 
     # ----------------------------------------------------------------- diagnostics
     def _mask_label(self) -> str:

@@ -20,8 +20,9 @@ from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.index import resolve_kind
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Matcher, topk_rows
+from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
 from fmap_vpr.metrics import PRCurve, pr_curve, standard_figures, summarise
-from fmap_vpr.pipeline import MIN_CALIBRATION_PAIRS, calibrate_against_database
+from fmap_vpr.pipeline import MIN_CALIBRATION_PAIRS
 from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.sequence import SequenceParams, SequenceRun, match_sequence
 from fmap_vpr.triplets import TrueReferences
@@ -56,6 +57,8 @@ class RunScores:
     curve: PRCurve
     match_ms: float
     sequence: SequenceRun | None = None
+    #: S, references x queries (higher = more similar): what the standard metrics score.
+    similarity: np.ndarray | None = None
 
 
 @dataclass
@@ -75,7 +78,8 @@ class EvaluationResult:
 def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: ArrayLike,
                   kept: ArrayLike | None, window: int,
                   soft_rows: ArrayLike | None = None, sequence: SequenceParams | None = None,
-                  stamps: ArrayLike | None = None, index: str = 'exact') -> RunScores:
+                  stamps: ArrayLike | None = None,
+                  segments: ArrayLike | None = None, index: str = 'exact') -> RunScores:
     """Match every query with maps ``kept`` and return the matches and the figures.
 
     ``gt_rows`` (M, N) is the hard ground truth of the queries, ``soft_rows`` the soft one
@@ -86,13 +90,15 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     default 0, 1, 2, ...): best, quality and top-k come from sequence matching, and the
     standard metrics use S = -(sequence scores), references x queries (higher = more
     similar; ends without a valid line get the lowest finite value). ``match_ms`` then
-    includes the single-frame similarities.
+    includes the single-frame similarities. ``segments`` labels the references' sessions
+    (the window stays within one, as in the node).
 
     ``index`` is the matcher's search (:class:`~fmap_vpr.matching.Matcher`): with an
     approximate one the best references and qualities are the index's (single frames); the
     standard metrics and the top-k still come from the exact similarity matrix.
     """
-    matcher = Matcher(flatten_descriptors(ref_pooled, kept), window, index=index)
+    matcher = Matcher(flatten_descriptors(ref_pooled, kept), window, segments=segments,
+                      index=index)
     queries = flatten_descriptors(query_pooled, kept)
     run = None
     t0 = time.perf_counter()
@@ -120,7 +126,7 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     figures = summarise(quality, best, gt_rows, topk)
     soft = None if soft_rows is None else np.asarray(soft_rows, dtype=bool).T
     figures['standard'] = standard_figures(similarity, gt_rows.T, soft)
-    return RunScores(best, quality, topk, figures, curve, match_ms, run)
+    return RunScores(best, quality, topk, figures, curve, match_ms, run, similarity)
 
 
 def sequence_report(params: SequenceParams, base: RunScores, filt: RunScores) -> dict:
@@ -209,11 +215,11 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
                  'used': int(calibration_indices.size)}
     t0 = time.perf_counter()
     if mask is None:
-        mask = calibrate_against_database(
-            query_pooled[calibration_indices], calibration_references, db, seed=seed,
-            delta=delta, delta_mode=delta_mode, exclusion=exclusion, exclusion_m=exclusion_m,
-            num_negatives=num_negatives, stop_rule=stop_rule, vote_rule=vote_rule,
-            vote_fraction=vote_fraction)
+        settings = MethodSettings('paper', delta, delta_mode, stop_rule, vote_rule,
+                                  vote_fraction, seed, exclusion, exclusion_m, num_negatives)
+        calibration = CalibrationPairs({db.layer: query_pooled[calibration_indices]},
+                                       calibration_references)
+        mask = calibrate_paper(calibration, db, settings).mask
     calib_ms = (time.perf_counter() - t0) * 1e3
     rows = gt.matrix[test_indices]
     soft = None if soft_gt is None else soft_gt.matrix[test_indices]

@@ -43,7 +43,8 @@ class PlaceMatch:
     reference's (x, y, z) when the database has positions. ``reference_stamp`` (seconds,
     when the reference frame was recorded) and ``reference_frame`` (its index in the source
     sequence) let a pose graph find its keyframe. The matcher, the recogniser and the
-    ``place_match`` topic codec all use this one type.
+    ``place_match`` topic codec all use this one type. ``session`` is the reference's
+    teach run (its place in :attr:`fmap_vpr.database.ReferenceDatabase.session_names`).
     """
 
     reference_index: int
@@ -53,6 +54,7 @@ class PlaceMatch:
     position: tuple[float, float, float] | None = None
     reference_stamp: float | None = None
     reference_frame: int | None = None
+    session: int | None = None
 
 
 def normalise_distances(d: np.ndarray, obs_threshold: float = OBS_THRESHOLD) -> np.ndarray:
@@ -110,10 +112,11 @@ def match(query_descriptor: ArrayLike, reference_descriptors: ArrayLike, window:
 
     Returns ``(best_index, quality)``; quality <= threshold means the match is accepted.
     """
+    window = _check_window(window)
     d = cosine_distances(query_descriptor, reference_descriptors)
     o = normalise_distances(d, obs_threshold)
     best = int(np.argmax(o))
-    return best, quality_at(o, best, int(window))
+    return best, quality_at(o, best, window)
 
 
 def ratio_quality(s_idx: float, s_out: float | None, s_min: float, s_max: float,
@@ -148,11 +151,13 @@ class Matcher:
     ``store`` is how the unit-norm references are kept: ``float32`` (default) or
     ``float16`` (half the memory; similarities lose about 3 decimal digits, see
     docs/benchmarks.md for the effect on recall). The few similarities a quality needs are
-    always recomputed exactly (float64) from the stored rows.
+    always recomputed exactly (float64) from the stored rows. ``segments`` (N,) labels runs
+    of rows that are one traverse (a database's sessions): the window around a candidate
+    never reaches into another run, whose rows are other drives, not neighbours.
 
     ``index`` is how a query finds its candidates: ``exact`` scans every reference,
     ``ivf`` searches an approximate index (:mod:`fmap_vpr.index`, ``index_params``)
-    and re-rank its shortlist exactly, ``auto`` (default) scans exactly while the map is
+    and re-ranks its shortlist exactly, ``auto`` (default) scans exactly while the map is
     small enough for a camera frame (:data:`fmap_vpr.index.AUTO_EXACT_MAX_VALUES`). A built
     :class:`~fmap_vpr.index.ApproximateIndex` may be given instead, and the references as
     the :class:`~fmap_vpr.index.FileRows` it was stored with (large maps stay on disk).
@@ -160,7 +165,7 @@ class Matcher:
 
     def __init__(self, reference_descriptors: ArrayLike | FileRows, window: int,
                  obs_threshold: float = OBS_THRESHOLD, store: str = 'float32',
-                 index: str | ApproximateIndex = 'auto',
+                 segments: ArrayLike | None = None, index: str | ApproximateIndex = 'auto',
                  index_params: IndexParams | None = None) -> None:
         """Store unit-norm references (N, D) once; build or take the index."""
         if store not in STORES:
@@ -189,6 +194,7 @@ class Matcher:
 
                 self._torch_refs = torch.from_numpy(self._refs)
         n, dim = len(self._rows), self._rows.dim
+        self._bounds = segment_bounds(segments, n)
         if isinstance(index, ApproximateIndex):
             if (index.num_references, index.dim) != (n, dim):
                 raise FmapVprError(f'the index is over ({index.num_references}, {index.dim}) '
@@ -212,6 +218,30 @@ class Matcher:
     def index(self) -> ApproximateIndex | None:
         """Return the approximate index (None for the exact scan)."""
         return self._index
+
+    def restricted(self, rows: ArrayLike, segments: ArrayLike | None = None) -> Matcher:
+        """Return a matcher over the references ``rows`` only (sorted indices), sharing dtype.
+
+        The prior-gated search: candidates' ``reference_index`` are positions in ``rows``.
+        ``segments`` labels the rows' runs (e.g. session, and a new label at every gap in
+        ``rows``), so that the window stays within one stretch of one traverse.
+        """
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.ndim != 1 or rows.size < 1:
+            raise FmapVprError('a restricted search needs at least one reference row')
+        view = object.__new__(Matcher)
+        # Exact over the rows (read from disk when the map's rows are), whatever the index.
+        view._refs = np.ascontiguousarray(self._rows.take(rows))
+        view._rows, view._index = ArrayRows(view._refs), None
+        view.store = str(view._refs.dtype)
+        view._torch_refs = None
+        if view.store == 'float16':
+            import torch
+
+            view._torch_refs = torch.from_numpy(view._refs)
+        view.window, view.obs_threshold = self.window, self.obs_threshold
+        view._bounds = segment_bounds(segments, rows.size)
+        return view
 
     @property
     def nbytes(self) -> int:
@@ -300,7 +330,9 @@ class Matcher:
         reference, the most similar one and the most similar one outside the window need
         normalising.
         """
-        lo, hi = max(0, idx - self.window), min(sims.shape[0], idx + self.window + 1)
+        first, end = ((0, sims.shape[0]) if self._bounds is None
+                      else (int(self._bounds[0][idx]), int(self._bounds[1][idx])))
+        lo, hi = max(first, idx - self.window), min(end, idx + self.window + 1)
         best_out = [self._extreme(part, q64, True, start)
                     for part, start in ((sims[:lo], 0), (sims[hi:], hi)) if part.size]
         s_out = max(self._exact(j, q64) for j in best_out) if best_out else None
@@ -311,33 +343,23 @@ class Matcher:
         s_min = self._exact(self._extreme(sims, q64, False), q64)
         return best, self._quality(q64, sims, best, s_min, self._exact(best, q64))
 
-    def match(self, query_descriptor: ArrayLike, subset: ArrayLike | None = None
-              ) -> tuple[int, float]:
-        """Return ``(best_index, quality)`` for one flattened query descriptor.
-
-        ``subset`` (reference indices) restricts the match to those references, as if the
-        map held only them (scores normalised among them, the window in reference
-        indices): a prior-gated search. It is matched exactly.
-        """
-        if subset is not None or self._index is not None:
-            top = self.candidates(query_descriptor, 1, subset=subset)[0]
+    def match(self, query_descriptor: ArrayLike) -> tuple[int, float]:
+        """Return ``(best_index, quality)`` for one flattened query descriptor."""
+        if self._index is not None:
+            top = self.candidates(query_descriptor, 1)[0]
             return top.reference_index, top.quality
         q64, sims = self._prepare(query_descriptor)
         return self._match_sims(q64, sims)
 
     def candidates(self, query_descriptor: ArrayLike, top_k: int = 5,
-                   threshold: float | None = None, subset: ArrayLike | None = None
-                   ) -> list[PlaceMatch]:
+                   threshold: float | None = None) -> list[PlaceMatch]:
         """Return the ``top_k`` best references, best first, each with its own quality.
 
         A candidate's quality is its score's log ratio to the best score outside its own
         window; candidate 0 equals :meth:`match`. With ``threshold``, a candidate is
-        accepted when its quality is at most that. ``subset`` as in :meth:`match`.
-        With an approximate index the candidates are the exact ranking of its shortlist.
+        accepted when its quality is at most that. With an approximate index the
+        candidates are the exact ranking of its shortlist.
         """
-        if subset is not None:
-            q64 = self._unit_query(query_descriptor)
-            return self._shortlist_candidates(q64, self._subset(subset), top_k, threshold)
         if self._index is not None:
             q64 = self._unit_query(query_descriptor)
             p = self._index.params
@@ -358,13 +380,6 @@ class Matcher:
                                   threshold is not None and quality <= threshold))
         return out
 
-    def _subset(self, subset: ArrayLike) -> np.ndarray:
-        ids = np.unique(np.asarray(subset, dtype=np.int64).ravel())
-        if ids.size == 0 or ids[0] < 0 or ids[-1] >= len(self):
-            raise FmapVprError(f'subset must hold reference indices in 0..{len(self) - 1} '
-                               f'(at least one), got {ids.size} values')
-        return ids
-
     def _shortlist_candidates(self, q64: np.ndarray, ids: np.ndarray, top_k: int,
                               threshold: float | None) -> list[PlaceMatch]:
         """Candidates among the sorted references ``ids``, their similarities exact."""
@@ -376,6 +391,8 @@ class Matcher:
         for pos in order[:max(1, int(top_k))]:
             i = int(ids[pos])
             outside = np.abs(ids - i) > self.window
+            if self._bounds is not None:  # nor in another run of the references
+                outside |= (ids < self._bounds[0][i]) | (ids >= self._bounds[1][i])
             s_out = float(sims[outside].max()) if outside.any() else None
             quality = ratio_quality(float(sims[pos]), s_out, s_min, s_max, self.obs_threshold)
             out.append(PlaceMatch(i, float(sims[pos]), quality,
@@ -434,6 +451,26 @@ class Matcher:
     def topk_batch(self, query_descriptors: ArrayLike, k: int) -> np.ndarray:
         """Return (M, k) indices of the k most similar references per query, best first."""
         return topk_rows(self.batch_similarities(query_descriptors)[1], k)
+
+
+def segment_bounds(segments: ArrayLike | None, n: int
+                   ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Return per row the first row and the end (exclusive) of its run of equal labels.
+
+    None for no labels or a single run (the window is then clipped at the ends only).
+    """
+    if segments is None:
+        return None
+    labels = np.asarray(segments).ravel()
+    if labels.shape[0] != n:
+        raise FmapVprError(f'segments must label all {n} references, got {labels.shape[0]}')
+    change = np.flatnonzero(labels[1:] != labels[:-1]) + 1
+    if change.size == 0:
+        return None
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [n]])
+    run = np.repeat(np.arange(starts.size), ends - starts)
+    return starts[run], ends[run]
 
 
 def topk_rows(sims: np.ndarray, k: int) -> np.ndarray:

@@ -33,6 +33,8 @@ from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
 from fmap_vpr.triplets import draw_negatives
 
 MIN_CALIBRATION_PAIRS = 2
+#: Accept a match when its quality is at most this (the recognition node's default).
+DEFAULT_THRESHOLD = 0.1
 
 
 def negative_candidates(db: ReferenceDatabase,
@@ -142,6 +144,7 @@ def build_matcher(db: ReferenceDatabase, kept: ArrayLike | None, window: int,
                   store: str = 'float32', index: str = 'auto',
                   index_dir: str | os.PathLike | None = None,
                   mask_fingerprint: str | None = None, params: IndexParams | None = None,
+                  segments: ArrayLike | None = None,
                   log: Callable[[str], None] | None = None) -> Matcher:
     """Return the matcher of ``db``'s maps ``kept`` (None: all) with the index ``index``.
 
@@ -149,12 +152,13 @@ def build_matcher(db: ReferenceDatabase, kept: ArrayLike | None, window: int,
     database, layer and mask (``mask_fingerprint``), else built and stored: its unit
     references stay on disk as float16 rows (the re-rank reads a few per query), so ``store``
     applies to the exact scan only. Without ``index_dir`` it is built in memory.
+    ``segments`` labels the references' sessions (:class:`~fmap_vpr.matching.Matcher`).
     """
     maps = db.num_maps if kept is None else int(np.asarray(kept).size)
     kind = resolve_kind(index, len(db), maps * 5)
     if kind not in APPROXIMATE or index_dir is None:
         return Matcher(flatten_descriptors(db.descriptors, kept), window, store=store,
-                       index=kind, index_params=params)
+                       segments=segments, index=kind, index_params=params)
     key = index_key(db.fingerprint, mask_fingerprint, db.layer, kind)
     loaded = None
     try:
@@ -174,11 +178,12 @@ def build_matcher(db: ReferenceDatabase, kept: ArrayLike | None, window: int,
         except OSError as exc:  # e.g. a read-only folder: this run builds it in memory
             if log is not None:
                 log(f'cannot store the index in {index_dir} ({exc}): building it in memory')
-            return Matcher(flat, window, store=store, index=kind, index_params=params)
+            return Matcher(flat, window, store=store, segments=segments, index=kind,
+                           index_params=params)
     elif log is not None:
         log(f'{kind} index of {len(db)} references loaded from {Path(index_dir) / key}')
     rows, built = loaded
-    return Matcher(rows, window, index=built, index_params=params)
+    return Matcher(rows, window, segments=segments, index=built, index_params=params)
 
 
 @dataclass
@@ -203,7 +208,7 @@ class PlaceRecognizer:
     """
 
     def __init__(self, db: ReferenceDatabase, window: int, mask: FeatureMask | None = None,
-                 top_k: int = 5, threshold: float = 0.1, store: str = 'float32',
+                 top_k: int = 5, threshold: float = DEFAULT_THRESHOLD, store: str = 'float32',
                  sequence: SequenceParams | None = None, index: str = 'auto',
                  index_dir: str | os.PathLike | None = None,
                  log: Callable[[str], None] | None = None) -> None:
@@ -260,7 +265,7 @@ class PlaceRecognizer:
                 else mask.kept)
         matcher = build_matcher(view, kept, self.window, self.store, self.index,
                                 self.index_dir, None if mask is None else mask.fingerprint,
-                                log=self._log)
+                                segments=view.session_ids(), log=self._log)
         self.db, self.mask, self._matcher = view, mask, matcher
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(matcher, self.sequence_params)
@@ -291,29 +296,45 @@ class PlaceRecognizer:
         """
         db = self.db
         positions = db.positions if db.has_positions else None
+        sessions = db.session_ids()
         return [replace(c, reference_stamp=float(db.stamps[c.reference_index]),
                         reference_frame=int(db.indices[c.reference_index]),
+                        session=int(sessions[c.reference_index]),
                         position=(c.position if positions is None else
                                   tuple(float(v) for v in positions[c.reference_index])))
                 for c in candidates]
 
-    def recognise(self, pooled: ArrayLike) -> list[PlaceMatch]:
+    def recognise(self, pooled: ArrayLike, rows: ArrayLike | None = None
+                  ) -> list[PlaceMatch]:
         """Return the top-K candidate places of one frame on its own, best first.
 
         Single-frame matching (also when a sequence matcher is configured: it is not fed).
-        Candidates are annotated (:meth:`annotate`).
+        Candidates are annotated (:meth:`annotate`). ``rows`` (sorted reference indices,
+        e.g. those near a position prior) restricts the search to them; the window then
+        stays within each unbroken stretch of them.
         """
-        return self.annotate(self._matcher.candidates(self.describe_query(pooled),
-                                                            self.top_k, self.threshold))
+        query = self.describe_query(pooled)
+        if rows is None:
+            return self.annotate(self._matcher.candidates(query, self.top_k,
+                                                          self.threshold))
+        rows = np.asarray(rows, dtype=np.int64)
+        stretches = np.cumsum(np.concatenate([[0], np.diff(rows) != 1]))
+        segments = stretches * (len(self.db.session_names) + 1) + self.db.session_ids()[rows]
+        found = self._matcher.restricted(rows, segments).candidates(query, self.top_k,
+                                                                     self.threshold)
+        return self.annotate([replace(c, reference_index=int(rows[c.reference_index]))
+                              for c in found])
 
-    def recognise_frame(self, pooled: ArrayLike, stamp: float) -> Recognition:
+    def recognise_frame(self, pooled: ArrayLike, stamp: float,
+                        rows: ArrayLike | None = None) -> Recognition:
         """Match the next frame of the stream, taken at ``stamp`` (seconds).
 
-        Single-frame matching without sequence settings; otherwise the frame is added to the
-        sequence and the candidates come from sequence matching.
+        Single-frame matching without sequence settings (restricted to ``rows`` if given,
+        see :meth:`recognise`); otherwise the frame is added to the sequence and the
+        candidates come from sequence matching (over every reference).
         """
         if self._sequence is None:
-            return Recognition(self.recognise(pooled))
+            return Recognition(self.recognise(pooled, rows))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
                                       self.threshold)
         return Recognition(self.annotate(result.candidates), result)

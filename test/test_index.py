@@ -114,22 +114,31 @@ def test_default_index_agrees_with_exact_on_most_queries(nordland, exact):
         assert m.match(q) == (b, pytest.approx(quality_b, abs=1e-9))
 
 
-def test_subset_matches_as_if_the_map_held_only_those_references(nordland, exact,
-                                                                 full_probe):
+def test_restricted_search_composes_with_the_index(nordland, exact, full_probe, tmp_path):
     refs, queries = nordland
     lo, hi = 100, 900
+    rows, index = save_index(tmp_path, 'k', refs, full_probe.index)
+    on_disk = Matcher(rows, WINDOW, index=index)
     for q in queries[:8]:
         best, quality = match(q, refs[lo:hi].astype(np.float64), WINDOW)
-        for m in (exact, full_probe):
-            got = m.match(q, subset=np.arange(lo, hi))
-            assert got[0] == best + lo
-            # The matcher's references are float32: the ratio of logs keeps ~4 digits.
-            assert got[1] == pytest.approx(quality, rel=1e-3)
-            assert m.candidates(q, 3, subset=np.arange(lo, hi))[0].reference_index == best + lo
-        assert exact.match(q, subset=np.arange(lo, hi)) == pytest.approx(
-            full_probe.match(q, subset=np.arange(lo, hi)), abs=1e-9)
-    with pytest.raises(FmapVprError, match='subset'):
-        exact.match(queries[0], subset=[len(refs)])
+        for m in (exact, full_probe, on_disk):
+            view = m.restricted(np.arange(lo, hi))
+            assert view.index_kind == 'exact' and len(view) == hi - lo
+            got = view.match(q)
+            assert got[0] == best
+            # The matcher's references are float32 or float16: ~4 digits of the log ratio.
+            assert got[1] == pytest.approx(quality, rel=2e-3)
+        assert exact.restricted(np.arange(lo, hi)).match(q) == pytest.approx(
+            full_probe.restricted(np.arange(lo, hi)).match(q), abs=1e-9)
+
+
+def test_sessions_bound_the_window_of_the_re_rank(nordland):
+    refs, queries = nordland
+    sessions = np.repeat([0, 1], [REAL, REFERENCES - REAL])
+    a = Matcher(refs, WINDOW, index='exact', segments=sessions)
+    b = Matcher(refs, WINDOW, index='ivf', index_params=ALL_LISTS, segments=sessions)
+    for q in queries:  # the last ones are at the end of the first session
+        assert b.match(q) == pytest.approx(a.match(q), abs=1e-9)
 
 
 def test_similarities_stay_exact_with_an_index(nordland, exact, full_probe):

@@ -30,9 +30,11 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.mask import FeatureMask
+from fmap_vpr.match_view import ReferenceImages
+from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
 from fmap_vpr.metrics import summarise
-from fmap_vpr.pipeline import calibrate_against_database, negative_candidates
-from fmap_vpr.plots import plot_pr_curves
+from fmap_vpr.pipeline import DEFAULT_THRESHOLD, negative_candidates
+from fmap_vpr.plots import plot_pr_curves, write_match_figures
 from fmap_vpr.ros.replay import QueryBag, Replay
 
 EXPERIMENT_KEY = 'fmap_vpr_experiment'
@@ -67,9 +69,9 @@ class ExperimentConfig:
 
         def section(name: str) -> dict:
             for key in (name, f'/{name}', '/**', '**'):
-                if isinstance(data.get(key), dict) and 'ros__parameters' in data[key]:
-                    if key in (name, f'/{name}'):
-                        return dict(data[key]['ros__parameters'])
+                if (isinstance(data.get(key), dict) and 'ros__parameters' in data[key]
+                        and key in (name, f'/{name}')):
+                    return dict(data[key]['ros__parameters'])
             return dict(data.get('/**', {}).get('ros__parameters', {}))
 
         common = dict(data.get('/**', {}).get('ros__parameters', {}))
@@ -102,9 +104,9 @@ def build_or_load_db(reference_bag: str | Path, out_dir: Path, backbone: str | N
     key = {'bag': stat, 'extractor': extractor.metadata()}
     db_path = out_dir / 'reference_db.npz'
     key_path = out_dir / 'reference_db.key.json'
-    if db_path.is_file() and key_path.is_file():
-        if json.loads(key_path.read_text()) == json.loads(json.dumps(key, default=str)):
-            return db_path
+    if (db_path.is_file() and key_path.is_file()
+            and json.loads(key_path.read_text()) == json.loads(json.dumps(key, default=str))):
+        return db_path
     describe_bag(extractor, bag, progress=progress).save(db_path)
     key_path.write_text(json.dumps(key, default=str))
     return db_path
@@ -168,19 +170,26 @@ def _figures_from_hypotheses(results: dict, stamps: list[int], gt_rows: np.ndarr
     return summarise(quality, best, gt_rows, topk if k >= 10 else None)
 
 
-def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str | Path,
-                   out_dir: str | Path, processes: bool = False,
+def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
+                   config: str | Path, out_dir: str | Path, processes: bool = False,
                    overrides: dict | None = None, node_params: dict | None = None,
-                   plot: bool = True, log: Callable[[str], object] = print) -> dict:
-    """Run the whole replay experiment; returns (and writes) the JSON report."""
+                   plot: bool = True, log: Callable[[str], object] = print,
+                   reference_db: str | Path | None = None) -> dict:
+    """Run the whole replay experiment; returns (and writes) the JSON report.
+
+    ``reference_db`` (a database built otherwise, e.g. by mapping_node) is used instead of
+    one built from ``reference_bag``.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = ExperimentConfig.from_yaml(config, overrides, node_params)
     rec = cfg.recognition
     t0 = time.monotonic()
-    db_path = build_or_load_db(reference_bag, out_dir, rec.get('backbone') or None,
-                               rec.get('layer') or None, rec.get('weights') or None,
-                               rec.get('crop') or (0, 0))
+    if (reference_bag is None) == (reference_db is None):
+        raise FmapVprError('give a reference bag or a reference database, not both')
+    db_path = Path(reference_db) if reference_db is not None else build_or_load_db(
+        reference_bag, out_dir, rec.get('backbone') or None, rec.get('layer') or None,
+        rec.get('weights') or None, rec.get('crop') or (0, 0))
     db = ReferenceDatabase.load(db_path)
     if not db.has_positions:
         raise FmapVprError('the reference bag has no positions (/ground_truth/pose or GPS)')
@@ -207,17 +216,20 @@ def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str
     # The same frames offline: same calibration pairs (by stamp), same negatives' seed.
     pair_idx = np.array([index_of[int(round(s * 1e9))] for s in mask.pair_stamps])
     p = cfg.calibration
-    offline_mask = calibrate_against_database(
-        q_pooled[pair_idx], np.asarray(mask.params['true_indices']), db,
+    settings = MethodSettings(
         seed=int(p.get('seed', 0)), delta=float(p.get('delta', 0.1)),
         delta_mode=str(p.get('delta_mode', 'absolute')),
         exclusion=int(mask.params['exclusion']), exclusion_m=mask.params.get('exclusion_m'),
         num_negatives=int(p.get('num_negatives', 1)),
         negative_candidates=negative_candidates(db, p.get('negative_frames') or None))
+    pairs = CalibrationPairs({db.layer: q_pooled[pair_idx]}, mask.params['true_indices'])
+    offline_mask = calibrate_paper(pairs, db, settings).mask
     window = int(rec.get('window', 20))
-    off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window)
+    sessions = db.session_ids()
+    off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window,
+                             segments=sessions)
     off_filt = score_queries(db.descriptors, q_pooled[test_idx], rows, offline_mask.kept,
-                             window)
+                             window, segments=sessions)
     same_best = {
         'baseline': float(np.mean(off_base.best == [record.baseline[s][0].reference_index
                                                     for s in record.test_stamps])),
@@ -225,7 +237,8 @@ def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str
                                                     for s in record.test_stamps])),
     }
     report = {
-        'reference_bag': str(reference_bag), 'query_bag': str(query_bag),
+        'reference_bag': str(reference_bag), 'reference_db': str(db_path),
+        'query_bag': str(query_bag),
         'config': str(config), 'mode': 'processes' if processes else 'in-process',
         'backbone': db.backbone, 'layer': db.layer, 'maps_total': db.num_maps,
         'maps_kept': int(mask.kept.size), 'num_references': len(db),
@@ -240,9 +253,17 @@ def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str
     }
     write_text_atomic(out_dir / 'experiment.json', json.dumps(report, indent=1))
     if plot:
+        title = f'{db.backbone} {db.layer}: {mask.kept.size}/{db.num_maps} maps'
         plot_pr_curves({'baseline': off_base.curve, 'filtered': off_filt.curve},
-                       out_dir / 'experiment_pr.png',
-                       f'{db.backbone} {db.layer}: {mask.kept.size}/{db.num_maps} maps')
+                       out_dir / 'experiment_pr.png', title)
+        queries, references = ReferenceImages(query), ReferenceImages(db)
+        report['figures'] = {k: str(v) for k, v in write_match_figures(
+            {k: (r.similarity, r.best, r.quality) for k, r in
+             (('baseline', off_base), ('filtered', off_filt))},
+            rows, float(rec.get('threshold', DEFAULT_THRESHOLD)), out_dir / 'experiment_pr.png',
+            lambda row: queries.get(int(test_idx[row]), wait=True),
+            lambda j: references.get(j, wait=True), test_idx, title).items()}
+        write_text_atomic(out_dir / 'experiment.json', json.dumps(report, indent=1))
     return report
 
 

@@ -7,6 +7,7 @@ import faulthandler
 import signal
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import rclpy
@@ -58,24 +59,30 @@ def load_reference_database(path: str, backbone: str = '', layer: str = '',
 
 def database_crop(db: ReferenceDatabase) -> tuple[int, int]:
     """Return the [top, bottom] crop the database's images were described with."""
-    return tuple(int(v) for v in db.metadata.get('crop', (0, 0)))
+    top, bottom = (int(v) for v in db.metadata.get('crop', (0, 0)))
+    return top, bottom
 
 
 def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str = 'auto',
-                         num_threads: int = 1) -> FeatureExtractor:
+                         num_threads: int = 1, *, batch_size: int = 1,
+                         check: bool = True) -> FeatureExtractor:
     """Build (and warm up) the extractor that describes queries as ``db`` was described.
 
     Backbone, layer, crop, overlap and zeroed maps (Filter Early, Match Late) are the DB's
     (for a multi-layer DB: the layer of this view); raises FmapVprError if the result would
-    describe otherwise (weights, map count).
+    describe otherwise (weights, map count). ``check=False`` (describing the references
+    again for a new mask, in batches) neither checks against ``db`` nor warms up.
     """
     zeroed = db.metadata.get('zeroed')
     crop = database_crop(db)
     extractor = FeatureExtractor(db.backbone, db.layer, weights=weights or None, crop=crop,
-                                 overlap=bool(db.metadata.get('overlap', True)), batch_size=1,
-                                 runtime=runtime, num_threads=num_threads,
+                                 overlap=bool(db.metadata.get('overlap', True)),
+                                 batch_size=batch_size, runtime=runtime,
+                                 num_threads=num_threads,
                                  zeroed=None if not zeroed else (zeroed['layer'],
-                                                                 zeroed['maps']))
+                                                                 list(zeroed['maps'])))
+    if not check:
+        return extractor
     db.check_extractor(extractor.metadata())
     # Warm up (lazy allocations, first-call kernels) so the first camera frame is not
     # several times slower than the rest and does not push later frames out.
@@ -84,10 +91,19 @@ def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str 
     return extractor
 
 
+@dataclass(frozen=True)
+class LoadedDatabase:
+    """What a node starts from: the reference DB, its query extractor, the CPU threads."""
+
+    db: ReferenceDatabase
+    extractor: FeatureExtractor
+    threads: int
+
+
 def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str,
                                 weights: str, crop: Sequence[int] | None,
                                 num_threads: int = 0, runtime: str = 'auto'
-                                ) -> tuple[ReferenceDatabase, FeatureExtractor]:
+                                ) -> LoadedDatabase:
     """Load the reference DB and the extractor it was built with; raise StartupError.
 
     See :func:`load_reference_database` and :func:`make_query_extractor`; limits torch and
@@ -103,11 +119,13 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
     node.get_logger().info(
         f'reference database {path}: {len(db)} places x {db.num_maps} maps of '
         f'{db.backbone}/{db.layer} (layers: {", ".join(db.layers)}), crop '
-        f'{database_crop(db)}, runtime {extractor.runtime.name} ({threads} threads), '
+        f'{database_crop(db)}, runtime '
+        f'{extractor.runtime.name if extractor.runtime is not None else runtime} '
+        f'({threads} threads), '
         f'positions '
         f'{"in frame " + repr(db.frame_id) if db.has_positions else "none (route indices)"}, '
         f'fingerprint {db.fingerprint}')
-    return db, extractor
+    return LoadedDatabase(db, extractor, threads)
 
 
 def load_torch_after_start(node: Node, threads: int) -> None:
@@ -205,7 +223,7 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
     while constructing the node is logged as one line and gives exit code 1; Ctrl-C and
     SIGTERM end the node cleanly with code 0.
     """
-    apply_shm_profile()
+    dds = apply_shm_profile()
     # `kill -USR1 <pid>` prints every thread's stack (where a hung node waits).
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     argv = list(sys.argv if args is None else args)
@@ -215,7 +233,7 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
         print(f'{name}: unknown arguments {unknown} (use --ros-args -p name:=value'
               + (', or --managed' if managed is not None else '') + ')', file=sys.stderr)
         return 2
-    if '--managed' in user_args:
+    if '--managed' in user_args and managed is not None:
         factory = managed
     node = executor = None
     stop = StopRequest()
@@ -238,6 +256,7 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
                 else EXECUTORS[0])
         executor = make_executor(kind)
         executor.add_node(node)
+        node.get_logger().info(dds.reason)
         node.get_logger().info(f'spinning with the {kind} executor')
         while not stop.requested and rclpy.ok():
             executor.spin_once(timeout_sec=SIGNAL_POLL_S)

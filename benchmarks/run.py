@@ -698,17 +698,19 @@ def run_scale(args: argparse.Namespace) -> dict:
 
     sizes = tuple(args.scale_sizes or (QUICK_SIZES if args.quick else SIZES))
     res = bench_scale(Path(args.scale_dir or tempfile.gettempdir()) / 'fmap_vpr_scale',
-                      sizes=sizes)
+                      sizes=sizes, probe_fractions=(0.5,))
     rows = res['rows']
     header = ['N', 'search', 'ms median (min..max)', 'p95 ms', 'same best as exact',
               '|quality - exact| median / max', 'index MiB', 'rows on disk GiB', 'build s',
               'process RSS MiB', 'R@1 (+-10)']
     lines = []
-    for r in rows:
-        lines.append([r['references'], 'exact (float16 scan)', mmm(r['exact']), '', '1.000',
-                      '0 / 0', '', f'{r["rows_file_bytes"] / 2**30:.2f} (in memory)', '', '',
-                      f'{r["exact_correct"]:.2f}'])
-        lines.append([r['references'], f'{r["kind"]} + exact re-rank', mmm(r['approx']),
+    for k, r in enumerate(rows):
+        if k == 0 or rows[k - 1]['references'] != r['references']:
+            lines.append([r['references'], 'exact (float16 scan)', mmm(r['exact']), '',
+                          '1.000', '0 / 0', '', f'{r["rows_file_bytes"] / 2**30:.2f} (in memory)',
+                          '', '', f'{r["exact_correct"]:.2f}'])
+        lines.append([r['references'], f'{r["kind"]} {r["probes"]}/{r["lists"]} lists + exact '
+                      're-rank', mmm(r['approx']),
                       f2(r['p95_ms']), f'{r["agreement"]:.3f}',
                       f'{r["quality_abs_diff_median"]:.2g} / {r["quality_abs_diff_max"]:.2g}',
                       f'{r["index_bytes"] / 2**20:.0f}', f'{r["rows_file_bytes"] / 2**30:.2f}',
@@ -717,7 +719,8 @@ def run_scale(args: argparse.Namespace) -> dict:
     targets = []
     for r in rows:
         ok = r['approx']['median_ms'] <= TARGET_MS and r['agreement'] >= TARGET_AGREEMENT
-        targets.append(target(f'index at {r["references"]} references',
+        targets.append(target(f'index at {r["references"]} references, {r["probes"]}/'
+                              f'{r["lists"]} lists',
                               f'median <= {TARGET_MS:g} ms, same best as exact >= '
                               f'{100 * TARGET_AGREEMENT:g}%',
                               f'{r["approx"]["median_ms"]:.2f} ms, {100 * r["agreement"]:.0f}%',
@@ -727,7 +730,7 @@ def run_scale(args: argparse.Namespace) -> dict:
                  'queries', header, lines, targets)
     text += (f'\n  references: the 3576 Nordland summer descriptors, then blends of two random '
              f'summer places with log-normal noise; window {res["window"]}; index: projection '
-             f'to {p.get("projection_dim")} dims, IVF (a third of the lists searched), 8-bit '
+             f'to {p.get("projection_dim")} dims, IVF searched in the lists shown, 8-bit '
              'codes; FAISS 1 thread, exact scan 1 torch thread; R@1: best within 10 frames '
              'of the query\'s place')
     return {**res, 'targets': targets, 'table': text}

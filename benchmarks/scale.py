@@ -17,10 +17,11 @@ matrix-vector product of the exact float16 matcher, over the same memory-mapped 
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -111,8 +112,13 @@ def time_exact_scan(path: Path, n: int, queries: np.ndarray, repeats: int) -> di
 
 def bench_scale(workdir: str | Path, sizes: Sequence[int] = SIZES, kind: str = 'ivf',
                 params: IndexParams | None = None, queries: int = QUERIES,
-                window: int = WINDOW, log: Callable = print) -> dict:
-    """Rows per size: index build and size, ms per query, agreement with the exact scan."""
+                window: int = WINDOW, probe_fractions: Sequence[float] = (),
+                log: Callable = print) -> dict:
+    """Rows per size and probes: index build and size, ms per query, agreement with exact.
+
+    One index per size, searched with its default probes and with ``probe_fractions`` of
+    its lists.
+    """
     import torch
 
     workdir = Path(workdir)
@@ -145,36 +151,41 @@ def bench_scale(workdir: str | Path, sizes: Sequence[int] = SIZES, kind: str = '
             base = resident_mib()
             index = ApproximateIndex.build(rows, kind, params)
             build_s = index.build_seconds
-            matcher = Matcher(rows, window, index=index)
-            set_threads(1)
-            for x in q[:5]:
-                matcher.match(x)
-            times, best, quality = [], np.empty(len(q), np.int64), np.empty(len(q))
-            for i, x in enumerate(q):
-                t1 = time.perf_counter()
-                best[i], quality[i] = matcher.match(x)
-                times.append((time.perf_counter() - t1) * 1e3)
-            same = best == exact_best
-            dq = np.abs(quality - exact_quality)[same]
-            row = {'references': n, 'dim': rows.dim, 'kind': kind,
-                   'params': asdict(matcher.index.params),
-                   'approx': summary(times), 'p95_ms': float(np.percentile(times, 95)),
-                   'agreement': float(same.mean()),
-                   'quality_abs_diff_median': float(np.median(dq)) if dq.size else None,
-                   'quality_abs_diff_max': float(dq.max()) if dq.size else None,
-                   'exact': exact, 'exact_batch_s': exact_batch_s,
-                   'exact_best_real': float((exact_best < summer.shape[0]).mean()),
-                   'exact_correct': float((np.abs(exact_best - picks) <= 10).mean()),
-                   'approx_correct': float((np.abs(best - picks) <= 10).mean()),
-                   'index_bytes': index.nbytes, 'rows_file_bytes': rows.file_bytes,
-                   'build_s': build_s, 'resident_mib': resident_mib(),
-                   'index_resident_mib': resident_mib() - base}
-            rows_out.append(row)
-            log(f'scale N={n}: {kind} {row["approx"]["median_ms"]:.2f} ms (p95 '
-                f'{row["p95_ms"]:.2f}), agreement {row["agreement"]:.3f}, exact '
-                f'{exact["median_ms"]:.1f} ms, build {build_s:.0f} s, index '
-                f'{row["index_bytes"] / 2**20:.0f} MiB, RSS {row["resident_mib"]:.0f} MiB')
-            del matcher, index, rows
+            lists = index.index.nlist
+            for probes in sorted({index.params.probes_for(lists), *(
+                    math.ceil(lists * f) for f in probe_fractions)}):
+                matcher = Matcher(rows, window, index=index,
+                                  index_params=replace(index.params, probes=probes))
+                set_threads(1)
+                for x in q[:5]:
+                    matcher.match(x)
+                times, best, quality = [], np.empty(len(q), np.int64), np.empty(len(q))
+                for i, x in enumerate(q):
+                    t1 = time.perf_counter()
+                    best[i], quality[i] = matcher.match(x)
+                    times.append((time.perf_counter() - t1) * 1e3)
+                same = best == exact_best
+                dq = np.abs(quality - exact_quality)[same]
+                row = {'references': n, 'dim': rows.dim, 'kind': kind,
+                       'params': asdict(matcher.index.params), 'probes': probes, 'lists': lists,
+                       'approx': summary(times), 'p95_ms': float(np.percentile(times, 95)),
+                       'agreement': float(same.mean()),
+                       'quality_abs_diff_median': float(np.median(dq)) if dq.size else None,
+                       'quality_abs_diff_max': float(dq.max()) if dq.size else None,
+                       'exact': exact, 'exact_batch_s': exact_batch_s,
+                       'exact_best_real': float((exact_best < summer.shape[0]).mean()),
+                       'exact_correct': float((np.abs(exact_best - picks) <= 10).mean()),
+                       'approx_correct': float((np.abs(best - picks) <= 10).mean()),
+                       'index_bytes': index.nbytes, 'rows_file_bytes': rows.file_bytes,
+                       'build_s': build_s, 'resident_mib': resident_mib(),
+                       'index_resident_mib': resident_mib() - base}
+                rows_out.append(row)
+                log(f'scale N={n}: {kind} {probes}/{lists} lists '
+                    f'{row["approx"]["median_ms"]:.2f} ms (p95 {row["p95_ms"]:.2f}), '
+                    f'agreement {row["agreement"]:.3f}, exact '
+                    f'{exact["median_ms"]:.1f} ms, build {build_s:.0f} s, index '
+                    f'{row["index_bytes"] / 2**20:.0f} MiB, RSS {row["resident_mib"]:.0f} MiB')
+            del index, rows
     finally:
         torch.set_num_threads(threads)
         path.unlink(missing_ok=True)

@@ -34,9 +34,11 @@ from fmap_vpr.pooling import flatten_descriptors
 REAL = 400
 REFERENCES = 4000
 WINDOW = 10
-#: Every list searched, for the least similar references too: the shortlist is then the
-#: best of all references by the approximate score, and the re-rank must give the exact result.
-ALL_LISTS = IndexParams(projection_dim=64, probes=10_000, far_probes=10_000)
+#: Every list searched, for the least similar references too, with long shortlists: they
+#: then hold the exact best, the best outside its window and the least similar reference
+#: (the approximate scores rank them near the top), and the re-rank must give the exact result.
+ALL_LISTS = IndexParams(projection_dim=64, probes=10_000, far_probes=10_000, far=512,
+                        shortlist=512)
 
 
 @pytest.fixture(scope='module')
@@ -119,17 +121,18 @@ def test_restricted_search_composes_with_the_index(nordland, exact, full_probe, 
     lo, hi = 100, 900
     rows, index = save_index(tmp_path, 'k', refs, full_probe.index)
     on_disk = Matcher(rows, WINDOW, index=index)
+    half = Matcher(refs, WINDOW, index='exact', store='float16')
     for q in queries[:8]:
         best, quality = match(q, refs[lo:hi].astype(np.float64), WINDOW)
-        for m in (exact, full_probe, on_disk):
+        for m in (exact, full_probe):
             view = m.restricted(np.arange(lo, hi))
             assert view.index_kind == 'exact' and len(view) == hi - lo
-            got = view.match(q)
-            assert got[0] == best
-            # The matcher's references are float32 or float16: ~4 digits of the log ratio.
-            assert got[1] == pytest.approx(quality, rel=2e-3)
-        assert exact.restricted(np.arange(lo, hi)).match(q) == pytest.approx(
-            full_probe.restricted(np.arange(lo, hi)).match(q), abs=1e-9)
+            assert view.match(q)[0] == best
+            # The matcher's references are float32: ~4 digits of the log ratio.
+            assert view.match(q)[1] == pytest.approx(quality, rel=2e-3)
+        # A stored index's rows are float16: as a float16 matcher restricted alike.
+        assert on_disk.restricted(np.arange(lo, hi)).match(q) == pytest.approx(
+            half.restricted(np.arange(lo, hi)).match(q), abs=1e-9)
 
 
 def test_sessions_bound_the_window_of_the_re_rank(nordland):

@@ -13,6 +13,7 @@
     backbone: ""            # "" = the DB's backbone (a value here is a check)
     layer: ""               # "" = the DB's layer (name or alias; a check)
     weights: ""             # "" = default weights lookup
+    pooling: ""             # "" = the DB's pooling (pool5 = the paper's; a value is a check)
     image_type: raw         # raw (sensor_msgs/Image on image) | compressed (CompressedImage
     compressed_suffix: /compressed  # on <image>/compressed, the image_transport convention)
     num_threads: 0          # network and resize threads (the matcher's BLAS: 1); 0 = all cores

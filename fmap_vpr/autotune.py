@@ -101,7 +101,7 @@ def choose_calibration(queries: Mapping[str, ArrayLike], db: ReferenceDatabase,
     """Choose layer and rule by cross-validation over the calibration pairs; calibrate.
 
     ``queries`` maps each candidate layer to the calibration frames' pooled descriptors
-    (T, C_l, 5); ``db`` holds those layers (:attr:`ReferenceDatabase.layers`);
+    (T, C_l, V); ``db`` holds those layers (:attr:`ReferenceDatabase.layers`);
     ``true_indices`` (T,) are the pairs' true references and ``truth`` (T, N) the
     references that count as correct for each pair (within the ground-truth tolerance).
     ``calibration`` goes to :func:`fmap_vpr.pipeline.calibrate_against_database`
@@ -124,7 +124,7 @@ def choose_calibration(queries: Mapping[str, ArrayLike], db: ReferenceDatabase,
         q = np.asarray(queries[layer], dtype=np.float32)
         if q.shape[1:] != view.descriptors.shape[1:] or len(q) != t:
             raise FmapVprError(f'layer {layer}: calibration descriptors {q.shape} do not fit '
-                               f'the database ({t}, {view.num_maps}, 5)')
+                               f'the database ({t}, {view.num_maps}, {view.values})')
         for rule in rules:
             ranks, kept = np.empty(t), []
             for k in range(folds):
@@ -133,8 +133,10 @@ def choose_calibration(queries: Mapping[str, ArrayLike], db: ReferenceDatabase,
                              _calibrate(q[train], true_indices[train], view, rule,
                                         calibration).kept)
                 kept.append(kept_maps.size)
-                matcher = Matcher(flatten_descriptors(view.descriptors, kept_maps), window)
-                ranks[test] = _ranks(matcher, flatten_descriptors(q[test], kept_maps),
+                matcher = Matcher(flatten_descriptors(view.descriptors, kept_maps,
+                                                      view.values), window)
+                ranks[test] = _ranks(matcher, flatten_descriptors(q[test], kept_maps,
+                                                                  view.values),
                                      truth[test])
             trials.append(Trial(layer, rule, float(np.mean(ranks == 1)),
                                 float(np.mean(1.0 / ranks)), float(np.mean(kept))))

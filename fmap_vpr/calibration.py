@@ -46,13 +46,13 @@ def _check_inputs(query: ArrayLike, reference: ArrayLike, negative: ArrayLike,
     q = np.asarray(query, dtype=np.float64)
     r = np.asarray(reference, dtype=np.float64)
     n = np.asarray(negative, dtype=np.float64)
-    if q.ndim != 3 or q.shape != r.shape or q.shape[-1:] != (5,):
-        raise FmapVprError(f'query and reference must both be (T, C, 5), got {q.shape}, '
+    if q.ndim != 3 or q.shape != r.shape or q.shape[-1] < 1:
+        raise FmapVprError(f'query and reference must both be (T, C, V), got {q.shape}, '
                            f'{r.shape}')
     if n.ndim == 3:
         n = n[:, None]
     if n.ndim != 4 or n.shape[0] != q.shape[0] or n.shape[2:] != q.shape[1:]:
-        raise FmapVprError(f'negative must be (T, C, 5) or (T, K, C, 5), got {n.shape}')
+        raise FmapVprError(f'negative must be (T, C, V) or (T, K, C, V), got {n.shape}')
     if q.shape[0] < 1:
         raise FmapVprError('calibration needs at least one triplet')
     if q.shape[1] < 2:
@@ -131,7 +131,8 @@ def calibrate(query: ArrayLike, reference: ArrayLike, negative: ArrayLike, delta
               ) -> CalibrationResult:
     """Calibrate a feature-map mask from T triplets of pooled descriptors.
 
-    ``query``, ``reference``: (T, C, 5); ``negative``: (T, C, 5), or (T, K, C, 5) for K
+    ``query``, ``reference``: (T, C, V) (V values per map: the paper's 5, or any pooling's;
+    a map's V values are removed together); ``negative``: (T, C, V), or (T, K, C, V) for K
     negatives per triplet (their distances are averaged). Per triplet, maps are removed
     greedily: the map whose removal maximises gain = D(r, n) - D(q, r) (L2 distances) goes
     first (lowest index on ties). ``stop_rule``:

@@ -1,5 +1,8 @@
 """Reference database: pooled descriptors of ALL maps of a layer for every reference image.
 
+Each map holds V values: the paper's 5 (``pool5``) or those of the pooling recorded in the
+metadata (:attr:`ReferenceDatabase.pooling`; a database without one is ``pool5``).
+
 Stored as one ``.npz`` file (written atomically) so that any mask can be applied later. A
 database may hold several layers of the same network (``build-db --layers``): the first is
 its layer, the others (:attr:`ReferenceDatabase.other_layers`) let a calibration choose the
@@ -24,6 +27,7 @@ import numpy as np
 
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.fileio import atomic_path
+from fmap_vpr.pooling import Pooling
 from fmap_vpr.positions import ROUTE_FRAME, PositionFrame
 
 #: Version 1 throughout: the position frame is one more metadata key, and a database
@@ -35,7 +39,7 @@ OTHER_LAYER_PREFIX = 'descriptors@'
 
 @dataclass
 class ReferenceDatabase:
-    """Per reference image: pooled descriptors (N, C, 5), stamp, index and position.
+    """Per reference image: pooled descriptors (N, C, V), stamp, index and position.
 
     ``positions`` are in ``position_frame`` (route indices, ENU at an origin, UTM, or a
     metric frame of the user's); ``indices`` are the frames' indices in their full source
@@ -54,9 +58,11 @@ class ReferenceDatabase:
     def __post_init__(self) -> None:
         """Check shapes and fill defaults."""
         self.descriptors = np.ascontiguousarray(self.descriptors, dtype=np.float32)
-        if self.descriptors.ndim != 3 or self.descriptors.shape[2] != 5:
+        values = Pooling.parse(self.metadata.get('pooling')).values
+        if self.descriptors.ndim != 3 or self.descriptors.shape[2] != values:
             raise FmapVprError(
-                f'descriptors must be (N, C, 5), got {self.descriptors.shape}')
+                f'descriptors must be (N, C, {values}) ({self.pooling} pooling), got '
+                f'{self.descriptors.shape}')
         if not np.isfinite(self.descriptors).all():
             rows = np.flatnonzero(~np.isfinite(self.descriptors).all(axis=(1, 2)))
             raise FmapVprError(f'{rows.size} reference descriptors hold NaN/inf values '
@@ -78,9 +84,9 @@ class ReferenceDatabase:
                                    f'{rows[0]}): give every reference a position, or none')
         for layer, values in list(self.other_layers.items()):
             values = np.ascontiguousarray(values, dtype=np.float32)
-            if values.ndim != 3 or values.shape[0] != n or values.shape[2] != 5:
-                raise FmapVprError(f'layer {layer}: descriptors must be ({n}, C, 5), got '
-                                   f'{values.shape}')
+            if values.ndim != 3 or values.shape[0] != n or values.shape[2] != self.values:
+                raise FmapVprError(f'layer {layer}: descriptors must be ({n}, C, '
+                                   f'{self.values}), got {values.shape}')
             if not np.isfinite(values).all():
                 raise FmapVprError(f'layer {layer}: reference descriptors hold NaN/inf values')
             self.other_layers[layer] = values
@@ -95,6 +101,16 @@ class ReferenceDatabase:
     def num_maps(self) -> int:
         """Return the number of feature maps C of the layer."""
         return int(self.descriptors.shape[1])
+
+    @property
+    def values(self) -> int:
+        """Return V, the pooled values per map."""
+        return int(self.descriptors.shape[2])
+
+    @property
+    def pooling(self) -> str:
+        """Return the name of the pooling the descriptors were made with (``pool5``: paper)."""
+        return Pooling.parse(self.metadata.get('pooling')).name
 
     @property
     def backbone(self) -> str:
@@ -202,7 +218,8 @@ class ReferenceDatabase:
                 meta = json.loads(str(z['metadata']))
                 others = {name[len(OTHER_LAYER_PREFIX):]: z[name] for name in z.files
                           if name.startswith(OTHER_LAYER_PREFIX)}
-                db = cls(z['descriptors'], {}, z['stamps'], z['indices'],
+                pooling = {k: meta[k] for k in ('pooling',) if k in meta}  # V of the arrays
+                db = cls(z['descriptors'], pooling, z['stamps'], z['indices'],
                          z['positions'] if 'positions' in z.files else None,
                          other_layers=others)
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
@@ -238,9 +255,9 @@ class ReferenceDatabase:
         """Raise :class:`DatabaseMismatchError` unless ``metadata`` describes as this DB did.
 
         ``metadata`` is :meth:`fmap_vpr.extractor.FeatureExtractor.metadata`: backbone, layer,
-        map count, input size, crop, resize method, normalisation, pooling and the weights'
-        hash must all be those the database was built with, or its descriptors and the
-        queries' would not be comparable.
+        map count, input size, crop, resize method, normalisation, pooling (the quadrants'
+        overlap and :attr:`pooling`) and the weights' hash must all be those the database
+        was built with, or its descriptors and the queries' would not be comparable.
         """
         self.check(metadata.get('backbone'), metadata.get('layer'), metadata.get('num_maps'))
         problems = []
@@ -248,6 +265,9 @@ class ReferenceDatabase:
             have, want = self.metadata.get(key), metadata.get(key)
             if have is not None and want is not None and have != want:
                 problems.append(f'{key} {have!r} (this extractor: {want!r})')
+        want_pooling = Pooling.parse(metadata.get('pooling')).name
+        if self.pooling != want_pooling:
+            problems.append(f'pooling {self.pooling} (this extractor: {want_pooling})')
         if self.metadata.get('zeroed') != metadata.get('zeroed'):  # Filter Early, Match Late
             problems.append(f'zeroed maps {self.metadata.get("zeroed")} (this extractor: '
                             f'{metadata.get("zeroed")})')

@@ -1,4 +1,4 @@
-"""The graph both runtimes run (torch): uint8 RGB batch -> normalised -> backbone -> pool5."""
+"""The graph both runtimes run (torch): uint8 RGB batch -> normalised -> backbone -> pooling."""
 
 from __future__ import annotations
 
@@ -7,18 +7,23 @@ from torch import nn
 
 from fmap_vpr.backbones import Normalisation
 from fmap_vpr.backbones.nets.base import Backbone
-from fmap_vpr.pooling import pool5_tensor
+from fmap_vpr.pooling import Pooling, pool_tensor
 
 
 class DescriptorNet(nn.Module):
-    """uint8 (N, H, W, 3) RGB -> normalised input -> backbone to ``layer`` -> (N, C, 5)."""
+    """uint8 (N, H, W, 3) RGB -> normalised input -> backbone to ``layer`` -> (N, C, V).
+
+    ``pooling`` (:class:`~fmap_vpr.pooling.Pooling` or its name; default the paper's 5
+    regions, V = 5, whose quadrants ``overlap`` chooses).
+    """
 
     def __init__(self, model: Backbone, layer: str, normalisation: Normalisation,
-                 overlap: bool = True) -> None:
+                 overlap: bool = True, pooling: str | Pooling | None = None) -> None:
         super().__init__()
         self.model = model
         self.layer = layer
         self.overlap = overlap
+        self.pooling = Pooling.parse(pooling)
         self.normalisation = normalisation
         self.bgr = normalisation.channel_order == 'BGR'
         self.scale = float(normalisation.scale)
@@ -35,6 +40,6 @@ class DescriptorNet(nn.Module):
         return (x * self.scale - self.mean) / self.std
 
     def forward(self, batch: torch.Tensor) -> torch.Tensor:
-        """Pooled descriptors (N, C, 5) of a uint8 (N, H, W, 3) RGB batch."""
-        return pool5_tensor(self.model.forward_to(self.normalise(batch), self.layer),
-                            self.overlap)
+        """Pooled descriptors (N, C, V) of a uint8 (N, H, W, 3) RGB batch."""
+        return pool_tensor(self.model.forward_to(self.normalise(batch), self.layer),
+                           self.pooling, self.overlap)

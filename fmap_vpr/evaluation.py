@@ -87,8 +87,9 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     similar; ends without a valid line get the lowest finite value). ``match_ms`` then
     includes the single-frame similarities.
     """
-    matcher = Matcher(flatten_descriptors(ref_pooled, kept), window)
-    queries = flatten_descriptors(query_pooled, kept)
+    values = np.shape(ref_pooled)[-1]  # V of the pooling (5: the paper's)
+    matcher = Matcher(flatten_descriptors(ref_pooled, kept, values), window)
+    queries = flatten_descriptors(query_pooled, kept, values)
     run = None
     t0 = time.perf_counter()
     if sequence is None:
@@ -161,7 +162,7 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
                          sequence: SequenceParams | None = None) -> EvaluationResult:
     """Calibrate on ``calibration_indices`` queries, evaluate baseline vs filtered on the rest.
 
-    ``query_pooled`` (Q, C, 5); ``gt`` has shape (Q, len(db)); ``calibration_references``
+    ``query_pooled`` (Q, C, V); ``gt`` has shape (Q, len(db)); ``calibration_references``
     are the true DB rows of the calibration queries, or a
     :class:`~fmap_vpr.triplets.TrueReferences` whose pairs farther than ``pair_tolerance``
     are rejected (counted in the report). ``soft_gt`` is the soft ground truth of the

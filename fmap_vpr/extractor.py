@@ -1,4 +1,4 @@
-"""Image -> pooled conv-layer descriptors (N, C, 5) with any registered backbone."""
+"""Image -> pooled conv-layer descriptors (N, C, V) with any registered backbone."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from fmap_vpr.backbones import (
 from fmap_vpr.backbones.weights import sha256_prefix
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.images import RESIZE_METHOD, resize_image
-from fmap_vpr.pooling import pool5
+from fmap_vpr.pooling import Pooling, pool
 from fmap_vpr.runtime import (
     OpenVINORuntime,
     compiled_model_key,
@@ -103,7 +103,9 @@ class FeatureExtractor:
     Each image (uint8 RGB HxWx3 or grey HxW) loses ``crop = (top_px, bottom_px)`` rows, is
     resized to the network input (:func:`fmap_vpr.images.resize_image`: antialiased when
     shrinking), normalised as the backbone was trained, and run up to ``layer`` only; the
-    (C, H, W) activations are pooled to (C, 5) (:func:`fmap_vpr.pooling.pool5`).
+    (C, H, W) activations are pooled to (C, V): ``pooling`` (a
+    :class:`~fmap_vpr.pooling.Pooling` or its name) is the paper's 5 regions by default
+    (:func:`fmap_vpr.pooling.pool5`, V = 5), or a grid pyramid with max or GeM.
     Normalisation, network and pooling run as one graph in the chosen ``runtime``
     (:mod:`fmap_vpr.runtime`): ``auto`` = OpenVINO on CPU when installed, else torch.
 
@@ -117,11 +119,13 @@ class FeatureExtractor:
                  device: str | torch.device = 'cpu', batch_size: int = 16,
                  overlap: bool = True, model: Backbone | None = None,
                  runtime: str = 'auto', num_threads: int | None = None,
-                 zeroed: tuple[str, Sequence[int]] | None = None) -> None:
+                 zeroed: tuple[str, Sequence[int]] | None = None,
+                 pooling: str | Pooling | None = None) -> None:
         """Load ``backbone`` with its weights (or use ``model``, e.g. random weights).
 
         ``crop`` is (top_px, bottom_px); ``overlap`` selects the reference's overlapping
-        pooling quadrants; ``num_threads`` the CPU threads of the runtime (default: torch's
+        pooling quadrants (of the reference pooling); ``pooling`` the pooling (default
+        the paper's, ``pool5``); ``num_threads`` the CPU threads of the runtime (default: torch's
         setting; all cores for a cached OpenVINO model while torch is not loaded).
         ``zeroed = (filter_layer, maps)`` zeroes those maps of an earlier layer inside the
         network (Filter Early, Match Late). Raises FmapVprError / WeightsError on unusable
@@ -143,6 +147,9 @@ class FeatureExtractor:
             raise FmapVprError(f'batch_size must be >= 1, got {batch_size}')
         self.batch_size = int(batch_size)
         self.overlap = bool(overlap)
+        self.pooling = Pooling.parse(pooling)
+        #: Values per map (V) of the descriptors.
+        self.values = self.pooling.values
         self.last_ms_per_image: float | None = None
         self.device = _parse_device(device)
         if model is not None and model.spec.name != backbone:
@@ -175,7 +182,8 @@ class FeatureExtractor:
             return None
         path = locate_weights(self.backbone, self._weights)
         key = compiled_model_key(self.backbone, self.layer, self.overlap, self.input_size,
-                                 sha256_prefix(path, 64), self.normalisation)
+                                 sha256_prefix(path, 64), self.normalisation,
+                                 pooling=self.pooling.name)
         compiled = OpenVINORuntime.from_cache(key, self.input_size, _threads(num_threads))
         if compiled is not None:
             self.weights_path = path
@@ -195,7 +203,8 @@ class FeatureExtractor:
         if self._net is None:
             from fmap_vpr.descriptor_net import DescriptorNet
 
-            self._net = DescriptorNet(self.model, self.layer, self.normalisation, self.overlap)
+            self._net = DescriptorNet(self.model, self.layer, self.normalisation, self.overlap,
+                                      self.pooling)
             self._net.to(self.device)
         return self._net
 
@@ -303,7 +312,7 @@ class FeatureExtractor:
                               for x in self._inputs(images)])
 
     def describe(self, images: np.ndarray | Iterable[np.ndarray]) -> np.ndarray:
-        """Pooled descriptors, float32 array (N, C, 5)."""
+        """Pooled descriptors, float32 array (N, C, V)."""
         start = time.perf_counter()
         pooled = np.concatenate([self.runtime(batch) for batch in self._batches(images)])
         if not np.isfinite(pooled).all():
@@ -314,7 +323,7 @@ class FeatureExtractor:
 
     def describe_layers(self, images: np.ndarray | Iterable[np.ndarray],
                         layers: Sequence[str]) -> dict[str, np.ndarray]:
-        """Pooled descriptors (N, C_l, 5) of several layers (names or aliases), in one pass.
+        """Pooled descriptors (N, C_l, V) of several layers (names or aliases), in one pass.
 
         The network runs once per batch (torch), up to the deepest of ``layers``; each
         result equals what an extractor for that layer alone gives.
@@ -327,7 +336,7 @@ class FeatureExtractor:
             for x in self._inputs(images):
                 acts = self.model.forward_layers(x, list(canonical))
                 for layer, act in acts.items():
-                    out[layer].append(pool5(act, overlap=self.overlap))
+                    out[layer].append(pool(act, self.pooling, self.overlap))
         pooled = {layer: np.concatenate(parts).astype(np.float32, copy=False)
                   for layer, parts in out.items()}
         for layer, values in pooled.items():
@@ -336,7 +345,7 @@ class FeatureExtractor:
         return pooled
 
     def describe_one(self, image: np.ndarray) -> np.ndarray:
-        """Pooled descriptor (C, 5) of one image."""
+        """Pooled descriptor (C, V) of one image."""
         return self.describe([image])[0]
 
     def classify(self, images: np.ndarray | Iterable[np.ndarray]) -> torch.Tensor:
@@ -360,6 +369,7 @@ class FeatureExtractor:
             'weights': None if path is None else {'file': path.name,
                                                   'sha256': sha256_prefix(path)},
             'overlap': self.overlap,
+            'pooling': self.pooling.name,
             'zeroed': (None if self.zeroed is None
                        else {'layer': self.zeroed[0], 'maps': self.zeroed[1]}),
             'runtime': self.runtime.name,

@@ -4,6 +4,11 @@ A plain mask (the paper) keeps maps of the layer that is matched. A Filter Early
 mask (``extraction_layer`` set) says which maps of an early ``layer`` stay; the others are
 zeroed in the network and the descriptor is read from the later ``extraction_layer``.
 
+``pooling`` names the pooling of the descriptors it was calibrated on (the paper's
+``pool5`` unless a finer one, :class:`fmap_vpr.pooling.Pooling`): a mask filters maps, and
+which maps change with appearance depends on how they were pooled, so a mask is only used
+with descriptors pooled alike.
+
 ``database_fingerprint`` names the reference database the mask was calibrated against
 (:attr:`fmap_vpr.database.ReferenceDatabase.fingerprint`): a recognition node refuses a mask
 made for another database.
@@ -24,6 +29,7 @@ from numpy.typing import ArrayLike
 
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.fileio import write_text_atomic
+from fmap_vpr.pooling import REFERENCE_POOLING, Pooling
 
 #: Version of the mask file layout (a file without one is version 1).
 MASK_FORMAT_VERSION = 1
@@ -42,9 +48,11 @@ class FeatureMask:
     pair_stamps: list = field(default_factory=list)
     extraction_layer: str | None = None
     database_fingerprint: str | None = None
+    pooling: str = REFERENCE_POOLING
 
     def __post_init__(self) -> None:
-        """Normalise and check the kept indices."""
+        """Normalise and check the kept indices and the pooling's name."""
+        self.pooling = Pooling.parse(self.pooling).name
         self.kept = np.unique(np.asarray(self.kept, dtype=np.int64))
         if self.num_maps < 1:
             raise FmapVprError(f'mask has no maps (num_maps={self.num_maps})')
@@ -67,8 +75,14 @@ class FeatureMask:
 
     @property
     def fingerprint(self) -> str:
-        """Return 16 hex digits naming this mask (label, map count and kept maps)."""
+        """Return 16 hex digits naming this mask (label, map count, kept maps, pooling).
+
+        The reference pooling adds nothing (fingerprints made before poolings were recorded
+        stay valid).
+        """
         text = f'{self.label}:{self.num_maps}:' + ','.join(str(int(i)) for i in self.kept)
+        if self.pooling != REFERENCE_POOLING:
+            text += f':{self.pooling}'
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def zeroed_maps(self) -> tuple[str, list[int]]:
@@ -109,6 +123,7 @@ class FeatureMask:
             'pair_stamps': [float(s) for s in self.pair_stamps],
             'extraction_layer': self.extraction_layer,
             'database_fingerprint': self.database_fingerprint,
+            'pooling': self.pooling,
         }
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -142,13 +157,23 @@ class FeatureMask:
                        np.asarray(data['kept'], dtype=np.int64),
                        data.get('removal_counts'), data.get('params') or {},
                        data.get('pair_stamps') or [], data.get('extraction_layer'),
-                       data.get('database_fingerprint'))
+                       data.get('database_fingerprint'),
+                       data.get('pooling') or REFERENCE_POOLING)  # absent: written before
         except (yaml.YAMLError, KeyError, TypeError, ValueError, AttributeError) as exc:
             raise FmapVprError(f'{path} is not a feature-mask file: {exc}') from None
 
-    def check_compatible(self, backbone: str, layer: str, num_maps: int) -> None:
-        """Raise if this mask was made for another backbone, layer or map count."""
+    def check_compatible(self, backbone: str, layer: str, num_maps: int,
+                         pooling: str | None = None) -> None:
+        """Raise if this mask was made for another backbone, layer, map count or pooling.
+
+        ``pooling`` None: not checked.
+        """
         if (self.backbone, self.layer, self.num_maps) != (backbone, layer, num_maps):
             raise FmapVprError(
                 f'mask is for {self.label} with {self.num_maps} maps, '
                 f'but {backbone}/{layer} has {num_maps} maps')
+        if pooling is not None and Pooling.parse(pooling).name != self.pooling:
+            raise FmapVprError(
+                f'mask {self.label} was calibrated on {self.pooling} pooling, the '
+                f'descriptors are {Pooling.parse(pooling).name}: calibrate with this '
+                'pooling')

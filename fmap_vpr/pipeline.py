@@ -51,7 +51,7 @@ def calibrate_against_database(query_pooled: ArrayLike, true_indices: ArrayLike,
                                vote_rule: str = 'max_remaining', vote_fraction: float = 0.66,
                                pair_stamps: Sequence[float] | None = None,
                                hard_negative_offset: int | None = None) -> FeatureMask:
-    """Calibrate a mask from query frames (T, C, 5) and their true DB references (T,).
+    """Calibrate a mask from query frames (T, C, V) and their true DB references (T,).
 
     Negatives are drawn (seeded) from the DB outside each true reference's neighbourhood:
     ``exclusion`` reference indices (default: 10% of the DB, at least 1) and, when given and
@@ -62,7 +62,7 @@ def calibrate_against_database(query_pooled: ArrayLike, true_indices: ArrayLike,
     true_indices = np.asarray(true_indices, dtype=np.int64)
     if q.ndim != 3 or q.shape[1:] != db.descriptors.shape[1:]:
         raise FmapVprError(f'calibration descriptors {q.shape} do not fit the database '
-                           f'(N, {db.num_maps}, 5)')
+                           f'(N, {db.num_maps}, {db.values})')
     if q.shape[0] < MIN_CALIBRATION_PAIRS:
         raise FmapVprError(f'too few calibration frames: {q.shape[0]} '
                            f'(need at least {MIN_CALIBRATION_PAIRS})')
@@ -84,7 +84,7 @@ def calibrate_against_database(query_pooled: ArrayLike, true_indices: ArrayLike,
     stamps = [] if pair_stamps is None else [float(s) for s in pair_stamps]
     return FeatureMask(db.backbone, db.layer, db.num_maps, result.kept,
                        result.removal_counts, params, stamps,
-                       database_fingerprint=db.fingerprint)
+                       database_fingerprint=db.fingerprint, pooling=db.pooling)
 
 
 def matching_database(db: ReferenceDatabase, mask: FeatureMask | None) -> ReferenceDatabase:
@@ -112,9 +112,12 @@ def matching_database(db: ReferenceDatabase, mask: FeatureMask | None) -> Refere
                 f'the reference database was described with maps of '
                 f'{view.metadata["zeroed"]["layer"]} zeroed (Filter Early, Match Late); '
                 f'mask {mask.label} is a plain mask')
-        mask.check_compatible(view.backbone, view.layer, view.num_maps)
+        mask.check_compatible(view.backbone, view.layer, view.num_maps, view.pooling)
         return view
     view = db.for_layer(mask.extraction_layer)
+    if mask.pooling != view.pooling:
+        raise DatabaseMismatchError(f'mask {mask.label} was calibrated on {mask.pooling} '
+                                    f'pooling, the database holds {view.pooling}')
     layer, maps = mask.zeroed_maps()
     if view.metadata.get('zeroed') != {'layer': layer, 'maps': maps}:
         have = view.metadata.get('zeroed')
@@ -195,26 +198,27 @@ class PlaceRecognizer:
         view = matching_database(self.source_db, mask)
         kept = (np.arange(view.num_maps) if mask is None or mask.extraction_layer
                 else mask.kept)
-        matcher = Matcher(flatten_descriptors(view.descriptors, kept), self.window,
+        matcher = Matcher(flatten_descriptors(view.descriptors, kept, view.values), self.window,
                           store=self.store)
         self.db, self.mask, self._matcher = view, mask, matcher
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(matcher, self.sequence_params)
 
     def describe_query(self, pooled: ArrayLike) -> np.ndarray:
-        """Flatten one (C, 5) pooled query with the current mask."""
+        """Flatten one (C, V) pooled query with the current mask."""
         pooled = np.asarray(pooled)
         if pooled.shape != self.db.descriptors.shape[1:]:
             raise FmapVprError(f'query descriptor {pooled.shape} does not fit the DB '
-                               f'({self.db.num_maps}, 5) of layer {self.db.layer}')
-        return flatten_descriptors(pooled, self.kept)
+                               f'({self.db.num_maps}, {self.db.values}) of layer '
+                               f'{self.db.layer}')
+        return flatten_descriptors(pooled, self.kept, self.db.values)
 
     def match(self, pooled: ArrayLike) -> tuple[int, float]:
-        """Return ``(best_index, quality)`` for one pooled query (C, 5), single frame."""
+        """Return ``(best_index, quality)`` for one pooled query (C, V), single frame."""
         return self._matcher.match(self.describe_query(pooled))
 
     def similarities(self, pooled: ArrayLike) -> np.ndarray:
-        """Return the cosine similarities (N,) of one pooled query (C, 5) to every reference.
+        """Return the cosine similarities (N,) of one pooled query (C, V) to every reference.
 
         With the current mask: what sequence matching takes per frame (as ``1 - s``).
         """

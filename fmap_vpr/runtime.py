@@ -2,9 +2,11 @@
 
 Both run the same :class:`~fmap_vpr.descriptor_net.DescriptorNet`: a uint8 (N, H, W, 3)
 RGB batch, already cropped and resized, is normalised, run through the backbone up to one
-layer and max-pooled into (N, C, 5) descriptors, all inside the graph. OpenVINO compiles
+layer and pooled into (N, C, V) descriptors (V = 5, the paper's, or a finer pooling:
+:class:`~fmap_vpr.pooling.Pooling`), all inside the graph. OpenVINO compiles
 that graph from our own torch modules (nothing is downloaded), in f32 (set explicitly: no
-silent bf16 / f16), and caches the converted model per backbone / layer / weights / version
+silent bf16 / f16), and caches the converted model per backbone / layer / pooling / weights /
+version
 (:func:`compiled_model_key`) so a node starts quickly: from a cached model it needs no torch
 at all (:meth:`OpenVINORuntime.from_cache`).
 """
@@ -81,7 +83,7 @@ class Runtime(Protocol):
     name: str
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
-        """Return pooled descriptors (N, C, 5) float32 of a uint8 (N, H, W, 3) batch."""
+        """Return pooled descriptors (N, C, V) float32 of a uint8 (N, H, W, 3) batch."""
 
 
 class TorchRuntime:
@@ -94,7 +96,7 @@ class TorchRuntime:
         self.device = device
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
-        """Return pooled descriptors (N, C, 5) float32 of a uint8 (N, H, W, 3) batch."""
+        """Return pooled descriptors (N, C, V) float32 of a uint8 (N, H, W, 3) batch."""
         import torch
 
         with torch.inference_mode():
@@ -212,7 +214,7 @@ class OpenVINORuntime:
         return core.read_model(str(xml))
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
-        """Return pooled descriptors (N, C, 5) float32 of a uint8 (N, H, W, 3) batch."""
+        """Return pooled descriptors (N, C, V) float32 of a uint8 (N, H, W, 3) batch."""
         request = self.request
         if len(batch) != 1:
             if self._batch_request is None:
@@ -243,18 +245,20 @@ def _distribution_version(name: str) -> str | None:
 
 def compiled_model_key(backbone: str, layer: str, overlap: bool, input_size: tuple[int, int],
                        weights: str, normalisation: Normalisation,
-                       zeroed: list[float] | None = None) -> dict:
+                       zeroed: list[float] | None = None, pooling: str = 'pool5') -> dict:
     """Return what identifies a converted model: network, weights, graph, versions.
 
     ``weights`` is :func:`model_fingerprint`; ``zeroed`` the keep-vector of Filter Early,
-    Match Late (None: nothing zeroed). The normalisation enters as the graph holds it
+    Match Late (None: nothing zeroed); ``pooling`` the pooling's name
+    (:attr:`fmap_vpr.pooling.Pooling.name`). The normalisation enters as the graph holds it
     (float32 mean and std). Versions are the installed distributions', read without
     importing them.
     """
     mean_f32 = [float(v) for v in np.asarray(normalisation.mean, np.float32).ravel()]
     std_f32 = [float(v) for v in np.asarray(normalisation.std, np.float32).ravel()]
     return {'backbone': backbone, 'layer': layer, 'overlap': bool(overlap),
-            'input_size': list(input_size), 'weights': weights, 'zeroed': zeroed,
+            'pooling': str(pooling), 'input_size': list(input_size), 'weights': weights,
+            'zeroed': zeroed,
             'normalisation': [normalisation.channel_order == 'BGR', float(normalisation.scale),
                               mean_f32, std_f32],
             'openvino': _distribution_version('openvino'),
@@ -280,5 +284,6 @@ def make_runtime(name: str, net: DescriptorNet, device: str | torch.device,
     zeroed = (net.model.zeroed_maps_keep.flatten().tolist()
               if hasattr(net.model, 'zeroed_maps_keep') else None)
     key = compiled_model_key(net.model.spec.name, net.layer, net.overlap, input_size,
-                             model_fingerprint(net.model), net.normalisation, zeroed)
+                             model_fingerprint(net.model), net.normalisation, zeroed,
+                             net.pooling.name)
     return OpenVINORuntime(net, input_size, key, threads)

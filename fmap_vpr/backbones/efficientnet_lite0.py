@@ -12,6 +12,7 @@ Tap names are module paths: ``_stem_act`` (stem output), ``_blocks.N._act0`` (ex
 
 from __future__ import annotations
 
+from fmap_vpr.backbones.efficientnet_lite import lite_aliases, lite_blocks, lite_layers
 from fmap_vpr.backbones.spec import TFLITE_NORM, BackboneSpec, Deferred, WeightsLocation
 
 WEIGHTS_FILE = 'efficientnet-lite0-57934424.pth'
@@ -21,33 +22,14 @@ BN_EPS = 1e-3
 BN_MOMENTUM = 0.01
 
 # (expansion, kernel, stride, input channels, output channels) of _blocks.0 .. _blocks.15
-BLOCKS = ([(1, 3, 1, 32, 16)]
-          + [(6, 3, 2, 16, 24), (6, 3, 1, 24, 24)]
-          + [(6, 5, 2, 24, 40), (6, 5, 1, 40, 40)]
-          + [(6, 3, 2, 40, 80)] + [(6, 3, 1, 80, 80)] * 2
-          + [(6, 5, 1, 80, 112)] + [(6, 5, 1, 112, 112)] * 2
-          + [(6, 5, 2, 112, 192)] + [(6, 5, 1, 192, 192)] * 3
-          + [(6, 3, 1, 192, 320)])
-
-
-def _layers() -> dict[str, int]:
-    layers = {'_stem_act': 32}
-    for i, (t, _, _, cin, cout) in enumerate(BLOCKS):
-        if t != 1:
-            layers[f'_blocks.{i}._act0'] = cin * t
-        layers[f'_blocks.{i}._act1'] = cin * t
-        layers[f'_blocks.{i}'] = cout
-    layers['_head_act'] = 1280
-    return layers
+BLOCKS = lite_blocks(1.0, 1.0)
 
 
 SPEC = BackboneSpec(
     name='efficientnet_lite0',
     input_size=(224, 224),
-    layers=_layers(),
-    aliases={'conv1': '_blocks.5._act0', 'conv2': '_blocks.8._act0',
-             'conv3': '_blocks.11._act0', 'conv4': '_blocks.15._act0',
-             'conv5': '_head_act'},
+    layers=lite_layers(BLOCKS),
+    aliases=lite_aliases(BLOCKS),
     default_layer='_blocks.9._act1',
     normalisation=TFLITE_NORM,
     weights=f'ImageNet {WEIGHTS_FILE} from pip package {WEIGHTS_PIP}',

@@ -15,6 +15,7 @@ from fmap_vpr.describe import describe_paths
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.images import list_images
+from fmap_vpr.pooling import REFERENCE_POOLING, Pooling
 from fmap_vpr.runtime import RUNTIMES
 
 
@@ -56,6 +57,11 @@ def add_backbone_args(p: argparse.ArgumentParser) -> None:
                         'else torch (the reference)')
     p.add_argument('--non-overlapping', action='store_true',
                    help='non-overlapping pooling quadrants (reference: overlapping)')
+    p.add_argument('--pooling', default=REFERENCE_POOLING, type=argtype(Pooling.parse),
+                   metavar='NAME',
+                   help='values per map: pool5 (the paper: the map and its 4 quadrants, '
+                        'max), or a grid pyramid max:G1,G2,... / gemP:G1,G2,... (e.g. '
+                        'gem3:1,2,3,4 = 1+4+9+16 regions, GeM p=3)')
     p.add_argument('--cache', default=None, metavar='DIR',
                    help='cache descriptors of image folders in DIR')
     p.add_argument('--quiet', action='store_true', help='no progress bars')
@@ -97,7 +103,7 @@ def make_extractor(args: argparse.Namespace, layer: str | None = None,
     return FeatureExtractor(args.backbone, layer or args.layer, weights=args.weights,
                             crop=args.crop, batch_size=args.batch_size,
                             overlap=not args.non_overlapping, runtime=args.runtime,
-                            num_threads=args.threads, zeroed=zeroed)
+                            num_threads=args.threads, zeroed=zeroed, pooling=args.pooling)
 
 
 def describe_folder(extractor: FeatureExtractor, folder: str | Path,

@@ -103,7 +103,7 @@ class CalibrationLogic:
         import torch  # noqa: F401
         self.db, self.extractor = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
-            p['num_threads'], p['runtime'])
+            p['num_threads'], p['runtime'], p['pooling'])
         self._layers = self._method_layers(p)
         self._by_index = self._true_reference_mode(p)
         self._converter = self._position_converter(p)

@@ -191,7 +191,8 @@ def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str
 
     # Ground truth and figures of the ROS run.
     extractor = FeatureExtractor(db.backbone, db.layer, weights=rec.get('weights') or None,
-                                 crop=tuple(db.metadata.get('crop', (0, 0))))
+                                 crop=tuple(db.metadata.get('crop', (0, 0))),
+                                 pooling=db.pooling)
     # The query's positions in the database's frame (its GPS through the DB's geodesy when
     # its poses are in another frame).
     query = describe_bag(extractor, query_bag, progress=False, into=db.position_frame)

@@ -209,6 +209,8 @@ def declare_input_parameters(target: NodeParameters | Node) -> dict:
     d('layer', '', 'Layer (name or alias) to match at, one of the DB\'s; empty = the DB\'s '
       'first')
     d('weights', '', 'Weights file for the backbone; empty = default lookup')
+    d('pooling', '', 'Expected pooling of the DB (pool5 = the paper\'s, or e.g. '
+      'gem3:1,2,3,4); empty = the DB\'s')
     d('crop', 'int[]', 'Expected [top, bottom] crop in px of the DB; unset = the DB\'s')
     d('num_threads', 0, 'CPU threads of the network and the resize (runtime, torch); 0 = all '
       'cores. The matcher\'s BLAS always gets 1 (its idle threads spin)', minimum=0)
@@ -226,6 +228,7 @@ def declare_input_parameters(target: NodeParameters | Node) -> dict:
       'image:=/cam/image_raw gives /cam/image_raw/compressed); "" = CompressedImage on image '
       'itself (the earlier behaviour)')
     return {name: params[name] for name in ('reference_db', 'backbone', 'layer', 'weights',
+                                            'pooling',
                                             'crop', 'num_threads', 'runtime', 'executor',
                                             'image_type',
                                             'compressed_suffix')}

@@ -166,7 +166,7 @@ class RecognitionLogic:
         self._lock = threading.Lock()
         self._threads = limit_threads(thread_budget(p['num_threads']))
         self.db = load_reference_database(p['reference_db'], p['backbone'], p['layer'],
-                                          p['crop'])
+                                          p['crop'], p['pooling'])
         self._extractors: dict[tuple, FeatureExtractor] = {}
         self._feml_dbs: dict[str, ReferenceDatabase] = {}
         self._headings = (track_headings(self.db.positions) if metric_positions(self.db)
@@ -337,6 +337,7 @@ class RecognitionLogic:
                 self._extractors[key] = FeatureExtractor(
                     db.backbone, db.layer, weights=p['weights'] or None, crop=crop,
                     overlap=bool(db.metadata.get('overlap', True)), batch_size=16,
+                    pooling=db.pooling,
                     runtime=p['runtime'], num_threads=self._threads,
                     zeroed=None if key[1] is None else (key[1][0], list(key[1][1])))
         return self._extractors[key]

@@ -21,16 +21,18 @@ from fmap_vpr.backbones import resolve_layer
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
+from fmap_vpr.pooling import Pooling
 from fmap_vpr.ros.dds import apply_shm_profile
 from fmap_vpr.threads import limit_threads, thread_budget
 
 
 def load_reference_database(path: str, backbone: str = '', layer: str = '',
-                            crop: Sequence[int] | None = None) -> ReferenceDatabase:
+                            crop: Sequence[int] | None = None, pooling: str = ''
+                            ) -> ReferenceDatabase:
     """Load the reference DB; raise StartupError if it is missing or was built otherwise.
 
-    ``backbone``/``layer`` (empty = the DB's) and ``crop`` (None = the DB's) are checks: a
-    DB built otherwise is refused. ``layer`` may be any of the DB's layers.
+    ``backbone``/``layer``/``pooling`` (empty = the DB's) and ``crop`` (None = the DB's) are
+    checks: a DB built otherwise is refused. ``layer`` may be any of the DB's layers.
     """
     if not path:
         raise StartupError('parameter reference_db is not set (path of a reference '
@@ -45,6 +47,9 @@ def load_reference_database(path: str, backbone: str = '', layer: str = '',
                 raise StartupError(f'reference database {path} holds layers '
                                    f'{", ".join(db.layers)}, parameter layer is {want}')
             db = db.for_layer(want)
+        if pooling and Pooling.parse(pooling).name != db.pooling:
+            raise StartupError(f'reference database {path} was built with {db.pooling} '
+                               f'pooling, parameter pooling is {Pooling.parse(pooling).name}')
     except StartupError:
         raise
     except FmapVprError as exc:
@@ -65,15 +70,15 @@ def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str 
                          num_threads: int = 1) -> FeatureExtractor:
     """Build (and warm up) the extractor that describes queries as ``db`` was described.
 
-    Backbone, layer, crop, overlap and zeroed maps (Filter Early, Match Late) are the DB's
-    (for a multi-layer DB: the layer of this view); raises FmapVprError if the result would
-    describe otherwise (weights, map count).
+    Backbone, layer, crop, pooling (and its overlap) and zeroed maps (Filter Early, Match
+    Late) are the DB's (for a multi-layer DB: the layer of this view); raises FmapVprError if
+    the result would describe otherwise (weights, map count).
     """
     zeroed = db.metadata.get('zeroed')
     crop = database_crop(db)
     extractor = FeatureExtractor(db.backbone, db.layer, weights=weights or None, crop=crop,
                                  overlap=bool(db.metadata.get('overlap', True)), batch_size=1,
-                                 runtime=runtime, num_threads=num_threads,
+                                 runtime=runtime, num_threads=num_threads, pooling=db.pooling,
                                  zeroed=None if not zeroed else (zeroed['layer'],
                                                                  zeroed['maps']))
     db.check_extractor(extractor.metadata())
@@ -86,7 +91,7 @@ def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str 
 
 def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str,
                                 weights: str, crop: Sequence[int] | None,
-                                num_threads: int = 0, runtime: str = 'auto'
+                                num_threads: int = 0, runtime: str = 'auto', pooling: str = ''
                                 ) -> tuple[ReferenceDatabase, FeatureExtractor]:
     """Load the reference DB and the extractor it was built with; raise StartupError.
 
@@ -94,7 +99,7 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
     BLAS to the node's threads (:func:`fmap_vpr.threads.thread_budget`: 0 = all cores;
     :func:`fmap_vpr.threads.limit_threads`: the BLAS at 1) and logs what was loaded.
     """
-    db = load_reference_database(path, backbone, layer, crop)
+    db = load_reference_database(path, backbone, layer, crop, pooling)
     threads = limit_threads(thread_budget(num_threads))
     try:
         extractor = make_query_extractor(db, weights, runtime, threads)
@@ -102,8 +107,8 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
         raise StartupError(str(exc)) from None
     node.get_logger().info(
         f'reference database {path}: {len(db)} places x {db.num_maps} maps of '
-        f'{db.backbone}/{db.layer} (layers: {", ".join(db.layers)}), crop '
-        f'{database_crop(db)}, runtime {extractor.runtime.name} ({threads} threads), '
+        f'{db.backbone}/{db.layer} (layers: {", ".join(db.layers)}), pooling {db.pooling}, '
+        f'crop {database_crop(db)}, runtime {extractor.runtime.name} ({threads} threads), '
         f'positions '
         f'{"in frame " + repr(db.frame_id) if db.has_positions else "none (route indices)"}, '
         f'fingerprint {db.fingerprint}')

@@ -1,8 +1,9 @@
-"""The EfficientNet-Lite0 network (torch), lukemelas/EfficientNet-PyTorch parameter names."""
+"""The EfficientNet-Lite networks (torch), lukemelas/EfficientNet-PyTorch parameter names."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -10,6 +11,7 @@ from torch import nn
 
 from fmap_vpr.backbones.efficientnet_lite0 import BLOCKS, BN_EPS, BN_MOMENTUM, SPEC
 from fmap_vpr.backbones.nets.base import Backbone
+from fmap_vpr.backbones.spec import BackboneSpec
 
 
 class SameConv2d(nn.Conv2d):
@@ -71,19 +73,23 @@ class MBConvBlock(nn.Module):
         return self.run_to(x)
 
 
-class EfficientNetLite0(Backbone):
-    """EfficientNet-Lite0 for 224x224 ImageNet input, lukemelas parameter names."""
+class EfficientNetLite(Backbone):
+    """An EfficientNet-Lite: ``blocks`` of (expansion, kernel, stride, in, out), stem 32.
 
-    def __init__(self, num_classes: int = 1000) -> None:
-        super().__init__(SPEC)
+    Head 1280, lukemelas parameter names (Lite1 and Lite2: :mod:`.efficientnet_lite`).
+    """
+
+    def __init__(self, spec: BackboneSpec, blocks: Sequence[tuple[int, int, int, int, int]],
+                 num_classes: int = 1000, dropout: float = 0.2) -> None:
+        super().__init__(spec)
         self._conv_stem = SameConv2d(3, 32, 3, 2, bias=False)
         self._bn0 = _bn(32)
         self._stem_act = nn.ReLU6()
-        self._blocks = nn.ModuleList(MBConvBlock(*b) for b in BLOCKS)
-        self._conv_head = SameConv2d(320, 1280, 1, bias=False)
+        self._blocks = nn.ModuleList(MBConvBlock(*b) for b in blocks)
+        self._conv_head = SameConv2d(blocks[-1][4], 1280, 1, bias=False)
         self._bn1 = _bn(1280)
         self._head_act = nn.ReLU6()
-        self._dropout = nn.Dropout(0.2)
+        self._dropout = nn.Dropout(dropout)
         self._fc = nn.Linear(1280, num_classes)
 
     def run_to(self, x: torch.Tensor, parts: list[str] | None = None) -> torch.Tensor:
@@ -108,3 +114,10 @@ class EfficientNetLite0(Backbone):
         x = self.run_to(x)
         x = F.adaptive_avg_pool2d(x, 1).flatten(1)
         return self._fc(self._dropout(x))
+
+
+class EfficientNetLite0(EfficientNetLite):
+    """EfficientNet-Lite0 for 224x224 ImageNet input, lukemelas parameter names."""
+
+    def __init__(self, num_classes: int = 1000) -> None:
+        super().__init__(SPEC, BLOCKS, num_classes)

@@ -74,12 +74,15 @@ class EvaluationResult:
 def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: ArrayLike,
                   kept: ArrayLike | None, window: int,
                   soft_rows: ArrayLike | None = None, sequence: SequenceParams | None = None,
-                  stamps: ArrayLike | None = None) -> RunScores:
+                  stamps: ArrayLike | None = None,
+                  standard_rows: ArrayLike | None = None) -> RunScores:
     """Match every query with maps ``kept`` and return the matches and the figures.
 
     ``gt_rows`` (M, N) is the hard ground truth of the queries, ``soft_rows`` the soft one
     (default: the hard one). The figures are the paper's protocol, plus under ``standard``
-    the field's metrics on the similarity matrix (:func:`fmap_vpr.metrics.standard_figures`).
+    the field's metrics on the similarity matrix (:func:`fmap_vpr.metrics.standard_figures`),
+    whose hard ground truth is ``standard_rows`` when given (e.g. the exact frame, as
+    VPR_Tutorial, beside a tolerance for the paper's figures; one similarity matrix).
 
     With ``sequence`` the queries are one sequence in this order, taken at ``stamps`` (M,;
     default 0, 1, 2, ...): best, quality and top-k come from sequence matching, and the
@@ -110,7 +113,8 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     curve = pr_curve(quality, correct, gt_rows.any(axis=1))
     figures = summarise(quality, best, gt_rows, topk)
     soft = None if soft_rows is None else np.asarray(soft_rows, dtype=bool).T
-    figures['standard'] = standard_figures(similarity, gt_rows.T, soft)
+    hard = gt_rows if standard_rows is None else np.asarray(standard_rows, dtype=bool)
+    figures['standard'] = standard_figures(similarity, hard.T, soft)
     return RunScores(best, quality, topk, figures, curve, match_ms, run)
 
 

@@ -93,7 +93,8 @@ def matching_database(db: ReferenceDatabase, mask: FeatureMask | None) -> Refere
     A plain mask matches at its own layer (``db`` or one of its other layers); a Filter
     Early, Match Late mask at its extraction layer, whose descriptors must come from the
     network with exactly the mask's maps zeroed (``fmap-vpr build-db --feml-mask``). A mask
-    that names another database (fingerprint) is refused.
+    that names another database (fingerprint), or was calibrated on another pooling, is
+    refused.
     """
     if mask is None:
         return db
@@ -105,6 +106,10 @@ def matching_database(db: ReferenceDatabase, mask: FeatureMask | None) -> Refere
             f'mask {mask.label} was calibrated against reference database '
             f'{mask.database_fingerprint}, this one is {db.fingerprint}: calibrate against '
             'this database (or use the database the mask was made for)')
+    if mask.pooling != db.pooling:  # which maps change with appearance depends on it
+        raise DatabaseMismatchError(
+            f'mask {mask.label} was calibrated on {mask.pooling} pooling, the reference '
+            f'database holds {db.pooling} descriptors: calibrate with this database')
     if not mask.extraction_layer:
         view = db.for_layer(mask.layer)
         if view.metadata.get('zeroed'):
@@ -112,12 +117,9 @@ def matching_database(db: ReferenceDatabase, mask: FeatureMask | None) -> Refere
                 f'the reference database was described with maps of '
                 f'{view.metadata["zeroed"]["layer"]} zeroed (Filter Early, Match Late); '
                 f'mask {mask.label} is a plain mask')
-        mask.check_compatible(view.backbone, view.layer, view.num_maps, view.pooling)
+        mask.check_compatible(view.backbone, view.layer, view.num_maps)
         return view
     view = db.for_layer(mask.extraction_layer)
-    if mask.pooling != view.pooling:
-        raise DatabaseMismatchError(f'mask {mask.label} was calibrated on {mask.pooling} '
-                                    f'pooling, the database holds {view.pooling}')
     layer, maps = mask.zeroed_maps()
     if view.metadata.get('zeroed') != {'layer': layer, 'maps': maps}:
         have = view.metadata.get('zeroed')

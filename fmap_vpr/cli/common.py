@@ -57,11 +57,11 @@ def add_backbone_args(p: argparse.ArgumentParser) -> None:
                         'else torch (the reference)')
     p.add_argument('--non-overlapping', action='store_true',
                    help='non-overlapping pooling quadrants (reference: overlapping)')
-    p.add_argument('--pooling', default=REFERENCE_POOLING, type=argtype(Pooling.parse),
-                   metavar='NAME',
-                   help='values per map: pool5 (the paper: the map and its 4 quadrants, '
-                        'max), or a grid pyramid max:G1,G2,... / gemP:G1,G2,... (e.g. '
-                        'gem3:1,2,3,4 = 1+4+9+16 regions, GeM p=3)')
+    p.add_argument('--pooling', default=None, type=argtype(Pooling.parse), metavar='NAME',
+                   help=f'values per map: {REFERENCE_POOLING} (the paper, the default: the '
+                        'map and its 4 quadrants, max), or a grid pyramid max:G1,G2,... / '
+                        'gemP:G1,G2,... (e.g. gem3:1,2,3,4 = 1+4+9+16 regions, GeM p=3); '
+                        'calibrate: the database\'s')
     p.add_argument('--cache', default=None, metavar='DIR',
                    help='cache descriptors of image folders in DIR')
     p.add_argument('--quiet', action='store_true', help='no progress bars')

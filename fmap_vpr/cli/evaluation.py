@@ -376,6 +376,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     args.layer = db.layer
     if args.crop == (0, 0):  # no --crop given: describe the queries as the DB was built
         args.crop = tuple(db.metadata.get('crop', (0, 0)))
+    if args.pooling is None:  # likewise the pooling
+        args.pooling = db.pooling
     extractor = make_extractor(args)
     db.check_extractor(extractor.metadata())
     paths = list_images(args.query)

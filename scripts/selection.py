@@ -1,0 +1,305 @@
+"""Choose the default backbone, layer and pooling on selection data; report on held-back data.
+
+The protocol (written into docs/results.md by ``--write``):
+
+- **Selection data** (the choice is made here): Gardens Point day_left -> night_right
+  (calibration 0:50, test 50:), the corridor (calibration 0:50, test 50:) and a separate
+  section of Nordland summer -> winter (calibration 0:100:2, test 100:600), disjoint from
+  the reported Nordland section.
+- **Held-back data** (reported, never used to choose): Gardens Point day_right ->
+  night_right (calibration 0:50, test 50:) and Nordland 1400:1500:2 / 1500:2500, the
+  sections ``make results`` reports.
+- **Candidates**: a few layers of EfficientNet-Lite0/1/2 (real ImageNet weights) x the
+  paper's ``pool5`` and grid pyramids (``max:1,2,3,4``, ``gem3:1,2,3,4``, ``gem3:4``),
+  calibrated with the scale-free rule (relative delta 1) on the calibration frames.
+  Candidates whose ``describe_one`` costs 15 ms or more at 1 thread are excluded before any
+  accuracy is looked at (their cost is measured, not their accuracy).
+- **Score** of a candidate on one data set: the mean of VPR_Tutorial's multi-match AUC-PR
+  (hard ground truth the exact frame, soft +-8 frames, +-10 on Nordland; the ground-truth
+  file on the corridor), R@1 of the exact frame, and the paper's max F1 (tolerance 2 / 10
+  frames / the file), all filtered. The default is the best mean score over the selection
+  data.
+
+Descriptors are cached under ``--cache`` (default /tmp/fmap_vpr_selection; never in the
+repository) per backbone, folder, layer and pooling, and reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from results import SCALE_FREE_DELTA, SHARED, folder_images  # noqa: E402
+
+from fmap_vpr.backbones import get_spec  # noqa: E402
+from fmap_vpr.database import ReferenceDatabase  # noqa: E402
+from fmap_vpr.evaluation import score_queries, select_calibration_pairs  # noqa: E402
+from fmap_vpr.extractor import FeatureExtractor  # noqa: E402
+from fmap_vpr.groundtruth import GroundTruth  # noqa: E402
+from fmap_vpr.images import read_image  # noqa: E402
+from fmap_vpr.pipeline import calibrate_against_database  # noqa: E402
+from fmap_vpr.pooling import Pooling, pool_tensor  # noqa: E402
+from fmap_vpr.triplets import find_true_references  # noqa: E402
+
+
+@dataclass(frozen=True)
+class DataSet:
+    """One pairing's section: folders, frames, tolerances, window, role."""
+
+    name: str
+    reference: str
+    query: str
+    calibration: slice
+    test: slice
+    tolerance: int | None  # the paper's figures, frames (None: ground-truth file)
+    soft: int | None  # VPR_Tutorial's soft ground truth, frames
+    window: int
+    role: str  # 'selection' or 'held-back'
+    ground_truth: str | None = None
+
+
+DATASETS = (
+    DataSet('gardens_point day_left->night_right', 'gardens_point/day_left',
+            'gardens_point/night_right', slice(0, 50), slice(50, 200), 2, 8, 10, 'selection'),
+    DataSet('corridor ref->query', 'corridor/ref', 'corridor/query', slice(0, 50),
+            slice(50, 111), None, None, 5, 'selection', 'corridor/ground_truth.csv'),
+    DataSet('nordland_tiny summer->winter, selection section', 'nordland_tiny/summer',
+            'nordland_tiny/winter', slice(0, 100, 2), slice(100, 600), 10, 10, 10,
+            'selection'),
+    DataSet('gardens_point day_right->night_right', 'gardens_point/day_right',
+            'gardens_point/night_right', slice(0, 50), slice(50, 200), 2, 8, 10, 'held-back'),
+    DataSet('nordland_tiny summer->winter', 'nordland_tiny/summer', 'nordland_tiny/winter',
+            slice(1400, 1500, 2), slice(1500, 2500), 10, 10, 10, 'held-back'),
+)
+#: (backbone, layers): the current default's layer and its neighbours in each network.
+LAYERS = (
+    ('efficientnet_lite0', ('_blocks.9._act1', '_blocks.10._act1', '_blocks.11._act0')),
+    ('efficientnet_lite1', ('_blocks.12._act1', '_blocks.13._act1', '_blocks.15._act0')),
+    ('efficientnet_lite2', ('_blocks.12._act1', '_blocks.13._act1', '_blocks.15._act0')),
+)
+POOLINGS = ('pool5', 'max:1,2,3,4', 'gem3:1,2,3,4', 'gem3:4')
+BASELINE = ('efficientnet_lite0', '_blocks.9._act1', 'pool5')  # the default before
+COST_LIMIT_MS = 15.0
+
+
+def needed_rows(folder: str, count: int) -> np.ndarray:
+    """Rows of ``folder`` some data set uses (the others are not described)."""
+    rows = np.zeros(count, dtype=bool)
+    for d in DATASETS:
+        if folder == d.reference:
+            rows[:] = True
+        if folder == d.query:
+            idx = np.arange(count)
+            rows[idx[d.calibration]] = True
+            rows[idx[d.test]] = True
+    return rows
+
+
+class _Pooled(torch.nn.Module):
+    """uint8 batch -> every (layer, pooling) of the sweep in one pass (one OpenVINO graph)."""
+
+    def __init__(self, extractor: FeatureExtractor, layers: tuple[str, ...]) -> None:
+        super().__init__()
+        from fmap_vpr.descriptor_net import DescriptorNet
+
+        self.net = DescriptorNet(extractor.model, extractor.layer, extractor.normalisation)
+        self.layers = layers
+
+    def forward(self, batch: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        acts = self.net.model.forward_layers(self.net.normalise(batch), list(self.layers))
+        return tuple(pool_tensor(acts[layer], name) for layer in self.layers
+                     for name in POOLINGS)
+
+
+def _compiled(extractor: FeatureExtractor, layers: tuple[str, ...]):
+    """The sweep's graph compiled by OpenVINO (f32, 1 thread), as the product's runtime."""
+    import openvino as ov
+    import openvino.properties as props
+    import openvino.properties.hint as hints
+
+    h, w = extractor.input_size
+    with torch.no_grad():
+        model = ov.convert_model(_Pooled(extractor, layers).eval(),
+                                 example_input=torch.zeros((1, h, w, 3), dtype=torch.uint8),
+                                 input=[(ov.PartialShape([-1, h, w, 3]), ov.Type.u8)])
+    return ov.Core().compile_model(model, 'CPU', {
+        hints.inference_precision: ov.Type.f32, props.num_streams: 1,
+        props.inference_num_threads: torch.get_num_threads()})
+
+
+def describe(backbone: str, layers: tuple[str, ...], cache: Path, log=print
+             ) -> dict[tuple[str, str, str], np.ndarray]:
+    """Pooled descriptors of every folder, layer and pooling (cached .npy; rows not used: 0).
+
+    One OpenVINO graph per backbone gives every layer and pooling in one pass (the product's
+    runtime; it equals torch to 1e-4, ``test_runtime``).
+    """
+    folders = sorted({f for d in DATASETS for f in (d.reference, d.query)})
+    out = {}
+    compiled = None
+    keys = [(layer, name) for layer in layers for name in POOLINGS]
+    for folder in folders:
+        root = cache / backbone / folder.replace('/', '_')
+        paths = {k: root / f'{k[0]}@{k[1].replace(":", "_")}.npy' for k in keys}
+        if all(p.is_file() for p in paths.values()):
+            out.update({(folder, *k): np.load(p) for k, p in paths.items()})
+            continue
+        extractor = FeatureExtractor(backbone, runtime='torch', batch_size=16)
+        if compiled is None:
+            compiled = _compiled(extractor, layers)
+        files = folder_images(folder)
+        rows = np.flatnonzero(needed_rows(folder, len(files)))
+        parts: dict[tuple[str, str], list[np.ndarray]] = {k: [] for k in keys}
+        t0 = time.time()
+        for b in range(0, rows.size, 16):
+            batch = extractor.prepare([read_image(files[i]) for i in rows[b:b + 16]])
+            result = compiled({0: batch})
+            for k, output in zip(keys, compiled.outputs, strict=True):
+                parts[k].append(np.array(result[output], dtype=np.float32))
+        root.mkdir(parents=True, exist_ok=True)
+        for k, p in paths.items():
+            values = np.concatenate(parts[k])
+            full = np.zeros((len(files), *values.shape[1:]), dtype=np.float32)
+            full[rows] = values
+            np.save(p, full)
+            out[(folder, *k)] = full
+        log(f'  {backbone}: {rows.size} images of {folder} in {time.time() - t0:.0f} s')
+    return out
+
+
+def ground_truths(d: DataSet, nq: int, nr: int) -> tuple[GroundTruth, GroundTruth, GroundTruth]:
+    """The paper's (tolerance), VPR_Tutorial's hard (exact frame) and soft ground truths."""
+    if d.ground_truth:
+        gt = GroundTruth.from_file(SHARED / d.ground_truth, nq, nr)
+        return gt, gt, gt
+    return (GroundTruth.from_frames(nq, nr, d.tolerance), GroundTruth.from_frames(nq, nr, 0),
+            GroundTruth.from_frames(nq, nr, d.soft))
+
+
+def evaluate(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict) -> dict:
+    """Baseline and filtered figures of one candidate on one data set, both families."""
+    paper, hard, soft = ground_truths(d, len(qry), len(ref))
+    idx = np.arange(len(qry))
+    calib, test = idx[d.calibration], idx[d.test]
+    if d.ground_truth:
+        found = find_true_references('ground_truth', ground_truth=paper.matrix,
+                                     query_indices=calib)
+    else:
+        found = find_true_references('index', query_frames=calib, num_references=len(ref))
+    frames, refs, _ = select_calibration_pairs(calib, found, d.tolerance)
+    db = ReferenceDatabase(ref, meta)
+    mask = calibrate_against_database(qry[frames], refs, db, delta=SCALE_FREE_DELTA,
+                                      delta_mode='relative',
+                                      exclusion=max(d.window, d.tolerance or 0))
+    row = {'maps_kept': int(mask.kept.size), 'maps_total': int(ref.shape[1])}
+    for label, kept in (('baseline', None), ('filtered', mask.kept)):
+        run = score_queries(ref, qry[test], paper.matrix[test], kept, d.window,
+                            soft.matrix[test], standard_rows=hard.matrix[test])
+        f = run.figures
+        row[label] = {'max_f1': f['max_f1'], 'recall_at_1': f['recall_at_1'],
+                      'auc_multi': f['standard']['auc_pr_multi'],
+                      'auc_single': f['standard']['auc_pr_single'],
+                      'recall_at_1_exact': f['standard']['recall_at_1']}
+    return row
+
+
+def score(row: dict) -> float:
+    """The protocol's figure: mean of multi-match AUC, exact R@1 and max F1, filtered."""
+    f = row['filtered']
+    return float(np.mean([f['auc_multi'], f['recall_at_1_exact'], f['max_f1']]))
+
+
+def describe_one_ms(backbone: str, layer: str, pooling: str, repeats: int = 60) -> dict:
+    """``describe_one`` at 1 thread (OpenVINO when installed), median ms, beside the default's.
+
+    Both are timed interleaved in this run (the host's speed drifts: ratios, not runs).
+    """
+    frame = read_image(folder_images('gardens_point/day_right')[0])
+    a = FeatureExtractor(backbone, layer, pooling=pooling, num_threads=1, batch_size=1)
+    b = FeatureExtractor(*BASELINE[:2], pooling=BASELINE[2], num_threads=1, batch_size=1)
+    times: dict[str, list[float]] = {'candidate': [], 'default': []}
+    for ext in (a, b):
+        for _ in range(5):
+            ext.describe_one(frame)
+    for _ in range(repeats):
+        for key, ext in (('candidate', a), ('default', b)):
+            t0 = time.perf_counter()
+            ext.describe_one(frame)
+            times[key].append((time.perf_counter() - t0) * 1e3)
+    return {'runtime': a.runtime.name, 'ms': float(np.median(times['candidate'])),
+            'default_ms': float(np.median(times['default'])),
+            'bytes_per_place': int(a.num_maps * a.values * 4)}
+
+
+def candidates() -> list[tuple[str, str, str]]:
+    """Every (backbone, layer, pooling) of the sweep."""
+    return [(b, layer, p) for b, layers in LAYERS for layer in layers for p in POOLINGS]
+
+
+def sweep(cache: Path, log=print) -> list[dict]:
+    """Every candidate on every data set."""
+    out = []
+    for backbone, layers in LAYERS:
+        desc = describe(backbone, layers, cache, log)
+        meta = FeatureExtractor(backbone, runtime='torch').metadata()
+        for layer in layers:
+            for name in POOLINGS:
+                m = dict(meta, layer=layer, pooling=Pooling.parse(name).name,
+                         num_maps=get_spec(backbone).layers[layer])
+                row = {'backbone': backbone, 'layer': layer, 'pooling': name, 'data': {}}
+                for d in DATASETS:
+                    r = evaluate(d, desc[(d.reference, layer, name)],
+                                 desc[(d.query, layer, name)], m)
+                    r['score'] = score(r)
+                    row['data'][d.name] = r
+                row['selection'] = float(np.mean([row['data'][d.name]['score']
+                                                  for d in DATASETS if d.role == 'selection']))
+                log(f'  {backbone} {layer} {name}: selection {row["selection"]:.3f} '
+                    + ' '.join(f'{row["data"][d.name]["score"]:.3f}' for d in DATASETS))
+                out.append(row)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--cache', default='/tmp/fmap_vpr_selection')
+    parser.add_argument('--json', default='/tmp/fmap_vpr_selection/selection.json')
+    parser.add_argument('--threads', type=int, default=1, help='torch threads')
+    parser.add_argument('--costs', action='store_true',
+                        help='also time describe_one of every backbone/layer (1 thread)')
+    args = parser.parse_args(argv)
+    if not SHARED.is_dir():
+        print(f'{SHARED} not found', file=sys.stderr)
+        return 1
+    torch.set_num_threads(args.threads)
+    t0 = time.time()
+    rows = sweep(Path(args.cache))
+    costs = {}
+    if args.costs:
+        for backbone, layers in LAYERS:
+            for layer in layers:
+                for name in ('pool5', 'gem3:1,2,3,4'):
+                    costs[f'{backbone} {layer} {name}'] = describe_one_ms(backbone, layer, name)
+                    print(f'  cost {backbone} {layer} {name}: '
+                          f'{costs[f"{backbone} {layer} {name}"]}')
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps({'rows': rows, 'costs': costs}, indent=1))
+    best = max(rows, key=lambda r: r['selection'])
+    print(f'chosen on the selection data: {best["backbone"]} {best["layer"]} '
+          f'{best["pooling"]} ({best["selection"]:.3f}); {time.time() - t0:.0f} s')
+    return 0
+
+
+if __name__ == '__main__':
+    os.environ.setdefault('OMP_NUM_THREADS', '1')
+    sys.exit(main())

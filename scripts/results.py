@@ -95,6 +95,8 @@ SEQUENCES = {'seq10': SequenceParams(length=10, contrast_window=0),
 AUTO_ALIASES = ('conv1', 'conv2', 'conv3', 'conv4', 'conv5')
 #: Filter Early, Match Late layers (aliases): filter, extraction.
 FEML_ALIASES = ('conv2', 'conv4')
+#: The section scripts/selection.py writes (the default's selection): kept when regenerating.
+SELECTION_BEGIN, SELECTION_END = '<!-- selection: scripts/selection.py -->', '<!-- /selection -->'
 PAPER_FIGURES = (
     ('Oxford RobotCar night vs day', 'HybridNet', 'conv3', 0.56, 0.81, '199/384 (St Lucia)'),
     ('Oxford RobotCar night vs day', 'AlexNet (BVLC)', 'conv2', 0.41, 0.69, '62/256'),
@@ -684,6 +686,15 @@ def _pairing_lines(plt, name: str, p: Pairing, rows: list[dict], chosen: tuple[s
     return [*lines, '']
 
 
+def _selection_lines(path: Path) -> list[str]:
+    """The section scripts/selection.py wrote into ``path`` earlier, if any (kept as is)."""
+    text = path.read_text() if path.is_file() else ''
+    if SELECTION_BEGIN not in text or SELECTION_END not in text:
+        return []
+    block = text.split(SELECTION_BEGIN, 1)[1].split(SELECTION_END, 1)[0]
+    return [SELECTION_BEGIN + block + SELECTION_END, '']
+
+
 def write_report(rows: list[dict], ranked: list[dict], default: dict, resize: list[dict],
                  out: Path, beyond: dict | None = None) -> None:
     """docs/results.md, the figures and results.json."""
@@ -694,7 +705,8 @@ def write_report(rows: list[dict], ranked: list[dict], default: dict, resize: li
     fig_dir = out / 'results'
     fig_dir.mkdir(parents=True, exist_ok=True)
     chosen = (default['backbone'], default['layer'])
-    lines = [*_intro_lines(), *_default_lines(ranked, default), *_resize_lines(resize),
+    lines = [*_intro_lines(), *_selection_lines(out / 'results.md'),
+             *_default_lines(ranked, default), *_resize_lines(resize),
              *_paper_lines(rows, chosen)]
     for name, p in PAIRINGS.items():
         lines += _pairing_lines(plt, name, p, rows, chosen, fig_dir)

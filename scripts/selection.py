@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -38,7 +37,13 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from results import SCALE_FREE_DELTA, SHARED, folder_images  # noqa: E402
+from results import (  # noqa: E402
+    SCALE_FREE_DELTA,
+    SHARED,
+    folder_images,
+)
+from results import SELECTION_BEGIN as BEGIN
+from results import SELECTION_END as END
 
 from fmap_vpr.backbones import get_spec  # noqa: E402
 from fmap_vpr.database import ReferenceDatabase  # noqa: E402
@@ -48,6 +53,7 @@ from fmap_vpr.groundtruth import GroundTruth  # noqa: E402
 from fmap_vpr.images import read_image  # noqa: E402
 from fmap_vpr.pipeline import calibrate_against_database  # noqa: E402
 from fmap_vpr.pooling import Pooling, pool_tensor  # noqa: E402
+from fmap_vpr.sequence import SequenceParams  # noqa: E402
 from fmap_vpr.triplets import find_true_references  # noqa: E402
 
 
@@ -89,6 +95,8 @@ LAYERS = (
 POOLINGS = ('pool5', 'max:1,2,3,4', 'gem3:1,2,3,4', 'gem3:4')
 BASELINE = ('efficientnet_lite0', '_blocks.9._act1', 'pool5')  # the default before
 COST_LIMIT_MS = 15.0
+#: Sequence matching of the before/after table: as docs/results.md's "seq10".
+SEQ10 = SequenceParams(length=10, contrast_window=0)
 
 
 def needed_rows(folder: str, count: int) -> np.ndarray:
@@ -185,8 +193,12 @@ def ground_truths(d: DataSet, nq: int, nr: int) -> tuple[GroundTruth, GroundTrut
             GroundTruth.from_frames(nq, nr, d.soft))
 
 
-def evaluate(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict) -> dict:
-    """Baseline and filtered figures of one candidate on one data set, both families."""
+def evaluate(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict,
+             sequence: SequenceParams | None = None) -> dict:
+    """Baseline and filtered figures of one candidate on one data set, both families.
+
+    With ``sequence`` the test frames are also matched as one sequence (``*_seq``).
+    """
     paper, hard, soft = ground_truths(d, len(qry), len(ref))
     idx = np.arange(len(qry))
     calib, test = idx[d.calibration], idx[d.test]
@@ -204,12 +216,20 @@ def evaluate(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict) -> dict:
     for label, kept in (('baseline', None), ('filtered', mask.kept)):
         run = score_queries(ref, qry[test], paper.matrix[test], kept, d.window,
                             soft.matrix[test], standard_rows=hard.matrix[test])
-        f = run.figures
-        row[label] = {'max_f1': f['max_f1'], 'recall_at_1': f['recall_at_1'],
-                      'auc_multi': f['standard']['auc_pr_multi'],
-                      'auc_single': f['standard']['auc_pr_single'],
-                      'recall_at_1_exact': f['standard']['recall_at_1']}
+        row[label] = _figures(run.figures)
+        if sequence is not None:
+            seq = score_queries(ref, qry[test], paper.matrix[test], kept, d.window,
+                                soft.matrix[test], sequence, test,
+                                standard_rows=hard.matrix[test])
+            row[f'{label}_seq'] = _figures(seq.figures)
     return row
+
+
+def _figures(f: dict) -> dict:
+    return {'max_f1': f['max_f1'], 'recall_at_1': f['recall_at_1'],
+            'auc_multi': f['standard']['auc_pr_multi'],
+            'auc_single': f['standard']['auc_pr_single'],
+            'recall_at_1_exact': f['standard']['recall_at_1']}
 
 
 def score(row: dict) -> float:
@@ -240,11 +260,6 @@ def describe_one_ms(backbone: str, layer: str, pooling: str, repeats: int = 60) 
             'bytes_per_place': int(a.num_maps * a.values * 4)}
 
 
-def candidates() -> list[tuple[str, str, str]]:
-    """Every (backbone, layer, pooling) of the sweep."""
-    return [(b, layer, p) for b, layers in LAYERS for layer in layers for p in POOLINGS]
-
-
 def sweep(cache: Path, log=print) -> list[dict]:
     """Every candidate on every data set."""
     out = []
@@ -269,37 +284,165 @@ def sweep(cache: Path, log=print) -> list[dict]:
     return out
 
 
+def choose(rows: list[dict], costs: dict) -> dict:
+    """The best selection score among the candidates whose cost is within the limit."""
+    ok = [r for r in rows if costs.get(_cost_key(r), {}).get('ms', 0.0) < COST_LIMIT_MS]
+    return max(ok, key=lambda r: r['selection'])
+
+
+def _cost_key(row: dict) -> str:
+    # describe_one is timed per backbone and layer with the dearest pooling (GeM pyramid)
+    return f'{row["backbone"]} {row["layer"]}'
+
+
+def measure_costs(rows: list[dict], log=print) -> dict:
+    """``describe_one`` of every candidate backbone/layer (GeM 1+2x2+3x3+4x4), 1 thread."""
+    costs = {}
+    for key in dict.fromkeys(_cost_key(r) for r in rows):
+        backbone, layer = key.split()
+        costs[key] = describe_one_ms(backbone, layer, 'gem3:1,2,3,4')
+        log(f'  cost {key}: {costs[key]}')
+    return costs
+
+
+def before_after(chosen: dict, cache: Path, log=print) -> dict:
+    """The earlier default and the chosen one on every data set, single frame and seq10."""
+    out = {}
+    for label, (backbone, layer, name) in (('before', BASELINE),
+                                           ('after', (chosen['backbone'], chosen['layer'],
+                                                      chosen['pooling']))):
+        layers = next(ls for b, ls in LAYERS if b == backbone)
+        desc = describe(backbone, layers, cache, log)
+        meta = dict(FeatureExtractor(backbone, runtime='torch').metadata(), layer=layer,
+                    pooling=Pooling.parse(name).name, num_maps=get_spec(backbone).layers[layer])
+        out[label] = {d.name: evaluate(d, desc[(d.reference, layer, name)],
+                                       desc[(d.query, layer, name)], meta, SEQ10)
+                      for d in DATASETS}
+    return out
+
+
+def _f(x: float) -> str:
+    return f'{x:.3f}'
+
+
+def _name(row: dict) -> str:
+    return f'{row["backbone"]} `{row["layer"]}` {row["pooling"]}'
+
+
+def report_lines(data: dict) -> list[str]:
+    """The docs/results.md section: protocol, candidate table, choice, before/after."""
+    rows, costs, chosen = data['rows'], data['costs'], data['chosen']
+    sel = [d for d in DATASETS if d.role == 'selection']
+    held = [d for d in DATASETS if d.role == 'held-back']
+    doc = (__doc__ or '').split('The protocol')[1].split('Descriptors are cached')[0]
+    lines = [BEGIN, '## Choosing the default on selection data, reporting on held-back data',
+             '', 'Regenerate with `python scripts/selection.py --sweep --costs --write '
+             'docs/results.md` (about an hour on this 2-core machine; descriptors cached in '
+             '/tmp). The protocol' + doc.rstrip(), '',
+             '### Candidates (backbone x layer x pooling)', '',
+             'Score per data set = mean of multi-match AUC-PR (exact frame, soft), R@1 of the '
+             'exact frame and the paper\'s max F1, filtered (scale-free rule). Sorted by the '
+             'selection score; the held-back columns were not used to choose. Cost = '
+             '`describe_one` of a 960x540 frame at 1 thread (OpenVINO, GeM pyramid, median of '
+             '60, interleaved with the earlier default in the same run); bytes = one place in '
+             'the database (C x V float32).', '',
+             '| rank | backbone | layer | pooling | V | selection | '
+             + ' | '.join(d.name for d in sel) + ' | held-back: '
+             + ' | '.join(d.name for d in held) + ' | ms (default ms) | KB/place |',
+             '|---' * (7 + len(sel) + len(held)) + '|']
+    for rank, r in enumerate(sorted(rows, key=lambda r: -r['selection']), start=1):
+        c = costs.get(_cost_key(r), {})
+        mark = ' **(chosen)**' if _name(r) == _name(chosen) else ''
+        mark += ' (earlier default)' if (r['backbone'], r['layer'], r['pooling']) == BASELINE \
+            else ''
+        v = Pooling.parse(r['pooling']).values
+        kb = get_spec(r['backbone']).layers[r['layer']] * v * 4 / 1024
+        cost = f'{c["ms"]:.1f} ({c["default_ms"]:.1f})' if c else 'n/a'
+        lines.append(f'| {rank} | {r["backbone"]} | `{r["layer"]}` | {r["pooling"]}{mark} | '
+                     f'{v} | {_f(r["selection"])} | '
+                     + ' | '.join(_f(r['data'][d.name]['score']) for d in sel) + ' | '
+                     + ' | '.join(_f(r['data'][d.name]['score']) for d in held)
+                     + f' | {cost} | {kb:.0f} |')
+    lines += ['', f'**Chosen on the selection data: {_name(chosen)}** (selection score '
+              f'{_f(chosen["selection"])}).', '']
+    lines += ['### Before and after on every shared pairing', '',
+              f'Before: {BASELINE[0]} `{BASELINE[1]}` {BASELINE[2]}; after: {_name(chosen)}. '
+              'Each cell: all maps / filtered (scale-free rule). Paper family: max F1 and R@1 '
+              'within the pairing\'s tolerance (2 frames, 10 on Nordland, the corridor\'s '
+              'file); VPR_Tutorial family: multi-match AUC-PR (hard = exact frame, soft +-8, '
+              '+-10 on Nordland) and R@1 of the exact frame. seq10 = 10-frame sequences '
+              '(velocities 0.8..1.2, no contrast normalisation), filtered.', '',
+              '| data set | role | | paper max F1 | paper R@1 | std AUC multi | std R@1 exact '
+              '| seq10 std AUC multi | seq10 std R@1 exact |', '|---' * 9 + '|']
+    for d in DATASETS:
+        for label in ('before', 'after'):
+            e = data['before_after'][label][d.name]
+            b, f, q = e['baseline'], e['filtered'], e['filtered_seq']
+            lines.append(
+                f'| {d.name} | {d.role} | {label} | {_f(b["max_f1"])} / {_f(f["max_f1"])} | '
+                f'{_f(b["recall_at_1"])} / {_f(f["recall_at_1"])} | '
+                f'{_f(b["auc_multi"])} / {_f(f["auc_multi"])} | '
+                f'{_f(b["recall_at_1_exact"])} / {_f(f["recall_at_1_exact"])} | '
+                f'{_f(q["auc_multi"])} | {_f(q["recall_at_1_exact"])} |')
+    gp = data['before_after']['after']['gardens_point day_right->night_right']
+    lines += ['', 'Targets on Gardens Point day_right -> night_right (held back), single frame, '
+              f'filtered: AUC >= 0.74 (reached: {_f(gp["filtered"]["auc_multi"])}), R@1 of the '
+              f'exact frame >= 0.85 (reached: {_f(gp["filtered"]["recall_at_1_exact"])}); '
+              'HDC-DELF in VPR_Tutorial\'s README: AUC 0.74, R@1 0.85. With 10-frame '
+              f'sequences: AUC {_f(gp["filtered_seq"]["auc_multi"])}, R@1 '
+              f'{_f(gp["filtered_seq"]["recall_at_1_exact"])}.', '', END]
+    return lines
+
+
+def write_section(path: Path, lines: list[str]) -> None:
+    """Put the section into ``path`` (replacing an earlier one, else after the intro)."""
+    text = path.read_text()
+    block = '\n'.join(lines)
+    if BEGIN in text:
+        head, rest = text.split(BEGIN, 1)
+        text = head + block + rest.split(END, 1)[1]
+    else:
+        marker = '\n## '
+        at = text.index(marker)
+        text = text[:at + 1] + block + '\n' + text[at:]
+    path.write_text(text)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--cache', default='/tmp/fmap_vpr_selection')
     parser.add_argument('--json', default='/tmp/fmap_vpr_selection/selection.json')
-    parser.add_argument('--threads', type=int, default=1, help='torch threads')
+    parser.add_argument('--threads', type=int, default=1, help='torch/OpenVINO threads')
+    parser.add_argument('--sweep', action='store_true', help='describe and score candidates')
     parser.add_argument('--costs', action='store_true',
-                        help='also time describe_one of every backbone/layer (1 thread)')
+                        help='time describe_one of every backbone/layer (1 thread)')
+    parser.add_argument('--write', default=None, metavar='RESULTS_MD',
+                        help='choose, score the before/after and write the section')
     args = parser.parse_args(argv)
     if not SHARED.is_dir():
         print(f'{SHARED} not found', file=sys.stderr)
         return 1
     torch.set_num_threads(args.threads)
     t0 = time.time()
-    rows = sweep(Path(args.cache))
-    costs = {}
+    path = Path(args.json)
+    data = json.loads(path.read_text()) if path.is_file() else {'rows': [], 'costs': {}}
+    if args.sweep:
+        data['rows'] = sweep(Path(args.cache))
     if args.costs:
-        for backbone, layers in LAYERS:
-            for layer in layers:
-                for name in ('pool5', 'gem3:1,2,3,4'):
-                    costs[f'{backbone} {layer} {name}'] = describe_one_ms(backbone, layer, name)
-                    print(f'  cost {backbone} {layer} {name}: '
-                          f'{costs[f"{backbone} {layer} {name}"]}')
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({'rows': rows, 'costs': costs}, indent=1))
-    best = max(rows, key=lambda r: r['selection'])
-    print(f'chosen on the selection data: {best["backbone"]} {best["layer"]} '
-          f'{best["pooling"]} ({best["selection"]:.3f}); {time.time() - t0:.0f} s')
+        data['costs'] = measure_costs(data['rows'])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=1))
+    if args.write:
+        data['chosen'] = choose(data['rows'], data['costs'])
+        data['before_after'] = before_after(data['chosen'], Path(args.cache))
+        path.write_text(json.dumps(data, indent=1))
+        write_section(Path(args.write), report_lines(data))
+        print(f'chosen on the selection data: {_name(data["chosen"])} '
+              f'({data["chosen"]["selection"]:.3f}); wrote {args.write}')
+    print(f'{time.time() - t0:.0f} s')
     return 0
 
 
 if __name__ == '__main__':
-    os.environ.setdefault('OMP_NUM_THREADS', '1')
     sys.exit(main())

@@ -90,11 +90,15 @@ DATASETS = (
 LAYERS = (
     ('efficientnet_lite0', ('_blocks.9._act1', '_blocks.10._act1', '_blocks.11._act0')),
     ('efficientnet_lite1', ('_blocks.12._act1', '_blocks.13._act1', '_blocks.15._act0')),
-    ('efficientnet_lite2', ('_blocks.12._act1', '_blocks.13._act1', '_blocks.15._act0')),
+    # _blocks.13._act1 and _blocks.15._act0 of Lite2 are over the cost limit (1 thread:
+    # 2.15x and 2.44x the earlier default, about 15.3 and 17.4 ms): not candidates.
+    ('efficientnet_lite2', ('_blocks.12._act1',)),
 )
 POOLINGS = ('pool5', 'max:1,2,3,4', 'gem3:1,2,3,4', 'gem3:4')
 BASELINE = ('efficientnet_lite0', '_blocks.9._act1', 'pool5')  # the default before
 COST_LIMIT_MS = 15.0
+#: describe_one of the earlier default, 960x540 frame, OpenVINO, 1 thread (make bench).
+DEFAULT_DESCRIBE_ONE_MS = 7.14
 #: Sequence matching of the before/after table: as docs/results.md's "seq10".
 SEQ10 = SequenceParams(length=10, contrast_window=0)
 
@@ -260,14 +264,24 @@ def describe_one_ms(backbone: str, layer: str, pooling: str, repeats: int = 60) 
             'bytes_per_place': int(a.num_maps * a.values * 4)}
 
 
-def sweep(cache: Path, log=print) -> list[dict]:
-    """Every candidate on every data set."""
+def sweep(cache: Path, backbones: list[str] | None = None, log=print) -> list[dict]:
+    """Every candidate on every data set (each row cached as JSON beside the descriptors)."""
     out = []
     for backbone, layers in LAYERS:
+        if backbones and backbone not in backbones:
+            continue
+        files = {(layer, name): cache / 'rows' / f'{backbone}@{layer}@{name.replace(":", "_")}'
+                 '.json' for layer in layers for name in POOLINGS}
+        if all(f.is_file() for f in files.values()):
+            out += [json.loads(f.read_text()) for f in files.values()]
+            continue
         desc = describe(backbone, layers, cache, log)
         meta = FeatureExtractor(backbone, runtime='torch').metadata()
         for layer in layers:
             for name in POOLINGS:
+                if files[(layer, name)].is_file():
+                    out.append(json.loads(files[(layer, name)].read_text()))
+                    continue
                 m = dict(meta, layer=layer, pooling=Pooling.parse(name).name,
                          num_maps=get_spec(backbone).layers[layer])
                 row = {'backbone': backbone, 'layer': layer, 'pooling': name, 'data': {}}
@@ -280,13 +294,25 @@ def sweep(cache: Path, log=print) -> list[dict]:
                                                   for d in DATASETS if d.role == 'selection']))
                 log(f'  {backbone} {layer} {name}: selection {row["selection"]:.3f} '
                     + ' '.join(f'{row["data"][d.name]["score"]:.3f}' for d in DATASETS))
+                files[(layer, name)].parent.mkdir(parents=True, exist_ok=True)
+                files[(layer, name)].write_text(json.dumps(row))
                 out.append(row)
     return out
 
 
+def estimated_ms(cost: dict) -> float:
+    """The candidate's ``describe_one`` on a quiet host: its ratio to the earlier default
+    (timed interleaved) times that default's ``make bench`` figure (docs/benchmarks.md).
+
+    Two cores shared by several users make absolute timings swing several-fold; the ratio
+    of two extractors timed in turn holds.
+    """
+    return cost['ms'] / cost['default_ms'] * DEFAULT_DESCRIBE_ONE_MS
+
+
 def choose(rows: list[dict], costs: dict) -> dict:
     """The best selection score among the candidates whose cost is within the limit."""
-    ok = [r for r in rows if costs.get(_cost_key(r), {}).get('ms', 0.0) < COST_LIMIT_MS]
+    ok = [r for r in rows if estimated_ms(costs[_cost_key(r)]) < COST_LIMIT_MS]
     return max(ok, key=lambda r: r['selection'])
 
 
@@ -295,13 +321,14 @@ def _cost_key(row: dict) -> str:
     return f'{row["backbone"]} {row["layer"]}'
 
 
-def measure_costs(rows: list[dict], log=print) -> dict:
+def measure_costs(log=print) -> dict:
     """``describe_one`` of every candidate backbone/layer (GeM 1+2x2+3x3+4x4), 1 thread."""
     costs = {}
-    for key in dict.fromkeys(_cost_key(r) for r in rows):
-        backbone, layer = key.split()
-        costs[key] = describe_one_ms(backbone, layer, 'gem3:1,2,3,4')
-        log(f'  cost {key}: {costs[key]}')
+    for backbone, layers in LAYERS:
+        for layer in layers:
+            key = f'{backbone} {layer}'
+            costs[key] = describe_one_ms(backbone, layer, 'gem3:1,2,3,4')
+            log(f'  cost {key}: {costs[key]}')
     return costs
 
 
@@ -344,11 +371,14 @@ def report_lines(data: dict) -> list[str]:
              'exact frame and the paper\'s max F1, filtered (scale-free rule). Sorted by the '
              'selection score; the held-back columns were not used to choose. Cost = '
              '`describe_one` of a 960x540 frame at 1 thread (OpenVINO, GeM pyramid, median of '
-             '60, interleaved with the earlier default in the same run); bytes = one place in '
-             'the database (C x V float32).', '',
+             '60, timed in turn with the earlier default in the same run): its ratio to the '
+             f'earlier default x that default\'s {DEFAULT_DESCRIBE_ONE_MS} ms of `make bench` '
+             '(the shared host\'s absolute timings swing several-fold; the raw medians are in '
+             'brackets, candidate / earlier default); KB = one place in the database (C x V '
+             'float32).', '',
              '| rank | backbone | layer | pooling | V | selection | '
              + ' | '.join(d.name for d in sel) + ' | held-back: '
-             + ' | '.join(d.name for d in held) + ' | ms (default ms) | KB/place |',
+             + ' | '.join(d.name for d in held) + ' | est. ms (raw) | KB/place |',
              '|---' * (7 + len(sel) + len(held)) + '|']
     for rank, r in enumerate(sorted(rows, key=lambda r: -r['selection']), start=1):
         c = costs.get(_cost_key(r), {})
@@ -357,7 +387,8 @@ def report_lines(data: dict) -> list[str]:
             else ''
         v = Pooling.parse(r['pooling']).values
         kb = get_spec(r['backbone']).layers[r['layer']] * v * 4 / 1024
-        cost = f'{c["ms"]:.1f} ({c["default_ms"]:.1f})' if c else 'n/a'
+        cost = (f'{estimated_ms(c):.1f} ({c["ms"]:.0f} / {c["default_ms"]:.0f})' if c
+                else 'n/a')
         lines.append(f'| {rank} | {r["backbone"]} | `{r["layer"]}` | {r["pooling"]}{mark} | '
                      f'{v} | {_f(r["selection"])} | '
                      + ' | '.join(_f(r['data'][d.name]['score']) for d in sel) + ' | '
@@ -415,6 +446,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--json', default='/tmp/fmap_vpr_selection/selection.json')
     parser.add_argument('--threads', type=int, default=1, help='torch/OpenVINO threads')
     parser.add_argument('--sweep', action='store_true', help='describe and score candidates')
+    parser.add_argument('--backbones', nargs='*', default=None,
+                        help='sweep only these backbones (the others from the row cache)')
     parser.add_argument('--costs', action='store_true',
                         help='time describe_one of every backbone/layer (1 thread)')
     parser.add_argument('--write', default=None, metavar='RESULTS_MD',
@@ -428,11 +461,15 @@ def main(argv: list[str] | None = None) -> int:
     path = Path(args.json)
     data = json.loads(path.read_text()) if path.is_file() else {'rows': [], 'costs': {}}
     if args.sweep:
-        data['rows'] = sweep(Path(args.cache))
+        data['rows'] = sweep(Path(args.cache), args.backbones)
+    costs_path = path.with_name('costs.json')  # apart: a sweep and the timing may overlap
     if args.costs:
-        data['costs'] = measure_costs(data['rows'])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=1))
+        costs_path.write_text(json.dumps(measure_costs(), indent=1))
+    if costs_path.is_file():
+        data['costs'] = json.loads(costs_path.read_text())
+    if args.sweep:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(data, indent=1))
     if args.write:
         data['chosen'] = choose(data['rows'], data['costs'])
         data['before_after'] = before_after(data['chosen'], Path(args.cache))

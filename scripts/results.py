@@ -559,13 +559,16 @@ def _intro_lines() -> list[str]:
 def _default_lines(ranked: list[dict], default: dict) -> list[str]:
     """The protocol of the default choice and the top of the ranking."""
     chosen = (default['backbone'], default['layer'])
-    lines = ['## The default backbone and layer', '',
-             'Protocol: for every layer `fmap-vpr layers` lists, of both backbones, on all '
+    lines = ['## Every layer on the four pairings (the earlier choice of the default)', '',
+             'This ranking chose on the same pairings it reports, and its score includes the '
+             'single-match AUC that soft ground truth inflates: it is kept as a sweep of the '
+             'layers, not as a protocol (the default is chosen on selection data, section '
+             'above). For every layer `fmap-vpr layers` lists, of both backbones, on all '
              'four pairings, the mean of six figures in [0, 1]: paper max F1, standard '
              'single-match AUC-PR and standard R@1, each for the baseline and for the '
              'filtered descriptor (scale-free rule). The layers are ranked by the mean over '
-             'the four pairings; the default is the best one, or an earlier (cheaper) layer '
-             'of the same backbone within 0.01 of it.', '',
+             'the four pairings; the top one (or an earlier layer of the same backbone '
+             'within 0.01 of it) is shown as the default.', '',
              f'**Default: {default["backbone"]} `{default["layer"]}` '
              f'({default["maps"]} maps), score {default["score"]:.3f}.**', '',
              '| rank | backbone | layer | maps | score | ' + ' | '.join(PAIRINGS) + ' |',

@@ -394,6 +394,9 @@ def report_lines(data: dict) -> list[str]:
                      + ' | '.join(_f(r['data'][d.name]['score']) for d in sel) + ' | '
                      + ' | '.join(_f(r['data'][d.name]['score']) for d in held)
                      + f' | {cost} | {kb:.0f} |')
+    lines += ['', 'Not candidates (over the cost limit, timed before any Lite2 accuracy was computed): '
+              'efficientnet_lite2 `_blocks.13._act1` (2.15x the earlier default, about 15.3 ms) '
+              'and `_blocks.15._act0` (2.44x, about 17.4 ms).']
     lines += ['', f'**Chosen on the selection data: {_name(chosen)}** (selection score '
               f'{_f(chosen["selection"])}).', '']
     lines += ['### Before and after on every shared pairing', '',
@@ -415,6 +418,21 @@ def report_lines(data: dict) -> list[str]:
                 f'{_f(b["auc_multi"])} / {_f(f["auc_multi"])} | '
                 f'{_f(b["recall_at_1_exact"])} / {_f(f["recall_at_1_exact"])} | '
                 f'{_f(q["auc_multi"])} | {_f(q["recall_at_1_exact"])} |')
+    worse = [f'{d.name}: {label} {_f(before[key])} -> {_f(after[key])}'
+             for d in DATASETS
+             for before, after in [(data['before_after']['before'][d.name]['filtered'],
+                                    data['before_after']['after'][d.name]['filtered'])]
+             for key, label in (('max_f1', 'paper max F1'), ('recall_at_1', 'paper R@1'),
+                                ('recall_at_1_exact', 'R@1 of the exact frame'))
+             if after[key] < before[key] - 1e-9]
+    lines += ['', 'Filtered figures where the chosen candidate is below the earlier default: '
+              + ('; '.join(worse) if worse else 'none') + '.']
+    if worse:
+        lines += ['', 'The default must leave no shared pairing worse than the earlier one on '
+                  'the paper\'s max F1 and on R@1: the chosen candidate does not, so the shipped '
+                  f'default stays {BASELINE[0]} `{BASELINE[1]}` {BASELINE[2]}; the chosen one '
+                  f'is an option (`--backbone {chosen["backbone"]} --layer {chosen["layer"]} '
+                  f'--pooling {chosen["pooling"]}`).']
     gp = data['before_after']['after']['gardens_point day_right->night_right']
     lines += ['', 'Targets on Gardens Point day_right -> night_right (held back), single frame, '
               f'filtered: AUC >= 0.74 (reached: {_f(gp["filtered"]["auc_multi"])}), R@1 of the '
@@ -471,8 +489,10 @@ def main(argv: list[str] | None = None) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(data, indent=1))
     if args.write:
-        data['chosen'] = choose(data['rows'], data['costs'])
-        data['before_after'] = before_after(data['chosen'], Path(args.cache))
+        chosen = choose(data['rows'], data['costs'])
+        if data.get('chosen') != chosen or 'before_after' not in data:
+            data['before_after'] = before_after(chosen, Path(args.cache))
+        data['chosen'] = chosen
         path.write_text(json.dumps(data, indent=1))
         write_section(Path(args.write), report_lines(data))
         print(f'chosen on the selection data: {_name(data["chosen"])} '

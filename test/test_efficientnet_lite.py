@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 from skimage import data
+from test_backbones import CAT, COFFEE, few_threads  # noqa: F401 (the module's fixture)
 
 from fmap_vpr.backbones import get_spec, load_backbone, locate_weights
 from fmap_vpr.backbones.efficientnet_lite import round_filters
@@ -13,16 +14,6 @@ from fmap_vpr.images import list_images, read_image
 from fmap_vpr.pooling import pool
 
 LITES = ('efficientnet_lite1', 'efficientnet_lite2')
-CAT = {281, 282, 285}  # tabby, tiger cat, Egyptian cat
-COFFEE = {967, 968, 504}  # espresso, cup, coffee mug
-
-
-@pytest.fixture(scope='module', autouse=True)
-def few_threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope='module')

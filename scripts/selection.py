@@ -394,8 +394,8 @@ def report_lines(data: dict) -> list[str]:
                      + ' | '.join(_f(r['data'][d.name]['score']) for d in sel) + ' | '
                      + ' | '.join(_f(r['data'][d.name]['score']) for d in held)
                      + f' | {cost} | {kb:.0f} |')
-    lines += ['', 'Not candidates (over the cost limit, timed before any Lite2 accuracy was computed): '
-              'efficientnet_lite2 `_blocks.13._act1` (2.15x the earlier default, about 15.3 ms) '
+    lines += ['', 'Not candidates (over the cost limit, timed before any Lite2 accuracy was '
+              'computed): efficientnet_lite2 `_blocks.13._act1` (2.15x the earlier default, about 15.3 ms) '
               'and `_blocks.15._act0` (2.44x, about 17.4 ms).']
     lines += ['', f'**Chosen on the selection data: {_name(chosen)}** (selection score '
               f'{_f(chosen["selection"])}).', '']

@@ -31,6 +31,7 @@ answered frame) and memory of each node process come from ``/proc/<pid>``.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
 import os
@@ -74,7 +75,7 @@ DEFAULT_RATES = (30, 60, 90)
 PLAY_SECONDS = 10.0
 #: Frames in the query bag: 10 s at the highest rate.
 BAG_FRAMES = 900
-#: Targets of issue 10 (one node at 60 Hz; two nodes at 30 Hz).
+#: Latency targets: one node at 60 Hz, two nodes at 30 Hz.
 TARGET_HZ = 60.0
 TWO_NODES_HZ = 30.0
 TARGET_ANSWERED_PERCENT = 98.0
@@ -267,10 +268,8 @@ class Client:
         self._watching = False
 
     def _spin(self) -> None:
-        try:
+        with contextlib.suppress(ExternalShutdownException, RuntimeError):
             self.executor.spin()
-        except (ExternalShutdownException, RuntimeError):
-            pass
 
     def watch_diagnostics(self) -> None:
         """Keep the name and key/values of every ``/diagnostics`` status from now on."""

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from results import (  # noqa: E402
+from results import (
     SCALE_FREE_DELTA,
     SHARED,
     folder_images,
@@ -45,16 +45,16 @@ from results import (  # noqa: E402
 from results import SELECTION_BEGIN as BEGIN
 from results import SELECTION_END as END
 
-from fmap_vpr.backbones import get_spec  # noqa: E402
-from fmap_vpr.database import ReferenceDatabase  # noqa: E402
-from fmap_vpr.evaluation import score_queries, select_calibration_pairs  # noqa: E402
-from fmap_vpr.extractor import FeatureExtractor  # noqa: E402
-from fmap_vpr.groundtruth import GroundTruth  # noqa: E402
-from fmap_vpr.images import read_image  # noqa: E402
-from fmap_vpr.pipeline import calibrate_against_database  # noqa: E402
-from fmap_vpr.pooling import Pooling, pool_tensor  # noqa: E402
-from fmap_vpr.sequence import SequenceParams  # noqa: E402
-from fmap_vpr.triplets import find_true_references  # noqa: E402
+from fmap_vpr.backbones import get_spec
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.evaluation import score_queries, select_calibration_pairs
+from fmap_vpr.extractor import FeatureExtractor
+from fmap_vpr.groundtruth import GroundTruth
+from fmap_vpr.images import read_image
+from fmap_vpr.pipeline import calibrate_against_database
+from fmap_vpr.pooling import Pooling, pool_tensor
+from fmap_vpr.sequence import SequenceParams
+from fmap_vpr.triplets import find_true_references
 
 
 @dataclass(frozen=True)
@@ -395,8 +395,8 @@ def report_lines(data: dict) -> list[str]:
                      + ' | '.join(_f(r['data'][d.name]['score']) for d in held)
                      + f' | {cost} | {kb:.0f} |')
     lines += ['', 'Not candidates (over the cost limit, timed before any Lite2 accuracy was '
-              'computed): efficientnet_lite2 `_blocks.13._act1` (2.15x the earlier default, about 15.3 ms) '
-              'and `_blocks.15._act0` (2.44x, about 17.4 ms).']
+              'computed): efficientnet_lite2 `_blocks.13._act1` (2.15x the earlier default, '
+              'about 15.3 ms) and `_blocks.15._act0` (2.44x, about 17.4 ms).']
     lines += ['', f'**Chosen on the selection data: {_name(chosen)}** (selection score '
               f'{_f(chosen["selection"])}).', '']
     lines += ['### Before and after on every shared pairing', '',

@@ -23,6 +23,9 @@ from fmap_vpr.extractor import FeatureExtractor, layers_table
 from fmap_vpr.images import resize_image
 from fmap_vpr.pooling import pool5
 
+# Real networks on real frames, both runtimes: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 CAT = {281, 282, 285}  # tabby, tiger cat, Egyptian cat
 COFFEE = {967, 968, 504}  # espresso, cup, coffee mug
 
@@ -78,7 +81,7 @@ def test_registry_names_and_errors():
     for name in names:
         spec = get_spec(name)
         assert spec.default_layer in spec.layers
-        assert 4 <= len(spec.layers) and spec.preprocessing
+        assert len(spec.layers) >= 4 and spec.preprocessing
         assert all(target in spec.layers for target in spec.aliases.values())
     paper = {'hybridnet': [384, 384, 256, 256], 'amosnet': [384, 384, 256, 256]}
     for name, channels in paper.items():

@@ -3,6 +3,7 @@
 import json
 import os
 
+import cv2
 import numpy as np
 import pytest
 
@@ -12,6 +13,9 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.ros.experiment import ExperimentConfig, run_experiment
 from scripts.dataset_layouts import rosbag2_to_ros1
+
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
 
 CONFIG = os.path.join(os.path.dirname(__file__), '..', 'config', 'gardens_point.yaml')
 N = 70  # frames per traverse: calibration 0..19, scored 20..69
@@ -67,6 +71,11 @@ def test_replay_experiment_agrees_with_offline(gp_bags, shared_datasets, tmp_pat
             assert report[part][key] == pytest.approx(report['offline'][part][key])
     assert json.loads((out / 'experiment.json').read_text())['maps_kept'] == \
         report['maps_kept']
+    # the figures beside the PR curves: the matrices, and matches with images from the bags
+    assert set(report['figures']) == {'similarity', 'matches'}
+    for path in report['figures'].values():
+        image = cv2.imread(path)
+        assert image is not None and image.shape[0] > 300 and image.std() > 20, path
 
     # Independent path: the image files themselves through the offline CLI give the same
     # database descriptors and the same mask as the nodes fed from the bags.

@@ -11,11 +11,21 @@ import pytest
 
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.mask import FeatureMask
+from fmap_vpr.ros.dds import PROFILE_VARIABLES
 from fmap_vpr.ros.images import rgb_to_image
 from fmap_vpr.ros.launcher import NodeProcess
 from fmap_vpr.ros.startup import EXECUTORS
 
-from node_testing import executor_with, header, recognition_client, spin_until
+from node_testing import (
+    declared_parameters,
+    executor_with,
+    header,
+    recognition_client,
+    spin_until,
+)
+
+# In-process ROS graphs, node processes or real data: not in the fast tier.
+pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config'
@@ -42,9 +52,12 @@ def test_missing_database_exits_non_zero_with_clear_error(module, tmp_path):
 
 
 def test_recognition_node_ctrl_c_is_clean(small_db, tmp_path):
+    # a user's own Fast DDS transports: the node leaves them and says so
     p = NodeProcess('recognition_node', ['--params-file', str(CONFIG / 'default.yaml'),
-                                         '-p', f'reference_db:={small_db}'], cwd=tmp_path)
+                                         '-p', f'reference_db:={small_db}'], cwd=tmp_path,
+                    unset=PROFILE_VARIABLES, env={'FASTDDS_BUILTIN_TRANSPORTS': 'LARGE_DATA'})
     p.wait_for_line('ready:')
+    p.wait_for_line('FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA: Fast DDS\'s built-in transports')
     p.send_signal(signal.SIGUSR1)  # where each thread is (what a hung node is asked)
     p.wait_for_line('most recent call first')
     p.wait_for_line('in run_node')  # the main thread, spinning
@@ -79,6 +92,7 @@ def test_recognition_node_answers_frames_with_each_executor(executor, small_db, 
     assert code == 0, p.output
     assert 'Traceback' not in p.output
     assert f'spinning with the {executor} executor' in p.output
+    assert 'Fast DDS profile: the shipped shared-memory profile' in p.output
 
 
 def test_recognition_node_starts_without_torch_and_answers_alike(small_db, context, tmp_path):
@@ -164,16 +178,6 @@ def test_calibration_node_sigterm_is_clean_and_mask_file_intact(small_db, tmp_pa
     assert not [f for f in tmp_path.iterdir() if f.name.endswith('.tmp')]
 
 
-def _declared(module) -> set:
-    """Parameter names a node module declares, with those of ``declare_input_parameters``."""
-    import inspect
-    import re
-
-    from fmap_vpr.ros import parameters
-    source = inspect.getsource(module) + inspect.getsource(parameters.declare_input_parameters)
-    return set(re.findall(r"(?:declare\((?:self|node), |\bd\()'([a-z_]+)'", source))
-
-
 @pytest.mark.parametrize('config', sorted(p.name for p in CONFIG.glob('*.yaml')))
 def test_shipped_configs_load(config):
     """Each config parses with rcl's parser and sets only parameters the nodes declare."""
@@ -181,9 +185,10 @@ def test_shipped_configs_load(config):
     import yaml
     from rclpy.context import Context
 
-    from fmap_vpr.ros import calibration_node, recognition_node
-    declared = {'recognition_node': _declared(recognition_node),
-                'calibration_node': _declared(calibration_node)}
+    from fmap_vpr.ros.calibration_node import ManagedCalibrationNode
+    from fmap_vpr.ros.recognition_node import ManagedRecognitionNode
+    declared = {'recognition_node': declared_parameters(ManagedRecognitionNode),
+                'calibration_node': declared_parameters(ManagedCalibrationNode)}
     data = yaml.safe_load((CONFIG / config).read_text())
     # One wildcard section for the nodes, so that -p overrides it; the replay experiment's
     # own settings may sit beside it under a name no node has.
@@ -260,3 +265,48 @@ def test_shm_profile_carries_640x360_frames_between_processes(tmp_path):
     assert 'received 20 intact 20' in sub.output, sub.output
     for out in (sub.output, pub.output):
         assert 'XMLPARSER' not in out and 'Error' not in out, out
+
+
+def test_camera_formats_from_another_process_match_as_rgb8(gp, tmp_path, context):
+    """A user's 12-bit / YUV camera: the node process (default.yaml, ``bit_depth:=12``)
+    answers real night frames sent as nv12, i420, rgb16 and mono16 (12-bit values in the low
+    bits) with the best matches it gives them in rgb8; the query size unlike the
+    references' is warned about once."""
+    import os
+
+    from fmap_vpr.describe import database_from_images
+    from fmap_vpr.extractor import FeatureExtractor
+    from fmap_vpr.ros.place_match import decode_place_match
+
+    from node_testing import gardens_point_images
+    refs = tmp_path / 'refs'
+    refs.mkdir()
+    for i in range(30):
+        os.symlink(gp / 'day_right' / f'Image{i:03d}.jpg', refs / f'Image{i:03d}.jpg')
+    db_path = database_from_images(FeatureExtractor(), refs, progress=False).save(
+        tmp_path / 'db.npz')
+    frames = gardens_point_images(gp / 'night_right', range(0, 30, 5))
+    p = NodeProcess('recognition_node', ['--params-file', str(CONFIG / 'default.yaml'),
+                                         '-p', f'reference_db:={db_path}',
+                                         '-p', 'bit_depth:=12'], cwd=tmp_path)
+    best: dict[str, list[int]] = {}
+    try:
+        p.wait_for_line('ready:')
+        client, image_pub, _, matches = recognition_client(context)
+        with executor_with(context, client) as spinning:
+            spin_until(spinning, lambda: image_pub.get_subscription_count() > 0)
+            for encoding in ('rgb8', 'nv12', 'i420', 'rgb16', 'mono16'):
+                start = len(matches.messages)
+                for i, rgb in enumerate(frames):
+                    image_pub.publish(rgb_to_image(rgb, header(float(i)), encoding, 12))
+                    spin_until(spinning, lambda n=start + i + 1: len(matches.messages) >= n,
+                               timeout=30)
+                best[encoding] = [decode_place_match(m)[0].reference_index
+                                  for m in matches.messages[start:]]
+    finally:
+        code = p.stop()
+    assert code == 0, p.output
+    assert sum(abs(b - i) <= 2 for b, i in zip(best['rgb8'], range(0, 30, 5))) >= 3
+    for encoding, got in best.items():
+        assert got == best['rgb8'], (encoding, got, best['rgb8'])
+    assert p.output.count('query images are 640x360') == 1  # one WARN for the stream

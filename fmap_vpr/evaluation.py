@@ -78,7 +78,8 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
                   kept: ArrayLike | None, window: int,
                   soft_rows: ArrayLike | None = None, sequence: SequenceParams | None = None,
                   stamps: ArrayLike | None = None,
-                  standard_rows: ArrayLike | None = None) -> RunScores:
+                  standard_rows: ArrayLike | None = None,
+                  segments: ArrayLike | None = None) -> RunScores:
     """Match every query with maps ``kept`` and return the matches and the figures.
 
     ``gt_rows`` (M, N) is the hard ground truth of the queries, ``soft_rows`` the soft one
@@ -91,10 +92,11 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     default 0, 1, 2, ...): best, quality and top-k come from sequence matching, and the
     standard metrics use S = -(sequence scores), references x queries (higher = more
     similar; ends without a valid line get the lowest finite value). ``match_ms`` then
-    includes the single-frame similarities.
+    includes the single-frame similarities. ``segments`` labels the references' sessions
+    (the window stays within one, as in the node).
     """
     values = np.shape(ref_pooled)[-1]  # V of the pooling (5: the paper's)
-    matcher = Matcher(flatten_descriptors(ref_pooled, kept, values), window)
+    matcher = Matcher(flatten_descriptors(ref_pooled, kept, values), window, segments=segments)
     queries = flatten_descriptors(query_pooled, kept, values)
     run = None
     t0 = time.perf_counter()

@@ -38,6 +38,7 @@ from fmap_vpr.ros.match_image import MatchImagePublisher
 from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
 from fmap_vpr.ros.place_match import encode_place_match
 from fmap_vpr.ros.place_messages import candidates_pose_array, heading_of, pose_message
+from fmap_vpr.ros.prior import PriorInput, declare_prior_parameters
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
 from fmap_vpr.ros.recognizers import (
     BoundedCache,
@@ -91,6 +92,7 @@ class RecognitionLogic(NodeLogic):
     def _declare(self) -> None:
         params = self.params = NodeParameters(self)
         declare_input_parameters(params)
+        declare_prior_parameters(params)
         d = params.declare
         d('mask_file', '', 'Mask file (YAML/JSON) to start from; empty = none. Relative '
           'paths are relative to the working directory of the node process')
@@ -185,6 +187,7 @@ class RecognitionLogic(NodeLogic):
         self._camera_frame = ''
         self._last_stamp_age = float('nan')
         self._last_sequence: Any = None
+        self._prior = PriorInput(self, self.db, p.values)
         self._masks = NewestItemWorker(self._prepare_mask, 'fmap_vpr_mask',
                                        self._mask_problem)
         self._frames = NewestItemWorker(self._process_frame, 'fmap_vpr_recognition',
@@ -212,6 +215,7 @@ class RecognitionLogic(NodeLogic):
                                            self._on_image)
         self._mask_sub = self.create_subscription(UInt8MultiArray, 'feature_mask',
                                                   self._on_mask, MASK_QOS)
+        self._prior.subscribe()
         seq = self._sequence_params
         self.get_logger().info(
             f'ready: {p["image_type"]} images on {self._image_sub.topic_name}, top '
@@ -227,6 +231,8 @@ class RecognitionLogic(NodeLogic):
             if sub is not None:
                 self.destroy_subscription(sub)
         self._image_sub = self._mask_sub = None
+        if getattr(self, '_prior', None) is not None:
+            self._prior.unsubscribe()
 
     def _cleanup(self) -> None:
         """Stop the workers; destroy the timer and the publishers; free DB and networks."""
@@ -438,7 +444,7 @@ class RecognitionLogic(NodeLogic):
         if self._sizes.update(rgb.shape[1], rgb.shape[0]):  # once per new size
             self.get_logger().warning(self._sizes.warning)
         pooled = active.extractor.describe_one(rgb)
-        result = recognizer.recognise_frame(pooled, stamp)
+        result = recognizer.recognise_frame(pooled, stamp, self._prior.rows(stamp))
         if self._frames.stopping:
             return False
         self._publish(msg.header, recognizer, result)
@@ -558,7 +564,8 @@ class RecognitionLogic(NodeLogic):
                       preparing=preparing, reference_db=self.params['reference_db'],
                       database_fingerprint=self.db.fingerprint, backbone=self.db.backbone,
                       layer=active.recognizer.layer if active is not None else self.db.layer,
-                      references=len(self.db), last_error=problem, **self._sizes.values())
+                      references=len(self.db), last_error=problem, **self._sizes.values(),
+                      **self._prior.status())
         if self._sequence_params is not None:
             values.update(sequence_length=self._sequence_params.length,
                           sequence_frames_used=seq.frames_used if seq else 0,

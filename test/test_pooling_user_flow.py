@@ -8,7 +8,9 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2
+from test_mapping import _map, teach_bag  # noqa: F401 (the module's fixture)
 
+from fmap_vpr.bags.describe import describe_bag
 from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import DatabaseMismatchError, StartupError
@@ -107,3 +109,16 @@ def test_a_pooling_parameter_other_than_the_databases_fails_at_startup(built, co
     for node_class in (RecognitionNode, CalibrationNode):
         with pytest.raises(StartupError, match=message):
             node_class(context=context, parameter_overrides=params)
+
+
+
+def test_mapping_node_pools_keyframes(context, teach_bag, tmp_path):  # noqa: F811
+    """A map built on the robot with a pyramid pooling equals build-db's with it."""
+    bag, _ = teach_bag
+    _map(context, bag, tmp_path / 'live.npz', pooling=POOLING)
+    live = ReferenceDatabase.load(tmp_path / 'live.npz')
+    assert live.pooling == POOLING and len(live) >= 3
+    built = describe_bag(FeatureExtractor(TEST_BACKBONE, TEST_LAYER, pooling=POOLING), bag,
+                         progress=False)
+    rows = [int(np.flatnonzero(built.stamps == s)[0]) for s in live.stamps]
+    np.testing.assert_allclose(live.descriptors, built.descriptors[rows], rtol=1e-5, atol=1e-6)

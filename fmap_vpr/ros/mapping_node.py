@@ -80,6 +80,8 @@ class MappingLogic(NodeLogic):
           'another name is appended as a new session; empty = one unnamed session')
         d('backbone', '', f'Backbone; empty = output_db\'s, else {DEFAULT_BACKBONE}')
         d('layer', '', 'Layer (name or alias); empty = output_db\'s, else the backbone\'s')
+        d('pooling', '', 'Values per map: pool5 (the paper\'s) or a pyramid such as '
+          'max:1,2,3,4 / gem3:1,2,3,4; empty = output_db\'s, else pool5')
         d('weights', '', 'Weights file for the backbone; empty = default lookup')
         d('crop', 'int[]', '[top, bottom] px cropped before resizing; unset = output_db\'s, '
           'else none')
@@ -223,7 +225,7 @@ class MappingLogic(NodeLogic):
                 p['layer'] or meta.get('layer') or None, weights=p['weights'] or None,
                 crop=(int(crop[0]), int(crop[1])),
                 overlap=bool(meta.get('overlap', True)), batch_size=1, runtime=p['runtime'],
-                num_threads=threads)
+                num_threads=threads, pooling=p['pooling'] or meta.get('pooling') or None)
             if existing is not None:
                 existing.check_extractor(extractor.metadata())
         except FmapVprError as exc:
@@ -232,7 +234,8 @@ class MappingLogic(NodeLogic):
         extractor.describe([np.zeros((h + sum(extractor.crop), w, 3), dtype=np.uint8)])
         self.get_logger().info(
             f'describing keyframes with {extractor.backbone}/{extractor.layer} '
-            f'({extractor.num_maps} maps), crop {tuple(extractor.crop)}, runtime '
+            f'({extractor.num_maps} maps), pooling {extractor.pooling}, crop '
+            f'{tuple(extractor.crop)}, runtime '
             f'{getattr(extractor.runtime, "name", "torch")} ({threads} threads)')
         return extractor
 

@@ -79,12 +79,15 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
                   kept: ArrayLike | None, window: int,
                   soft_rows: ArrayLike | None = None, sequence: SequenceParams | None = None,
                   stamps: ArrayLike | None = None,
+                  standard_rows: ArrayLike | None = None,
                   segments: ArrayLike | None = None, index: str = 'exact') -> RunScores:
     """Match every query with maps ``kept`` and return the matches and the figures.
 
     ``gt_rows`` (M, N) is the hard ground truth of the queries, ``soft_rows`` the soft one
     (default: the hard one). The figures are the paper's protocol, plus under ``standard``
-    the field's metrics on the similarity matrix (:func:`fmap_vpr.metrics.standard_figures`).
+    the field's metrics on the similarity matrix (:func:`fmap_vpr.metrics.standard_figures`),
+    whose hard ground truth is ``standard_rows`` when given (e.g. the exact frame, as
+    VPR_Tutorial, beside a tolerance for the paper's figures; one similarity matrix).
 
     With ``sequence`` the queries are one sequence in this order, taken at ``stamps`` (M,;
     default 0, 1, 2, ...): best, quality and top-k come from sequence matching, and the
@@ -97,9 +100,10 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     approximate one the best references and qualities are the index's (single frames); the
     standard metrics and the top-k still come from the exact similarity matrix.
     """
-    matcher = Matcher(flatten_descriptors(ref_pooled, kept), window, segments=segments,
+    values = np.shape(ref_pooled)[-1]  # V of the pooling (5: the paper's)
+    matcher = Matcher(flatten_descriptors(ref_pooled, kept, values), window, segments=segments,
                       index=index)
-    queries = flatten_descriptors(query_pooled, kept)
+    queries = flatten_descriptors(query_pooled, kept, values)
     run = None
     t0 = time.perf_counter()
     if sequence is None:
@@ -125,7 +129,8 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     curve = pr_curve(quality, correct, gt_rows.any(axis=1))
     figures = summarise(quality, best, gt_rows, topk)
     soft = None if soft_rows is None else np.asarray(soft_rows, dtype=bool).T
-    figures['standard'] = standard_figures(similarity, gt_rows.T, soft)
+    hard = gt_rows if standard_rows is None else np.asarray(standard_rows, dtype=bool)
+    figures['standard'] = standard_figures(similarity, hard.T, soft)
     return RunScores(best, quality, topk, figures, curve, match_ms, run, similarity)
 
 
@@ -178,7 +183,7 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
                          index: str = 'exact') -> EvaluationResult:
     """Calibrate on ``calibration_indices`` queries, evaluate baseline vs filtered on the rest.
 
-    ``query_pooled`` (Q, C, 5); ``gt`` has shape (Q, len(db)); ``calibration_references``
+    ``query_pooled`` (Q, C, V); ``gt`` has shape (Q, len(db)); ``calibration_references``
     are the true DB rows of the calibration queries, or a
     :class:`~fmap_vpr.triplets.TrueReferences` whose pairs farther than ``pair_tolerance``
     are rejected (counted in the report). ``soft_gt`` is the soft ground truth of the
@@ -228,7 +233,7 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
     filt = score_queries(db.descriptors, query_pooled[test_indices], rows, mask.kept, window,
                          soft, index=index)
     report = _report(db, mask, base, filt, test_indices, calibration_indices, pairs, calib_ms)
-    report['index'] = resolve_kind(index, len(db), mask.kept.size * 5)
+    report['index'] = resolve_kind(index, len(db), mask.kept.size * db.values)
     result = EvaluationResult(report, mask, base, filt, test_indices)
     if sequence is not None:
         add_sequence_scores(result, db, query_pooled, db, query_pooled, mask.kept, rows,

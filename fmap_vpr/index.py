@@ -27,6 +27,7 @@ again at start-up unless the mask changed.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -379,10 +380,19 @@ def index_directory(database_path: str | os.PathLike) -> Path:
 
 
 def index_key(database_fingerprint: str, mask_fingerprint: str | None, layer: str,
-              kind: str) -> str:
-    """Return the name of a stored index: database, mask (``all``), layer and kind."""
+              kind: str, metadata: dict | None = None) -> str:
+    """Return the name of a stored index: database, mask (``all``), layer and kind.
+
+    ``metadata`` (the database's: network, weights, pooling) adds 8 hex digits of its hash:
+    the fingerprint names the reference traverse, which another network's database of the
+    same images shares.
+    """
     safe = ''.join(c if c.isalnum() or c in '-_' else '_' for c in layer)
-    return f'{database_fingerprint}-{mask_fingerprint or "all"}-{safe}-{kind}'
+    key = f'{database_fingerprint}-{mask_fingerprint or "all"}-{safe}-{kind}'
+    if metadata:
+        digest = hashlib.sha256(json.dumps(metadata, sort_keys=True, default=str).encode())
+        key += f'-{digest.hexdigest()[:8]}'
+    return key
 
 
 def save_index(folder: str | os.PathLike, key: str, rows: np.ndarray,

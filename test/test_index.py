@@ -198,7 +198,8 @@ def test_recognizer_stores_the_index_once_per_mask(tmp_path, nordland, monkeypat
     folder = tmp_path / 'db.npz.index'
     first = PlaceRecognizer(db, WINDOW, index='ivf', index_dir=folder)
     assert first.matcher.index_kind == 'ivf'
-    assert (folder / index_key(db.fingerprint, None, 'l', 'ivf') / 'meta.json').is_file()
+    key = index_key(db.fingerprint, None, 'l', 'ivf', db.metadata)
+    assert (folder / key / 'meta.json').is_file()
     built = []
     real_build = ApproximateIndex.build
     monkeypatch.setattr(ApproximateIndex, 'build', classmethod(
@@ -209,7 +210,7 @@ def test_recognizer_stores_the_index_once_per_mask(tmp_path, nordland, monkeypat
     assert again.match(q) == first.match(q)
     again.set_mask(mask)  # a new mask: a new index, stored under its fingerprint
     assert built == [1]
-    assert (folder / index_key(db.fingerprint, mask.fingerprint, 'l', 'ivf')).is_dir()
+    assert (folder / index_key(db.fingerprint, mask.fingerprint, 'l', 'ivf', db.metadata)).is_dir()
     assert (again.matcher.index_kind, len(again.matcher), again.matcher.dim) == (
         'ivf', len(db), mask.kept.size * 5)
     exact = build_matcher(db, mask.kept, WINDOW, index='exact')

@@ -142,7 +142,7 @@ class CalibrationLogic(NodeLogic):
         self._depth = BitDepth(p['bit_depth'])
         loaded = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
-            p['num_threads'], p['runtime'])
+            p['num_threads'], p['runtime'], p['pooling'])
         self.db, self.extractor = loaded.db, loaded.extractor
         self.settings = self._method_settings()
         try:

@@ -41,7 +41,7 @@ QUICK_SIZES = (20_000, 60_000)
 QUERIES = 100
 #: Rwindow of the Nordland config.
 WINDOW = 10
-#: Goals of the issue (reported, never asserted).
+#: Targets of the scale section (reported, never asserted).
 TARGET_MS = 10.0
 TARGET_AGREEMENT = 0.99
 NORDLAND = 'nordland_tiny'

@@ -26,10 +26,10 @@
     window: 20              # Rwindow of the quality ratio (references)
     top_k: 5                # candidates per frame on place_match
     reference_store: float32  # float32 | float16 (half the memory)
-    threshold: 0.1          # accepted when quality <= threshold
+    threshold: 0.0          # 0 = the threshold the calibration chose (mask); else accept when quality <= it
     position_sigma: 10.0    # place_pose sigma (m) of a correct match (grows with ambiguity)
     map_frame: vpr_map      # frame of place_match/place_pose (publish map -> vpr_map)
-    sequence_length: 0      # 0 = single frames; e.g. 10 = SeqSLAM-style sequences
+    sequence_length: 10     # decide on 10-frame sequences (single frames while warming up); 0 = single-frame rule
     redescribe_references: true  # Filter Early, Match Late masks: describe refs again
 
     # calibration_node

@@ -9,7 +9,7 @@
     # recognition_node
     window: 10
     top_k: 10
-    threshold: 0.1
+    threshold: 0.0          # 0 = the calibrated threshold (mask)
     wait_for_mask: false
     # calibration_node
     position_source: pose

@@ -16,7 +16,7 @@
     # recognition_node
     window: 10              # Rwindow 10 on Nordland
     top_k: 5
-    threshold: 0.1
+    threshold: 0.0          # 0 = the calibrated threshold (mask)
     wait_for_mask: false
 
     # calibration_node

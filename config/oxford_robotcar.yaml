@@ -20,7 +20,7 @@
     # recognition_node
     window: 20              # Rwindow (frame skip 3)
     top_k: 5
-    threshold: 0.1
+    threshold: 0.0          # 0 = the calibrated threshold (mask)
     position_sigma: 30.0    # the reference ground truth uses <= 30 m (paper text: 40 m)
     wait_for_mask: false
 

@@ -23,7 +23,7 @@
     # recognition_node
     window: 20              # Rwindow (frame skip 3)
     top_k: 5
-    threshold: 0.1
+    threshold: 0.0          # 0 = the calibrated threshold (mask)
     position_sigma: 30.0    # ground-truth tolerance 30 m
     wait_for_mask: false
 

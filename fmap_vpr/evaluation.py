@@ -14,13 +14,21 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
+from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE, ground_truth_reach
 from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.decisions import DecisionSettings, run_decisions
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Matcher, topk_rows
 from fmap_vpr.metrics import PRCurve, pr_curve, standard_figures, summarise
-from fmap_vpr.pipeline import MIN_CALIBRATION_PAIRS, calibrate_against_database
+from fmap_vpr.pipeline import (
+    MIN_CALIBRATION_PAIRS,
+    PlaceRecognizer,
+    attach_acceptance,
+    calibrate_against_database,
+    mask_acceptance,
+)
 from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.sequence import SequenceParams, SequenceRun, match_sequence
 from fmap_vpr.triplets import TrueReferences
@@ -158,7 +166,9 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
                          vote_fraction: float = 0.66, pair_tolerance: float | None = None,
                          soft_gt: GroundTruth | None = None, allow_overlap: bool = False,
                          mask: FeatureMask | None = None,
-                         sequence: SequenceParams | None = None) -> EvaluationResult:
+                         sequence: SequenceParams | None = None,
+                         target_precision: float | None = None,
+                         fixed_threshold: float | None = None) -> EvaluationResult:
     """Calibrate on ``calibration_indices`` queries, evaluate baseline vs filtered on the rest.
 
     ``query_pooled`` (Q, C, 5); ``gt`` has shape (Q, len(db)); ``calibration_references``
@@ -170,7 +180,10 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
     :func:`fmap_vpr.autotune.choose_calibration`) no calibration runs here. With
     ``sequence``, the test frames are also matched as one sequence (stamps = their query
     frame numbers, so a strided test slice has a period of its stride) and the report gets
-    a ``sequence`` block (README: "Sequence matching").
+    a ``sequence`` block (README: "Sequence matching"). With ``target_precision`` the
+    calibration also chooses the acceptance thresholds (:mod:`fmap_vpr.acceptance`,
+    recorded in the mask) and the report gets ``decisions`` (:func:`decision_entries`);
+    ``fixed_threshold`` adds entries at that fixed threshold.
     """
     query_pooled = np.asarray(query_pooled, dtype=np.float32)
     calibration_indices = np.asarray(calibration_indices, dtype=np.int64)
@@ -210,10 +223,70 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
                          soft)
     report = _report(db, mask, base, filt, test_indices, calibration_indices, pairs, calib_ms)
     result = EvaluationResult(report, mask, base, filt, test_indices)
+    if target_precision is not None and not mask.extraction_layer:
+        tolerance = ground_truth_reach(gt.matrix[calibration_indices],
+                                       calibration_references)
+        acceptance = attach_acceptance(
+            mask, db, query_pooled[calibration_indices], calibration_references,
+            window=window, tolerance=tolerance,
+            exclusion=max(window, exclusion or 0, tolerance),
+            target_precision=target_precision)
+        report['acceptance'] = acceptance.to_dict()
+        report['acceptance_summary'] = acceptance.summary()
+        report['decisions'] = decision_entries(db, mask, query_pooled, test_indices,
+                                               gt.matrix, window, fixed_threshold)
     if sequence is not None:
         add_sequence_scores(result, db, query_pooled, db, query_pooled, mask.kept, rows,
                             window, soft, sequence)
     return result
+
+
+#: Decision entries of a report: name, rule, whether the nodes' defaults do it.
+DECISION_RULES = (('sequence, calibrated', RULE_SEQUENCE, True),
+                  ('single frame, calibrated', RULE_SINGLE, False))
+#: The single-frame rule at the threshold the nodes used before they chose one.
+LEGACY_THRESHOLD = 0.1
+
+
+def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.ndarray,
+                     test_indices: np.ndarray, gt_matrix: np.ndarray, window: int,
+                     fixed_threshold: float | None = None,
+                     sequence: SequenceParams | None = None) -> list[dict]:
+    """Return the report's ``decisions``: each rule run as the recognition node runs it.
+
+    Every entry feeds the test queries in order (stamps = query frame numbers) through
+    :meth:`fmap_vpr.pipeline.PlaceRecognizer.recognise_frame` with the node's decision
+    settings; precision is judged on the hard ground truth. ``default: true`` marks what
+    the nodes do with default parameters.
+    """
+    sequence = SequenceParams() if sequence is None else sequence
+    acceptance = mask_acceptance(mask)
+    runs = [(name, DecisionSettings.resolve(rule, acceptance), default)
+            for name, rule, default in DECISION_RULES]
+    fixed = [LEGACY_THRESHOLD] + ([] if fixed_threshold is None else [fixed_threshold])
+    for t in dict.fromkeys(fixed):
+        runs.append((f'single frame, fixed {t:g}',
+                     DecisionSettings.resolve(RULE_SINGLE, None, t), False))
+        runs.append((f'sequence, fixed {t:g}',
+                     DecisionSettings.resolve(RULE_SEQUENCE, None, t), False))
+    queries = query_pooled[test_indices]
+    entries = []
+    for name, settings, default in runs:
+        recognizer = PlaceRecognizer(db, window, mask=mask, top_k=1, sequence=sequence,
+                                     decision=settings)
+        run = run_decisions(recognizer, queries, test_indices.astype(np.float64))
+        right = gt_matrix[test_indices, run.best]
+        entries.append({'name': name, 'default': default, 'rule': settings.rule,
+                        'threshold': settings.threshold,
+                        'single_threshold': settings.single_threshold,
+                        'threshold_source': settings.source, **run.summary(right),
+                        'per_query': {
+                            'query_index': [int(i) for i in test_indices],
+                            'best_reference': [int(db.indices[b]) for b in run.best],
+                            'quality': [float(q) for q in run.quality],
+                            'accepted': [bool(a) for a in run.accepted],
+                            'basis': run.basis}})
+    return entries
 
 
 def add_sequence_scores(result: EvaluationResult, base_db: ReferenceDatabase,

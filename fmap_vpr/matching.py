@@ -254,6 +254,19 @@ class Matcher:
         accepted when its quality is at most that.
         """
         q64, sims = self._prepare(query_descriptor)
+        return self.candidates_from(q64, sims, top_k, threshold)
+
+    def prepare_query(self, query_descriptor: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """Return the unit query (float64) and its similarities to every reference.
+
+        For callers that need both the single-frame candidates (:meth:`candidates_from`)
+        and the similarities (a sequence matcher) from one matrix product.
+        """
+        return self._prepare(query_descriptor)
+
+    def candidates_from(self, q64: np.ndarray, sims: np.ndarray, top_k: int = 5,
+                        threshold: float | None = None) -> list[PlaceMatch]:
+        """:meth:`candidates` of a query prepared by :meth:`prepare_query`."""
         s_min = self._exact(self._extreme(sims, q64, False), q64)
         best = self._extreme(sims, q64, True)
         s_max = self._exact(best, q64)

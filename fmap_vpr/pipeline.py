@@ -12,8 +12,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike
 
+from fmap_vpr.acceptance import RULE_SEQUENCE, Acceptance, choose_acceptance
 from fmap_vpr.calibration import calibrate
 from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Matcher, PlaceMatch
@@ -132,11 +134,14 @@ class Recognition:
     """What :meth:`PlaceRecognizer.recognise_frame` found for one frame.
 
     ``candidates``: the top-K places, best first; ``sequence``: the sequence matcher's
-    result for the frame (warm-up, frames used, reset), None for single-frame matching.
+    result for the frame (warm-up, frames used, reset), None for single-frame matching;
+    ``basis``: what the candidates (and their ``accepted``) rest on, ``sequence`` or
+    ``single`` (a single frame, also the fallback while a sequence warms up).
     """
 
     candidates: list[PlaceMatch]
     sequence: SequenceResult | None = None
+    basis: str = 'single'
 
 
 class PlaceRecognizer:
@@ -150,11 +155,18 @@ class PlaceRecognizer:
 
     def __init__(self, db: ReferenceDatabase, window: int, mask: FeatureMask | None = None,
                  top_k: int = 5, threshold: float = 0.1, store: str = 'float32',
-                 sequence: SequenceParams | None = None) -> None:
+                 sequence: SequenceParams | None = None,
+                 decision: DecisionSettings | None = None) -> None:
         """Prepare the matcher for ``db`` with ``mask`` (None = all maps).
 
-        ``store`` is the matcher's reference store (``float32`` or ``float16``).
+        ``store`` is the matcher's reference store (``float32`` or ``float16``). With
+        ``decision`` (:mod:`fmap_vpr.decisions`) :meth:`recognise_frame` accepts by its
+        rule and thresholds (``threshold`` is then unused; the ``sequence`` rule needs
+        ``sequence``); without it, by ``threshold`` on whatever the frame was matched with.
         """
+        if decision is not None and decision.rule == RULE_SEQUENCE and sequence is None:
+            raise FmapVprError('the sequence decision rule needs sequence settings')
+        self.decision = decision
         self.source_db = db
         self.db = db
         self.store = store
@@ -246,10 +258,60 @@ class PlaceRecognizer:
         """Match the next frame of the stream, taken at ``stamp`` (seconds).
 
         Single-frame matching without sequence settings; otherwise the frame is added to the
-        sequence and the candidates come from sequence matching.
+        sequence and the candidates come from sequence matching. With ``decision``
+        settings the rule decides (:mod:`fmap_vpr.decisions`).
         """
+        if self.decision is not None:
+            return self._decide(pooled, stamp)
         if self._sequence is None:
             return Recognition(self.recognise(pooled))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
                                       self.threshold)
         return Recognition(self.annotate(result.candidates), result)
+
+    def restart(self) -> None:
+        """Start the sequence again (a fresh stream); nothing to do for single frames."""
+        if self.sequence_params is not None:
+            self._sequence = SequenceMatcher.from_matcher(self._matcher, self.sequence_params)
+
+    def _decide(self, pooled: ArrayLike, stamp: float) -> Recognition:
+        """One frame under the decision rule (see :mod:`fmap_vpr.decisions`)."""
+        rule = self.decision
+        q64, sims = self._matcher.prepare_query(self.describe_query(pooled))
+        single = self._matcher.candidates_from(q64, sims, self.top_k, rule.single_threshold)
+        if rule.rule != RULE_SEQUENCE:
+            return Recognition(self.annotate(single))
+        result = self._sequence.update(1.0 - sims.astype(np.float64), stamp, self.top_k,
+                                       rule.sequence_threshold)
+        if result.warming_up:  # a short sequence is not the one the threshold was chosen for
+            return Recognition(self.annotate(single), result, 'single')
+        return Recognition(self.annotate(result.candidates), result, 'sequence')
+
+
+def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: ArrayLike,
+                      true_indices: ArrayLike, *, window: int, tolerance: int,
+                      exclusion: int | None = None, target_precision: float = 0.99,
+                      sequence: SequenceParams | None = SequenceParams()) -> Acceptance:
+    """Choose the acceptance thresholds of ``mask`` and record them in its params.
+
+    ``query_pooled`` (T, C, 5) are the calibration frames, ``true_indices`` (T,) their true
+    DB rows; ``tolerance`` (rows): a match this close to the true row is right;
+    ``exclusion``: an impostor's removed neighbourhood (default the window). See
+    :mod:`fmap_vpr.acceptance`. Returns the choice (also ``mask.params['acceptance']``).
+    """
+    view = matching_database(db, mask)
+    kept = np.arange(view.num_maps) if mask.extraction_layer else mask.kept
+    references = flatten_descriptors(view.descriptors, kept)
+    matcher = Matcher(references, window)
+    queries = flatten_descriptors(np.asarray(query_pooled, dtype=np.float32), kept)
+    acceptance = choose_acceptance(matcher, references, queries, true_indices,
+                                   tolerance=tolerance,
+                                   exclusion=window if exclusion is None else exclusion,
+                                   target_precision=target_precision, sequence=sequence)
+    mask.params['acceptance'] = acceptance.to_dict()
+    return acceptance
+
+
+def mask_acceptance(mask: FeatureMask | None) -> Acceptance | None:
+    """Return the acceptance record of ``mask`` (None: no mask, or calibrated without one)."""
+    return None if mask is None else Acceptance.from_dict(mask.params.get('acceptance'))

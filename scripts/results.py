@@ -9,6 +9,11 @@ Sections:
 - ``paper``: the paper's layers (conv2..conv5 aliases) and the default layer per pairing,
   with PR curves and example frames, and the paper's published figures beside ours.
 - ``resize``: Gardens Point before/after the antialiased resize.
+- ``decisions``: what the recognition node accepts with every default (the threshold the
+  calibration chose for precision 0.99, the sequence rule) on the four pairings and two
+  protocols the defaults were not chosen on, beside the single-frame rule and the fixed
+  threshold 0.1 the nodes used before; ``--only decisions`` runs just this section and
+  rewrites its block of results.md.
 - ``beyond``: the default backbone on all four pairings: the paper's method (absolute
   delta), the scale-free rule, self-tuning (``evaluate --auto``), Filter Early, Match Late
   (``evaluate --feml``), each single-frame and with sequence matching (``--sequence-length``),
@@ -296,6 +301,91 @@ def resize_before_after(cache: Path, log=print) -> list[dict]:
                 log(f'resize {row["resize"]:22s} {backbone} {layer}: R@1 '
                     f'{row["baseline"]["recall_at_1"]:.3f} -> {row["rel"]["recall_at_1"]:.3f}')
     return rows
+
+
+# ------------------------------------------------------------------------------ decisions
+#: Protocols the acceptance design and its defaults were not chosen on (the reverse
+#: directions of two pairings); the defaults were chosen on Gardens Point day_left <->
+#: day_right and Nordland sections 400:1500 and 2600:3500.
+UNTUNED = {
+    'gardens_point night_right->day_right': Pairing(
+        'gardens_point/night_right', 'gardens_point/day_right', slice(0, 50),
+        slice(50, None), 2, 10),
+    'nordland_tiny winter->summer': Pairing(
+        'nordland_tiny/winter', 'nordland_tiny/summer', slice(1400, 1500, 2),
+        slice(1500, 2500), 10, 10),
+}
+DECISIONS_START = '## Decisions: what a navigation stack can act on'
+
+
+def decisions(cache: Path, log=print) -> dict:
+    """The report's ``decisions`` per pairing, as ``evaluate --json`` writes them."""
+    backbone = DEFAULT_BACKBONE
+    layer = get_spec(backbone).default_layer
+    meta = FeatureExtractor(backbone, layer).metadata()
+    out = {}
+    for name, p in {**PAIRINGS, **UNTUNED}.items():
+        ref = cached_descriptors(backbone, p.reference, [layer], cache, log=log)[layer]
+        qry = cached_descriptors(backbone, p.query, [layer], cache, log=log)[layer]
+        gt, soft, tolerance, calib, test, found = pairing_inputs(p, len(qry), len(ref))
+        db = ReferenceDatabase(ref, {**meta, 'layer': layer, 'num_maps': int(ref.shape[1])})
+        t0 = time.time()
+        res = evaluate_descriptors(db, qry, gt, calib, test, found, window=p.window,
+                                   pair_tolerance=tolerance, soft_gt=soft,
+                                   exclusion=max(p.window, p.tolerance or 0),
+                                   target_precision=0.99)
+        entries = [{k: v for k, v in e.items() if k != 'per_query'}
+                   for e in res.report['decisions']]
+        out[name] = {'untuned': name in UNTUNED, 'acceptance': res.report['acceptance'],
+                     'entries': entries, 'seconds': time.time() - t0,
+                     'recall_at_1': res.report['filtered']['recall_at_1']}
+        log(f'decisions {name}: ' + '; '.join(
+            f'{e["name"]} precision {e["precision"]:.3f} accepted '
+            f'{e["accepted_fraction"]:.2f}' for e in entries))
+    return out
+
+
+def decisions_lines(dec: dict) -> list[str]:
+    """The "Decisions" section: before (fixed 0.1, single frame) and after (defaults)."""
+    lines = [DECISIONS_START, '',
+             'The recognition node accepts a frame\'s best place when its quality is at '
+             'most a threshold; a navigation stack relocalises on it. Before: the single-'
+             'frame rule at the fixed threshold 0.1. Now (every default, no threshold '
+             'given): the sequence rule (10 frames, single-frame fallback while it warms '
+             'up) at the threshold the calibration chose for precision 0.99 from its own '
+             'pairs and impostors (`fmap_vpr.acceptance`; no test frame). Each figure comes '
+             'from `evaluate --json`\'s `decisions` (the node\'s own `recognise_frame`, '
+             'frame by frame); precision on the hard ground truth; FA/1000 = false '
+             'accepts per 1000 test frames. The design and its constants were chosen on '
+             'Gardens Point day_left <-> day_right and Nordland sections 400:1500 and '
+             '2600:3500; the rows marked *untuned* are protocols not looked at before.', '',
+             '| pairing | rule | threshold (source) | precision | accepted | FA/1000 |',
+             '|---|---|---|---|---|---|']
+    for name, d in dec.items():
+        label = f'{name} *(untuned)*' if d['untuned'] else name
+        for e in d['entries']:
+            if e['name'] not in ('single frame, fixed 0.1', 'sequence, calibrated',
+                                 'single frame, calibrated'):
+                continue
+            which = ('**default**: ' if e['default'] else
+                     'before: ' if e['name'] == 'single frame, fixed 0.1' else '') + e['name']
+            thr = (f'{e["threshold"]:.4g} / single {e["single_threshold"]:.4g}'
+                   if e['rule'] == 'sequence' else f'{e["threshold"]:.4g}')
+            lines.append(f'| {label} | {which} | {thr} ({e["threshold_source"]}) | '
+                         f'{_f(e["precision"])} | {e["accepted_fraction"]:.3f} | '
+                         f'{e["false_accepts_per_1000"]:.1f} |')
+    tuned = [d for d in dec.values() if not d['untuned']]
+    defaults = [next(e for e in d['entries'] if e['default']) for d in tuned]
+    lines += ['', f'Defaults on the four pairings: precision of accepted >= 0.99 on '
+              f'{sum(e["precision"] >= 0.99 or e["accepted_fraction"] == 0 for e in defaults)}'
+              f' of 4 (min {min(_nan0(e["precision"]) for e in defaults):.3f}), mean '
+              f'accepted fraction {np.mean([e["accepted_fraction"] for e in defaults]):.3f} '
+              '(target 0.75).', '']
+    return lines
+
+
+def _nan0(v: float) -> float:
+    return 1.0 if v != v else v
 
 
 # ------------------------------------------------------------------------------ beyond
@@ -685,7 +775,7 @@ def _pairing_lines(plt, name: str, p: Pairing, rows: list[dict], chosen: tuple[s
 
 
 def write_report(rows: list[dict], ranked: list[dict], default: dict, resize: list[dict],
-                 out: Path, beyond: dict | None = None) -> None:
+                 out: Path, beyond: dict | None = None, dec: dict | None = None) -> None:
     """docs/results.md, the figures and results.json."""
     import matplotlib
     matplotlib.use('Agg')
@@ -700,6 +790,8 @@ def write_report(rows: list[dict], ranked: list[dict], default: dict, resize: li
         lines += _pairing_lines(plt, name, p, rows, chosen, fig_dir)
     if beyond:
         lines += beyond_lines(beyond)
+    if dec:
+        lines += decisions_lines(dec)
     lines += ['## What differs from the paper', '',
               '- Networks: ImageNet MobileNetV2 and EfficientNet-Lite0, not HybridNet / '
               'AlexNet-Caffe, whose weights are not on this machine.',
@@ -711,8 +803,25 @@ def write_report(rows: list[dict], ranked: list[dict], default: dict, resize: li
     slim = {'sweep': [{k: v for k, v in r.items() if k != 'curves'} for r in rows],
             'ranking': ranked, 'default': default,
             'resize': [{k: v for k, v in r.items() if k != 'curves'} for r in resize],
-            'beyond': beyond}
+            'beyond': beyond, 'decisions': dec}
     (fig_dir / 'results.json').write_text(json.dumps(slim, separators=(',', ':')))
+
+
+def replace_section(path: Path, section: list[str]) -> None:
+    """Put ``section`` (its first line a heading) in place of that heading's block."""
+    text = path.read_text() if path.is_file() else ''
+    lines = text.split('\n')
+    head = section[0]
+    if head in lines:
+        start = lines.index(head)
+        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith('## ')),
+                   len(lines))
+        lines[start:end] = section
+    else:
+        tail = next((i for i, line in enumerate(lines)
+                     if line.startswith('## What differs from the paper')), len(lines))
+        lines[tail:tail] = section
+    path.write_text('\n'.join(lines))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -721,6 +830,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--out', default='docs')
     parser.add_argument('--cache', default='out/cache')
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: all)')
+    parser.add_argument('--only', choices=('decisions',), default=None,
+                        help='run one section and rewrite its block of results.md')
     args = parser.parse_args(argv)
     if not SHARED.is_dir():
         print(f'{SHARED} not found', file=sys.stderr)
@@ -729,6 +840,11 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     t0 = time.time()
     cache = Path(args.cache)
+    if args.only == 'decisions':
+        replace_section(Path(args.out) / 'results.md', decisions_lines(decisions(cache)))
+        print(f'rewrote the decisions section of {args.out}/results.md in '
+              f'{time.time() - t0:.0f} s')
+        return 0
     rows = sweep(BACKBONES, cache)
     ranked = ranking(rows)
     default = choose_default(ranked)
@@ -737,7 +853,8 @@ def main(argv: list[str] | None = None) -> int:
           f'{get_spec(DEFAULT_BACKBONE).default_layer})')
     resize = resize_before_after(cache)
     beyond = beyond_paper(default, cache)
-    write_report(rows, ranked, default, resize, Path(args.out), beyond)
+    dec = decisions(cache)
+    write_report(rows, ranked, default, resize, Path(args.out), beyond, dec)
     print(f'wrote {args.out}/results.md in {time.time() - t0:.0f} s')
     return 0
 

@@ -119,7 +119,7 @@ def test_recognition_node_equals_offline_matcher(context, databases, night, nigh
     mask.save(tmp_path / 'mask.json')
     node = RecognitionNode(context=context, parameter_overrides=_params(
         reference_db=str(databases['map']), mask_file=str(tmp_path / 'mask.json'), window=5,
-        top_k=4, threshold=0.05, position_sigma=2.0))
+        top_k=4, threshold=0.05, position_sigma=2.0, sequence_length=0))  # single frames
     client = Node('client', context=context)
     image_pub = client.create_publisher(Image, 'image', qos_profile_sensor_data)
     matches, poses = Collector(), Collector()

@@ -22,6 +22,7 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2
 
 from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.describe import database_from_images
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.mask import FeatureMask
@@ -65,7 +66,8 @@ def test_live_parameters_change_matching_and_bad_values_are_refused(context, dat
                                                                     night_pooled):
     db = ReferenceDatabase.load(databases['map'])
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(databases['map']), threshold=0.0, position_sigma=30, window=5))
+        reference_db=str(databases['map']), threshold=0.0, position_sigma=30, window=5,
+        sequence_length=0))
     assert node.params['position_sigma'] == 30.0  # an int for a double is accepted
     client = Node('client', context=context)
     pub = client.create_publisher(Image, 'image', qos_profile_sensor_data)
@@ -234,8 +236,11 @@ def test_sequence_matching_in_the_node(context, databases, night, night_pooled):
     node = RecognitionNode(context=context, parameter_overrides=_params(
         reference_db=str(databases['route']), window=5, sequence_length=3,
         contrast_window=0, sequence_frame_period=1.0))
+    # the node's default rule: the sequence, single frames while it warms up; no threshold
+    # given and no calibrated one: nothing accepted
     offline = PlaceRecognizer(db, 5, sequence=SequenceParams(length=3, contrast_window=0,
-                                                             frame_period=1.0))
+                                                             frame_period=1.0),
+                              decision=DecisionSettings.resolve('sequence', None))
     client = Node('client', context=context)
     pub = client.create_publisher(Image, 'image', qos_profile_sensor_data)
     matches = Collector()

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fmap_vpr.acceptance import TARGET_PRECISION, ground_truth_reach
 from fmap_vpr.autotune import choose_calibration
 from fmap_vpr.backbones import get_spec
 from fmap_vpr.cli.common import (
@@ -31,7 +32,7 @@ from fmap_vpr.feml import calibrate_early
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import list_images, read_image
-from fmap_vpr.pipeline import calibrate_against_database
+from fmap_vpr.pipeline import attach_acceptance, calibrate_against_database
 from fmap_vpr.plots import plot_pr_curves
 from fmap_vpr.positions import load_positions_csv, load_positions_with_frame
 from fmap_vpr.sequence import SequenceParams, parse_velocities
@@ -82,6 +83,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--test', default='50:', help='query slice A:B[:S]')
     p.add_argument('--window', type=int, default=10, help='quality window Rwindow')
     add_sequence_args(p)
+    add_acceptance_args(p)
+    p.add_argument('--threshold', type=float, default=None,
+                   help='also report the decisions at this fixed quality threshold')
     p.add_argument('--json', default=None, help='write the report as JSON')
     p.add_argument('--plot', default=None, help='write the PR curves as PNG')
     p.set_defaults(func=run_evaluate)
@@ -94,6 +98,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--ground-truth', default=None, help='ground-truth file')
     p.add_argument('--window', type=int, default=10)
     p.add_argument('--out', required=True, help='mask file (.yaml or .json)')
+    add_acceptance_args(p)
     add_backbone_args(p)
     add_calibration_args(p)
     p.set_defaults(func=run_calibrate)
@@ -116,6 +121,14 @@ def add_sequence_args(p: argparse.ArgumentParser) -> None:
                         'never)')
     p.add_argument('--sequence-reset-frames', type=int, default=None, metavar='M',
                    help='... for M consecutive frames (default N)')
+
+
+def add_acceptance_args(p: argparse.ArgumentParser) -> None:
+    """Register ``--target-precision`` (the calibration's choice of acceptance thresholds)."""
+    p.add_argument('--target-precision', type=float, default=TARGET_PRECISION,
+                   help='choose the acceptance thresholds for this precision of the accepted '
+                        'matches (recorded in the mask; 0 = choose none; default '
+                        '%(default)s)')
 
 
 def sequence_params(args: argparse.Namespace) -> SequenceParams | None:
@@ -237,6 +250,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     result = evaluate_descriptors(db, query[db.layer], proto.gt, calib_idx, test_idx,
                                   proto.calibration_references, mask=mask,
                                   sequence=sequence, **kwargs,
+                                  target_precision=args.target_precision or None,
+                                  fixed_threshold=args.threshold,
                                   **calibration_kwargs(args))
     report = result.report
     report['timing_ms']['extract_per_image'] = extractor.last_ms_per_image
@@ -246,6 +261,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.auto:
         report['auto'] = result.mask.params['auto']
     print(format_report(report))
+    print(format_decisions(report))
     if args.json:
         write_text_atomic(args.json, json.dumps(report, indent=1))
         print(f'report: {args.json}')
@@ -369,6 +385,20 @@ def format_report(report: dict) -> str:
     return '\n'.join(lines)
 
 
+def format_decisions(report: dict) -> str:
+    """Format the report's decisions (precision of what the node would accept)."""
+    if not report.get('decisions'):
+        return ''
+    lines = [report['acceptance_summary'],
+             f'{"decisions":30s} {"threshold":>10s} {"precision":>9s} {"accepted":>8s} '
+             f'{"FA/1000":>7s}']
+    for e in report['decisions']:
+        name = e['name'] + (' (default)' if e['default'] else '')
+        lines.append(f'{name:30s} {e["threshold"]:10.4g} {e["precision"]:9.3f} '
+                     f'{e["accepted_fraction"]:8.3f} {e["false_accepts_per_1000"]:7.1f}')
+    return '\n'.join(lines)
+
+
 def run_calibrate(args: argparse.Namespace) -> int:
     """Calibrate a feature-map mask from query images against a reference database."""
     db = ReferenceDatabase.load(args.db)
@@ -404,6 +434,16 @@ def run_calibrate(args: argparse.Namespace) -> int:
         pooled, true_refs, db,
         exclusion=args.exclusion if args.exclusion is not None else args.window,
         **calibration_kwargs(args))
+    if args.target_precision:
+        truth = np.zeros((len(true_refs), len(db)), dtype=bool)
+        truth[np.arange(len(true_refs)), true_refs] = True
+        if args.ground_truth:
+            truth = gt.matrix[idx]
+        acceptance = attach_acceptance(mask, db, pooled, true_refs, window=args.window,
+                                       tolerance=ground_truth_reach(truth, true_refs),
+                                       exclusion=args.exclusion,
+                                       target_precision=args.target_precision)
+        print(acceptance.summary())
     mask.save(args.out)
     print(f'wrote {args.out}: {mask.kept.size}/{mask.num_maps} maps kept ({mask.label})')
     return 0

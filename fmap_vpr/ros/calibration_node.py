@@ -53,13 +53,19 @@ from sensor_msgs.msg import CompressedImage, Image, NavSatFix
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
+from fmap_vpr.acceptance import TARGET_PRECISION, ground_truth_reach
 from fmap_vpr.autotune import choose_calibration
 from fmap_vpr.calibration import DELTA_MODES
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.feml import calibrate_early
 from fmap_vpr.image_messages import image_message_to_rgb
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.pipeline import calibrate_against_database, matching_database, negative_candidates
+from fmap_vpr.pipeline import (
+    attach_acceptance,
+    calibrate_against_database,
+    matching_database,
+    negative_candidates,
+)
 from fmap_vpr.position_messages import POSITION_SOURCES, PositionConverter
 from fmap_vpr.positions import MAX_POSITION_GAP_S, PositionFrame
 from fmap_vpr.ros import diagnostics as diag
@@ -287,6 +293,9 @@ class CalibrationLogic:
           'conv4]; the DB must hold the filter layer')
         d('window', 20, 'Rwindow of the quality ratio (method auto scores its candidates '
           'with it)', minimum=0)
+        d('target_precision', TARGET_PRECISION, 'Precision the accepted matches must reach: '
+          'the calibration chooses the recognition node\'s acceptance thresholds for it '
+          '(recorded in the mask; 0 = choose none)', minimum=0.0, maximum=0.999999)
         d('reuse_mask_file', True, 'At start-up, publish mask_file instead of calibrating '
           'when it was made for this database (its fingerprint); ~/recalibrate still '
           'calibrates anew')
@@ -583,6 +592,13 @@ class CalibrationLogic:
                 mask = calibrate_against_database(
                     pooled[self.db.layer], true_indices, self.db, delta=p['delta'],
                     delta_mode=p['delta_mode'], **kwargs)
+            if p['target_precision'] and not mask.extraction_layer:
+                acceptance = attach_acceptance(
+                    mask, self.db, pooled[mask.layer], true_indices, window=p['window'],
+                    tolerance=ground_truth_reach(self._truth(true_indices, positions),
+                                                 true_indices),
+                    exclusion=p['exclusion'], target_precision=p['target_precision'])
+                why += f'; {acceptance.summary()}'
         except FmapVprError as exc:
             with self._lock:
                 self._last_error = str(exc)

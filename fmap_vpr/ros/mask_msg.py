@@ -4,19 +4,27 @@ One 0/1 entry per map of the layer (1 = kept), ``layout.dim[0].label`` is
 ``"<backbone>/<layer>"`` (Filter Early, Match Late: ``"<backbone>/<filter layer>-><extraction
 layer>"``, the entries being the filter layer's maps) and ``layout.dim[0].size`` the number
 of maps. A second dimension of size 1 labelled ``"database <fingerprint>"`` names the
-reference database the mask was calibrated against (optional).
+reference database the mask was calibrated against (optional). A dimension of size 1
+labelled ``"acceptance <JSON>"`` carries the acceptance thresholds the calibration chose
+(:class:`fmap_vpr.acceptance.Acceptance`, optional), so that a recognition node that gets
+the mask from the topic accepts as the mask file says.
 """
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 from std_msgs.msg import MultiArrayDimension, UInt8MultiArray
 
+from fmap_vpr.acceptance import Acceptance
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.mask import FeatureMask
 
 #: Label prefix of the dimension that names the mask's reference database.
 DATABASE_LABEL = 'database '
+#: Label prefix of the dimension that carries the acceptance record (compact JSON).
+ACCEPTANCE_LABEL = 'acceptance '
 
 
 def mask_to_msg(mask: FeatureMask) -> UInt8MultiArray:
@@ -27,6 +35,10 @@ def mask_to_msg(mask: FeatureMask) -> UInt8MultiArray:
     if mask.database_fingerprint:
         msg.layout.dim.append(MultiArrayDimension(
             label=f'{DATABASE_LABEL}{mask.database_fingerprint}', size=1, stride=1))
+    if mask.params.get('acceptance'):
+        msg.layout.dim.append(MultiArrayDimension(
+            label=ACCEPTANCE_LABEL + json.dumps(mask.params['acceptance'],
+                                                separators=(',', ':')), size=1, stride=1))
     msg.layout.data_offset = 0
     msg.data = mask.as_bool().astype(np.uint8).tobytes()
     return msg
@@ -51,10 +63,17 @@ def msg_to_mask(msg: UInt8MultiArray) -> FeatureMask:
         raise FmapVprError(f'feature mask for {dim.label} has entries other than 0/1')
     if not flags.any():
         raise FmapVprError(f'feature mask for {dim.label} keeps no map')
-    database = None
+    database, params = None, {}
     for extra in msg.layout.dim[1:]:
         if extra.label.startswith(DATABASE_LABEL):
             database = extra.label[len(DATABASE_LABEL):].strip() or None
+        elif extra.label.startswith(ACCEPTANCE_LABEL):
+            try:
+                params['acceptance'] = json.loads(extra.label[len(ACCEPTANCE_LABEL):])
+                Acceptance.from_dict(params['acceptance'])  # refuse a broken record here
+            except ValueError as exc:
+                raise FmapVprError(f'feature mask for {dim.label}: bad acceptance record: '
+                                   f'{exc}') from None
     return FeatureMask.from_flags(backbone, layer, flags.astype(bool),
                                   extraction_layer=extraction_layer if arrow else None,
-                                  database_fingerprint=database)
+                                  database_fingerprint=database, params=params)

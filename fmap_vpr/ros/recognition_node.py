@@ -41,13 +41,15 @@ from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
+from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE
 from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import image_message_to_rgb
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import STORES, PlaceMatch
-from fmap_vpr.pipeline import PlaceRecognizer, Recognition
+from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance
 from fmap_vpr.place_pose import estimate_pose, track_headings
 from fmap_vpr.positions import ROUTE_FRAME
 from fmap_vpr.ros import diagnostics as diag
@@ -106,8 +108,9 @@ class RecognitionLogic:
         d('top_k', 5, 'Candidates published per frame', live=True, minimum=1)
         d('reference_store', 'float32', 'How the matcher keeps the references: float32, or '
           'float16 (half the memory)', choices=STORES)
-        d('threshold', 0.1, 'Accept a match when quality <= threshold', live=True,
-          minimum=0.0)
+        d('threshold', 0.0, 'Accept a match when quality <= threshold; 0 = the threshold '
+          'the calibration chose for its target precision (recorded in the mask; no mask '
+          'with one: nothing is accepted)', live=True, minimum=0.0)
         d('position_sigma', 10.0, 'place_pose 1-sigma position error (m) of a correct match '
           '(grows with the candidates\' spread and the quality)', live=True, minimum=0.0)
         d('yaw_sigma', 0.3, 'place_pose 1-sigma yaw error (rad) where headings are known',
@@ -119,8 +122,9 @@ class RecognitionLogic:
           'then base_link\'s pose; unset = the camera\'s')
         d('diagnostics_period', 1.0, 'Seconds between /diagnostics messages', minimum=0.01)
         defaults = SequenceParams()
-        d('sequence_length', 0, 'Frames matched as one sequence (SeqSLAM-style); 0 = single '
-          'frames', minimum=0)
+        d('sequence_length', defaults.length, 'Frames matched as one sequence (SeqSLAM-'
+          'style; the decision rule: accept on the sequence, single frames while it warms '
+          'up); 0 = the single-frame rule', minimum=0)
         d('sequence_v_min', defaults.v_min, 'Slowest velocity, references per frame',
           minimum=0.0)
         d('sequence_v_max', defaults.v_max, 'Fastest velocity, references per frame',
@@ -279,13 +283,20 @@ class RecognitionLogic:
         """Return a recognizer for ``mask``; for FEML, describe the references if needed."""
         p = self.params
         kwargs = dict(mask=mask, top_k=p['top_k'], threshold=p['threshold'],
-                      store=p['reference_store'], sequence=self._sequence_params)
+                      store=p['reference_store'], sequence=self._sequence_params,
+                      decision=self._decision(mask))
         try:
             return PlaceRecognizer(self.db, p['window'], **kwargs)
         except DatabaseMismatchError:
             if mask is None or not mask.extraction_layer or not p['redescribe_references']:
                 raise
         return PlaceRecognizer(self._feml_database(mask), p['window'], **kwargs)
+
+    def _decision(self, mask: FeatureMask | None) -> DecisionSettings:
+        """Return the accept rule: the given threshold, else the mask's calibrated one."""
+        rule = RULE_SINGLE if self._sequence_params is None else RULE_SEQUENCE
+        return DecisionSettings.resolve(rule, mask_acceptance(mask),
+                                        self.params['threshold'] or None)
 
     def _feml_database(self, mask: FeatureMask) -> ReferenceDatabase:
         """Return the references described by the mask's zeroed network (cached)."""
@@ -385,6 +396,7 @@ class RecognitionLogic:
                     recognizer = entry[0]
                     recognizer.top_k = self.params['top_k']
                     recognizer.threshold = self.params['threshold']
+                    recognizer.decision = self._decision(recognizer.mask)
             active = self._active
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{k}={v}' for k, v in changed.items()))
@@ -473,7 +485,7 @@ class RecognitionLogic:
               recognizer: PlaceRecognizer) -> PoseWithCovarianceStamped:
         p = self.params
         estimate = estimate_pose(candidates, sigma=p['position_sigma'],
-                                 threshold=recognizer.threshold,
+                                 threshold=recognizer.decision.threshold,
                                  heading=self._heading(candidates[0].reference_index),
                                  yaw_sigma=p['yaw_sigma'],
                                  camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0))
@@ -562,6 +574,14 @@ class RecognitionLogic:
                       database_fingerprint=self.db.fingerprint, backbone=self.db.backbone,
                       layer=active[0].layer if active is not None else self.db.layer,
                       references=len(self.db), last_error=problem)
+        if active is not None:
+            decision = active[0].decision
+            values.update(decision_rule=decision.rule, threshold=decision.threshold,
+                          threshold_source=decision.source)
+            if decision.source == 'none' and level == diag.OK:
+                level, message = (diag.WARN, 'no calibrated acceptance threshold (mask '
+                                  'without one): nothing is accepted; calibrate, or set '
+                                  'threshold')
         if self._sequence_params is not None:
             values.update(sequence_length=self._sequence_params.length,
                           sequence_frames_used=seq.frames_used if seq else 0,

@@ -1,0 +1,134 @@
+"""The decision a navigation stack acts on: which rule accepts a frame's best place.
+
+Two rules, one threshold each (from the calibration, :mod:`fmap_vpr.acceptance`, unless
+the user fixes one):
+
+- ``sequence`` (default): the frame joins the sequence matcher
+  (:class:`~fmap_vpr.sequence.SequenceMatcher`); once the sequence is full, its best place
+  is accepted when its sequence quality <= the sequence threshold. While the sequence
+  warms up (the first ``length - 1`` frames after start-up, a reset, a stamp gap or the
+  clock going backwards) the frame falls back to single-frame matching with the
+  single-frame threshold (relocalisation right after a reset; under strong appearance
+  change that threshold accepts almost nothing, by design). A robot that stops, or drives
+  the route backwards, leaves the velocity range of the lines: the sequence quality
+  degrades and frames are rejected, not falsely accepted, until it drives forward again.
+- ``single``: every frame on its own, accepted when its quality <= the single threshold.
+
+:func:`run_decisions` feeds a whole query stream through the same
+:meth:`fmap_vpr.pipeline.PlaceRecognizer.recognise_frame` that the recognition node calls,
+so offline reports and the node's decisions are the same numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE, Acceptance
+from fmap_vpr.errors import FmapVprError
+
+if TYPE_CHECKING:  # the pipeline imports this module
+    from fmap_vpr.pipeline import PlaceRecognizer
+
+RULES = (RULE_SEQUENCE, RULE_SINGLE)
+#: Where a rule's threshold came from.
+SOURCE_CALIBRATED = 'calibrated'
+SOURCE_FIXED = 'fixed'
+SOURCE_NONE = 'none'
+
+
+@dataclass(frozen=True)
+class DecisionSettings:
+    """Rule and thresholds of the accept decision.
+
+    ``source``: ``calibrated`` (the mask's acceptance record), ``fixed`` (the user's
+    ``threshold`` for both rules) or ``none`` (no calibrated threshold yet: nothing is
+    accepted).
+    """
+
+    rule: str
+    single_threshold: float
+    sequence_threshold: float
+    source: str
+
+    def __post_init__(self) -> None:
+        """Refuse an unknown rule or a negative threshold."""
+        if self.rule not in RULES:
+            raise FmapVprError(f'decision rule must be one of {", ".join(RULES)}, '
+                               f'got {self.rule!r}')
+        if not (self.single_threshold >= 0 and self.sequence_threshold >= 0):
+            raise FmapVprError('thresholds must be >= 0')
+
+    @property
+    def threshold(self) -> float:
+        """Return the threshold of the rule's main decision."""
+        return self.sequence_threshold if self.rule == RULE_SEQUENCE else self.single_threshold
+
+    @classmethod
+    def resolve(cls, rule: str, acceptance: Acceptance | None,
+                fixed: float | None = None) -> DecisionSettings:
+        """Return the settings: ``fixed`` if given, else the calibrated ones, else none.
+
+        A calibrated record without a sequence choice serves the sequence rule with its
+        single-frame threshold for both (the qualities share the scale-free ratio).
+        """
+        if fixed is not None:
+            return cls(rule, float(fixed), float(fixed), SOURCE_FIXED)
+        if acceptance is None:
+            return cls(rule, 0.0, 0.0, SOURCE_NONE)
+        single = acceptance.single.threshold
+        sequence = acceptance.sequence.threshold if acceptance.sequence else single
+        return cls(rule, single, sequence, SOURCE_CALIBRATED)
+
+    def as_dict(self) -> dict:
+        """Return the settings for reports."""
+        return {'rule': self.rule, 'single_threshold': self.single_threshold,
+                'sequence_threshold': self.sequence_threshold, 'source': self.source}
+
+
+@dataclass
+class DecisionRun:
+    """Decisions over a query stream, one entry per frame (see :func:`run_decisions`)."""
+
+    best: np.ndarray
+    quality: np.ndarray
+    accepted: np.ndarray
+    basis: list[str]
+
+    def summary(self, right: ArrayLike) -> dict:
+        """Return precision, accepted fraction and false accepts given right flags (M,)."""
+        right = np.asarray(right, dtype=bool)
+        acc = self.accepted
+        n_acc = int(acc.sum())
+        false = int((acc & ~right).sum())
+        return {'precision': (n_acc - false) / n_acc if n_acc else float('nan'),
+                'accepted_fraction': n_acc / max(1, acc.size), 'false_accepts': false,
+                'false_accepts_per_1000': 1000.0 * false / max(1, acc.size),
+                'frames': int(acc.size)}
+
+
+def run_decisions(recognizer: PlaceRecognizer, pooled: ArrayLike, stamps: ArrayLike
+                  ) -> DecisionRun:
+    """Feed queries (M, C, 5) taken at ``stamps`` (M,) through ``recognizer`` in order.
+
+    ``recognizer`` is a :class:`~fmap_vpr.pipeline.PlaceRecognizer` with ``decision``
+    settings; its sequence state is reset first, so the run starts as a fresh node.
+    """
+    pooled = np.asarray(pooled)
+    stamps = np.asarray(stamps, dtype=np.float64)
+    if pooled.shape[0] != stamps.shape[0]:
+        raise FmapVprError(f'{stamps.shape[0]} stamps for {pooled.shape[0]} frames')
+    recognizer.restart()
+    m = pooled.shape[0]
+    best, quality = np.empty(m, dtype=np.int64), np.empty(m)
+    accepted = np.zeros(m, dtype=bool)
+    basis = []
+    for i in range(m):
+        result = recognizer.recognise_frame(pooled[i], float(stamps[i]))
+        top = result.candidates[0]
+        best[i], quality[i], accepted[i] = top.reference_index, top.quality, top.accepted
+        basis.append(result.basis)
+    return DecisionRun(best, quality, accepted, basis)

@@ -1,0 +1,182 @@
+"""The self-chosen acceptance threshold and the decision rule, on real Gardens Point frames.
+
+Expectations are computed independently: the threshold by a literal re-statement of the
+estimate, the node's decisions by the offline run of the same recogniser.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import PointCloud2
+
+from fmap_vpr.acceptance import (
+    Acceptance,
+    ThresholdChoice,
+    choose_threshold,
+    composed_sequence_distances,
+    ground_truth_reach,
+    wilson_bound,
+)
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.decisions import DecisionSettings, run_decisions
+from fmap_vpr.errors import FmapVprError
+from fmap_vpr.mask import FeatureMask
+from fmap_vpr.pipeline import PlaceRecognizer, attach_acceptance, calibrate_against_database
+from fmap_vpr.ros.images import rgb_to_image
+from fmap_vpr.ros.mask_msg import mask_to_msg, msg_to_mask
+from fmap_vpr.ros.place_match import decode_place_match
+from fmap_vpr.ros.recognition_node import RecognitionNode
+from fmap_vpr.sequence import SequenceParams
+
+from node_testing import Collector, executor_with, header, spin_until, wait_for
+
+
+def _naive_choice(genuine, right, impostors, target, z=1.0):
+    """The estimate written out per candidate threshold (no sorting tricks)."""
+    genuine, right = np.asarray(genuine, float), np.asarray(right, bool)
+    wrong = np.concatenate([np.asarray(impostors, float), genuine[~right]])
+    c = (right.sum() + 1) / (right.size + 2)
+    best = 0.0
+    for t in sorted(genuine[right]):
+        g = np.mean(genuine[right] <= t)
+        i = np.mean(wrong <= t) if wrong.size else 0.0
+
+        def wilson(p, n, zz):
+            centre = p + zz * zz / (2 * n)
+            half = abs(zz) * math.sqrt(p * (1 - p) / n + zz * zz / (4 * n * n))
+            return min(1.0, max(0.0, (centre + math.copysign(half, zz)) / (1 + zz * zz / n)))
+        gl, ih = wilson(g, right.sum(), -z), wilson(i, max(1, wrong.size), z)
+        if c * gl / (c * gl + (1 - c) * ih) >= target:
+            best = t
+    return best
+
+
+def test_threshold_is_the_largest_that_reaches_the_target():
+    rng = np.random.default_rng(3)
+    genuine = np.concatenate([rng.uniform(0.001, 0.02, 45), rng.uniform(0.05, 0.5, 5)])
+    right = np.r_[np.ones(45, bool), np.zeros(5, bool)]
+    impostors = rng.uniform(0.03, 0.9, 300)
+    for target in (0.9, 0.99, 0.999):
+        choice = choose_threshold(genuine, right, impostors, target)
+        assert choice.threshold == pytest.approx(_naive_choice(genuine, right, impostors,
+                                                               target))
+        if choice.threshold:
+            assert choice.estimated_precision >= target
+    # impostors surer than every right match: nothing can be accepted at 0.99
+    none = choose_threshold(genuine, right, np.full(300, 1e-4), 0.99)
+    assert none.threshold == 0.0 and none.estimated_recall == 0.0
+    with pytest.raises(FmapVprError):
+        choose_threshold(genuine, right, impostors, 1.0)
+
+
+def test_wilson_bound_and_ground_truth_reach():
+    assert wilson_bound(0.0, 100, 1.0) == pytest.approx((0.005 + 0.005) / 1.01)
+    assert wilson_bound(0.5, 100, -1.0) < 0.5 < wilson_bound(0.5, 100, 1.0)
+    truth = np.zeros((2, 10), bool)
+    truth[0, 3:6], truth[1, [7]] = True, True
+    assert ground_truth_reach(truth, [4, 7]) == 1
+    truth[1, 9] = True
+    assert ground_truth_reach(truth, [4, 7]) == 2
+
+
+def test_composed_sequence_puts_each_pair_on_the_line():
+    d = np.arange(40, dtype=float).reshape(2, 20) % 7  # two pairs, rows 5 and 12
+    rows = np.array([5, 12])
+    seq = composed_sequence_distances(d, rows, 1, np.array([1, 0, 1]), 3)
+    # newest frame is pair 1 unshifted; one frame back is pair 0 moved from row 5 to 11
+    assert np.array_equal(seq[2], d[1])
+    assert seq[1, 11] == d[0, 5] and seq[1, 10] == d[0, 4]
+    assert seq[0, 10] == d[1, 12]  # two back: pair 1 moved from 12 to 10
+
+
+@pytest.fixture(scope='module')
+def calibrated(databases, night_pooled):
+    """A mask calibrated on night 0..14 against day_right 0..39, with its acceptance."""
+    db = ReferenceDatabase.load(databases['route'])
+    frames = np.arange(15)
+    mask = calibrate_against_database(night_pooled[frames], frames, db, exclusion=5)
+    acceptance = attach_acceptance(mask, db, night_pooled[frames], frames, window=5,
+                                   tolerance=2, sequence=SequenceParams(length=5))
+    return db, mask, acceptance
+
+
+def test_acceptance_travels_in_the_mask_file_and_message(calibrated, tmp_path):
+    _, mask, acceptance = calibrated
+    assert acceptance.single.genuine == 15 and acceptance.sequence is not None
+    assert 0.0 <= acceptance.single.threshold < 1.0
+    for path in (tmp_path / 'm.yaml', tmp_path / 'm.json'):
+        mask.save(path)
+        assert Acceptance.from_dict(FeatureMask.load(path).params['acceptance']) == acceptance
+    assert Acceptance.from_dict(msg_to_mask(mask_to_msg(mask)).params['acceptance']) \
+        == acceptance
+    broken = mask_to_msg(mask)
+    broken.layout.dim[-1].label = 'acceptance {"single": 3'
+    with pytest.raises(FmapVprError, match='acceptance'):
+        msg_to_mask(broken)
+
+
+def test_decision_settings_resolve():
+    acceptance = Acceptance(0.99, 5, ThresholdChoice('single', 0.01, 0.99, 0.995, 0.4, 50,
+                                                     49, 300),
+                            ThresholdChoice('sequence', 0.02, 0.99, 0.995, 0.8, 90, 88, 300))
+    calibrated = DecisionSettings.resolve('sequence', acceptance)
+    assert (calibrated.threshold, calibrated.single_threshold, calibrated.source) == \
+        (0.02, 0.01, 'calibrated')
+    fixed = DecisionSettings.resolve('single', acceptance, 0.3)
+    assert (fixed.threshold, fixed.source) == (0.3, 'fixed')
+    assert DecisionSettings.resolve('single', None).source == 'none'
+    with pytest.raises(FmapVprError):
+        DecisionSettings('sideways', 0.1, 0.1, 'fixed')
+
+
+def test_sequence_rule_falls_back_to_single_frames_while_warming_up(calibrated,
+                                                                     night_pooled):
+    db, mask, _ = calibrated
+    params = SequenceParams(length=5)
+    settings = DecisionSettings('sequence', 0.05, 0.05, 'fixed')
+    recognizer = PlaceRecognizer(db, 5, mask=mask, top_k=3, sequence=params,
+                                 decision=settings)
+    single = PlaceRecognizer(db, 5, mask=mask, top_k=3, threshold=0.05)
+    run = run_decisions(recognizer, night_pooled[15:30], np.arange(15, 30.0))
+    assert run.basis == ['single'] * 4 + ['sequence'] * 11
+    for i in range(4):  # warm-up frames are exactly the single-frame decision
+        want = single.recognise(night_pooled[15 + i])[0]
+        assert (run.best[i], run.accepted[i]) == (want.reference_index, want.accepted)
+    assert np.array_equal(run.accepted, run.quality <= 0.05)
+    # a second run starts fresh (warm-up again), so it repeats the first exactly
+    again = run_decisions(recognizer, night_pooled[15:30], np.arange(15, 30.0))
+    assert np.array_equal(again.best, run.best) and again.basis == run.basis
+
+
+def test_node_accepts_with_the_masks_threshold_as_offline(context, databases, calibrated,
+                                                          night, night_pooled, tmp_path):
+    db, mask, acceptance = calibrated
+    mask.save(tmp_path / 'mask.yaml')
+    node = RecognitionNode(context=context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in dict(
+            reference_db=str(databases['route']), mask_file=str(tmp_path / 'mask.yaml'),
+            window=5, top_k=3, sequence_length=5, sequence_frame_period=1.0).items()])
+    offline = PlaceRecognizer(db, 5, mask=mask, top_k=3,
+                              sequence=SequenceParams(length=5, frame_period=1.0),
+                              decision=DecisionSettings.resolve('sequence', acceptance))
+    want = run_decisions(offline, night_pooled[15:30], np.arange(15, 30.0))
+    client = Node('client', context=context)
+    pub = client.create_publisher(type(rgb_to_image(night[0], header(0.0))), 'image',
+                                  qos_profile_sensor_data)
+    matches = Collector()
+    client.create_subscription(PointCloud2, 'place_match', matches, 20)
+    with executor_with(context, node, client) as ex:
+        spin_until(ex, lambda: pub.get_subscription_count() > 0, what='discovery')
+        for k, i in enumerate(range(15, 30)):
+            pub.publish(rgb_to_image(night[i], header(float(i))))
+            got = decode_place_match(wait_for(ex, matches.future(k + 1), what=f'match {i}'))
+            assert got[0].reference_index == want.best[k]
+            assert got[0].quality == pytest.approx(want.quality[k], rel=1e-4, abs=1e-6)
+            assert got[0].accepted == want.accepted[k]
+        _, _, values = node.diagnostic_status()
+    assert values['threshold_source'] == 'calibrated'
+    assert values['threshold'] == pytest.approx(acceptance.sequence.threshold)

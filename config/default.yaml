@@ -50,6 +50,7 @@
     exclusion: 20           # negatives > 20 DB rows from the true reference
     exclusion_m: 0.0        # and > this many metres (0 = off)
     num_negatives: 1
+    target_precision: 0.99  # the calibration chooses the acceptance thresholds for it (mask)
     mask_file: feature_mask.yaml
     auto_start: true
     reuse_mask_file: true   # publish mask_file at start-up if made for this DB

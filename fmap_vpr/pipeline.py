@@ -6,6 +6,7 @@ same masks and the same matches for the same input.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -24,6 +25,9 @@ from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
 from fmap_vpr.triplets import draw_negatives
 
 MIN_CALIBRATION_PAIRS = 2
+#: References the sequence rule's best may move beyond the velocity range from one frame to
+#: the next and still count as the same place continued.
+CONTINUITY_SLACK = 2
 
 
 def negative_candidates(db: ReferenceDatabase,
@@ -210,6 +214,7 @@ class PlaceRecognizer:
         matcher = Matcher(flatten_descriptors(view.descriptors, kept), self.window,
                           store=self.store)
         self.db, self.mask, self._matcher = view, mask, matcher
+        self._previous_best: tuple[int, float] | None = None
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(matcher, self.sequence_params)
 
@@ -271,6 +276,7 @@ class PlaceRecognizer:
 
     def restart(self) -> None:
         """Start the sequence again (a fresh stream); nothing to do for single frames."""
+        self._previous_best = None
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(self._matcher, self.sequence_params)
 
@@ -283,9 +289,28 @@ class PlaceRecognizer:
             return Recognition(self.annotate(single))
         result = self._sequence.update(1.0 - sims.astype(np.float64), stamp, self.top_k,
                                        rule.sequence_threshold)
+        previous, self._previous_best = self._previous_best, (result.best, stamp)
         if result.warming_up:  # a short sequence is not the one the threshold was chosen for
             return Recognition(self.annotate(single), result, 'single')
-        return Recognition(self.annotate(result.candidates), result, 'sequence')
+        candidates = result.candidates
+        if candidates[0].accepted and not self._continues(previous, result.best, stamp):
+            candidates = [replace(c, accepted=False) for c in candidates]
+        return Recognition(self.annotate(candidates), result, 'sequence')
+
+    def _continues(self, previous: tuple[int, float] | None, best: int, stamp: float) -> bool:
+        """Return True when ``best`` continues the previous frame's best along the route.
+
+        The advance must lie in the velocity range over the frames between them, within
+        :data:`CONTINUITY_SLACK` references: a sequence that just changed its mind (a jump)
+        is not accepted until it holds for a frame.
+        """
+        if previous is None:
+            return False
+        params, period = self.sequence_params, self._sequence.frame_period
+        frames = 1.0 if not period else max(1.0, round((stamp - previous[1]) / period))
+        advance = best - previous[0]
+        return (math.floor(params.v_min * frames) - CONTINUITY_SLACK <= advance
+                <= math.ceil(params.v_max * frames) + CONTINUITY_SLACK)
 
 
 def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: ArrayLike,

@@ -204,17 +204,16 @@ def _spaced(count: int, limit: int) -> np.ndarray:
 
 
 def excluded_quality(similarities: np.ndarray, centre: int, exclusion: int,
-                     window: int) -> float:
+                     window: int) -> float | None:
     """Return the single-frame quality of the best reference outside ``centre +- exclusion``.
 
     The references in the block are removed (not masked), so the rest is matched as a
-    database without that place.
+    database without that place. None when fewer than two references remain.
     """
     lo, hi = max(0, centre - exclusion), min(similarities.size, centre + exclusion + 1)
     rest = np.concatenate([similarities[:lo], similarities[hi:]])
     if rest.size < 2:
-        raise FmapVprError('the database is too small for impostors: nothing lies outside '
-                           'the excluded neighbourhood')
+        return None
     o = normalise_distances(1.0 - rest.astype(np.float64))
     return quality_at(o, int(np.argmax(o)), window)
 
@@ -232,7 +231,7 @@ def single_impostors(ref_matcher: Matcher, references: np.ndarray, queries: np.n
                             ref_matcher.window) for j in rows]
     out += [excluded_quality(ref_matcher.similarities(q), int(r), exclusion, ref_matcher.window)
             for q, r in zip(queries, true_rows)]
-    return np.asarray(out)
+    return np.asarray([q for q in out if q is not None])
 
 
 def _line_frames(end: int, length: int) -> np.ndarray:

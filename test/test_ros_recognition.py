@@ -43,6 +43,9 @@ from node_testing import (
 )
 
 LAYER = 'features.11.conv.0'
+#: The single-frame rule at a fixed threshold, for the tests of matching (not of the
+#: decision rule, test_acceptance.py), so that PlaceRecognizer.recognise is the expectation.
+SINGLE = dict(sequence_length=0, threshold=0.1)
 
 
 def _params(**kwargs):
@@ -155,7 +158,7 @@ def test_managed_node_transitions(executor_type, context, databases, night, tmp_
 
 def test_two_cameras_in_one_process(context, databases, night, night_pooled):
     nodes = [RecognitionNode(context=context, namespace=ns, parameter_overrides=_params(
-        reference_db=str(databases['route']), diagnostics_period=0.2))
+        reference_db=str(databases['route']), diagnostics_period=0.2, **SINGLE))
         for ns in ('/cam1', '/cam2')]
     client = Node('client', context=context)
     pubs = {ns: client.create_publisher(Image, f'{ns}/image', qos_profile_sensor_data)
@@ -203,7 +206,7 @@ def test_masks_for_another_database_or_layer(context, databases, night, night_po
                             other_layers={'features.7.conv.0': layers['features.7.conv.0']})
     two.save(tmp_path / 'two.npz')
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(tmp_path / 'two.npz'), window=5))
+        reference_db=str(tmp_path / 'two.npz'), window=5, **SINGLE))
     client, pub, mask_pub, matches = recognition_client(context)
     foreign = FeatureMask('mobilenet_v2', LAYER, 384, np.arange(0, 384, 2),
                           database_fingerprint=route.fingerprint)
@@ -275,7 +278,7 @@ def test_filter_early_match_late_mask_redescribes_the_references(context, gp, tm
     offline = PlaceRecognizer(ReferenceDatabase(feml_db.descriptors, feml_db.metadata), 5,
                               mask=None)
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(tmp_path / 'db.npz'), window=5))
+        reference_db=str(tmp_path / 'db.npz'), window=5, **SINGLE))
     client, pub, mask_pub, matches = recognition_client(context)
     with executor_with(context, node, client) as ex:
         spin_until(ex, lambda: pub.get_subscription_count() > 0

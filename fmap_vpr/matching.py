@@ -246,15 +246,18 @@ class Matcher:
         return self._match_sims(q64, sims)
 
     def candidates(self, query_descriptor: ArrayLike, top_k: int = 5,
-                   threshold: float | None = None) -> list[PlaceMatch]:
+                   threshold: float | None = None,
+                   distinct: int | None = None) -> list[PlaceMatch]:
         """Return the ``top_k`` best references, best first, each with its own quality.
 
         A candidate's quality is its score's log ratio to the best score outside its own
         window; candidate 0 equals :meth:`match`. With ``threshold``, a candidate is
-        accepted when its quality is at most that.
+        accepted when its quality is at most that. With ``distinct`` (references), the
+        candidates are distinct places: none lies within ``distinct`` rows of a better one
+        (:func:`distinct_top`).
         """
         q64, sims = self._prepare(query_descriptor)
-        return self.candidates_from(q64, sims, top_k, threshold)
+        return self.candidates_from(q64, sims, top_k, threshold, distinct)
 
     def prepare_query(self, query_descriptor: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Return the unit query (float64) and its similarities to every reference.
@@ -265,15 +268,19 @@ class Matcher:
         return self._prepare(query_descriptor)
 
     def candidates_from(self, q64: np.ndarray, sims: np.ndarray, top_k: int = 5,
-                        threshold: float | None = None) -> list[PlaceMatch]:
+                        threshold: float | None = None,
+                        distinct: int | None = None) -> list[PlaceMatch]:
         """:meth:`candidates` of a query prepared by :meth:`prepare_query`."""
         s_min = self._exact(self._extreme(sims, q64, False), q64)
         best = self._extreme(sims, q64, True)
         s_max = self._exact(best, q64)
-        k = max(1, min(int(top_k), sims.shape[0]))
-        top = np.argpartition(-sims, k - 1)[:k] if k < sims.shape[0] else np.arange(k)
-        top = top[np.lexsort((top, -sims[top]))]
-        top = np.concatenate([[best], top[top != best]])[:k]  # the exact best first
+        if distinct is not None:
+            top = distinct_top(sims, top_k, distinct, first=best)
+        else:
+            k = max(1, min(int(top_k), sims.shape[0]))
+            top = np.argpartition(-sims, k - 1)[:k] if k < sims.shape[0] else np.arange(k)
+            top = top[np.lexsort((top, -sims[top]))]
+            top = np.concatenate([[best], top[top != best]])[:k]  # the exact best first
         out = []
         for i in top:
             quality = self._quality(q64, sims, int(i), s_min, s_max)
@@ -333,3 +340,29 @@ def topk_rows(sims: np.ndarray, k: int) -> np.ndarray:
     vals = np.take_along_axis(sims, part, axis=1)
     order = np.lexsort((part, -vals), axis=1)
     return np.take_along_axis(part, order, axis=1)
+
+
+def distinct_top(scores: np.ndarray, k: int, radius: int, first: int | None = None
+                 ) -> np.ndarray:
+    """Return up to ``k`` indices of the highest ``scores``, no two within ``radius`` rows.
+
+    Greedy suppression (non-maximum suppression along the route): the best index is taken
+    (``first`` when given, e.g. an exactly compared best), then each next-best index that
+    lies more than ``radius`` rows from every one taken; ties go to the lower index. Only
+    the ``k (2 radius + 1)`` highest scores can be taken, so only those are sorted.
+    """
+    scores = np.asarray(scores)
+    n = scores.shape[0]
+    k, radius = max(1, min(int(k), n)), max(0, int(radius))
+    pool = min(n, k * (2 * radius + 1) + (first is not None))
+    part = np.argpartition(-scores, pool - 1)[:pool] if pool < n else np.arange(n)
+    order = part[np.lexsort((part, -scores[part]))]
+    if first is not None:
+        order = np.concatenate([[int(first)], order[order != first]])
+    taken: list[int] = []
+    for i in order:
+        if all(abs(int(i) - j) > radius for j in taken):
+            taken.append(int(i))
+            if len(taken) == k:
+                break
+    return np.asarray(taken, dtype=np.int64)

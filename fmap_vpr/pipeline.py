@@ -253,11 +253,15 @@ class PlaceRecognizer:
     def recognise(self, pooled: ArrayLike) -> list[PlaceMatch]:
         """Return the top-K candidate places of one frame on its own, best first.
 
+        The candidates are distinct places: none lies within ``window`` references of a
+        better one (neighbouring frames of one place are one hypothesis).
+
         Single-frame matching (also when a sequence matcher is configured: it is not fed).
         Candidates are annotated (:meth:`annotate`).
         """
         return self.annotate(self._matcher.candidates(self.describe_query(pooled),
-                                                            self.top_k, self.threshold))
+                                                            self.top_k, self.threshold,
+                                                            self.window))
 
     def recognise_frame(self, pooled: ArrayLike, stamp: float) -> Recognition:
         """Match the next frame of the stream, taken at ``stamp`` (seconds).
@@ -271,7 +275,7 @@ class PlaceRecognizer:
         if self._sequence is None:
             return Recognition(self.recognise(pooled))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
-                                      self.threshold)
+                                      self.threshold, self.window)
         return Recognition(self.annotate(result.candidates), result)
 
     def restart(self) -> None:
@@ -284,11 +288,12 @@ class PlaceRecognizer:
         """One frame under the decision rule (see :mod:`fmap_vpr.decisions`)."""
         rule = self.decision
         q64, sims = self._matcher.prepare_query(self.describe_query(pooled))
-        single = self._matcher.candidates_from(q64, sims, self.top_k, rule.single_threshold)
+        single = self._matcher.candidates_from(q64, sims, self.top_k, rule.single_threshold,
+                                               self.window)
         if rule.rule != RULE_SEQUENCE:
             return Recognition(self.annotate(single))
         result = self._sequence.update(1.0 - sims.astype(np.float64), stamp, self.top_k,
-                                       rule.sequence_threshold)
+                                       rule.sequence_threshold, self.window)
         previous, self._previous_best = self._previous_best, (result.best, stamp)
         if result.warming_up:  # a short sequence is not the one the threshold was chosen for
             return Recognition(self.annotate(single), result, 'single')

@@ -79,6 +79,7 @@ from fmap_vpr.matching import (
     Matcher,
     PlaceMatch,
     check_finite,
+    distinct_top,
     normalise_distances,
     quality_at,
 )
@@ -314,7 +315,8 @@ def line_scores(buffer: np.ndarray, rows: ArrayLike, patterns: np.ndarray) -> np
 
 def sequence_candidates(scores: np.ndarray, distances: np.ndarray, window: int,
                         obs_threshold: float = OBS_THRESHOLD, top_k: int = 5,
-                        threshold: float | None = None) -> list[PlaceMatch]:
+                        threshold: float | None = None,
+                        distinct: int | None = None) -> list[PlaceMatch]:
     """Return the ``top_k`` lowest-score references, best first, each with its quality.
 
     The finite scores are normalised as distances (``normalise_distances``), invalid
@@ -337,9 +339,13 @@ def sequence_candidates(scores: np.ndarray, distances: np.ndarray, window: int,
         valid = scores[index]
         o[index] = normalise_distances(valid, obs_threshold)
     k = max(1, min(int(top_k), valid.size))
-    part = np.argpartition(valid, k - 1)[:k] if k < valid.size else np.arange(k)
-    top = part + first if index is None else index[part]
-    top = top[np.lexsort((top, scores[top]))]
+    if distinct is not None:  # distinct places (see fmap_vpr.matching.distinct_top)
+        part = distinct_top(-valid, k, distinct)
+        top = part + first if index is None else index[part]
+    else:
+        part = np.argpartition(valid, k - 1)[:k] if k < valid.size else np.arange(k)
+        top = part + first if index is None else index[part]
+        top = top[np.lexsort((top, scores[top]))]
     out = []
     for j in top:
         quality = quality_at(o, int(j), window)
@@ -456,20 +462,22 @@ class SequenceMatcher:
         self._clear(reason, keep_newest=False)
 
     def match(self, query_descriptor: ArrayLike, stamp: float, top_k: int = 5,
-              threshold: float | None = None) -> SequenceResult:
+              threshold: float | None = None, distinct: int | None = None) -> SequenceResult:
         """Match one flattened query descriptor through the wrapped ``Matcher``."""
         if self._matcher is None:
             raise FmapVprError('this SequenceMatcher has no Matcher: call update() with '
                                'distances, or build it with SequenceMatcher.from_matcher')
         distances = 1.0 - self._matcher.similarities(query_descriptor).astype(np.float64)
-        return self.update(distances, stamp, top_k, threshold)
+        return self.update(distances, stamp, top_k, threshold, distinct)
 
     def update(self, distances: ArrayLike, stamp: float, top_k: int = 5,
-               threshold: float | None = None) -> SequenceResult:
+               threshold: float | None = None, distinct: int | None = None
+               ) -> SequenceResult:
         """Add one frame's distances (N_refs,; lower = closer) taken at ``stamp``.
 
-        Returns the frame's candidates (accepted where quality <= ``threshold``). Pass
-        similarities as ``1 - s``.
+        Returns the frame's candidates (accepted where quality <= ``threshold``; with
+        ``distinct``, distinct places: none within that many references of a better one).
+        Pass similarities as ``1 - s``.
         """
         d = check_finite(np.asarray(distances, dtype=np.float64).ravel(), 'the distances')
         if d.shape[0] != self.num_references:
@@ -481,7 +489,7 @@ class SequenceMatcher:
         self._push(d, stamp)
         scores, used, span = self._score()
         candidates = sequence_candidates(scores, d, self.window, self.obs_threshold, top_k,
-                                         threshold)
+                                         threshold, distinct)
         warming_up = self._count < self.params.length
         if not warming_up and self._poor_quality(candidates[0].quality):
             self._clear(RESET_POOR_QUALITY, keep_newest=True)

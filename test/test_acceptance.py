@@ -146,7 +146,12 @@ def test_sequence_rule_falls_back_to_single_frames_while_warming_up(calibrated,
     for i in range(4):  # warm-up frames are exactly the single-frame decision
         want = single.recognise(night_pooled[15 + i])[0]
         assert (run.best[i], run.accepted[i]) == (want.reference_index, want.accepted)
-    assert np.array_equal(run.accepted, run.quality <= 0.05)
+    # running: accepted = quality within the threshold and the best continues the
+    # previous frame's (advance -2..4 references per frame for velocities 0.8..1.2)
+    for i in range(5, 15):
+        advance = run.best[i] - run.best[i - 1]
+        assert run.accepted[i] == (run.quality[i] <= 0.05 and -2 <= advance <= 4)
+    assert not run.accepted[run.quality > 0.05].any()
     # a second run starts fresh (warm-up again), so it repeats the first exactly
     again = run_decisions(recognizer, night_pooled[15:30], np.arange(15, 30.0))
     assert np.array_equal(again.best, run.best) and again.basis == run.basis
@@ -180,3 +185,43 @@ def test_node_accepts_with_the_masks_threshold_as_offline(context, databases, ca
         _, _, values = node.diagnostic_status()
     assert values['threshold_source'] == 'calibrated'
     assert values['threshold'] == pytest.approx(acceptance.sequence.threshold)
+
+
+def _naive_distinct(scores, k, radius):
+    """Greedy suppression written out: sort everything, walk down."""
+    order = sorted(range(len(scores)), key=lambda i: (-scores[i], i))
+    taken = []
+    for i in order:
+        if all(abs(i - j) > radius for j in taken):
+            taken.append(i)
+    return taken[:k]
+
+
+def test_distinct_top_equals_the_naive_suppression():
+    from fmap_vpr.matching import distinct_top
+    rng = np.random.default_rng(5)
+    for n, k, radius in ((50, 5, 3), (200, 7, 10), (12, 5, 4), (30, 3, 0)):
+        scores = np.round(rng.random(n), 2)  # ties too
+        assert distinct_top(scores, k, radius).tolist() == _naive_distinct(scores, k, radius)
+
+
+def test_hypotheses_on_real_frames_are_distinct_places(databases, night_pooled):
+    db = ReferenceDatabase.load(databases['route'])
+    window = 5
+    single = PlaceRecognizer(db, window, top_k=4)
+    sequence = PlaceRecognizer(db, window, top_k=4, sequence=SequenceParams(length=5),
+                               decision=DecisionSettings('sequence', 0.05, 0.05, 'fixed'))
+    for i in range(10, 30):
+        sims = single.similarities(night_pooled[i])
+        cands = single.recognise(night_pooled[i])
+        got = [c.reference_index for c in cands]
+        assert got == _naive_distinct(sims, 4, window)
+        assert got[0] == single.match(night_pooled[i])[0]
+        assert all(abs(a - b) > window for a in got for b in got if a != b)
+        frame = sequence.recognise_frame(night_pooled[i], float(i))
+        refs = [c.reference_index for c in frame.candidates]
+        assert all(abs(a - b) > window for a in refs for b in refs if a != b)
+        if frame.basis == 'sequence':  # each candidate the best of its neighbourhood
+            scores = -frame.sequence.scores
+            assert refs == _naive_distinct(np.where(np.isfinite(scores), scores, -np.inf),
+                                           4, window)

@@ -78,13 +78,16 @@ def test_nav_consumer_receives_matches_and_poses_from_two_cameras(demo, tmp_path
         assert PLACES // 2 <= len(matches) <= PLACES, out
         print(f'{len(matches)}/{PLACES} frames answered')
         assert all(frame == 'vpr_map' for _, frame, *_ in matches)
-        # with threshold 1 every best match is accepted: one pose per match, same stamps
+        # one pose per accepted match, same stamps; with threshold 1 the sequence rule
+        # accepts most frames (not a best that just jumped)
         pose_of = {p[0]: p for p in poses}
-        assert sorted(pose_of) == sorted(m[0] for m in matches)
-        for stamp, _, best, ref_stamp, source_frame, _, accepted in matches:
+        accepted_matches = [m for m in matches if m[6] == 'True']
+        assert sorted(pose_of) == sorted(m[0] for m in accepted_matches)
+        assert len(accepted_matches) >= len(matches) // 2, out
+        for stamp, _, best, ref_stamp, source_frame, _, _ in accepted_matches:
             pose = pose_of[stamp]
             best = int(best)
-            assert accepted == 'True' and int(source_frame) == db.indices[best]
+            assert int(source_frame) == db.indices[best]
             assert float(ref_stamp) == pytest.approx(db.stamps[best], abs=1e-3)
             assert pose[1] == 'vpr_map'
             assert float(pose[2]) == pytest.approx(db.positions[best, 0], abs=0.01)

@@ -62,6 +62,11 @@ def test_replay_experiment_agrees_with_offline(gp_bags, shared_datasets, tmp_pat
     assert report['mask_equals_offline']
     assert report['offline']['same_best_match_fraction'] == {'baseline': 1.0,
                                                              'filtered': 1.0}
+    # the filtered node's accept decisions (the mask's calibrated threshold) are the
+    # offline ones
+    assert report['decisions']['source'] == 'calibrated'
+    assert report['decisions']['same_decision_fraction'] == 1.0
+    assert report['decisions']['ros'] == report['decisions']['offline']
     for part in ('baseline', 'filtered'):
         for key in ('max_f1', 'auc_pr', 'recall_at_1', 'recall_at_100p'):
             assert report[part][key] == pytest.approx(report['offline'][part][key])

@@ -476,7 +476,8 @@ def test_recognizer_feeds_a_sequence_matcher_like_a_node():
         query = pooled[20 + t] + rng.normal(0, 0.05, (8, 5)).astype(np.float32)
         sims = recognizer.similarities(query)
         assert sims.shape == (60,) and np.argmax(sims) == recognizer.match(query)[0]
-        res = sm.update(1.0 - sims, 0.1 * t, top_k=3, threshold=recognizer.threshold)
+        res = sm.update(1.0 - sims, 0.1 * t, top_k=3, threshold=recognizer.threshold,
+                        distinct=recognizer.window)
         frame = built_in.recognise_frame(query, 0.1 * t)
         assert frame.sequence.warming_up == (t < 3)
         assert [c.reference_index for c in frame.candidates] == [

@@ -21,9 +21,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE
 from fmap_vpr.backbones import DEFAULT_BACKBONE
 from fmap_vpr.bags.describe import describe_bag
 from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.decisions import DecisionRun, DecisionSettings, run_decisions
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.evaluation import score_queries
 from fmap_vpr.extractor import FeatureExtractor
@@ -31,9 +33,15 @@ from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.metrics import summarise
-from fmap_vpr.pipeline import calibrate_against_database, negative_candidates
+from fmap_vpr.pipeline import (
+    PlaceRecognizer,
+    calibrate_against_database,
+    mask_acceptance,
+    negative_candidates,
+)
 from fmap_vpr.plots import plot_pr_curves
 from fmap_vpr.ros.replay import QueryBag, Replay
+from fmap_vpr.sequence import SequenceParams
 
 EXPERIMENT_KEY = 'fmap_vpr_experiment'
 
@@ -137,8 +145,10 @@ def run_replay(query_bag: str | Path, db_path: Path, cfg: ExperimentConfig, out_
     # topic of the bag as recorded.
     calib_params = {**cfg.calibration, 'reference_db': str(db_path),
                     'mask_file': str(mask_path)}
-    rec_params = {**cfg.recognition, 'reference_db': str(db_path), 'mask_file': '',
-                  'top_k': max(10, int(cfg.recognition.get('top_k', 10)))}
+    # The offline side scores single frames: the nodes run the single-frame rule unless the
+    # config names a sequence length.
+    rec_params = {'sequence_length': 0, **cfg.recognition, 'reference_db': str(db_path),
+                  'mask_file': '', 'top_k': max(10, int(cfg.recognition.get('top_k', 10)))}
     num_pairs = int(calib_params.get('num_pairs', 50))
     stride = int(calib_params.get('stride', 10))
     skip = int(calib_params.get('skip_frames', 0))
@@ -166,6 +176,34 @@ def _figures_from_hypotheses(results: dict, stamps: list[int], gt_rows: np.ndarr
     k = min(len(results[s]) for s in stamps)
     topk = np.array([[h.reference_index for h in results[s][:k]] for s in stamps])
     return summarise(quality, best, gt_rows, topk if k >= 10 else None)
+
+
+def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentConfig,
+                     pooled: np.ndarray, stamps: np.ndarray, hypotheses: dict,
+                     test_stamps: list[int], gt_rows: np.ndarray, window: int) -> dict:
+    """Return the filtered node's accept decisions beside the same rule run offline.
+
+    Offline: :func:`fmap_vpr.decisions.run_decisions` with the node's mask (its acceptance
+    record) and rule; precision on ``gt_rows`` (hard ground truth of the test frames).
+    """
+    rec = cfg.recognition
+    length = int(rec.get('sequence_length', 0))
+    sequence = SequenceParams(length=length) if length else None
+    settings = DecisionSettings.resolve(RULE_SEQUENCE if sequence else RULE_SINGLE,
+                                        mask_acceptance(mask),
+                                        float(rec.get('threshold', 0.0)) or None)
+    recognizer = PlaceRecognizer(db, window, mask=mask, top_k=1, sequence=sequence,
+                                 decision=settings)
+    offline = run_decisions(recognizer, pooled, stamps)
+    ros_best = np.array([hypotheses[s][0].reference_index for s in test_stamps])
+    ros = DecisionRun(ros_best, np.array([hypotheses[s][0].quality for s in test_stamps]),
+                      np.array([bool(hypotheses[s][0].accepted) for s in test_stamps]), [])
+    idx = np.arange(len(test_stamps))
+    return {**settings.as_dict(),
+            'ros': ros.summary(gt_rows[idx, ros.best]),
+            'offline': offline.summary(gt_rows[idx, offline.best]),
+            'same_decision_fraction': float(np.mean((ros.accepted == offline.accepted)
+                                                    & (ros.best == offline.best)))}
 
 
 def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str | Path,
@@ -224,6 +262,8 @@ def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str
         'filtered': float(np.mean(off_filt.best == [record.filtered[s][0].reference_index
                                                     for s in record.test_stamps])),
     }
+    decisions = replay_decisions(db, mask, cfg, q_pooled[test_idx], q_stamps[test_idx],
+                                 record.filtered, record.test_stamps, rows, window)
     report = {
         'reference_bag': str(reference_bag), 'query_bag': str(query_bag),
         'config': str(config), 'mode': 'processes' if processes else 'in-process',
@@ -235,6 +275,7 @@ def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str
         'baseline': ros['baseline'], 'filtered': ros['filtered'],
         'offline': {'baseline': off_base.figures, 'filtered': off_filt.figures,
                     'same_best_match_fraction': same_best},
+        'decisions': decisions,
         'timing_s': {'calibration_phase': record.calibration_s,
                      'recognition_phase': record.recognition_s},
     }
@@ -260,4 +301,12 @@ def format_experiment(report: dict) -> str:
     same = report['offline']['same_best_match_fraction']
     lines.append(f'same best match as offline: baseline {same["baseline"]:.3f}, '
                  f'filtered {same["filtered"]:.3f}')
+    dec = report.get('decisions')
+    if dec:
+        ros, off = dec['ros'], dec['offline']
+        lines.append(f'decisions ({dec["rule"]} rule, threshold {dec["threshold"]:.4g} '
+                     f'{dec["source"]}): precision ROS {ros["precision"]:.3f} / offline '
+                     f'{off["precision"]:.3f}, accepted {ros["accepted_fraction"]:.3f} / '
+                     f'{off["accepted_fraction"]:.3f}, same decision '
+                     f'{dec["same_decision_fraction"]:.3f}')
     return '\n'.join(lines)

@@ -288,15 +288,17 @@ class PlaceRecognizer:
         """One frame under the decision rule (see :mod:`fmap_vpr.decisions`)."""
         rule = self.decision
         q64, sims = self._matcher.prepare_query(self.describe_query(pooled))
-        single = self._matcher.candidates_from(q64, sims, self.top_k, rule.single_threshold,
-                                               self.window)
+
+        def single() -> list[PlaceMatch]:
+            return self.annotate(self._matcher.candidates_from(
+                q64, sims, self.top_k, rule.single_threshold, self.window))
         if rule.rule != RULE_SEQUENCE:
-            return Recognition(self.annotate(single))
+            return Recognition(single())
         result = self._sequence.update(1.0 - sims.astype(np.float64), stamp, self.top_k,
                                        rule.sequence_threshold, self.window)
         previous, self._previous_best = self._previous_best, (result.best, stamp)
         if result.warming_up:  # a short sequence is not the one the threshold was chosen for
-            return Recognition(self.annotate(single), result, 'single')
+            return Recognition(single(), result, 'single')
         candidates = result.candidates
         if candidates[0].accepted and not self._continues(previous, result.best, stamp):
             candidates = [replace(c, accepted=False) for c in candidates]

@@ -243,9 +243,9 @@ def _sequence_quality(distances: np.ndarray, window: int, params: SequenceParams
                       ) -> tuple[float, int]:
     """Feed (L, N) distances as one sequence; return the last frame's quality and best."""
     sm = SequenceMatcher(distances.shape[1], window, params)
-    result = None
-    for k, d in enumerate(distances):
-        result = sm.update(d, float(k), top_k=1)
+    for k, d in enumerate(distances[:-1]):
+        sm.update(d, float(k), top_k=1)
+    result = sm.update(distances[-1], float(len(distances) - 1), top_k=1)
     return result.quality, result.best
 
 

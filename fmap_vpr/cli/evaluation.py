@@ -8,8 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fmap_vpr.acceptance import TARGET_PRECISION, ground_truth_reach
-from fmap_vpr.autotune import choose_calibration
+from fmap_vpr.acceptance import TARGET_PRECISION
 from fmap_vpr.backbones import get_spec
 from fmap_vpr.cli.common import (
     add_backbone_args,
@@ -17,6 +16,7 @@ from fmap_vpr.cli.common import (
     calibration_kwargs,
     describe_folder,
     make_extractor,
+    method_settings,
 )
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.describe import describe_paths, describe_stream_layers
@@ -28,11 +28,17 @@ from fmap_vpr.evaluation import (
     select_calibration_pairs,
 )
 from fmap_vpr.extractor import FeatureExtractor
-from fmap_vpr.feml import calibrate_early
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import list_images, read_image
-from fmap_vpr.pipeline import attach_acceptance, calibrate_against_database
+from fmap_vpr.methods import (
+    CalibrationPairs,
+    MethodSettings,
+    add_acceptance,
+    calibrate_auto,
+    calibrate_feml,
+    calibrate_paper,
+)
 from fmap_vpr.plots import plot_pr_curves
 from fmap_vpr.positions import load_positions_csv, load_positions_with_frame
 from fmap_vpr.sequence import SequenceParams, parse_velocities
@@ -241,12 +247,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.auto:
         frames, refs, _ = select_calibration_pairs(calib_idx, proto.calibration_references,
                                                    proto.tolerance)
-        choice = choose_calibration({k: v[frames] for k, v in query.items()}, db, refs,
-                                    proto.gt.matrix[frames], args.window,
-                                    exclusion=proto.exclusion, exclusion_m=proto.exclusion_m,
-                                    seed=args.seed, num_negatives=args.num_negatives)
-        print(f'self-tuning chose {choice.why}')
-        mask, db = choice.mask, db.for_layer(choice.chosen.layer)
+        pairs = CalibrationPairs({k: v[frames] for k, v in query.items()}, refs,
+                                 truth=proto.gt.matrix[frames])
+        settings = MethodSettings('auto', seed=args.seed, num_negatives=args.num_negatives,
+                                  exclusion=proto.exclusion, exclusion_m=proto.exclusion_m,
+                                  window=args.window, layers=layers)
+        choice = calibrate_auto(pairs, db, settings)
+        print(choice.why)
+        mask, db = choice.mask, db.for_layer(choice.mask.params['auto']['chosen_layer'])
     result = evaluate_descriptors(db, query[db.layer], proto.gt, calib_idx, test_idx,
                                   proto.calibration_references, mask=mask,
                                   sequence=sequence, **kwargs,
@@ -295,11 +303,10 @@ def _run_feml(args: argparse.Namespace, extractor: FeatureExtractor, layers: lis
                                                    proto.tolerance)
     filter_db = ReferenceDatabase(ref[filter_layer], {**extractor.metadata(),
                                                       'layer': filter_layer})
-    mask = calibrate_early(query[filter_layer][frames], refs, filter_db, extraction_layer,
-                           seed=args.seed, delta=args.delta,
-                           delta_mode='relative' if args.scale_free else 'absolute',
-                           stop_rule=args.stop_rule, exclusion=proto.exclusion,
-                           exclusion_m=proto.exclusion_m)
+    settings = method_settings(args, 'feml', exclusion=proto.exclusion,
+                               exclusion_m=proto.exclusion_m, layers=layers)
+    mask = calibrate_feml(CalibrationPairs({filter_layer: query[filter_layer][frames]}, refs),
+                          filter_db, settings).mask
     zeroed = make_extractor(args, extraction_layer, mask.zeroed_maps())
     zeroed_ref = describe_folder(zeroed, args.reference, args, 'reference, zeroed')[1]
     zeroed_query = describe_folder(zeroed, args.query, args, 'query, zeroed')[1]
@@ -430,20 +437,15 @@ def run_calibrate(args: argparse.Namespace) -> int:
             raise FmapVprError('frame-aligned calibration needs query frames that are '
                                'reference frames of the database')
         true_refs = found.indices
-    mask = calibrate_against_database(
-        pooled, true_refs, db,
-        exclusion=args.exclusion if args.exclusion is not None else args.window,
-        **calibration_kwargs(args))
-    if args.target_precision:
-        truth = np.zeros((len(true_refs), len(db)), dtype=bool)
-        truth[np.arange(len(true_refs)), true_refs] = True
-        if args.ground_truth:
-            truth = gt.matrix[idx]
-        acceptance = attach_acceptance(mask, db, pooled, true_refs, window=args.window,
-                                       tolerance=ground_truth_reach(truth, true_refs),
-                                       exclusion=args.exclusion,
-                                       target_precision=args.target_precision)
-        print(acceptance.summary())
+    settings = method_settings(
+        args, exclusion=args.exclusion if args.exclusion is not None else args.window,
+        window=args.window, target_precision=args.target_precision or None)
+    truth = gt.matrix[idx] if args.ground_truth else None
+    pairs = CalibrationPairs({db.layer: pooled}, true_refs, truth=truth)
+    result = add_acceptance(calibrate_paper(pairs, db, settings), pairs, db, settings)
+    mask = result.mask
+    if result.why:
+        print(result.why)
     mask.save(args.out)
     print(f'wrote {args.out}: {mask.kept.size}/{mask.num_maps} maps kept ({mask.label})')
     return 0

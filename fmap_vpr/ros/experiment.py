@@ -32,10 +32,10 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.mask import FeatureMask
+from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
 from fmap_vpr.metrics import summarise
 from fmap_vpr.pipeline import (
     PlaceRecognizer,
-    calibrate_against_database,
     mask_acceptance,
     negative_candidates,
 )
@@ -75,9 +75,9 @@ class ExperimentConfig:
 
         def section(name: str) -> dict:
             for key in (name, f'/{name}', '/**', '**'):
-                if isinstance(data.get(key), dict) and 'ros__parameters' in data[key]:
-                    if key in (name, f'/{name}'):
-                        return dict(data[key]['ros__parameters'])
+                if (isinstance(data.get(key), dict) and 'ros__parameters' in data[key]
+                        and key in (name, f'/{name}')):
+                    return dict(data[key]['ros__parameters'])
             return dict(data.get('/**', {}).get('ros__parameters', {}))
 
         common = dict(data.get('/**', {}).get('ros__parameters', {}))
@@ -110,9 +110,9 @@ def build_or_load_db(reference_bag: str | Path, out_dir: Path, backbone: str | N
     key = {'bag': stat, 'extractor': extractor.metadata()}
     db_path = out_dir / 'reference_db.npz'
     key_path = out_dir / 'reference_db.key.json'
-    if db_path.is_file() and key_path.is_file():
-        if json.loads(key_path.read_text()) == json.loads(json.dumps(key, default=str)):
-            return db_path
+    if (db_path.is_file() and key_path.is_file()
+            and json.loads(key_path.read_text()) == json.loads(json.dumps(key, default=str))):
+        return db_path
     describe_bag(extractor, bag, progress=progress).save(db_path)
     key_path.write_text(json.dumps(key, default=str))
     return db_path
@@ -245,13 +245,14 @@ def run_experiment(reference_bag: str | Path, query_bag: str | Path, config: str
     # The same frames offline: same calibration pairs (by stamp), same negatives' seed.
     pair_idx = np.array([index_of[int(round(s * 1e9))] for s in mask.pair_stamps])
     p = cfg.calibration
-    offline_mask = calibrate_against_database(
-        q_pooled[pair_idx], np.asarray(mask.params['true_indices']), db,
+    settings = MethodSettings(
         seed=int(p.get('seed', 0)), delta=float(p.get('delta', 0.1)),
         delta_mode=str(p.get('delta_mode', 'absolute')),
         exclusion=int(mask.params['exclusion']), exclusion_m=mask.params.get('exclusion_m'),
         num_negatives=int(p.get('num_negatives', 1)),
         negative_candidates=negative_candidates(db, p.get('negative_frames') or None))
+    pairs = CalibrationPairs({db.layer: q_pooled[pair_idx]}, mask.params['true_indices'])
+    offline_mask = calibrate_paper(pairs, db, settings).mask
     window = int(rec.get('window', 20))
     off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window)
     off_filt = score_queries(db.descriptors, q_pooled[test_idx], rows, offline_mask.kept,

@@ -99,12 +99,15 @@ class DecisionRun:
     basis: list[str]
 
     def summary(self, right: ArrayLike) -> dict:
-        """Return precision, accepted fraction and false accepts given right flags (M,)."""
+        """Return precision, accepted fraction and false accepts given right flags (M,).
+
+        Precision is None when nothing was accepted (JSON has no NaN).
+        """
         right = np.asarray(right, dtype=bool)
         acc = self.accepted
         n_acc = int(acc.sum())
         false = int((acc & ~right).sum())
-        return {'precision': (n_acc - false) / n_acc if n_acc else float('nan'),
+        return {'precision': (n_acc - false) / n_acc if n_acc else None,
                 'accepted_fraction': n_acc / max(1, acc.size), 'false_accepts': false,
                 'false_accepts_per_1000': 1000.0 * false / max(1, acc.size),
                 'frames': int(acc.size)}

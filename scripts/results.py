@@ -376,20 +376,22 @@ def decisions_lines(dec: dict) -> list[str]:
             thr = (f'{e["threshold"]:.4g} / single {e["single_threshold"]:.4g}'
                    if e['rule'] == 'sequence' else f'{e["threshold"]:.4g}')
             lines.append(f'| {label} | {which} | {thr} ({e["threshold_source"]}) | '
-                         f'{_f(e["precision"])} | {e["accepted_fraction"]:.3f} | '
+                         f'{"-" if e["precision"] is None else _f(e["precision"])} | '
+                         f'{e["accepted_fraction"]:.3f} | '
                          f'{e["false_accepts_per_1000"]:.1f} |')
     tuned = [d for d in dec.values() if not d['untuned']]
     defaults = [next(e for e in d['entries'] if e['default']) for d in tuned]
     lines += ['', f'Defaults on the four pairings: precision of accepted >= 0.99 on '
-              f'{sum(e["precision"] >= 0.99 or e["accepted_fraction"] == 0 for e in defaults)}'
+              f'{sum(_nan0(e["precision"]) >= 0.99 for e in defaults)}'
               f' of 4 (min {min(_nan0(e["precision"]) for e in defaults):.3f}), mean '
               f'accepted fraction {np.mean([e["accepted_fraction"] for e in defaults]):.3f} '
               '(target 0.75).', '']
     return lines
 
 
-def _nan0(v: float) -> float:
-    return 1.0 if v != v else v
+def _nan0(v: float | None) -> float:
+    """A precision, 1 when nothing was accepted (no false accept)."""
+    return 1.0 if v is None else v
 
 
 # ------------------------------------------------------------------------------ beyond

@@ -97,7 +97,8 @@ def test_live_parameters_change_matching_and_bad_values_are_refused(context, dat
         got = decode_place_match(_publish_and_get(ex, pub, matches, night[12], 2.0))
         assert node.recognizer.window == 2 and node.counts()['masks_received'] == 0
         _same(got, PlaceRecognizer(db, 2, top_k=2, threshold=1.0).recognise(night_pooled[12]))
-        assert len(got) == 2 and all(c.accepted for c in got)
+        # distinct places: the second is never surer than the best (quality >= 1)
+        assert len(got) == 2 and got[0].accepted and got[1].quality >= 1.0
         # refused, each with its reason; nothing changes
         for name, value, reason in (('threshold', -0.5, 'out of range'),
                                     ('top_k', 0, 'out of range'),

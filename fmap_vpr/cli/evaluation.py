@@ -401,7 +401,8 @@ def format_decisions(report: dict) -> str:
              f'{"FA/1000":>7s}']
     for e in report['decisions']:
         name = e['name'] + (' (default)' if e['default'] else '')
-        lines.append(f'{name:30s} {e["threshold"]:10.4g} {e["precision"]:9.3f} '
+        precision = '-' if e['precision'] is None else f'{e["precision"]:.3f}'
+        lines.append(f'{name:30s} {e["threshold"]:10.4g} {precision:>9s} '
                      f'{e["accepted_fraction"]:8.3f} {e["false_accepts_per_1000"]:7.1f}')
     return '\n'.join(lines)
 

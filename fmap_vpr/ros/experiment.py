@@ -306,8 +306,8 @@ def format_experiment(report: dict) -> str:
     if dec:
         ros, off = dec['ros'], dec['offline']
         lines.append(f'decisions ({dec["rule"]} rule, threshold {dec["threshold"]:.4g} '
-                     f'{dec["source"]}): precision ROS {ros["precision"]:.3f} / offline '
-                     f'{off["precision"]:.3f}, accepted {ros["accepted_fraction"]:.3f} / '
+                     f'{dec["source"]}): precision ROS {ros["precision"]} / offline '
+                     f'{off["precision"]}, accepted {ros["accepted_fraction"]:.3f} / '
                      f'{off["accepted_fraction"]:.3f}, same decision '
                      f'{dec["same_decision_fraction"]:.3f}')
     return '\n'.join(lines)

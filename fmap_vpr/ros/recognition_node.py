@@ -596,10 +596,10 @@ class RecognitionLogic(NodeLogic):
         if decision is not None:
             values.update(decision_rule=decision.rule, threshold=decision.threshold,
                           threshold_source=decision.source)
-            if decision.source == 'none' and level == diag.OK:
-                level, message = (diag.WARN, 'no calibrated acceptance threshold (mask '
-                                  'without one): nothing is accepted; calibrate, or set '
-                                  'threshold')
+            if decision.source == 'none':
+                level = max(level, diag.WARN)
+                message += ('; nothing is accepted: no calibrated acceptance threshold (no '
+                            'mask, or a mask without one): calibrate, or set threshold')
         if self._sequence_params is not None:
             values.update(sequence_length=self._sequence_params.length,
                           sequence_frames_used=seq.frames_used if seq else 0,

@@ -344,7 +344,7 @@ def decisions(cache: Path, log=print) -> dict:
                      'entries': entries, 'seconds': time.time() - t0,
                      'recall_at_1': res.report['filtered']['recall_at_1']}
         log(f'decisions {name}: ' + '; '.join(
-            f'{e["name"]} precision {e["precision"]:.3f} accepted '
+            f'{e["name"]} precision {_nan0(e["precision"]):.3f} accepted '
             f'{e["accepted_fraction"]:.2f}' for e in entries))
     return out
 

@@ -321,7 +321,8 @@ def test_feml_mask_file_is_prepared_in_the_background(context, feml, night, tmp_
 
     monkeypatch.setattr(bags_describe, 'redescribe_database', slow_redescribe)
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(db_path), window=5, mask_file=str(tmp_path / 'feml_mask.yaml')))
+        reference_db=str(db_path), window=5, mask_file=str(tmp_path / 'feml_mask.yaml'),
+        **SINGLE))
     client, pub, mask_pub, matches = recognition_client(context)
     with executor_with(context, node, client) as ex:
         assert started.wait(30)  # the node is up while its worker describes the references

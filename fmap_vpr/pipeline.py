@@ -25,6 +25,9 @@ from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
 from fmap_vpr.triplets import draw_negatives
 
 MIN_CALIBRATION_PAIRS = 2
+#: Accept a match when its quality is at most this (the recognition node's default when a
+#: fixed threshold is asked for; see fmap_vpr.decisions for the calibrated one).
+DEFAULT_THRESHOLD = 0.1
 #: References the sequence rule's best may move beyond the velocity range from one frame to
 #: the next and still count as the same place continued.
 CONTINUITY_SLACK = 2
@@ -158,7 +161,7 @@ class PlaceRecognizer:
     """
 
     def __init__(self, db: ReferenceDatabase, window: int, mask: FeatureMask | None = None,
-                 top_k: int = 5, threshold: float = 0.1, store: str = 'float32',
+                 top_k: int = 5, threshold: float = DEFAULT_THRESHOLD, store: str = 'float32',
                  sequence: SequenceParams | None = None,
                  decision: DecisionSettings | None = None) -> None:
         """Prepare the matcher for ``db`` with ``mask`` (None = all maps).
@@ -212,7 +215,7 @@ class PlaceRecognizer:
         kept = (np.arange(view.num_maps) if mask is None or mask.extraction_layer
                 else mask.kept)
         matcher = Matcher(flatten_descriptors(view.descriptors, kept), self.window,
-                          store=self.store)
+                          store=self.store, segments=view.session_ids())
         self.db, self.mask, self._matcher = view, mask, matcher
         self._previous_best: tuple[int, float] | None = None
         if self.sequence_params is not None:
@@ -244,36 +247,54 @@ class PlaceRecognizer:
         """
         db = self.db
         positions = db.positions if db.has_positions else None
+        sessions = db.session_ids()
         return [replace(c, reference_stamp=float(db.stamps[c.reference_index]),
                         reference_frame=int(db.indices[c.reference_index]),
+                        session=int(sessions[c.reference_index]),
                         position=(c.position if positions is None else
                                   tuple(float(v) for v in positions[c.reference_index])))
                 for c in candidates]
 
-    def recognise(self, pooled: ArrayLike) -> list[PlaceMatch]:
+    def recognise(self, pooled: ArrayLike, rows: ArrayLike | None = None,
+                  threshold: float | None = None) -> list[PlaceMatch]:
         """Return the top-K candidate places of one frame on its own, best first.
 
         The candidates are distinct places: none lies within ``window`` references of a
         better one (neighbouring frames of one place are one hypothesis).
 
         Single-frame matching (also when a sequence matcher is configured: it is not fed).
-        Candidates are annotated (:meth:`annotate`).
+        Candidates are annotated (:meth:`annotate`). ``rows`` (sorted reference indices,
+        e.g. those near a position prior) restricts the search to them; the window then
+        stays within each unbroken stretch of them. ``threshold``: instead of
+        :attr:`threshold`.
         """
-        return self.annotate(self._matcher.candidates(self.describe_query(pooled),
-                                                            self.top_k, self.threshold,
-                                                            self.window))
+        query = self.describe_query(pooled)
+        threshold = self.threshold if threshold is None else threshold
+        if rows is None:
+            return self.annotate(self._matcher.candidates(query, self.top_k, threshold,
+                                                          self.window))
+        rows = np.asarray(rows, dtype=np.int64)
+        stretches = np.cumsum(np.concatenate([[0], np.diff(rows) != 1]))
+        segments = stretches * (len(self.db.session_names) + 1) + self.db.session_ids()[rows]
+        found = self._matcher.restricted(rows, segments).candidates(query, self.top_k,
+                                                                     threshold, self.window)
+        return self.annotate([replace(c, reference_index=int(rows[c.reference_index]))
+                              for c in found])
 
-    def recognise_frame(self, pooled: ArrayLike, stamp: float) -> Recognition:
+    def recognise_frame(self, pooled: ArrayLike, stamp: float,
+                        rows: ArrayLike | None = None) -> Recognition:
         """Match the next frame of the stream, taken at ``stamp`` (seconds).
 
-        Single-frame matching without sequence settings; otherwise the frame is added to the
-        sequence and the candidates come from sequence matching. With ``decision``
-        settings the rule decides (:mod:`fmap_vpr.decisions`).
+        Single-frame matching without sequence settings (restricted to ``rows`` if given,
+        see :meth:`recognise`); otherwise the frame is added to the sequence and the
+        candidates come from sequence matching (over every reference). With ``decision``
+        settings the rule decides (:mod:`fmap_vpr.decisions`; ``rows`` restricts its
+        single-frame decisions).
         """
         if self.decision is not None:
-            return self._decide(pooled, stamp)
+            return self._decide(pooled, stamp, rows)
         if self._sequence is None:
-            return Recognition(self.recognise(pooled))
+            return Recognition(self.recognise(pooled, rows))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
                                       self.threshold, self.window)
         return Recognition(self.annotate(result.candidates), result)
@@ -284,21 +305,18 @@ class PlaceRecognizer:
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(self._matcher, self.sequence_params)
 
-    def _decide(self, pooled: ArrayLike, stamp: float) -> Recognition:
+    def _decide(self, pooled: ArrayLike, stamp: float,
+                rows: ArrayLike | None = None) -> Recognition:
         """One frame under the decision rule (see :mod:`fmap_vpr.decisions`)."""
         rule = self.decision
-        q64, sims = self._matcher.prepare_query(self.describe_query(pooled))
-
-        def single() -> list[PlaceMatch]:
-            return self.annotate(self._matcher.candidates_from(
-                q64, sims, self.top_k, rule.single_threshold, self.window))
         if rule.rule != RULE_SEQUENCE:
-            return Recognition(single())
-        result = self._sequence.update(1.0 - sims.astype(np.float64), stamp, self.top_k,
-                                       rule.sequence_threshold, self.window)
+            return Recognition(self.recognise(pooled, rows, rule.single_threshold))
+        result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
+                                      rule.sequence_threshold, self.window)
         previous, self._previous_best = self._previous_best, (result.best, stamp)
         if result.warming_up:  # a short sequence is not the one the threshold was chosen for
-            return Recognition(single(), result, 'single')
+            return Recognition(self.recognise(pooled, rows, rule.single_threshold), result,
+                               'single')
         candidates = result.candidates
         if candidates[0].accepted and not self._continues(previous, result.best, stamp):
             candidates = [replace(c, accepted=False) for c in candidates]

@@ -2,7 +2,8 @@
 
 Frames are never queued: the image callback hands the newest one to a worker thread
 (:class:`~fmap_vpr.ros.worker.NewestItemWorker`) that describes and matches it and publishes
-``place_match``, ``~/candidates`` and ``place_pose``. A new mask, or a live parameter
+``place_match``, ``~/candidates`` and ``place_pose`` (and, while watched, ``~/match_image``:
+:mod:`fmap_vpr.ros.match_image`). A new mask, or a live parameter
 change, is prepared on a second worker (:class:`~fmap_vpr.ros.recognizers.RecognizerSlots`)
 while matching goes on with the previous one. Topics, parameters and diagnostics are in
 docs/ros_nodes.md.
@@ -15,18 +16,17 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
 from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE
-from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.database import QuerySizeCheck, ReferenceDatabase
 from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
-from fmap_vpr.image_messages import image_message_to_rgb
+from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import STORES, PlaceMatch
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance, matching_database
@@ -36,8 +36,11 @@ from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
 from fmap_vpr.ros.mask_msg import msg_to_mask
+from fmap_vpr.ros.match_image import MatchImagePublisher
 from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
 from fmap_vpr.ros.place_match import encode_place_match
+from fmap_vpr.ros.place_messages import candidates_pose_array, heading_of, pose_message
+from fmap_vpr.ros.prior import PriorInput, declare_prior_parameters
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
 from fmap_vpr.ros.recognizers import (
     BoundedCache,
@@ -91,6 +94,7 @@ class RecognitionLogic(NodeLogic):
     def _declare(self) -> None:
         params = self.params = NodeParameters(self)
         declare_input_parameters(params)
+        declare_prior_parameters(params)
         d = params.declare
         d('mask_file', '', 'Mask file (YAML/JSON) to start from; empty = none. Relative '
           'paths are relative to the working directory of the node process')
@@ -169,6 +173,8 @@ class RecognitionLogic(NodeLogic):
             p['num_threads'], p['runtime'])
         self.db, self.extractor, self._threads = loaded.db, loaded.extractor, loaded.threads
         self._lock = threading.Lock()
+        self._depth = BitDepth(p['bit_depth'])
+        self._sizes = QuerySizeCheck(self.db)
         self._extractors: BoundedCache[tuple, FeatureExtractor] = BoundedCache(MAX_EXTRACTORS)
         self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
         self._feml_dbs: BoundedCache[str, ReferenceDatabase] = BoundedCache(MAX_FEML_DATABASES)
@@ -185,6 +191,7 @@ class RecognitionLogic(NodeLogic):
         self._camera_frame = ''
         self._last_stamp_age = float('nan')
         self._last_sequence: Any = None
+        self._prior = PriorInput(self, self.db, p.values)
         self._masks = NewestItemWorker(self._prepare_mask, 'fmap_vpr_mask',
                                        self._mask_problem)
         self._frames = NewestItemWorker(self._process_frame, 'fmap_vpr_recognition',
@@ -197,6 +204,7 @@ class RecognitionLogic(NodeLogic):
         self._match_pub = self._publisher(PointCloud2, 'place_match', OUTPUT_QOS)
         self._candidates_pub = self._publisher(PoseArray, '~/candidates', OUTPUT_QOS)
         self._pose_pub = self._publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS)
+        self._match_image = MatchImagePublisher(self, self.db, self._publisher)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
         self._configured = True
@@ -211,6 +219,7 @@ class RecognitionLogic(NodeLogic):
                                            self._on_image)
         self._mask_sub = self.create_subscription(UInt8MultiArray, 'feature_mask',
                                                   self._on_mask, MASK_QOS)
+        self._prior.subscribe()
         seq = self._sequence_params
         self.get_logger().info(
             f'ready: {p["image_type"]} images on {self._image_sub.topic_name}, top '
@@ -226,13 +235,17 @@ class RecognitionLogic(NodeLogic):
             if sub is not None:
                 self.destroy_subscription(sub)
         self._image_sub = self._mask_sub = None
+        if getattr(self, '_prior', None) is not None:
+            self._prior.unsubscribe()
 
     def _cleanup(self) -> None:
         """Stop the workers; destroy the timer and the publishers; free DB and networks."""
         self._deactivate()
         self._stop_workers()
         self.destroy_timer(self._diag_timer)
-        for pub in (self._match_pub, self._candidates_pub, self._pose_pub):
+        self._match_image.stop()
+        for pub in (self._match_pub, self._candidates_pub, self._pose_pub,
+                    self._match_image.publisher):
             self._destroy_publisher(pub)
         self.destroy_publisher(self._diag_pub)
         self._extractors.clear()
@@ -439,11 +452,15 @@ class RecognitionLogic(NodeLogic):
                 self._counts['waiting_for_mask'] += 1
                 return False
         recognizer = active.recognizer
-        pooled = active.extractor.describe_one(image_message_to_rgb(msg))
-        result = recognizer.recognise_frame(pooled, stamp)
+        rgb = image_message_to_rgb(msg, self._depth)
+        if self._sizes.update(rgb.shape[1], rgb.shape[0]):  # once per new size
+            self.get_logger().warning(self._sizes.warning)
+        pooled = active.extractor.describe_one(rgb)
+        result = recognizer.recognise_frame(pooled, stamp, self._prior.rows(stamp))
         if self._frames.stopping:
             return False
         self._publish(msg.header, recognizer, result)
+        self._match_image.publish(msg.header, rgb, recognizer, result)  # after the answer
         with self._lock:
             self._latency.add(time.monotonic() - received)
             if result.sequence is not None:
@@ -462,51 +479,21 @@ class RecognitionLogic(NodeLogic):
         mask = recognizer.mask
         self._match_pub.publish(encode_place_match(
             header, candidates, frame, None if mask is None else mask.fingerprint))
-        self._candidates_pub.publish(self._pose_array(header, candidates, frame))
+        self._candidates_pub.publish(candidates_pose_array(header, candidates, frame,
+                                                           self._headings))
         if metric and candidates[0].accepted:
             self._pose_pub.publish(self._pose(header, candidates, recognizer))
-
-    def _pose_array(self, header: Header, candidates: list[PlaceMatch],
-                    frame: str) -> PoseArray:
-        msg = PoseArray()
-        msg.header.stamp, msg.header.frame_id = header.stamp, frame
-        for c in candidates:
-            pose = Pose()
-            if c.position is not None:
-                pose.position.x, pose.position.y, pose.position.z = c.position
-            else:
-                pose.position.x = float(c.reference_index)
-            heading = self._heading(c.reference_index)
-            if heading is not None:
-                pose.orientation.z, pose.orientation.w = np.sin(heading / 2), np.cos(heading / 2)
-            else:
-                pose.orientation.w = 1.0
-            msg.poses.append(pose)
-        return msg
-
-    def _heading(self, index: int) -> float | None:
-        if self._headings is None or not np.isfinite(self._headings[index]):
-            return None
-        return float(self._headings[index])
 
     def _pose(self, header: Header, candidates: list[PlaceMatch],
               recognizer: PlaceRecognizer) -> PoseWithCovarianceStamped:
         p = self.params
-        estimate = estimate_pose(candidates, sigma=p['position_sigma'],
-                                 threshold=(recognizer.threshold if recognizer.decision is None
-                                            else recognizer.decision.threshold),
-                                 heading=self._heading(candidates[0].reference_index),
-                                 yaw_sigma=p['yaw_sigma'],
-                                 camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0))
-        pose = PoseWithCovarianceStamped()
-        pose.header.stamp = header.stamp
-        pose.header.frame_id = p['map_frame']
-        position = pose.pose.pose.position
-        position.x, position.y, position.z = estimate.position
-        o = pose.pose.pose.orientation
-        o.x, o.y, o.z, o.w = estimate.quaternion
-        pose.pose.covariance = estimate.covariance.ravel().tolist()
-        return pose
+        threshold = (recognizer.threshold if recognizer.decision is None
+                     else recognizer.decision.threshold)
+        estimate = estimate_pose(
+            candidates, sigma=p['position_sigma'], threshold=threshold,
+            heading=heading_of(self._headings, candidates[0].reference_index),
+            yaw_sigma=p['yaw_sigma'], camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0))
+        return pose_message(header, estimate, p['map_frame'])
 
     # ----------------------------------------------------------------- diagnostics
     def _mask_label(self) -> str:
@@ -591,7 +578,8 @@ class RecognitionLogic(NodeLogic):
                       preparing=preparing, reference_db=self.params['reference_db'],
                       database_fingerprint=self.db.fingerprint, backbone=self.db.backbone,
                       layer=active.recognizer.layer if active is not None else self.db.layer,
-                      references=len(self.db), last_error=problem)
+                      references=len(self.db), last_error=problem, **self._sizes.values(),
+                      **self._prior.status())
         decision = None if active is None else active.recognizer.decision
         if decision is not None:
             values.update(decision_rule=decision.rule, threshold=decision.threshold,

@@ -24,6 +24,7 @@ from fmap_vpr.matching import Matcher, topk_rows
 from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
 from fmap_vpr.metrics import PRCurve, pr_curve, standard_figures, summarise
 from fmap_vpr.pipeline import (
+    DEFAULT_THRESHOLD,
     MIN_CALIBRATION_PAIRS,
     PlaceRecognizer,
     attach_acceptance,
@@ -248,8 +249,6 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
 #: Decision entries of a report: name, rule, whether the nodes' defaults do it.
 DECISION_RULES = (('sequence, calibrated', RULE_SEQUENCE, True),
                   ('single frame, calibrated', RULE_SINGLE, False))
-#: The single-frame rule at the threshold the nodes used before they chose one.
-LEGACY_THRESHOLD = 0.1
 
 
 def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.ndarray,
@@ -267,7 +266,8 @@ def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.
     acceptance = mask_acceptance(mask)
     runs = [(name, DecisionSettings.resolve(rule, acceptance), default)
             for name, rule, default in DECISION_RULES]
-    fixed = [LEGACY_THRESHOLD] + ([] if fixed_threshold is None else [fixed_threshold])
+    # the fixed threshold the nodes used before the calibration chose one, and the user's
+    fixed = [DEFAULT_THRESHOLD] + ([] if fixed_threshold is None else [fixed_threshold])
     for t in dict.fromkeys(fixed):
         runs.append((f'single frame, fixed {t:g}',
                      DecisionSettings.resolve(RULE_SINGLE, None, t), False))

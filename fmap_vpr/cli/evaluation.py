@@ -91,16 +91,15 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--window', type=int, default=10, help='quality window Rwindow')
     add_sequence_args(p)
     add_acceptance_args(p)
-    p.add_argument('--threshold', type=float, default=None,
-                   help='also report the decisions at this fixed quality threshold')
     p.add_argument('--json', default=None, help='write the report as JSON')
     p.add_argument('--plot', default=None,
                    help='write the PR curves as PNG, and beside it PLOT_similarity.png (the '
                         'similarity matrices, decisions marked) and PLOT_matches.png (correct '
                         'and wrong matches: query | matched | true reference)')
     p.add_argument('--threshold', type=float, default=DEFAULT_THRESHOLD,
-                   help='the figures\' decisions: accepted when quality <= this (default: '
-                        'the recognition node\'s)')
+                   help='a fixed threshold: the figures\' decisions (accepted when quality '
+                        '<= this) and the report\'s fixed-threshold decisions (default '
+                        '%(default)s; the nodes\' default is the calibrated one)')
     p.set_defaults(func=run_evaluate)
 
     p = sub.add_parser('calibrate', help='calibrate a feature-map mask against a database')

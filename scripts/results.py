@@ -104,6 +104,8 @@ SEQUENCES = {'seq10': SequenceParams(length=10, contrast_window=0),
 AUTO_ALIASES = ('conv1', 'conv2', 'conv3', 'conv4', 'conv5')
 #: Filter Early, Match Late layers (aliases): filter, extraction.
 FEML_ALIASES = ('conv2', 'conv4')
+#: The section scripts/selection.py writes (the default's selection): kept when regenerating.
+SELECTION_BEGIN, SELECTION_END = '<!-- selection: scripts/selection.py -->', '<!-- /selection -->'
 PAPER_FIGURES = (
     ('Oxford RobotCar night vs day', 'HybridNet', 'conv3', 0.56, 0.81, '199/384 (St Lucia)'),
     ('Oxford RobotCar night vs day', 'AlexNet (BVLC)', 'conv2', 0.41, 0.69, '62/256'),
@@ -658,13 +660,16 @@ def _intro_lines() -> list[str]:
 def _default_lines(ranked: list[dict], default: dict) -> list[str]:
     """The protocol of the default choice and the top of the ranking."""
     chosen = (default['backbone'], default['layer'])
-    lines = ['## The default backbone and layer', '',
-             'Protocol: for every layer `fmap-vpr layers` lists, of both backbones, on all '
+    lines = ['## Every layer on the four pairings (the earlier choice of the default)', '',
+             'This ranking chose on the same pairings it reports, and its score includes the '
+             'single-match AUC that soft ground truth inflates: it is kept as a sweep of the '
+             'layers, not as a protocol (the default is chosen on selection data, section '
+             'above). For every layer `fmap-vpr layers` lists, of both backbones, on all '
              'four pairings, the mean of six figures in [0, 1]: paper max F1, standard '
              'single-match AUC-PR and standard R@1, each for the baseline and for the '
              'filtered descriptor (scale-free rule). The layers are ranked by the mean over '
-             'the four pairings; the default is the best one, or an earlier (cheaper) layer '
-             'of the same backbone within 0.01 of it.', '',
+             'the four pairings; the top one (or an earlier layer of the same backbone '
+             'within 0.01 of it) is shown as the default.', '',
              f'**Default: {default["backbone"]} `{default["layer"]}` '
              f'({default["maps"]} maps), score {default["score"]:.3f}.**', '',
              '| rank | backbone | layer | maps | score | ' + ' | '.join(PAIRINGS) + ' |',
@@ -785,6 +790,15 @@ def _pairing_lines(plt, name: str, p: Pairing, rows: list[dict], chosen: tuple[s
     return [*lines, '']
 
 
+def _selection_lines(path: Path) -> list[str]:
+    """The section scripts/selection.py wrote into ``path`` earlier, if any (kept as is)."""
+    text = path.read_text() if path.is_file() else ''
+    if SELECTION_BEGIN not in text or SELECTION_END not in text:
+        return []
+    block = text.split(SELECTION_BEGIN, 1)[1].split(SELECTION_END, 1)[0]
+    return [SELECTION_BEGIN + block + SELECTION_END, '']
+
+
 def write_report(rows: list[dict], ranked: list[dict], default: dict, resize: list[dict],
                  out: Path, beyond: dict | None = None, dec: dict | None = None) -> None:
     """docs/results.md, the figures and results.json."""
@@ -795,7 +809,8 @@ def write_report(rows: list[dict], ranked: list[dict], default: dict, resize: li
     fig_dir = out / 'results'
     fig_dir.mkdir(parents=True, exist_ok=True)
     chosen = (default['backbone'], default['layer'])
-    lines = [*_intro_lines(), *_default_lines(ranked, default), *_resize_lines(resize),
+    lines = [*_intro_lines(), *_selection_lines(out / 'results.md'),
+             *_default_lines(ranked, default), *_resize_lines(resize),
              *_paper_lines(rows, chosen)]
     for name, p in PAIRINGS.items():
         lines += _pairing_lines(plt, name, p, rows, chosen, fig_dir)

@@ -29,10 +29,10 @@
     window: 20              # Rwindow of the quality ratio (references)
     top_k: 5                # candidates per frame on place_match
     reference_store: float32  # float32 | float16 (half the memory)
-    threshold: 0.1          # accepted when quality <= threshold
+    threshold: 0.0          # 0 = the threshold the calibration chose (mask); else accept when quality <= it
     position_sigma: 10.0    # place_pose sigma (m) of a correct match (grows with ambiguity)
     map_frame: vpr_map      # frame of place_match/place_pose (publish map -> vpr_map)
-    sequence_length: 0      # 0 = single frames; e.g. 10 = SeqSLAM-style sequences
+    sequence_length: 10     # decide on 10-frame sequences (single frames while warming up); 0 = single-frame rule
     redescribe_references: true  # Filter Early, Match Late masks: describe refs again
 
     # calibration_node
@@ -53,6 +53,7 @@
     exclusion: 20           # negatives > 20 DB rows from the true reference
     exclusion_m: 0.0        # and > this many metres (0 = off)
     num_negatives: 1
+    target_precision: 0.99  # the calibration chooses the acceptance thresholds for it (mask)
     mask_file: feature_mask.yaml
     auto_start: true
     reuse_mask_file: true   # publish mask_file at start-up if made for this DB

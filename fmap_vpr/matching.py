@@ -352,27 +352,39 @@ class Matcher:
         return self._match_sims(q64, sims)
 
     def candidates(self, query_descriptor: ArrayLike, top_k: int = 5,
-                   threshold: float | None = None) -> list[PlaceMatch]:
+                   threshold: float | None = None,
+                   distinct: int | None = None) -> list[PlaceMatch]:
         """Return the ``top_k`` best references, best first, each with its own quality.
 
         A candidate's quality is its score's log ratio to the best score outside its own
         window; candidate 0 equals :meth:`match`. With ``threshold``, a candidate is
-        accepted when its quality is at most that. With an approximate index the
-        candidates are the exact ranking of its shortlist.
+        accepted when its quality is at most that. With ``distinct`` (references), the
+        candidates are distinct places: none lies within ``distinct`` rows of a better one
+        (:func:`distinct_top`). With an approximate index the candidates are the exact
+        ranking of its shortlist.
         """
         if self._index is not None:
             q64 = self._unit_query(query_descriptor)
             p = self._index.params
             ids = self._index.shortlists(q64[None], p.shortlist, p.far)[0]
-            return self._shortlist_candidates(q64, ids, top_k, threshold)
+            return self._shortlist_candidates(q64, ids, top_k, threshold, distinct)
         q64, sims = self._prepare(query_descriptor)
+        return self._candidates_from(q64, sims, top_k, threshold, distinct)
+
+    def _candidates_from(self, q64: np.ndarray, sims: np.ndarray, top_k: int = 5,
+                         threshold: float | None = None,
+                         distinct: int | None = None) -> list[PlaceMatch]:
+        """:meth:`candidates` of a prepared query (unit float64) and its similarities."""
         s_min = self._exact(self._extreme(sims, q64, False), q64)
         best = self._extreme(sims, q64, True)
         s_max = self._exact(best, q64)
-        k = max(1, min(int(top_k), sims.shape[0]))
-        top = np.argpartition(-sims, k - 1)[:k] if k < sims.shape[0] else np.arange(k)
-        top = top[np.lexsort((top, -sims[top]))]
-        top = np.concatenate([[best], top[top != best]])[:k]  # the exact best first
+        if distinct is not None:
+            top = distinct_top(sims, top_k, distinct, first=best)
+        else:
+            k = max(1, min(int(top_k), sims.shape[0]))
+            top = np.argpartition(-sims, k - 1)[:k] if k < sims.shape[0] else np.arange(k)
+            top = top[np.lexsort((top, -sims[top]))]
+            top = np.concatenate([[best], top[top != best]])[:k]  # the exact best first
         out = []
         for i in top:
             quality = self._quality(q64, sims, int(i), s_min, s_max)
@@ -381,12 +393,15 @@ class Matcher:
         return out
 
     def _shortlist_candidates(self, q64: np.ndarray, ids: np.ndarray, top_k: int,
-                              threshold: float | None) -> list[PlaceMatch]:
+                              threshold: float | None,
+                              distinct: int | None = None) -> list[PlaceMatch]:
         """Candidates among the sorted references ``ids``, their similarities exact."""
         # einsum, not BLAS: a BLAS thread pool beside FAISS's waits on busy cores.
         sims = np.einsum('ij,j->i', self._rows.take(ids).astype(np.float64), q64)
         s_min, s_max = float(sims.min()), float(sims.max())
         order = np.lexsort((ids, -sims))  # best first, the lower index on exact ties
+        if distinct is not None:  # the same suppression as distinct_top, over the shortlist
+            order = order[greedy_distinct(ids[order], top_k, distinct)]
         out = []
         for pos in order[:max(1, int(top_k))]:
             i = int(ids[pos])
@@ -486,3 +501,41 @@ def topk_rows(sims: np.ndarray, k: int) -> np.ndarray:
     vals = np.take_along_axis(sims, part, axis=1)
     order = np.lexsort((part, -vals), axis=1)
     return np.take_along_axis(part, order, axis=1)
+
+
+def distinct_top(scores: np.ndarray, k: int, radius: int, first: int | None = None
+                 ) -> np.ndarray:
+    """Return up to ``k`` indices of the highest ``scores``, no two within ``radius`` rows.
+
+    Greedy suppression (non-maximum suppression along the route): the best index is taken
+    (``first`` when given, e.g. an exactly compared best), then each next-best index that
+    lies more than ``radius`` rows from every one taken; ties go to the lower index. Only
+    the ``k (2 radius + 1)`` highest scores can be taken, so only those are sorted.
+    """
+    scores = np.asarray(scores)
+    n = scores.shape[0]
+    k, radius = max(1, min(int(k), n)), max(0, int(radius))
+    pool = min(n, k * (2 * radius + 1) + (first is not None))
+    part = np.argpartition(-scores, pool - 1)[:pool] if pool < n else np.arange(n)
+    order = part[np.lexsort((part, -scores[part]))]
+    if first is not None:
+        order = np.concatenate([[int(first)], order[order != first]])
+    return order[greedy_distinct(order, k, radius)].astype(np.int64)
+
+
+def greedy_distinct(ranked: np.ndarray, k: int, radius: int) -> np.ndarray:
+    """Positions in ``ranked`` (reference indices, best first) of the distinct places taken.
+
+    Each index is taken when it lies more than ``radius`` rows from every one taken before,
+    up to ``k`` of them: the suppression of :func:`distinct_top` on a ranking made elsewhere
+    (an approximate index's shortlist).
+    """
+    taken: list[int] = []
+    positions: list[int] = []
+    for pos, i in enumerate(np.asarray(ranked, dtype=np.int64)):
+        if all(abs(int(i) - j) > radius for j in taken):
+            taken.append(int(i))
+            positions.append(pos)
+            if len(taken) == max(1, int(k)):
+                break
+    return np.asarray(positions, dtype=np.int64)

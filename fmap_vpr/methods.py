@@ -8,16 +8,17 @@ and gets the mask with a line saying what was done; none puts a method together 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from fmap_vpr.acceptance import ground_truth_reach
 from fmap_vpr.autotune import AutoTuneResult, choose_calibration
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.feml import calibrate_early
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.pipeline import calibrate_against_database
+from fmap_vpr.pipeline import attach_acceptance, calibrate_against_database
 
 #: Calibration methods: the paper's, self-tuning, Filter Early, Match Late.
 METHODS = ('paper', 'auto', 'feml')
@@ -66,7 +67,9 @@ class MethodSettings:
 
     ``layers``: the candidate layers of ``auto`` (empty: every layer of the pairs), the
     ``[filter, extraction]`` layers of ``feml``; unused by ``paper`` (the DB's layer).
-    ``window`` is the quality window auto scores its candidates with. ``stop_rule``,
+    ``window`` is the quality window auto scores its candidates with (and the acceptance
+    thresholds' qualities). ``target_precision``: :func:`calibrate` also chooses the
+    acceptance thresholds for it (:mod:`fmap_vpr.acceptance`; None: none). ``stop_rule``,
     ``vote_rule``, ``vote_fraction`` and ``num_negatives`` are the paper's (auto chooses the
     stop rule; feml has its own vote and negatives).
     """
@@ -84,6 +87,7 @@ class MethodSettings:
     negative_candidates: np.ndarray | None = None
     window: int = 20
     layers: Sequence[str] = field(default_factory=tuple)
+    target_precision: float | None = None
 
     def __post_init__(self) -> None:
         """Refuse an unknown method."""
@@ -155,5 +159,29 @@ CALIBRATORS: dict[str, Callable[[CalibrationPairs, ReferenceDatabase, MethodSett
 
 def calibrate(pairs: CalibrationPairs, db: ReferenceDatabase,
               settings: MethodSettings) -> MethodResult:
-    """Calibrate with ``settings.method`` (one of :data:`METHODS`)."""
-    return CALIBRATORS[settings.method](pairs, db, settings)
+    """Calibrate with ``settings.method`` (one of :data:`METHODS`).
+
+    With ``settings.target_precision`` the acceptance thresholds are chosen too (recorded
+    in the mask, see :func:`add_acceptance`).
+    """
+    return add_acceptance(CALIBRATORS[settings.method](pairs, db, settings), pairs, db,
+                          settings)
+
+
+def add_acceptance(result: MethodResult, pairs: CalibrationPairs, db: ReferenceDatabase,
+                   settings: MethodSettings) -> MethodResult:
+    """Choose ``result``'s acceptance thresholds for ``settings.target_precision``.
+
+    A match counts as right within the reach of the pairs' truth
+    (:func:`fmap_vpr.acceptance.ground_truth_reach`). Not for Filter Early, Match Late
+    masks (the pairs are described at the filter layer, not the matched one).
+    """
+    mask = result.mask
+    if not settings.target_precision or mask.extraction_layer:
+        return result
+    acceptance = attach_acceptance(
+        mask, db, pairs.queries[mask.layer], pairs.true_indices, window=settings.window,
+        tolerance=ground_truth_reach(pairs.truth_for(len(db)), pairs.true_indices),
+        exclusion=settings.exclusion, target_precision=settings.target_precision)
+    why = f'{result.why}; ' if result.why else ''
+    return replace(result, why=why + acceptance.summary())

@@ -6,6 +6,7 @@ same masks and the same matches for the same input.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -14,8 +15,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
+from fmap_vpr.acceptance import RULE_SEQUENCE, Acceptance, choose_acceptance
 from fmap_vpr.calibration import calibrate
 from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.index import (
     APPROXIMATE,
@@ -33,8 +36,12 @@ from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
 from fmap_vpr.triplets import draw_negatives
 
 MIN_CALIBRATION_PAIRS = 2
-#: Accept a match when its quality is at most this (the recognition node's default).
+#: Accept a match when its quality is at most this (the recognition node's default when a
+#: fixed threshold is asked for; see fmap_vpr.decisions for the calibrated one).
 DEFAULT_THRESHOLD = 0.1
+#: References the sequence rule's best may move beyond the velocity range from one frame to
+#: the next and still count as the same place continued.
+CONTINUITY_SLACK = 2
 
 
 def negative_candidates(db: ReferenceDatabase,
@@ -197,11 +204,14 @@ class Recognition:
     """What :meth:`PlaceRecognizer.recognise_frame` found for one frame.
 
     ``candidates``: the top-K places, best first; ``sequence``: the sequence matcher's
-    result for the frame (warm-up, frames used, reset), None for single-frame matching.
+    result for the frame (warm-up, frames used, reset), None for single-frame matching;
+    ``basis``: what the candidates (and their ``accepted``) rest on, ``sequence`` or
+    ``single`` (a single frame, also the fallback while a sequence warms up).
     """
 
     candidates: list[PlaceMatch]
     sequence: SequenceResult | None = None
+    basis: str = 'single'
 
 
 class PlaceRecognizer:
@@ -217,12 +227,19 @@ class PlaceRecognizer:
                  top_k: int = 5, threshold: float = DEFAULT_THRESHOLD, store: str = 'float32',
                  sequence: SequenceParams | None = None, index: str = 'auto',
                  index_dir: str | os.PathLike | None = None,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None,
+                 decision: DecisionSettings | None = None) -> None:
         """Prepare the matcher for ``db`` with ``mask`` (None = all maps).
 
         ``store`` is the matcher's reference store (``float32`` or ``float16``); ``index``
-        and ``index_dir`` the search of :func:`build_matcher` (``log`` its messages).
+        and ``index_dir`` the search of :func:`build_matcher` (``log`` its messages). With
+        ``decision`` (:mod:`fmap_vpr.decisions`) :meth:`recognise_frame` accepts by its
+        rule and thresholds (``threshold`` is then unused; the ``sequence`` rule needs
+        ``sequence``); without it, by ``threshold`` on whatever the frame was matched with.
         """
+        if decision is not None and decision.rule == RULE_SEQUENCE and sequence is None:
+            raise FmapVprError('the sequence decision rule needs sequence settings')
+        self.decision = decision
         self.source_db = db
         self.db = db
         self.store = store
@@ -273,6 +290,7 @@ class PlaceRecognizer:
                                 self.index_dir, None if mask is None else mask.fingerprint,
                                 segments=view.session_ids(), log=self._log)
         self.db, self.mask, self._matcher = view, mask, matcher
+        self._previous_best: tuple[int, float] | None = None
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(matcher, self.sequence_params)
 
@@ -311,24 +329,29 @@ class PlaceRecognizer:
                                   tuple(float(v) for v in positions[c.reference_index])))
                 for c in candidates]
 
-    def recognise(self, pooled: ArrayLike, rows: ArrayLike | None = None
-                  ) -> list[PlaceMatch]:
+    def recognise(self, pooled: ArrayLike, rows: ArrayLike | None = None,
+                  threshold: float | None = None) -> list[PlaceMatch]:
         """Return the top-K candidate places of one frame on its own, best first.
+
+        The candidates are distinct places: none lies within ``window`` references of a
+        better one (neighbouring frames of one place are one hypothesis).
 
         Single-frame matching (also when a sequence matcher is configured: it is not fed).
         Candidates are annotated (:meth:`annotate`). ``rows`` (sorted reference indices,
         e.g. those near a position prior) restricts the search to them; the window then
-        stays within each unbroken stretch of them.
+        stays within each unbroken stretch of them. ``threshold``: instead of
+        :attr:`threshold`.
         """
         query = self.describe_query(pooled)
+        threshold = self.threshold if threshold is None else threshold
         if rows is None:
-            return self.annotate(self._matcher.candidates(query, self.top_k,
-                                                          self.threshold))
+            return self.annotate(self._matcher.candidates(query, self.top_k, threshold,
+                                                          self.window))
         rows = np.asarray(rows, dtype=np.int64)
         stretches = np.cumsum(np.concatenate([[0], np.diff(rows) != 1]))
         segments = stretches * (len(self.db.session_names) + 1) + self.db.session_ids()[rows]
         found = self._matcher.restricted(rows, segments).candidates(query, self.top_k,
-                                                                     self.threshold)
+                                                                     threshold, self.window)
         return self.annotate([replace(c, reference_index=int(rows[c.reference_index]))
                               for c in found])
 
@@ -338,10 +361,81 @@ class PlaceRecognizer:
 
         Single-frame matching without sequence settings (restricted to ``rows`` if given,
         see :meth:`recognise`); otherwise the frame is added to the sequence and the
-        candidates come from sequence matching (over every reference).
+        candidates come from sequence matching (over every reference). With ``decision``
+        settings the rule decides (:mod:`fmap_vpr.decisions`; ``rows`` restricts its
+        single-frame decisions).
         """
+        if self.decision is not None:
+            return self._decide(pooled, stamp, rows)
         if self._sequence is None:
             return Recognition(self.recognise(pooled, rows))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
-                                      self.threshold)
+                                      self.threshold, self.window)
         return Recognition(self.annotate(result.candidates), result)
+
+    def restart(self) -> None:
+        """Start the sequence again (a fresh stream); nothing to do for single frames."""
+        self._previous_best = None
+        if self.sequence_params is not None:
+            self._sequence = SequenceMatcher.from_matcher(self._matcher, self.sequence_params)
+
+    def _decide(self, pooled: ArrayLike, stamp: float,
+                rows: ArrayLike | None = None) -> Recognition:
+        """One frame under the decision rule (see :mod:`fmap_vpr.decisions`)."""
+        rule = self.decision
+        if rule.rule != RULE_SEQUENCE:
+            return Recognition(self.recognise(pooled, rows, rule.single_threshold))
+        result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
+                                      rule.sequence_threshold, self.window)
+        previous, self._previous_best = self._previous_best, (result.best, stamp)
+        if result.warming_up:  # a short sequence is not the one the threshold was chosen for
+            return Recognition(self.recognise(pooled, rows, rule.single_threshold), result,
+                               'single')
+        candidates = result.candidates
+        if candidates[0].accepted and not self._continues(previous, result.best, stamp):
+            candidates = [replace(c, accepted=False) for c in candidates]
+        return Recognition(self.annotate(candidates), result, 'sequence')
+
+    def _continues(self, previous: tuple[int, float] | None, best: int, stamp: float) -> bool:
+        """Return True when ``best`` continues the previous frame's best along the route.
+
+        The advance must lie in the velocity range over the frames between them, within
+        :data:`CONTINUITY_SLACK` references: a sequence that just changed its mind (a jump)
+        is not accepted until it holds for a frame.
+        """
+        if previous is None:
+            return False
+        params, period = self.sequence_params, self._sequence.frame_period
+        frames = 1.0 if not period else max(1.0, round((stamp - previous[1]) / period))
+        advance = best - previous[0]
+        return (math.floor(params.v_min * frames) - CONTINUITY_SLACK <= advance
+                <= math.ceil(params.v_max * frames) + CONTINUITY_SLACK)
+
+
+def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: ArrayLike,
+                      true_indices: ArrayLike, *, window: int, tolerance: int,
+                      exclusion: int | None = None, target_precision: float = 0.99,
+                      sequence: SequenceParams | None = SequenceParams()) -> Acceptance:
+    """Choose the acceptance thresholds of ``mask`` and record them in its params.
+
+    ``query_pooled`` (T, C, 5) are the calibration frames, ``true_indices`` (T,) their true
+    DB rows; ``tolerance`` (rows): a match this close to the true row is right;
+    ``exclusion``: an impostor's removed neighbourhood (default the window). See
+    :mod:`fmap_vpr.acceptance`. Returns the choice (also ``mask.params['acceptance']``).
+    """
+    view = matching_database(db, mask)
+    kept = np.arange(view.num_maps) if mask.extraction_layer else mask.kept
+    references = flatten_descriptors(view.descriptors, kept)
+    matcher = Matcher(references, window)
+    queries = flatten_descriptors(np.asarray(query_pooled, dtype=np.float32), kept)
+    acceptance = choose_acceptance(matcher, references, queries, true_indices,
+                                   tolerance=tolerance,
+                                   exclusion=window if exclusion is None else exclusion,
+                                   target_precision=target_precision, sequence=sequence)
+    mask.params['acceptance'] = acceptance.to_dict()
+    return acceptance
+
+
+def mask_acceptance(mask: FeatureMask | None) -> Acceptance | None:
+    """Return the acceptance record of ``mask`` (None: no mask, or calibrated without one)."""
+    return None if mask is None else Acceptance.from_dict(mask.params.get('acceptance'))

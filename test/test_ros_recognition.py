@@ -24,6 +24,7 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2
 
 from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.describe import database_from_images
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.mask import FeatureMask
@@ -47,6 +48,9 @@ from node_testing import (
 pytestmark = pytest.mark.slow
 
 LAYER = 'features.11.conv.0'
+#: The single-frame rule at a fixed threshold, for the tests of matching (not of the
+#: decision rule, test_acceptance.py), so that PlaceRecognizer.recognise is the expectation.
+SINGLE = dict(sequence_length=0, threshold=0.1)
 
 
 def _params(**kwargs):
@@ -70,7 +74,8 @@ def test_live_parameters_change_matching_and_bad_values_are_refused(context, dat
                                                                     night_pooled):
     db = ReferenceDatabase.load(databases['map'])
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(databases['map']), threshold=0.0, position_sigma=30, window=5))
+        reference_db=str(databases['map']), threshold=0.0, position_sigma=30, window=5,
+        sequence_length=0))
     assert node.params['position_sigma'] == 30.0  # an int for a double is accepted
     client = Node('client', context=context)
     pub = client.create_publisher(Image, 'image', qos_profile_sensor_data)
@@ -95,7 +100,8 @@ def test_live_parameters_change_matching_and_bad_values_are_refused(context, dat
         got = decode_place_match(_publish_and_get(ex, pub, matches, night[12], 2.0))
         assert node.recognizer.window == 2 and node.counts()['masks_received'] == 0
         _same(got, PlaceRecognizer(db, 2, top_k=2, threshold=1.0).recognise(night_pooled[12]))
-        assert len(got) == 2 and all(c.accepted for c in got)
+        # distinct places: the second is never surer than the best (quality >= 1)
+        assert len(got) == 2 and got[0].accepted and got[1].quality >= 1.0
         # refused, each with its reason; nothing changes
         for name, value, reason in (('threshold', -0.5, 'out of range'),
                                     ('top_k', 0, 'out of range'),
@@ -159,7 +165,7 @@ def test_managed_node_transitions(executor_type, context, databases, night, tmp_
 
 def test_two_cameras_in_one_process(context, databases, night, night_pooled):
     nodes = [RecognitionNode(context=context, namespace=ns, parameter_overrides=_params(
-        reference_db=str(databases['route']), diagnostics_period=0.2))
+        reference_db=str(databases['route']), diagnostics_period=0.2, **SINGLE))
         for ns in ('/cam1', '/cam2')]
     client = Node('client', context=context)
     pubs = {ns: client.create_publisher(Image, f'{ns}/image', qos_profile_sensor_data)
@@ -207,7 +213,7 @@ def test_masks_for_another_database_or_layer(context, databases, night, night_po
                             other_layers={'features.7.conv.0': layers['features.7.conv.0']})
     two.save(tmp_path / 'two.npz')
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(tmp_path / 'two.npz'), window=5))
+        reference_db=str(tmp_path / 'two.npz'), window=5, **SINGLE))
     client, pub, mask_pub, matches = recognition_client(context)
     foreign = FeatureMask('mobilenet_v2', LAYER, 384, np.arange(0, 384, 2),
                           database_fingerprint=route.fingerprint)
@@ -240,8 +246,11 @@ def test_sequence_matching_in_the_node(context, databases, night, night_pooled):
     node = RecognitionNode(context=context, parameter_overrides=_params(
         reference_db=str(databases['route']), window=5, sequence_length=3,
         contrast_window=0, sequence_frame_period=1.0))
+    # the node's default rule: the sequence, single frames while it warms up; no threshold
+    # given and no calibrated one: nothing accepted
     offline = PlaceRecognizer(db, 5, sequence=SequenceParams(length=3, contrast_window=0,
-                                                             frame_period=1.0))
+                                                             frame_period=1.0),
+                              decision=DecisionSettings.resolve('sequence', None))
     client = Node('client', context=context)
     pub = client.create_publisher(Image, 'image', qos_profile_sensor_data)
     matches = Collector()
@@ -283,7 +292,7 @@ def test_filter_early_match_late_mask_redescribes_the_references(context, feml, 
     offline = PlaceRecognizer(ReferenceDatabase(feml_db.descriptors, feml_db.metadata), 5,
                               mask=None)
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(db_path), window=5))
+        reference_db=str(db_path), window=5, **SINGLE))
     client, pub, mask_pub, matches = recognition_client(context)
     with executor_with(context, node, client) as ex:
         spin_until(ex, lambda: pub.get_subscription_count() > 0
@@ -314,7 +323,8 @@ def test_feml_mask_file_is_prepared_in_the_background(context, feml, night, tmp_
 
     monkeypatch.setattr(bags_describe, 'redescribe_database', slow_redescribe)
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(db_path), window=5, mask_file=str(tmp_path / 'feml_mask.yaml')))
+        reference_db=str(db_path), window=5, mask_file=str(tmp_path / 'feml_mask.yaml'),
+        **SINGLE))
     client, pub, mask_pub, matches = recognition_client(context)
     with executor_with(context, node, client) as ex:
         assert started.wait(30)  # the node is up while its worker describes the references

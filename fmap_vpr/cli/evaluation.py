@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fmap_vpr.acceptance import TARGET_PRECISION
 from fmap_vpr.backbones import get_spec
 from fmap_vpr.cli.common import (
     add_backbone_args,
@@ -34,6 +35,7 @@ from fmap_vpr.index import KINDS
 from fmap_vpr.methods import (
     CalibrationPairs,
     MethodSettings,
+    add_acceptance,
     calibrate_auto,
     calibrate_feml,
     calibrate_paper,
@@ -92,14 +94,16 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help='single-frame search: exact (default), ivf (approximate index, '
                         'shortlist re-ranked exactly) or auto (docs/large_maps.md)')
     add_sequence_args(p)
+    add_acceptance_args(p)
     p.add_argument('--json', default=None, help='write the report as JSON')
     p.add_argument('--plot', default=None,
                    help='write the PR curves as PNG, and beside it PLOT_similarity.png (the '
                         'similarity matrices, decisions marked) and PLOT_matches.png (correct '
                         'and wrong matches: query | matched | true reference)')
     p.add_argument('--threshold', type=float, default=DEFAULT_THRESHOLD,
-                   help='the figures\' decisions: accepted when quality <= this (default: '
-                        'the recognition node\'s)')
+                   help='a fixed threshold: the figures\' decisions (accepted when quality '
+                        '<= this) and the report\'s fixed-threshold decisions (default '
+                        '%(default)s; the nodes\' default is the calibrated one)')
     p.set_defaults(func=run_evaluate)
 
     p = sub.add_parser('calibrate', help='calibrate a feature-map mask against a database')
@@ -110,6 +114,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--ground-truth', default=None, help='ground-truth file')
     p.add_argument('--window', type=int, default=10)
     p.add_argument('--out', required=True, help='mask file (.yaml or .json)')
+    add_acceptance_args(p)
     add_backbone_args(p)
     add_calibration_args(p)
     p.set_defaults(func=run_calibrate)
@@ -132,6 +137,14 @@ def add_sequence_args(p: argparse.ArgumentParser) -> None:
                         'never)')
     p.add_argument('--sequence-reset-frames', type=int, default=None, metavar='M',
                    help='... for M consecutive frames (default N)')
+
+
+def add_acceptance_args(p: argparse.ArgumentParser) -> None:
+    """Register ``--target-precision`` (the calibration's choice of acceptance thresholds)."""
+    p.add_argument('--target-precision', type=float, default=TARGET_PRECISION,
+                   help='choose the acceptance thresholds for this precision of the accepted '
+                        'matches (recorded in the mask; 0 = choose none; default '
+                        '%(default)s)')
 
 
 def sequence_params(args: argparse.Namespace) -> SequenceParams | None:
@@ -255,6 +268,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     result = evaluate_descriptors(db, query[db.layer], proto.gt, calib_idx, test_idx,
                                   proto.calibration_references, mask=mask,
                                   sequence=sequence, index=args.index, **kwargs,
+                                  target_precision=args.target_precision or None,
+                                  fixed_threshold=args.threshold,
                                   **calibration_kwargs(args))
     report = result.report
     report['timing_ms']['extract_per_image'] = extractor.last_ms_per_image
@@ -264,6 +279,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.auto:
         report['auto'] = result.mask.params['auto']
     print(format_report(report))
+    print(format_decisions(report))
     if args.json:
         write_text_atomic(args.json, json.dumps(report, indent=1))
         print(f'report: {args.json}')
@@ -400,6 +416,21 @@ def format_report(report: dict) -> str:
     return '\n'.join(lines)
 
 
+def format_decisions(report: dict) -> str:
+    """Format the report's decisions (precision of what the node would accept)."""
+    if not report.get('decisions'):
+        return ''
+    lines = [report['acceptance_summary'],
+             f'{"decisions":30s} {"threshold":>10s} {"precision":>9s} {"accepted":>8s} '
+             f'{"FA/1000":>7s}']
+    for e in report['decisions']:
+        name = e['name'] + (' (default)' if e['default'] else '')
+        precision = '-' if e['precision'] is None else f'{e["precision"]:.3f}'
+        lines.append(f'{name:30s} {e["threshold"]:10.4g} {precision:>9s} '
+                     f'{e["accepted_fraction"]:8.3f} {e["false_accepts_per_1000"]:7.1f}')
+    return '\n'.join(lines)
+
+
 def run_calibrate(args: argparse.Namespace) -> int:
     """Calibrate a feature-map mask from query images against a reference database."""
     db = ReferenceDatabase.load(args.db)
@@ -434,8 +465,14 @@ def run_calibrate(args: argparse.Namespace) -> int:
                                'reference frames of the database')
         true_refs = found.indices
     settings = method_settings(
-        args, exclusion=args.exclusion if args.exclusion is not None else args.window)
-    mask = calibrate_paper(CalibrationPairs({db.layer: pooled}, true_refs), db, settings).mask
+        args, exclusion=args.exclusion if args.exclusion is not None else args.window,
+        window=args.window, target_precision=args.target_precision or None)
+    truth = gt.matrix[idx] if args.ground_truth else None
+    pairs = CalibrationPairs({db.layer: pooled}, true_refs, truth=truth)
+    result = add_acceptance(calibrate_paper(pairs, db, settings), pairs, db, settings)
+    mask = result.mask
+    if result.why:
+        print(result.why)
     mask.save(args.out)
     print(f'wrote {args.out}: {mask.kept.size}/{mask.num_maps} maps kept ({mask.label})')
     return 0

@@ -26,6 +26,7 @@ from sensor_msgs.msg import CompressedImage, Image, NavSatFix
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
+from fmap_vpr.acceptance import TARGET_PRECISION
 from fmap_vpr.calibration import DELTA_MODES
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
@@ -123,6 +124,9 @@ class CalibrationLogic(NodeLogic):
           'conv4]; the DB must hold the filter layer', length=(2,))
         d('window', 20, 'Rwindow of the quality ratio (method auto scores its candidates '
           'with it)', minimum=0)
+        d('target_precision', TARGET_PRECISION, 'Precision the accepted matches must reach: '
+          'the calibration chooses the recognition node\'s acceptance thresholds for it '
+          '(recorded in the mask; 0 = choose none)', minimum=0.0, maximum=0.999999)
         d('reuse_mask_file', True, 'At start-up, publish mask_file instead of calibrating '
           'when it was made for this database (its fingerprint); ~/recalibrate still '
           'calibrates anew')
@@ -234,7 +238,8 @@ class CalibrationLogic(NodeLogic):
         return MethodSettings(p['method'], p['delta'], p['delta_mode'], seed=p['seed'],
                               exclusion=p['exclusion'], exclusion_m=p['exclusion_m'] or None,
                               num_negatives=p['num_negatives'], negative_candidates=negatives,
-                              window=p['window'], layers=tuple(layers))
+                              window=p['window'], layers=tuple(layers),
+                              target_precision=p['target_precision'] or None)
 
     def _method_layers(self) -> list[str]:
         """Return the layers the calibration frames are described at; StartupError if absent."""

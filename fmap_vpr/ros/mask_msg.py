@@ -5,14 +5,20 @@ One 0/1 entry per map of the layer (1 = kept), ``layout.dim[0].label`` is
 layer>"``, the entries being the filter layer's maps) and ``layout.dim[0].size`` the number
 of maps. A second dimension of size 1 labelled ``"database <fingerprint>"`` names the
 reference database the mask was calibrated against (optional); one labelled
-``"pooling <name>"`` the pooling it was calibrated on (absent: the paper's ``pool5``).
+``"pooling <name>"`` the pooling it was calibrated on (absent: the paper's ``pool5``); one
+labelled ``"acceptance <JSON>"`` the acceptance thresholds the calibration chose
+(:class:`fmap_vpr.acceptance.Acceptance`, optional), so that a recognition node that gets
+the mask from the topic accepts as the mask file says.
 """
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 from std_msgs.msg import MultiArrayDimension, UInt8MultiArray
 
+from fmap_vpr.acceptance import Acceptance
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pooling import REFERENCE_POOLING
@@ -21,6 +27,8 @@ from fmap_vpr.pooling import REFERENCE_POOLING
 DATABASE_LABEL = 'database '
 #: Label prefix of the dimension that names the mask's pooling (absent: pool5).
 POOLING_LABEL = 'pooling '
+#: Label prefix of the dimension that carries the acceptance record (compact JSON).
+ACCEPTANCE_LABEL = 'acceptance '
 
 
 def mask_to_msg(mask: FeatureMask) -> UInt8MultiArray:
@@ -34,6 +42,10 @@ def mask_to_msg(mask: FeatureMask) -> UInt8MultiArray:
     if mask.pooling != REFERENCE_POOLING:
         msg.layout.dim.append(MultiArrayDimension(
             label=f'{POOLING_LABEL}{mask.pooling}', size=1, stride=1))
+    if mask.params.get('acceptance'):
+        msg.layout.dim.append(MultiArrayDimension(
+            label=ACCEPTANCE_LABEL + json.dumps(mask.params['acceptance'],
+                                                separators=(',', ':')), size=1, stride=1))
     msg.layout.data_offset = 0
     msg.data = mask.as_bool().astype(np.uint8).tobytes()
     return msg
@@ -58,12 +70,20 @@ def msg_to_mask(msg: UInt8MultiArray) -> FeatureMask:
         raise FmapVprError(f'feature mask for {dim.label} has entries other than 0/1')
     if not flags.any():
         raise FmapVprError(f'feature mask for {dim.label} keeps no map')
-    database, pooling = None, REFERENCE_POOLING
+    database, pooling, params = None, REFERENCE_POOLING, {}
     for extra in msg.layout.dim[1:]:
         if extra.label.startswith(DATABASE_LABEL):
             database = extra.label[len(DATABASE_LABEL):].strip() or None
         elif extra.label.startswith(POOLING_LABEL):
             pooling = extra.label[len(POOLING_LABEL):].strip()
+        elif extra.label.startswith(ACCEPTANCE_LABEL):
+            try:
+                params['acceptance'] = json.loads(extra.label[len(ACCEPTANCE_LABEL):])
+                Acceptance.from_dict(params['acceptance'])  # refuse a broken record here
+            except ValueError as exc:
+                raise FmapVprError(f'feature mask for {dim.label}: bad acceptance record: '
+                                   f'{exc}') from None
     return FeatureMask.from_flags(backbone, layer, flags.astype(bool),
                                   extraction_layer=extraction_layer if arrow else None,
-                                  database_fingerprint=database, pooling=pooling)
+                                  database_fingerprint=database, pooling=pooling,
+                                  params=params)

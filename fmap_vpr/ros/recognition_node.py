@@ -21,14 +21,16 @@ from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
+from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE
 from fmap_vpr.database import QuerySizeCheck, ReferenceDatabase
+from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.index import KINDS, index_directory
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import STORES, PlaceMatch
-from fmap_vpr.pipeline import PlaceRecognizer, Recognition, matching_database
+from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance, matching_database
 from fmap_vpr.place_pose import estimate_pose, track_headings
 from fmap_vpr.positions import ROUTE_FRAME
 from fmap_vpr.ros import diagnostics as diag
@@ -109,8 +111,9 @@ class RecognitionLogic(NodeLogic):
           'is small, ivf above)', choices=KINDS)
         d('index_dir', '', 'Folder of the stored indexes (built once per mask, then loaded); '
           'empty = REFERENCE_DB.index beside the database')
-        d('threshold', 0.1, 'Accept a match when quality <= threshold', live=True,
-          minimum=0.0)
+        d('threshold', 0.0, 'Accept a match when quality <= threshold; 0 = the threshold '
+          'the calibration chose for its target precision (recorded in the mask; no mask '
+          'with one: nothing is accepted)', live=True, minimum=0.0)
         d('position_sigma', 10.0, 'place_pose 1-sigma position error (m) of a correct match '
           '(grows with the candidates\' spread and the quality)', live=True, minimum=0.0,
           positive=True)
@@ -123,8 +126,9 @@ class RecognitionLogic(NodeLogic):
           'then base_link\'s pose; unset = the camera\'s', length=(3,))
         d('diagnostics_period', 1.0, 'Seconds between /diagnostics messages', minimum=0.01)
         defaults = SequenceParams()
-        d('sequence_length', 0, 'Frames matched as one sequence (SeqSLAM-style); 0 = single '
-          'frames', minimum=0)
+        d('sequence_length', defaults.length, 'Frames matched as one sequence (SeqSLAM-'
+          'style; the decision rule: accept on the sequence, single frames while it warms '
+          'up); 0 = the single-frame rule', minimum=0)
         d('sequence_v_min', defaults.v_min, 'Slowest velocity, references per frame',
           minimum=0.0)
         d('sequence_v_max', defaults.v_max, 'Fastest velocity, references per frame',
@@ -319,7 +323,8 @@ class RecognitionLogic(NodeLogic):
                                       sequence=self._sequence_params, index=p['index'],
                                       log=self.get_logger().info,
                                       index_dir=(p['index_dir']
-                                                 or index_directory(p['reference_db'])))
+                                                 or index_directory(p['reference_db'])),
+                                      decision=self._decision(mask))
         try:
             return PlaceRecognizer(self.db, p['window'], **kwargs)
         except DatabaseMismatchError:
@@ -328,6 +333,12 @@ class RecognitionLogic(NodeLogic):
         key = f'{self.db.fingerprint}-{mask.fingerprint}'
         db = self._feml_dbs.get(key, lambda: self._feml_database(key, mask))
         return PlaceRecognizer(db, p['window'], **kwargs)
+
+    def _decision(self, mask: FeatureMask | None) -> DecisionSettings:
+        """Return the accept rule: the given threshold, else the mask's calibrated one."""
+        rule = RULE_SINGLE if self._sequence_params is None else RULE_SEQUENCE
+        return DecisionSettings.resolve(rule, mask_acceptance(mask),
+                                        self.params['threshold'] or None)
 
     def _feml_database(self, key: str, mask: FeatureMask) -> ReferenceDatabase:
         """Return the references described by the mask's zeroed network (cached on disk)."""
@@ -417,6 +428,7 @@ class RecognitionLogic(NodeLogic):
         for entry in self._slots.entries():
             entry.recognizer.top_k = self.params['top_k']
             entry.recognizer.threshold = self.params['threshold']
+            entry.recognizer.decision = self._decision(entry.recognizer.mask)
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{k}={v}' for k, v in changed.items()))
         # The newest request, not the recognizer in use: a mask that arrived a moment
@@ -484,8 +496,10 @@ class RecognitionLogic(NodeLogic):
     def _pose(self, header: Header, candidates: list[PlaceMatch],
               recognizer: PlaceRecognizer) -> PoseWithCovarianceStamped:
         p = self.params
+        threshold = (recognizer.threshold if recognizer.decision is None
+                     else recognizer.decision.threshold)
         estimate = estimate_pose(
-            candidates, sigma=p['position_sigma'], threshold=recognizer.threshold,
+            candidates, sigma=p['position_sigma'], threshold=threshold,
             heading=heading_of(self._headings, candidates[0].reference_index),
             yaw_sigma=p['yaw_sigma'], camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0))
         return pose_message(header, estimate, p['map_frame'])
@@ -576,6 +590,14 @@ class RecognitionLogic(NodeLogic):
                       references=len(self.db), last_error=problem, **self._sizes.values(),
                       **self._prior.status(),
                       index=active.recognizer.matcher.index_kind if active is not None else '')
+        decision = None if active is None else active.recognizer.decision
+        if decision is not None:
+            values.update(decision_rule=decision.rule, threshold=decision.threshold,
+                          threshold_source=decision.source)
+            if decision.source == 'none':
+                level = max(level, diag.WARN)
+                message += ('; nothing is accepted: no calibrated acceptance threshold (no '
+                            'mask, or a mask without one): calibrate, or set threshold')
         if self._sequence_params is not None:
             values.update(sequence_length=self._sequence_params.length,
                           sequence_frames_used=seq.frames_used if seq else 0,

@@ -29,6 +29,7 @@ def _check_stamps(frames, fps):
     np.testing.assert_allclose(stamps, SYNTHETIC_EPOCH_S + idx / fps, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_gardens_point_mcap_raw_roundtrip(shared_datasets, tmp_path):
     src_dir = shared_datasets / 'gardens_point' / 'day_right'
     source = gardens_point_source(shared_datasets / 'gardens_point', 'day_right')
@@ -64,6 +65,7 @@ def test_gardens_point_sqlite3_slice(shared_datasets, tmp_path):
         np.testing.assert_array_equal(f.image, _rgb(src_dir / name))
 
 
+@pytest.mark.slow
 def test_gardens_point_jpeg_is_small_and_close(shared_datasets, tmp_path):
     src_dir = shared_datasets / 'gardens_point' / 'day_left'
     raw_bytes = sum(p.stat().st_size for p in src_dir.iterdir()) * 1.0

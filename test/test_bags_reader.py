@@ -150,6 +150,7 @@ def test_ros1_bag_is_read_like_a_rosbag2_one(tmp_path):
     assert odom[7].position.tolist() == [7 * 0.625, 0.0, 0.0]
 
 
+@pytest.mark.slow
 def test_build_db_from_ros1_bag(tmp_path):
     from fmap_vpr.cli import main
     from fmap_vpr.database import ReferenceDatabase

@@ -88,6 +88,7 @@ def test_evaluate_report_matches_direct_computation(gp_subset, tmp_path, capsys)
         assert figures['standard']['recall_at_1'] == pytest.approx(np.mean(correct))
 
 
+@pytest.mark.slow
 def test_evaluate_with_sequence_matching(gp_subset, tmp_path, capsys):
     out = tmp_path / 'seq.json'
     rc = main(['evaluate', '--reference', str(gp_subset / 'ref'), '--query',

@@ -266,6 +266,7 @@ def test_the_writer_matches_the_bytes_written_by_hand(encoding):
                       - np.frombuffer(by_hand, np.uint8)).max() <= 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('queries', ['night_right', 'day_left'])
 def test_real_frames_in_every_encoding_match_as_in_rgb8(gp, extractor, databases, queries):
     """Real queries sent as each camera format get the best matches they get in rgb8."""

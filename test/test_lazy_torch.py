@@ -40,6 +40,7 @@ CHILD = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow
 def test_a_cached_openvino_extractor_needs_no_torch_and_gives_the_same(shared_datasets,
                                                                        tmp_path):
     frame_path = sorted((shared_datasets / 'gardens_point' / 'night_right').glob('*.jpg'))[5]
@@ -70,6 +71,7 @@ def test_loading_when_torch_is_there_calls_back_at_once():
     assert called == [True]
 
 
+@pytest.mark.slow
 def test_the_network_is_loaded_when_first_needed(shared_datasets):
     """From the cache the extractor holds no torch network; asking for one loads it."""
     FeatureExtractor(DEFAULT_BACKBONE, runtime='openvino', num_threads=1)  # the cache is warm

@@ -428,6 +428,7 @@ def patch_normalised(paths, patch=8):
     return ((blocks - mean) / sd).reshape(m, -1)
 
 
+@pytest.mark.slow
 def test_sequences_improve_recall_on_nordland_summer_to_winter(shared_datasets):
     """Real seasonal change: the paper's Nordland protocol (test 1500:2500, +-10 frames).
 

@@ -62,6 +62,7 @@ def test_a_place_does_not_depend_on_route_length():
     np.testing.assert_array_equal(syn.place_positions(10)[:10], syn.place_positions(40)[:10])
 
 
+@pytest.mark.slow
 def test_neighbouring_places_look_alike_and_distant_ones_differ():
     n, far = 60, 25
     thumbs = np.array([_thumb(img) for img in syn.render_route(n, 'day', size=SMALL)])

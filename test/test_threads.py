@@ -27,6 +27,7 @@ def run_isolated(code: str) -> str:
     return done.stdout
 
 
+@pytest.mark.slow
 def test_limit_threads_sets_torch_and_every_loaded_openblas():
     # What the libraries themselves report (their own getters), not what we stored.
     out = json.loads(run_isolated("""

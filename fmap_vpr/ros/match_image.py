@@ -24,6 +24,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.match_view import MaskView, ReferenceImages, draw_match
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition
 from fmap_vpr.ros.images import rgb_to_image
+from fmap_vpr.ros.sync import stamp_to_sec
 from fmap_vpr.ros.worker import NewestItemWorker
 
 TOPIC = '~/match_image'
@@ -77,7 +78,7 @@ class MatchImagePublisher:
             view = MaskView(f'{mask.label} {mask.fingerprint[:8]}', mask.kept, mask.num_maps)
         picture = draw_match(query, self.references.get(best.reference_index), best, view,
                              recognizer.threshold,
-                             header.stamp.sec + header.stamp.nanosec * 1e-9,
+                             stamp_to_sec(header.stamp),
                              missing=self.references.missing)
         self.publisher.publish(rgb_to_image(picture, header))
         self.drawn += 1

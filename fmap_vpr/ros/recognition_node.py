@@ -231,8 +231,7 @@ class RecognitionLogic(NodeLogic):
             if sub is not None:
                 self.destroy_subscription(sub)
         self._image_sub = self._mask_sub = None
-        if getattr(self, '_prior', None) is not None:
-            self._prior.unsubscribe()
+        self._prior.unsubscribe()  # made in configure, as everything deactivate undoes
 
     def _cleanup(self) -> None:
         """Stop the workers; destroy the timer and the publishers; free DB and networks."""

@@ -8,6 +8,7 @@ database) publishes, with the message type the display expects; both files are i
 import json
 from pathlib import Path
 
+import pytest
 import yaml
 from rclpy.parameter import Parameter
 
@@ -35,6 +36,7 @@ def _published(context, databases) -> dict[str, str]:
         node.destroy_node()
 
 
+@pytest.mark.slow
 def test_rviz_config_topics_are_the_nodes(context, databases):
     published = _published(context, databases)
     config = yaml.safe_load(RVIZ.read_text())['Visualization Manager']

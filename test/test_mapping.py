@@ -24,6 +24,9 @@ from fmap_vpr.ros.player import BagPlayer
 
 from node_testing import TEST_BACKBONE, TEST_LAYER, gardens_point_images, spin_until
 
+# In-process ROS graphs and node processes: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 N = 24
 T0 = 100 * 10**9
 DT = 10**8           # 10 Hz camera

@@ -25,6 +25,9 @@ from fmap_vpr.ros.recorder import offered_qos, subscription_qos
 
 from node_testing import header
 
+# In-process ROS graphs and node processes: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 N = 12
 T0 = 1_700_000_000 * 10**9
 TOPICS = {'/camera/image_raw': m.IMAGE, '/camera/image_raw/compressed': m.COMPRESSED_IMAGE,

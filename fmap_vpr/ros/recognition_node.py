@@ -166,7 +166,7 @@ class RecognitionLogic(NodeLogic):
         p = self.params
         loaded = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
-            p['num_threads'], p['runtime'])
+            p['num_threads'], p['runtime'], p['pooling'])
         self.db, self.extractor, self._threads = loaded.db, loaded.extractor, loaded.threads
         self._lock = threading.Lock()
         self._depth = BitDepth(p['bit_depth'])

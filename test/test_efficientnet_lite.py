@@ -13,6 +13,9 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.images import list_images, read_image
 from fmap_vpr.pooling import pool
 
+# Real networks on real frames, both runtimes: not in the fast tier.
+pytestmark = pytest.mark.slow
+
 LITES = ('efficientnet_lite1', 'efficientnet_lite2')
 
 

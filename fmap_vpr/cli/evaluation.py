@@ -30,6 +30,7 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import list_images, read_image
+from fmap_vpr.index import KINDS
 from fmap_vpr.methods import (
     CalibrationPairs,
     MethodSettings,
@@ -87,6 +88,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--calibration', default='0:50', help='query slice A:B[:S]')
     p.add_argument('--test', default='50:', help='query slice A:B[:S]')
     p.add_argument('--window', type=int, default=10, help='quality window Rwindow')
+    p.add_argument('--index', default='exact', choices=KINDS,
+                   help='single-frame search: exact (default), ivf (approximate index, '
+                        'shortlist re-ranked exactly) or auto (docs/large_maps.md)')
     add_sequence_args(p)
     p.add_argument('--json', default=None, help='write the report as JSON')
     p.add_argument('--plot', default=None,
@@ -250,7 +254,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         mask, db = choice.mask, db.for_layer(choice.mask.params['auto']['chosen_layer'])
     result = evaluate_descriptors(db, query[db.layer], proto.gt, calib_idx, test_idx,
                                   proto.calibration_references, mask=mask,
-                                  sequence=sequence, **kwargs,
+                                  sequence=sequence, index=args.index, **kwargs,
                                   **calibration_kwargs(args))
     report = result.report
     report['timing_ms']['extract_per_image'] = extractor.last_ms_per_image

@@ -37,6 +37,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -202,7 +203,7 @@ class FileRows:
         sorted_ids = ids[order]
         breaks = np.flatnonzero(np.diff(sorted_ids) != 1) + 1
         buf = np.empty((ids.size, self.dim), dtype=self.dtype)
-        view = memoryview(buf.reshape(-1).view(np.uint8))
+        view = buf.reshape(-1).view(np.uint8).data
         for lo, hi in zip(np.r_[0, breaks], np.r_[breaks, ids.size], strict=True):
             first = int(sorted_ids[lo])
             want = (hi - lo) * self.row_bytes
@@ -243,7 +244,8 @@ def unit_rows(references: np.ndarray, store: str = 'float32',
             np.float32)[:, None]
     if path is None:
         return ArrayRows(out)
-    out.flush()
+    if isinstance(out, np.memmap):
+        out.flush()
     del out
     return FileRows(path)
 
@@ -290,7 +292,7 @@ class ApproximateIndex:
     """A projection and a FAISS IVF index over unit references (see the module docstring)."""
 
     def __init__(self, kind: str, params: IndexParams, projection: np.ndarray | None,
-                 index: object, num_references: int, dim: int, build_seconds: float = 0.0
+                 index: Any, num_references: int, dim: int, build_seconds: float = 0.0
                  ) -> None:
         """Wrap built parts (use :meth:`build` or :func:`load_index`)."""
         self.kind, self.params, self.projection, self.index = kind, params, projection, index
@@ -410,7 +412,12 @@ def save_index(folder: str | os.PathLike, key: str, rows: np.ndarray,
     tmp = Path(tempfile.mkdtemp(prefix=f'.{key}.', dir=folder))
     try:
         stored = unit_rows(rows, 'float16', tmp / 'rows.npy')
-        built = index if index is not None else build(stored)
+        if index is not None:
+            built = index
+        elif build is not None and isinstance(stored, FileRows):
+            built = build(stored)
+        else:
+            raise FmapVprError('save_index needs a built index or a build function')
         faiss = _faiss()
         faiss.write_index(built.index, str(tmp / 'index.faiss'))
         if built.projection is not None:

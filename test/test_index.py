@@ -105,6 +105,19 @@ def test_candidates_are_the_exact_top_k(nordland, exact, full_probe):
         assert [c.accepted for c in b] == [c.accepted for c in a]
 
 
+def test_distinct_candidates_of_the_index_are_the_exact_ones(nordland, exact, full_probe):
+    # The shortlist holds the exact ranking (every list searched), so suppressing places
+    # within the window must give the exact scan's distinct places, each a window apart.
+    _, queries = nordland
+    for q in queries[:10]:
+        a = exact.candidates(q, 5, distinct=WINDOW)
+        b = full_probe.candidates(q, 5, distinct=WINDOW)
+        ids = [c.reference_index for c in b]
+        assert ids == [c.reference_index for c in a]
+        assert all(abs(i - j) > WINDOW for n, i in enumerate(ids) for j in ids[:n])
+        assert [c.quality for c in b] == pytest.approx([c.quality for c in a], abs=1e-9)
+
+
 def test_default_index_agrees_with_exact_on_most_queries(nordland, exact):
     refs, queries = nordland
     m = Matcher(refs, WINDOW, index='ivf')

@@ -361,16 +361,17 @@ class PlaceRecognizer:
 
         Single-frame matching without sequence settings (restricted to ``rows`` if given,
         see :meth:`recognise`); otherwise the frame is added to the sequence and the
-        candidates come from sequence matching (over every reference). With ``decision``
-        settings the rule decides (:mod:`fmap_vpr.decisions`; ``rows`` restricts its
-        single-frame decisions).
+        candidates come from sequence matching (ends restricted to ``rows`` if given; every
+        reference stays in the sequence). With ``decision`` settings the rule decides
+        (:mod:`fmap_vpr.decisions`; ``rows`` restricts its single-frame and sequence
+        decisions alike).
         """
         if self.decision is not None:
             return self._decide(pooled, stamp, rows)
         if self._sequence is None:
             return Recognition(self.recognise(pooled, rows))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
-                                      self.threshold, self.window)
+                                      self.threshold, self.window, rows)
         return Recognition(self.annotate(result.candidates), result)
 
     def restart(self) -> None:
@@ -386,7 +387,7 @@ class PlaceRecognizer:
         if rule.rule != RULE_SEQUENCE:
             return Recognition(self.recognise(pooled, rows, rule.single_threshold))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
-                                      rule.sequence_threshold, self.window)
+                                      rule.sequence_threshold, self.window, rows)
         previous, self._previous_best = self._previous_best, (result.best, stamp)
         if result.warming_up:  # a short sequence is not the one the threshold was chosen for
             return Recognition(self.recognise(pooled, rows, rule.single_threshold), result,

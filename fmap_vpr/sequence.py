@@ -462,22 +462,26 @@ class SequenceMatcher:
         self._clear(reason, keep_newest=False)
 
     def match(self, query_descriptor: ArrayLike, stamp: float, top_k: int = 5,
-              threshold: float | None = None, distinct: int | None = None) -> SequenceResult:
+              threshold: float | None = None, distinct: int | None = None,
+              rows: ArrayLike | None = None) -> SequenceResult:
         """Match one flattened query descriptor through the wrapped ``Matcher``."""
         if self._matcher is None:
             raise FmapVprError('this SequenceMatcher has no Matcher: call update() with '
                                'distances, or build it with SequenceMatcher.from_matcher')
         distances = 1.0 - self._matcher.similarities(query_descriptor).astype(np.float64)
-        return self.update(distances, stamp, top_k, threshold, distinct)
+        return self.update(distances, stamp, top_k, threshold, distinct, rows)
 
     def update(self, distances: ArrayLike, stamp: float, top_k: int = 5,
-               threshold: float | None = None, distinct: int | None = None
-               ) -> SequenceResult:
+               threshold: float | None = None, distinct: int | None = None,
+               rows: ArrayLike | None = None) -> SequenceResult:
         """Add one frame's distances (N_refs,; lower = closer) taken at ``stamp``.
 
         Returns the frame's candidates (accepted where quality <= ``threshold``; with
         ``distinct``, distinct places: none within that many references of a better one).
-        Pass similarities as ``1 - s``.
+        Pass similarities as ``1 - s``. With ``rows`` (reference indices, e.g. those a
+        position prior allows) only those ends are candidates: the others count as invalid
+        in the quality ratio too, as a restricted single-frame search ignores them. Every
+        reference is still buffered, so the sequence is whole when the gate opens.
         """
         d = check_finite(np.asarray(distances, dtype=np.float64).ravel(), 'the distances')
         if d.shape[0] != self.num_references:
@@ -488,7 +492,13 @@ class SequenceMatcher:
         reason = self._admit(stamp)
         self._push(d, stamp)
         scores, used, span = self._score()
-        candidates = sequence_candidates(scores, d, self.window, self.obs_threshold, top_k,
+        gated = scores
+        if rows is not None:
+            allowed = np.asarray(rows, dtype=np.int64)
+            if allowed.size and np.isfinite(scores[allowed]).any():
+                gated = np.full_like(scores, np.inf)
+                gated[allowed] = scores[allowed]
+        candidates = sequence_candidates(gated, d, self.window, self.obs_threshold, top_k,
                                          threshold, distinct)
         warming_up = self._count < self.params.length
         if not warming_up and self._poor_quality(candidates[0].quality):

@@ -242,6 +242,33 @@ def test_quality_is_the_single_frame_ratio_of_the_normalised_scores():
     assert res.candidates[0].quality < 0.05
 
 
+def test_rows_gate_the_ends_of_the_sequence_not_its_buffer():
+    # A route driven at refs 30.. and a prior that allows only refs 0..25: the best must be
+    # the lowest score among the allowed ends, the quality compares allowed ends only, and
+    # the next ungated frame sees the whole sequence again (nothing was dropped from it).
+    rng = np.random.default_rng(5)
+    d = rng.random((13, 80))
+    for t in range(13):
+        d[t, 30 + t] = 0.0
+    gated, free = (SequenceMatcher(80, 4, SequenceParams(length=5)) for _ in range(2))
+    allowed = np.arange(0, 26)
+    for t in range(12):
+        res = gated.update(d[t], t, top_k=3, threshold=0.05, rows=allowed)
+        ref = free.update(d[t], t, top_k=3, threshold=0.05)
+    np.testing.assert_array_equal(res.scores, ref.scores)
+    finite = np.isfinite(res.scores[allowed])
+    expected = allowed[finite][np.argsort(res.scores[allowed][finite], kind='stable')[:3]]
+    assert [c.reference_index for c in res.candidates] == expected.tolist()
+    o = np.full(80, 0.001)
+    ends = allowed[finite]
+    o[ends] = normalise_distances(res.scores[ends])
+    for c in res.candidates:
+        assert c.quality == quality_at(o, c.reference_index, 4)
+    assert ref.best == 41 and res.best != 41
+    after = gated.update(d[12], 12, top_k=3)
+    assert after.best == free.update(d[12], 12, top_k=3).best == 42
+
+
 def test_invalid_lines_at_the_start_of_the_references():
     # The query drives the reference route from its first reference: frame t at ref t.
     rng = np.random.default_rng(4)

@@ -85,7 +85,8 @@ class DecisionSettings:
 
     def as_dict(self) -> dict:
         """Return the settings for reports."""
-        return {'rule': self.rule, 'single_threshold': self.single_threshold,
+        return {'rule': self.rule, 'threshold': self.threshold,
+                'single_threshold': self.single_threshold,
                 'sequence_threshold': self.sequence_threshold, 'source': self.source}
 
 

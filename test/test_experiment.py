@@ -11,7 +11,7 @@ from fmap_vpr.bags import bag_info
 from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.ros.experiment import ExperimentConfig, run_experiment
+from fmap_vpr.ros.experiment import ExperimentConfig, format_experiment, run_experiment
 from scripts.dataset_layouts import rosbag2_to_ros1
 
 # In-process ROS graphs, node processes or real data: not in the fast tier.
@@ -71,6 +71,11 @@ def test_replay_experiment_agrees_with_offline(gp_bags, shared_datasets, tmp_pat
     assert report['decisions']['source'] == 'calibrated'
     assert report['decisions']['same_decision_fraction'] == 1.0
     assert report['decisions']['ros'] == report['decisions']['offline']
+    # what `fmap-vpr experiment` prints of them: the rule, its threshold and both precisions
+    decisions = format_experiment(report).splitlines()[-1]
+    threshold = report['decisions']['threshold']
+    assert decisions.startswith(f"decisions ({report['decisions']['rule']} rule, threshold "
+                                f'{threshold:.4g} calibrated)')
     for part in ('baseline', 'filtered'):
         for key in ('max_f1', 'auc_pr', 'recall_at_1', 'recall_at_100p'):
             assert report[part][key] == pytest.approx(report['offline'][part][key])

@@ -309,6 +309,11 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     return report
 
 
+def _precision(summary: dict) -> str:
+    """Return a decisions summary's precision for the table (none when nothing is accepted)."""
+    return 'none' if summary['precision'] is None else f'{summary["precision"]:.3f}'
+
+
 def format_experiment(report: dict) -> str:
     """Format the experiment report as a table (ROS replay vs offline)."""
     lines = [f'{report["backbone"]} {report["layer"]}: {report["maps_kept"]}/'
@@ -327,8 +332,8 @@ def format_experiment(report: dict) -> str:
     if dec:
         ros, off = dec['ros'], dec['offline']
         lines.append(f'decisions ({dec["rule"]} rule, threshold {dec["threshold"]:.4g} '
-                     f'{dec["source"]}): precision ROS {ros["precision"]} / offline '
-                     f'{off["precision"]}, accepted {ros["accepted_fraction"]:.3f} / '
+                     f'{dec["source"]}): precision ROS {_precision(ros)} / offline '
+                     f'{_precision(off)}, accepted {ros["accepted_fraction"]:.3f} / '
                      f'{off["accepted_fraction"]:.3f}, same decision '
                      f'{dec["same_decision_fraction"]:.3f}')
     return '\n'.join(lines)

@@ -364,7 +364,12 @@ def decisions_lines(dec: dict) -> list[str]:
              'frame by frame); precision on the hard ground truth; FA/1000 = false '
              'accepts per 1000 test frames. The design and its constants were chosen on '
              'Gardens Point day_left <-> day_right and Nordland sections 400:1500 and '
-             '2600:3500; the rows marked *untuned* are protocols not looked at before.', '',
+             '2600:3500; the rows marked *untuned* were not used to choose it. One '
+             'exception: the continuity check of the sequence rule (the best must continue '
+             'the previous frame\'s) was added after a first run of this table, and checked '
+             'for harm on the tuning sets only; without it the default\'s precision was '
+             '0.979 (GP day_right->night_right), 0.990 (Nordland summer->winter) and 0.965 '
+             '(Nordland winter->summer).', '',
              '| pairing | rule | threshold (source) | precision | accepted | FA/1000 |',
              '|---|---|---|---|---|---|']
     for name, d in dec.items():

@@ -18,6 +18,10 @@ from fmap_vpr.ros.dds import apply_shm_profile
 from fmap_vpr.ros.recorder import TopicRecorder
 from fmap_vpr.ros.startup import SIGNAL_POLL_S, StopRequest
 
+#: After a stop: keep taking messages while they still arrive, this often and this long at most.
+DRAIN_POLL_S = 0.1
+DRAIN_MAX_S = 2.0
+
 
 def add_parsers(subparsers: argparse._SubParsersAction) -> None:
     """Register ``record`` and ``reindex``."""
@@ -73,6 +77,12 @@ def run_record(args: argparse.Namespace) -> int:
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
             executor.spin_once(timeout_sec=SIGNAL_POLL_S)
+        # What already arrived when the stop came is taken too: spin while messages keep
+        # coming in, for a bounded time (a signal lands between messages of a stream).
+        deadline, before = time.monotonic() + DRAIN_MAX_S, -1
+        while writer.stats.messages != before and time.monotonic() < deadline:
+            before = writer.stats.messages
+            executor.spin_once(timeout_sec=DRAIN_POLL_S)
     finally:
         stop.restore()
         if recorder is not None:

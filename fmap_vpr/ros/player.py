@@ -19,6 +19,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import Connection, QosDurability, QosReliability
@@ -34,6 +35,9 @@ CLOCK_HZ = 100.0
 #: Extra wait once every publisher sees a subscriber, so that the subscribers' side of the
 #: discovery (which DDS completes separately) is done before the first message.
 SETTLE_S = 0.25
+#: How long the end of playback waits for reliable subscribers to acknowledge what was sent:
+#: a player that exits at once takes its unacknowledged last messages with it.
+ACK_TIMEOUT_S = 5.0
 
 
 def message_class(msgtype: str) -> type:
@@ -241,7 +245,17 @@ class BagPlayer:
                 sent += 1
             if not self.loop or sent == 0:
                 break
+        self._wait_acknowledged()
         return self.published
+
+    def _wait_acknowledged(self) -> None:
+        """Wait (up to :data:`ACK_TIMEOUT_S` in all) until reliable subscribers hold all sent."""
+        deadline = time.monotonic() + ACK_TIMEOUT_S
+        for pub in self.publishers.values():
+            left = deadline - time.monotonic()
+            if left <= 0 or self._stop.is_set():
+                return
+            pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
 
     def start(self) -> BagPlayer:
         """Play on a daemon thread; see :meth:`wait_done` and :meth:`stop`."""

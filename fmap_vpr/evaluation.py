@@ -21,7 +21,7 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.index import resolve_kind
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.matching import Matcher, topk_rows
+from fmap_vpr.matching import Matcher, normalise_distances, quality_at, topk_rows
 from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
 from fmap_vpr.metrics import PRCurve, pr_curve, standard_figures, summarise
 from fmap_vpr.pipeline import (
@@ -140,6 +140,33 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     hard = gt_rows if standard_rows is None else np.asarray(standard_rows, dtype=bool)
     figures['standard'] = standard_figures(similarity, hard.T, soft)
     return RunScores(best, quality, topk, figures, curve, match_ms, run, similarity)
+
+
+def score_similarities(similarities: ArrayLike, gt_rows: ArrayLike, window: int,
+                       soft_rows: ArrayLike | None = None,
+                       standard_rows: ArrayLike | None = None) -> RunScores:
+    """:func:`score_queries` of a given (M, N) similarity matrix (e.g. re-ranked).
+
+    Best = the highest similarity of each row, quality = the paper's ratio of the row's
+    normalised scores (:func:`~fmap_vpr.matching.normalise_distances` of 1 - S); figures
+    as :func:`score_queries`.
+    """
+    sims = np.asarray(similarities, dtype=np.float64)
+    gt_rows = np.asarray(gt_rows, dtype=bool)
+    if sims.shape != gt_rows.shape:
+        raise FmapVprError(f'similarities {sims.shape} and ground truth {gt_rows.shape} '
+                           'must have the same shape')
+    best = np.argmax(sims, axis=1)
+    quality = np.array([quality_at(normalise_distances(1.0 - row), int(b), window)
+                        for row, b in zip(sims, best, strict=True)])
+    correct = gt_rows[np.arange(best.size), best]
+    curve = pr_curve(quality, correct, gt_rows.any(axis=1))
+    topk = topk_rows(sims, 10)
+    figures = summarise(quality, best, gt_rows, topk)
+    soft = None if soft_rows is None else np.asarray(soft_rows, dtype=bool).T
+    hard = gt_rows if standard_rows is None else np.asarray(standard_rows, dtype=bool)
+    figures['standard'] = standard_figures(sims.T, hard.T, soft)
+    return RunScores(best, quality, topk, figures, curve, 0.0, None, sims.T)
 
 
 def sequence_report(params: SequenceParams, base: RunScores, filt: RunScores) -> dict:

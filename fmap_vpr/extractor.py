@@ -344,6 +344,23 @@ class FeatureExtractor:
                 raise FmapVprError(f'{self.backbone}/{layer} gave NaN/inf activations')
         return pooled
 
+    def local_descriptors(self, images: np.ndarray | Iterable[np.ndarray],
+                          layer: str) -> np.ndarray:
+        """Return unit local descriptors (N, H, W, C) float16 of ``layer`` (torch).
+
+        One descriptor per position of the layer's maps, for re-ranking
+        (:func:`fmap_vpr.rerank.unit_positions`); float16 halves what a database keeps.
+        """
+        import torch
+
+        from fmap_vpr.rerank import unit_positions
+
+        name = self.spec.resolve_layer(layer)
+        with torch.inference_mode():
+            parts = [unit_positions(self.model.forward_layers(x, [name])[name].numpy())
+                     .astype(np.float16) for x in self._inputs(images)]
+        return np.concatenate(parts)
+
     def describe_one(self, image: np.ndarray) -> np.ndarray:
         """Pooled descriptor (C, V) of one image."""
         return self.describe([image])[0]

@@ -19,6 +19,13 @@ The protocol (written into docs/results.md by ``--write``):
   file on the corridor), R@1 of the exact frame, and the paper's max F1 (tolerance 2 / 10
   frames / the file), all filtered. The default is the best mean score over the selection
   data.
+- **Second check, leave one pairing out**: over the four shared pairings (Gardens Point
+  day_left and day_right -> night_right, the corridor, Nordland), each in turn is left
+  out; the candidate with the best mean score over the other three (Nordland's selection
+  section when Nordland is among them, so its reported section never chooses) is scored
+  on the one left out (Nordland: the reported section 1500:2500). The check holds when
+  the folds pick the protocol's choice or a candidate that scores like it on the pairing
+  left out.
 
 Descriptors are cached under ``--cache`` (default /tmp/fmap_vpr_selection; never in the
 repository) per backbone, folder, layer and pooling, and reused.
@@ -316,6 +323,55 @@ def choose(rows: list[dict], costs: dict) -> dict:
     return max(ok, key=lambda r: r['selection'])
 
 
+#: (pairing, its data set when it is left out, its data set when it helps to choose)
+PAIRINGS = (
+    ('gardens_point day_left->night_right',) * 3,
+    ('corridor ref->query',) * 3,
+    ('gardens_point day_right->night_right',) * 3,
+    ('nordland_tiny', 'nordland_tiny summer->winter',
+     'nordland_tiny summer->winter, selection section'),
+)
+
+
+def leave_one_out(rows: list[dict], costs: dict) -> list[dict]:
+    """Each shared pairing left out in turn: the choice on the others, scored on it."""
+    ok = [r for r in rows if estimated_ms(costs[_cost_key(r)]) < COST_LIMIT_MS]
+    protocol = choose(rows, costs)
+    baseline = next(r for r in rows if (r['backbone'], r['layer'], r['pooling']) == BASELINE)
+    folds = []
+    for name, out_set, _ in PAIRINGS:
+        others = [choosing for n, _, choosing in PAIRINGS if n != name]
+        pick = max(ok, key=lambda r: float(np.mean([r['data'][d]['score'] for d in others])))
+        on_left_out = sorted((r['data'][out_set]['score'] for r in ok), reverse=True)
+        folds.append({'left_out': name, 'data': out_set, 'chosen': _name(pick),
+                      'score': pick['data'][out_set]['score'],
+                      'rank': on_left_out.index(pick['data'][out_set]['score']) + 1,
+                      'candidates': len(ok),
+                      'protocol_score': protocol['data'][out_set]['score'],
+                      'baseline_score': baseline['data'][out_set]['score']})
+    return folds
+
+
+def leave_one_out_lines(folds: list[dict], chosen: dict) -> list[str]:
+    """The second check's table for docs/results.md."""
+    lines = ['### Second check: leave one pairing out', '',
+             'Each shared pairing left out in turn; the candidate chosen on the other three '
+             '(same score, same cost limit) is scored on it (rank among the candidates on '
+             f'that pairing). The protocol\'s choice is {_name(chosen)}.', '',
+             '| left out (scored on) | chosen on the other three | its score (rank) | '
+             'protocol\'s choice | earlier default |', '|---' * 5 + '|']
+    for f in folds:
+        lines.append(f'| {f["data"]} | {f["chosen"]} | {_f(f["score"])} ({f["rank"]}/'
+                     f'{f["candidates"]}) | {_f(f["protocol_score"])} | '
+                     f'{_f(f["baseline_score"])} |')
+    same = sum(f['chosen'] == _name(chosen) for f in folds)
+    mean = float(np.mean([f['score'] for f in folds]))
+    base = float(np.mean([f['baseline_score'] for f in folds]))
+    lines += ['', f'{same} of {len(folds)} folds pick the protocol\'s choice; mean score on '
+              f'the pairing left out {_f(mean)} (earlier default {_f(base)}).', '']
+    return lines
+
+
 def _cost_key(row: dict) -> str:
     # describe_one is timed per backbone and layer with the dearest pooling (GeM pyramid)
     return f'{row["backbone"]} {row["layer"]}'
@@ -399,6 +455,7 @@ def report_lines(data: dict) -> list[str]:
               'about 15.3 ms) and `_blocks.15._act0` (2.44x, about 17.4 ms).']
     lines += ['', f'**Chosen on the selection data: {_name(chosen)}** (selection score '
               f'{_f(chosen["selection"])}).', '']
+    lines += leave_one_out_lines(leave_one_out(rows, costs), chosen)
     lines += ['### Before and after on every shared pairing', '',
               f'Before: {BASELINE[0]} `{BASELINE[1]}` {BASELINE[2]}; after: {_name(chosen)}. '
               'Each cell: all maps / filtered (scale-free rule). Paper family: max F1 and R@1 '

@@ -312,3 +312,28 @@ def test_build_db_for_a_filter_early_match_late_mask(gp_subset, tmp_path, capsys
         redescribe_database(plain, zeroed)
     assert main(['build-db', '--images', str(gp_subset / 'ref'), '--out', str(feml_path),
                  '--feml-mask', str(tmp_path / 'feml.yaml'), '--layers', 'conv1']) == 1
+
+
+@pytest.mark.slow
+def test_evaluate_rerank_reports_the_reranked_filtered_match(gp_subset, tmp_path):
+    base = ['evaluate', '--reference', str(gp_subset / 'ref'), '--query',
+            str(gp_subset / 'query'), '--tolerance-frames', '2', '--calibration', '0:20',
+            '--test', '20:40', '--window', '5', '--cache', str(gp_subset / 'cache'),
+            '--quiet', '--scale-free', '--delta', '1.0', '--rerank', '_blocks.9']
+    reports = {}
+    for weight in ('0', '1'):
+        out = tmp_path / f'w{weight}.json'
+        assert main(base + ['--rerank-weight', weight, '--json', str(out)]) == 0
+        reports[weight] = json.loads(out.read_text())
+    zero, one = reports['0'], reports['1']
+    # weight 0 leaves the filtered similarities as they are: the same figures
+    for key in ('max_f1', 'recall_at_1', 'recall_at_5'):
+        assert zero['reranked'][key] == pytest.approx(zero['filtered'][key])
+    assert zero['reranked']['standard']['auc_pr_multi'] == pytest.approx(
+        zero['filtered']['standard']['auc_pr_multi'])
+    assert one['filtered'] == zero['filtered']
+    assert one['reranked']['layer'] == '_blocks.9'
+    assert one['reranked']['k'] == 10
+    h, w = get_spec(DEFAULT_BACKBONE).input_size
+    assert one['reranked']['bytes_per_place'] == (h // 16) * (w // 16) * 112 * 2  # float16
+    assert one['reranked']['recall_at_10'] == pytest.approx(one['filtered']['recall_at_10'])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,9 +23,12 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.describe import describe_paths, describe_stream_layers
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.evaluation import (
+    REPORT_KEYS,
+    EvaluationResult,
     evaluate_descriptors,
     evaluate_feml,
     parse_slice,
+    score_similarities,
     select_calibration_pairs,
 )
 from fmap_vpr.extractor import FeatureExtractor
@@ -43,6 +47,7 @@ from fmap_vpr.methods import (
 from fmap_vpr.pipeline import DEFAULT_THRESHOLD
 from fmap_vpr.plots import plot_pr_curves, write_match_figures
 from fmap_vpr.positions import load_positions_csv, load_positions_with_frame
+from fmap_vpr.rerank import LOCAL_MODES, RERANK_K, RERANK_WEIGHT, rerank_shortlists
 from fmap_vpr.sequence import SequenceParams, parse_velocities
 from fmap_vpr.triplets import (
     TrueReferences,
@@ -95,6 +100,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                         'shortlist re-ranked exactly) or auto (docs/large_maps.md)')
     add_sequence_args(p)
     add_acceptance_args(p)
+    add_rerank_args(p)
     p.add_argument('--json', default=None, help='write the report as JSON')
     p.add_argument('--plot', default=None,
                    help='write the PR curves as PNG, and beside it PLOT_similarity.png (the '
@@ -137,6 +143,20 @@ def add_sequence_args(p: argparse.ArgumentParser) -> None:
                         'never)')
     p.add_argument('--sequence-reset-frames', type=int, default=None, metavar='M',
                    help='... for M consecutive frames (default N)')
+
+
+def add_rerank_args(p: argparse.ArgumentParser) -> None:
+    """Re-ranking of the filtered single-frame shortlist with local features."""
+    p.add_argument('--rerank', default=None, metavar='LAYER',
+                   help='also re-rank each query\'s shortlist of the filtered match with the '
+                        'local descriptors (every position) of this layer of the same '
+                        'network, e.g. _blocks.9 (docs/results.md: "Re-ranking")')
+    p.add_argument('--rerank-k', type=int, default=RERANK_K, help='shortlist length')
+    p.add_argument('--rerank-weight', type=float, default=RERANK_WEIGHT,
+                   help='weight of the local score added to the global similarity')
+    p.add_argument('--rerank-score', default='spatial', choices=LOCAL_MODES,
+                   help='local score: spatially consistent (default) or all mutual nearest '
+                        'neighbours')
 
 
 def add_acceptance_args(p: argparse.ArgumentParser) -> None:
@@ -273,6 +293,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
                                   **calibration_kwargs(args))
     report = result.report
     report['timing_ms']['extract_per_image'] = extractor.last_ms_per_image
+    if args.rerank:
+        report['reranked'] = _rerank(args, extractor, result, proto, test_idx)
     report['reference'] = str(args.reference)
     report['query'] = str(args.query)
     report['kept'] = [int(i) for i in result.mask.kept]
@@ -306,6 +328,32 @@ def run_evaluate(args: argparse.Namespace) -> int:
             test, title)
         print('figures: ' + ', '.join(str(p) for p in written.values()))
     return 0
+
+
+def _rerank(args: argparse.Namespace, extractor: FeatureExtractor, result: EvaluationResult,
+            proto: Protocol,
+            test_idx: np.ndarray) -> dict:
+    """Figures of the filtered single-frame match re-ranked with local descriptors."""
+    local = {}
+    for name, folder in (('reference', args.reference), ('query', args.query)):
+        paths = list_images(folder)
+        if name == 'query':
+            paths = [paths[i] for i in test_idx]
+        local[name] = np.concatenate([extractor.local_descriptors(
+            [read_image(p) for p in paths[b:b + 64]], args.rerank)
+            for b in range(0, len(paths), 64)])
+    t0 = time.perf_counter()
+    sims, _ = rerank_shortlists(result.filtered.similarity.T, local['query'],
+                                local['reference'], args.rerank_k, args.rerank_weight,
+                                args.rerank_score)
+    ms = (time.perf_counter() - t0) * 1e3 / max(1, test_idx.size)
+    run = score_similarities(sims, proto.gt.matrix[test_idx], args.window,
+                             proto.soft.matrix[test_idx])
+    out = {key: run.figures[key] for key in REPORT_KEYS if key in run.figures}
+    out.update(layer=extractor.spec.resolve_layer(args.rerank), k=args.rerank_k,
+               weight=args.rerank_weight, score=args.rerank_score, ms_per_query=ms,
+               bytes_per_place=int(local['reference'][0].nbytes))
+    return out
 
 
 def _feml_layers(args: argparse.Namespace) -> list[str]:
@@ -375,6 +423,8 @@ def report_rows(report: dict) -> list[tuple[str, dict]]:
     if seq:
         n = seq['params']['length']
         rows += [(f'{name[:4]}+seq{n}', seq[name]) for name in ('baseline', 'filtered')]
+    if report.get('reranked'):
+        rows.append(('filt+rerank', report['reranked']))
     return rows
 
 

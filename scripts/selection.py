@@ -23,9 +23,8 @@ The protocol (written into docs/results.md by ``--write``):
   day_left and day_right -> night_right, the corridor, Nordland), each in turn is left
   out; the candidate with the best mean score over the other three (Nordland's selection
   section when Nordland is among them, so its reported section never chooses) is scored
-  on the one left out (Nordland: the reported section 1500:2500). The check holds when
-  the folds pick the protocol's choice or a candidate that scores like it on the pairing
-  left out.
+  on the one left out (Nordland: the reported section 1500:2500). It tells how far a
+  choice made without a pairing carries over to it.
 
 Descriptors are cached under ``--cache`` (default /tmp/fmap_vpr_selection; never in the
 repository) per backbone, folder, layer and pooling, and reused.
@@ -58,6 +57,7 @@ from fmap_vpr.evaluation import score_queries, select_calibration_pairs
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import read_image
+from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pipeline import calibrate_against_database
 from fmap_vpr.pooling import Pooling, pool_tensor
 from fmap_vpr.sequence import SequenceParams
@@ -110,10 +110,12 @@ DEFAULT_DESCRIBE_ONE_MS = 7.14
 SEQ10 = SequenceParams(length=10, contrast_window=0)
 
 
-def needed_rows(folder: str, count: int) -> np.ndarray:
-    """Rows of ``folder`` some data set uses (the others are not described)."""
+def needed_rows(folder: str, count: int, roles: tuple[str, ...] | None = None) -> np.ndarray:
+    """Rows of ``folder`` some data set (of ``roles``) uses (the others are not described)."""
     rows = np.zeros(count, dtype=bool)
     for d in DATASETS:
+        if roles is not None and d.role not in roles:
+            continue
         if folder == d.reference:
             rows[:] = True
         if folder == d.query:
@@ -211,18 +213,8 @@ def evaluate(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict,
     With ``sequence`` the test frames are also matched as one sequence (``*_seq``).
     """
     paper, hard, soft = ground_truths(d, len(qry), len(ref))
-    idx = np.arange(len(qry))
-    calib, test = idx[d.calibration], idx[d.test]
-    if d.ground_truth:
-        found = find_true_references('ground_truth', ground_truth=paper.matrix,
-                                     query_indices=calib)
-    else:
-        found = find_true_references('index', query_frames=calib, num_references=len(ref))
-    frames, refs, _ = select_calibration_pairs(calib, found, d.tolerance)
-    db = ReferenceDatabase(ref, meta)
-    mask = calibrate_against_database(qry[frames], refs, db, delta=SCALE_FREE_DELTA,
-                                      delta_mode='relative',
-                                      exclusion=max(d.window, d.tolerance or 0))
+    test = np.arange(len(qry))[d.test]
+    mask = calibrated_mask(d, ref, qry, meta)
     row = {'maps_kept': int(mask.kept.size), 'maps_total': int(ref.shape[1])}
     for label, kept in (('baseline', None), ('filtered', mask.kept)):
         run = score_queries(ref, qry[test], paper.matrix[test], kept, d.window,
@@ -234,6 +226,22 @@ def evaluate(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict,
                                 standard_rows=hard.matrix[test])
             row[f'{label}_seq'] = _figures(seq.figures)
     return row
+
+
+def calibrated_mask(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict) -> FeatureMask:
+    """The scale-free calibration on the data set's calibration frames."""
+    idx = np.arange(len(qry))
+    calib = idx[d.calibration]
+    paper = ground_truths(d, len(qry), len(ref))[0]
+    if d.ground_truth:
+        found = find_true_references('ground_truth', ground_truth=paper.matrix,
+                                     query_indices=calib)
+    else:
+        found = find_true_references('index', query_frames=calib, num_references=len(ref))
+    frames, refs, _ = select_calibration_pairs(calib, found, d.tolerance)
+    return calibrate_against_database(qry[frames], refs, ReferenceDatabase(ref, meta),
+                                      delta=SCALE_FREE_DELTA, delta_mode='relative',
+                                      exclusion=max(d.window, d.tolerance or 0))
 
 
 def _figures(f: dict) -> dict:
@@ -367,8 +375,12 @@ def leave_one_out_lines(folds: list[dict], chosen: dict) -> list[str]:
     same = sum(f['chosen'] == _name(chosen) for f in folds)
     mean = float(np.mean([f['score'] for f in folds]))
     base = float(np.mean([f['baseline_score'] for f in folds]))
+    below = [f'{f["data"]} ({_f(f["score"])} < {_f(f["baseline_score"])})' for f in folds
+             if f['score'] < f['baseline_score']]
     lines += ['', f'{same} of {len(folds)} folds pick the protocol\'s choice; mean score on '
-              f'the pairing left out {_f(mean)} (earlier default {_f(base)}).', '']
+              f'the pairing left out {_f(mean)} (earlier default {_f(base)}). Folds whose '
+              'choice scores below the earlier default on the pairing left out: '
+              + ('; '.join(below) if below else 'none') + '.', '']
     return lines
 
 
@@ -496,8 +508,12 @@ def report_lines(data: dict) -> list[str]:
               f'exact frame >= 0.85 (reached: {_f(gp["filtered"]["recall_at_1_exact"])}); '
               'HDC-DELF in VPR_Tutorial\'s README: AUC 0.74, R@1 0.85. With 10-frame '
               f'sequences: AUC {_f(gp["filtered_seq"]["auc_multi"])}, R@1 '
-              f'{_f(gp["filtered_seq"]["recall_at_1_exact"])}.', '', END]
-    return lines
+              f'{_f(gp["filtered_seq"]["recall_at_1_exact"])}.', '']
+    if data.get('rerank'):
+        from rerank import section_lines
+
+        lines += section_lines(data['rerank'])
+    return lines + [END]
 
 
 def write_section(path: Path, lines: list[str]) -> None:
@@ -512,6 +528,15 @@ def write_section(path: Path, lines: list[str]) -> None:
         at = text.index(marker)
         text = text[:at + 1] + block + '\n' + text[at:]
     path.write_text(text)
+
+
+def rerank_runs(folder: Path) -> dict | None:
+    """The runs of scripts/rerank.py (``run_*.json``) and its cost (``cost.json``), if any."""
+    runs = [json.loads(p.read_text()) for p in sorted(folder.glob('run_*.json'))]
+    if not runs:
+        return None
+    cost = folder / 'cost.json'
+    return {'runs': runs, 'costs': json.loads(cost.read_text()) if cost.is_file() else {}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -551,6 +576,7 @@ def main(argv: list[str] | None = None) -> int:
             data['before_after'] = before_after(chosen, Path(args.cache))
         data['chosen'] = chosen
         path.write_text(json.dumps(data, indent=1))
+        data['rerank'] = rerank_runs(Path(args.cache) / 'rerank')
         write_section(Path(args.write), report_lines(data))
         print(f'chosen on the selection data: {_name(data["chosen"])} '
               f'({data["chosen"]["selection"]:.3f}); wrote {args.write}')

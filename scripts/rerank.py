@@ -37,6 +37,7 @@ from fmap_vpr.backbones import get_spec
 from fmap_vpr.evaluation import score_similarities
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.images import read_image
+from fmap_vpr.metrics import standard_recall_at_k
 from fmap_vpr.pooling import Pooling, flatten_descriptors, pool_tensor
 from fmap_vpr.rerank import (
     local_scores,
@@ -88,7 +89,14 @@ def figures_from(d: DataSet, sims: np.ndarray, test: np.ndarray, nq: int, nr: in
     paper, hard, soft = ground_truths(d, nq, nr)
     run = score_similarities(sims, paper.matrix[test], d.window, soft.matrix[test],
                              hard.matrix[test])
-    return _figures(run.figures)
+    out = _figures(run.figures)
+    # VPR_Tutorial's recallAtK(S, GThard, GTsoft): the pairs true only in the soft ground
+    # truth get min(S) before ranking (a neighbour of the exact frame is not a miss)
+    s = np.array(sims, dtype=np.float64)
+    h, so = hard.matrix[test], soft.matrix[test]
+    s[so & ~h] = s.min()
+    out['recall_at_1_exact_soft_ignored'] = standard_recall_at_k(s.T, h.T, 1)
+    return out
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -121,7 +129,7 @@ def run(backbone: str, layer: str, pooling: str, local_layers: list[str], cache:
                      'figures': base, 'score': score({'filtered': base})})
         log(f'{d.name}: global {rows[-1]["score"]:.3f} {base}')
         # PCA-whitening of the filtered descriptor, learnt on the references only
-        for dims in (64, 128, 256):
+        for dims in (64, 128, 256) if 'selection' in roles else ():
             if dims >= min(gr.shape[1], len(ref)):
                 continue
             w = whitening(flatten_descriptors(ref, kept, v), dims)
@@ -297,9 +305,13 @@ def section_lines(data: dict) -> list[str]:
                   'per place (float16) to the global descriptor\'s 13 KB.', '']
     lines += ['Before (the earlier default, single frame, filtered) and after (the chosen '
               'variant) on every shared pairing: paper max F1 / R@1 (tolerance), '
-              'VPR_Tutorial multi-match AUC / R@1 of the exact frame.', '',
-              '| data set | role | paper max F1 | paper R@1 | std AUC multi | std R@1 exact |',
-              '|---' * 6 + '|']
+              'VPR_Tutorial multi-match AUC / R@1 of the exact frame (as everywhere in this '
+              'file: the exact frame must beat every other reference) / R@1 as VPR_Tutorial\'s '
+              '`recallAtK(S, GThard, GTsoft)` computes it (the pairs true only in the soft '
+              'ground truth set to min(S) first, so a neighbour of the exact frame within the '
+              'soft tolerance does not count as a miss).', '',
+              '| data set | role | paper max F1 | paper R@1 | std AUC multi | std R@1 exact | '
+              'R@1, soft pairs ignored |', '|---' * 7 + '|']
     worse = []
     for d in selection.DATASETS:
         rows = sel if d.role == 'selection' else held
@@ -309,8 +321,10 @@ def section_lines(data: dict) -> list[str]:
             continue
         fb, fa = b['figures'], a['figures']
         lines.append(f'| {d.name} | {d.role} | '
-                     + ' | '.join(f'{_f(fb[k])} -> {_f(fa[k])}' for k in
-                                  ('max_f1', 'recall_at_1', 'auc_multi', 'recall_at_1_exact'))
+                     + ' | '.join(f'{_f(fb[k])} -> {_f(fa[k])}' if k in fb and k in fa
+                                  else 'n/a' for k in
+                                  ('max_f1', 'recall_at_1', 'auc_multi', 'recall_at_1_exact',
+                                   'recall_at_1_exact_soft_ignored'))
                      + ' |')
         worse += [f'{d.name}: {k} {_f(fb[k])} -> {_f(fa[k])}'
                   for k in ('max_f1', 'recall_at_1', 'recall_at_1_exact')
@@ -338,6 +352,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--json', default=None,
                         help='rows (default: CACHE/rerank/run_BACKBONE_ROLE[_ONLY].json, '
                              'which scripts/selection.py --write reads)')
+    parser.add_argument('--describe-only', action='store_true',
+                        help='only cache the local descriptors of the data sets (no figures)')
     parser.add_argument('--cost', action='store_true',
                         help='time describe_one with the first --local layer and re-ranking')
     args = parser.parse_args(argv)
@@ -357,6 +373,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.only:
         selection.DATASETS = tuple(d for d in selection.DATASETS
                                    if d.name.startswith(tuple(args.only)))
+    if args.describe_only:
+        for layer in args.local:
+            describe_local(args.backbone, layer, Path(args.cache), roles)
+        return 0
     rows = run(args.backbone, args.layer, args.pooling, args.local, Path(args.cache), roles,
                args.k, args.weights, args.modes, args.extra_layer)
     meta = {'backbone': args.backbone, 'layer': args.layer, 'pooling': args.pooling}

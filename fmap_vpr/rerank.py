@@ -24,7 +24,7 @@ LOCAL_MODES = ('mnn', 'spatial')
 #: Shortlist length and weight of the local score (chosen on the selection data,
 #: docs/results.md).
 RERANK_K = 10
-RERANK_WEIGHT = 1.0
+RERANK_WEIGHT = 0.5
 #: Displacement (in positions of the layer) within which a mutual pair agrees with the median.
 SPATIAL_TOLERANCE = 1
 

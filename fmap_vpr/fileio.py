@@ -23,7 +23,7 @@ _RENAME_EXCHANGE = 2
 _AT_FDCWD = -100
 
 
-def fsync_path(path: str | os.PathLike) -> None:
+def fsync_path(path: str | os.PathLike[str]) -> None:
     """Flush a file or directory to disk (best effort on file systems without dir fsync)."""
     with contextlib.suppress(OSError):
         fd = os.open(path, os.O_RDONLY)
@@ -34,7 +34,7 @@ def fsync_path(path: str | os.PathLike) -> None:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, suffix: str = '') -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike[str], suffix: str = '') -> Iterator[Path]:
     """Yield a temporary path beside ``path``; flush it and rename it over ``path`` on success.
 
     On any exception the temporary file is removed and ``path`` is left untouched.
@@ -59,7 +59,7 @@ def atomic_path(path: str | os.PathLike, suffix: str = '') -> Iterator[Path]:
         raise
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
     """Write ``text`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         Path(tmp).write_text(text, encoding='utf-8')
@@ -83,8 +83,8 @@ def _exchange(a: Path, b: Path) -> bool:
                      _RENAME_EXCHANGE) == 0
 
 
-def replace_directory(built: str | os.PathLike, target: str | os.PathLike,
-                      scratch: str | os.PathLike) -> None:
+def replace_directory(built: str | os.PathLike[str], target: str | os.PathLike[str],
+                      scratch: str | os.PathLike[str]) -> None:
     """Move the finished directory ``built`` to ``target``, replacing an existing one.
 
     Where ``target`` exists the two are exchanged atomically (``renameat2``), so ``target``

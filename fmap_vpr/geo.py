@@ -94,7 +94,8 @@ def enu_from_latlon(lat: ArrayLike, lon: ArrayLike, alt: ArrayLike | None,
     rotation = np.array([[-sl, cl, 0.0],
                          [-sp * cl, -sp * sl, cp],
                          [cp * cl, cp * sl, sp]])
-    return d @ rotation.T
+    enu: np.ndarray = d @ rotation.T
+    return enu
 
 
 def latlon_to_local(lat: ArrayLike, lon: ArrayLike, alt: ArrayLike | None = None,

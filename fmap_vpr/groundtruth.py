@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -33,11 +34,12 @@ class GroundTruth:
 
     def has_match(self) -> np.ndarray:
         """Return (Q,) True where the query has at least one true reference."""
-        return self.matrix.any(axis=1)
+        return np.asarray(self.matrix.any(axis=1))
 
     def is_correct(self, query_indices: ArrayLike, reference_indices: ArrayLike) -> np.ndarray:
         """Return whether each (query, reference) pair is a true match."""
-        return self.matrix[np.asarray(query_indices), np.asarray(reference_indices)]
+        correct: np.ndarray = self.matrix[np.asarray(query_indices), np.asarray(reference_indices)]
+        return correct
 
     def true_references(self, query_index: int) -> np.ndarray:
         """Return the reference indices that are correct for one query."""
@@ -76,7 +78,7 @@ class GroundTruth:
         return cls(m)
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike, num_queries: int | None = None,
+    def from_file(cls, path: str | os.PathLike[str], num_queries: int | None = None,
                   num_references: int | None = None) -> GroundTruth:
         """Load a ground-truth file; ``path`` may be ``file.mat:variable``."""
         spec = str(path)
@@ -140,7 +142,7 @@ class GroundTruth:
         return cls(m)
 
 
-def _load_mat(path: Path) -> dict:
+def _load_mat(path: Path) -> dict[str, Any]:
     try:
         from scipy.io import loadmat
     except ImportError:
@@ -155,7 +157,7 @@ def _load_mat(path: Path) -> dict:
     return {k: v for k, v in data.items() if not k.startswith('__')}
 
 
-def _pick_matrix(arrays: dict, var: str | None, path: Path) -> np.ndarray:
+def _pick_matrix(arrays: dict[str, Any], var: str | None, path: Path) -> np.ndarray:
     if var is not None:
         if var not in arrays:
             raise FmapVprError(f'{path} has no variable {var!r} (has {sorted(arrays)})')

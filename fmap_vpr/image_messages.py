@@ -101,7 +101,8 @@ class BitDepth:
         shift = self.bits(int(pixels.max(initial=0))) - 8
         if shift == 8:
             return (pixels >> 8).astype(np.uint8)
-        return np.minimum(pixels >> shift, 255).astype(np.uint8)
+        scaled: np.ndarray = np.minimum(pixels >> shift, 255).astype(np.uint8)
+        return scaled
 
 
 def is_compressed(msg: Any) -> bool:
@@ -205,9 +206,9 @@ def bayer_code(pattern: str) -> int:
                                 f'{", ".join(BAYER_PATTERNS)})')
     modern = getattr(cv2, f'COLOR_Bayer{pattern.upper()}2RGB', None)
     if modern is not None:
-        return modern
+        return int(modern)
     legacy = {'gbrg': 'GR', 'rggb': 'BG', 'grbg': 'GB', 'bggr': 'RG'}[pattern]
-    return getattr(cv2, f'COLOR_Bayer{legacy}2RGB')
+    return int(getattr(cv2, f'COLOR_Bayer{legacy}2RGB'))
 
 
 def demosaic(raw: np.ndarray, pattern: str) -> np.ndarray:

@@ -22,7 +22,7 @@ IMAGE_SUFFIXES = frozenset({'.png', '.jpg', '.jpeg', '.bmp', '.tif', '.tiff', '.
                             '.webp'})
 
 
-def natural_key(name: str) -> list:
+def natural_key(name: str) -> list[int | str]:
     """Sort key comparing digit runs numerically (``img2`` before ``img10``)."""
     return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r'(\d+)', name)]
 

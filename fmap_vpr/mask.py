@@ -44,8 +44,8 @@ class FeatureMask:
     num_maps: int
     kept: np.ndarray
     removal_counts: np.ndarray | None = None
-    params: dict = field(default_factory=dict)
-    pair_stamps: list = field(default_factory=list)
+    params: dict[str, Any] = field(default_factory=dict)
+    pair_stamps: list[float] = field(default_factory=list)
     extraction_layer: str | None = None
     database_fingerprint: str | None = None
     pooling: str = REFERENCE_POOLING
@@ -109,7 +109,7 @@ class FeatureMask:
         """Return the mask that keeps every map."""
         return cls(backbone, layer, num_maps, np.arange(num_maps))
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """Return a JSON/YAML-serialisable dict."""
         return {
             'format_version': MASK_FORMAT_VERSION,
@@ -126,7 +126,7 @@ class FeatureMask:
             'pooling': self.pooling,
         }
 
-    def save(self, path: str | os.PathLike) -> Path:
+    def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the mask atomically as YAML (.yaml/.yml) or JSON (anything else)."""
         path = Path(path)
         data = self.to_dict()
@@ -138,7 +138,7 @@ class FeatureMask:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> FeatureMask:
+    def load(cls, path: str | os.PathLike[str]) -> FeatureMask:
         """Read a mask file written by :meth:`save`."""
         path = Path(path)
         try:

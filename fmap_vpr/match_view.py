@@ -13,6 +13,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -127,7 +128,7 @@ class ReferenceImages:
         self.height = height
         self.log = log
         self.source = dict(db.metadata.get('source') or {})
-        self._paths: list | None = None
+        self._paths: list[Path] | None = None
         self._thumbs: dict[float, bytes] = {}
         self._recent: dict[int, np.ndarray] = {}
         self._loader: threading.Thread | None = None

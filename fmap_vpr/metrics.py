@@ -10,6 +10,7 @@ matrix, so the figures compare with the rest of the VPR literature.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -109,12 +110,12 @@ def recall_at_k(topk_indices: ArrayLike, gt_rows: ArrayLike) -> float:
     has = gt_rows.any(axis=1)
     if not has.any():
         return 0.0
-    hit = np.take_along_axis(gt_rows, topk, axis=1).any(axis=1)
+    hit = np.asarray(np.take_along_axis(gt_rows, topk, axis=1).any(axis=1))
     return float(hit[has].mean())
 
 
 def summarise(quality: ArrayLike, best: ArrayLike, gt_rows: ArrayLike,
-              topk: ArrayLike | None = None) -> dict:
+              topk: ArrayLike | None = None) -> dict[str, Any]:
     """Return the standard figures for one run.
 
     ``quality``, ``best`` (M,), ``gt_rows`` (M, R) boolean, ``topk`` (M, >=10) optional.
@@ -167,13 +168,14 @@ class StandardPR:
         return float(self.recall[self.precision == 1.0].max(initial=0.0))
 
 
-def _soft_only(gt_hard: np.ndarray, gt_soft: np.ndarray | None) -> np.ndarray:
+def _soft_only(gt_hard: np.ndarray, gt_soft: ArrayLike | None) -> np.ndarray:
     if gt_soft is None:
         return np.zeros_like(gt_hard)
     gt_soft = np.asarray(gt_soft, dtype=bool)
     if gt_soft.shape != gt_hard.shape:
         raise FmapVprError(f'soft ground truth {gt_soft.shape} and hard {gt_hard.shape} differ')
-    return gt_soft & ~gt_hard
+    soft: np.ndarray = gt_soft & ~gt_hard
+    return soft
 
 
 def standard_pr(similarity: ArrayLike, gt_hard: ArrayLike, gt_soft: ArrayLike | None = None,
@@ -211,7 +213,7 @@ def standard_pr(similarity: ArrayLike, gt_hard: ArrayLike, gt_soft: ArrayLike | 
         cols = np.arange(s.shape[1])
         keep = ~soft[best, cols]
         scores, truth = s[best, cols][keep], gt[best, cols][keep]
-        positives = int(gt.any(axis=0)[keep].sum())
+        positives = int(np.asarray(gt.any(axis=0))[keep].sum())
     else:
         raise FmapVprError(f'matching must be one of {MATCHING_MODES}, got {matching!r}')
     if scores.size == 0:
@@ -242,12 +244,12 @@ def standard_recall_at_k(similarity: ArrayLike, gt_hard: ArrayLike, k: int) -> f
     if not has.any():
         return 0.0
     top = np.argsort(-s, axis=0, kind='stable')[:int(k)]
-    hit = np.take_along_axis(gt, top, axis=0).any(axis=0)
+    hit = np.asarray(np.take_along_axis(gt, top, axis=0).any(axis=0))
     return float(hit[has].mean())
 
 
 def standard_figures(similarity: ArrayLike, gt_hard: ArrayLike,
-                     gt_soft: ArrayLike | None = None) -> dict:
+                     gt_soft: ArrayLike | None = None) -> dict[str, Any]:
     """Return the standard block of a report: AUC (multi, single), R@1/5/10, R@100%P."""
     multi = standard_pr(similarity, gt_hard, gt_soft, 'multi')
     single = standard_pr(similarity, gt_hard, gt_soft, 'single')

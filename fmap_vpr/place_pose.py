@@ -77,6 +77,8 @@ def track_headings(positions: ArrayLike, baseline_m: float = HEADING_BASELINE_M
 
 def candidate_spread(candidates: Sequence[PlaceMatch], best: PlaceMatch) -> np.ndarray:
     """Return the 3x3 second moment of the accepted candidates' positions around ``best``."""
+    if best.position is None:
+        raise FmapVprError('the spread needs a best candidate with a position')
     points = np.array([c.position for c in candidates if c.accepted and c.position is not None]
                       or [best.position], dtype=np.float64)
     d = points - np.asarray(best.position, dtype=np.float64)

@@ -159,7 +159,8 @@ def pool5(activations: ArrayLike | torch.Tensor, overlap: bool = True) -> np.nda
     x = np.asarray(activations)
     if x.ndim < 3:
         raise ValueError(f'pool5 needs (..., C, H, W) activations, got shape {x.shape}')
-    rows, cols = quadrant_slices(*x.shape[-2:], overlap)
+    h, w = x.shape[-2:]
+    rows, cols = quadrant_slices(h, w, overlap)
     out = np.empty(x.shape[:-2] + (POOLED_VALUES,), dtype=np.float32)
     out[..., 0] = x.max(axis=(-2, -1))
     for k, (r, c) in enumerate(((rows[0], cols[0]), (rows[0], cols[1]), (rows[1], cols[0]),

@@ -93,7 +93,8 @@ class PositionConverter:
         """Return the (3,) position of ``msg`` in the frame; PositionMessageError if unusable."""
         if self.source == 'navsat':
             lat, lon, alt = fix_of(msg)
-            return self.frame.from_latlon(lat, lon, alt)[0]
+            position: np.ndarray = self.frame.from_latlon(lat, lon, alt)[0]
+            return position
         frame_id, xyz = pose_of(msg)
         if frame_id not in self.expected_frame_ids:
             if self.require_frame_id:

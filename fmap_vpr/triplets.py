@@ -68,7 +68,8 @@ class TrueReferences:
     def within(self, tolerance: float | None) -> np.ndarray:
         """Return (T,) True where the reference is within ``tolerance`` (None: found at all)."""
         limit = np.inf if tolerance is None else float(tolerance)
-        return np.isfinite(self.distances) & (self.distances <= limit)
+        found: np.ndarray = np.isfinite(self.distances) & (self.distances <= limit)
+        return found
 
 
 def find_true_references(mode: str, *, query_frames: ArrayLike | None = None,
@@ -88,7 +89,7 @@ def find_true_references(mode: str, *, query_frames: ArrayLike | None = None,
       (Q, N) boolean ``ground_truth`` matrix (distance inf where the row has none).
     """
     if mode == 'index':
-        q = np.asarray(query_frames, dtype=np.float64).reshape(-1)
+        q: np.ndarray = np.asarray(query_frames, dtype=np.float64).reshape(-1)
         if reference_frames is None:
             if num_references is None:
                 raise FmapVprError('index mode needs reference_frames or num_references')

@@ -32,6 +32,7 @@ estimated recall is ``G(t)``. The choice, its inputs and its estimates go into t
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -69,7 +70,7 @@ class ThresholdChoice:
     genuine_right: int
     impostors: int
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         """Return the choice as a plain dict (mask file, reports)."""
         return asdict(self)
 
@@ -86,7 +87,7 @@ class Acceptance:
     window: int
     single: ThresholdChoice
     sequence: ThresholdChoice | None = None
-    sequence_params: dict | None = None
+    sequence_params: dict[str, Any] | None = None
     method: str = 'calibration pairs + impostors (references and queries, own window removed)'
 
     def threshold(self, rule: str) -> float:
@@ -97,7 +98,7 @@ class Acceptance:
             return self.sequence.threshold
         return self.single.threshold
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """Return a YAML/JSON-serialisable dict."""
         return {'target_precision': self.target_precision, 'window': self.window,
                 'method': self.method, 'single': self.single.as_dict(),
@@ -105,7 +106,7 @@ class Acceptance:
                 'sequence_params': self.sequence_params}
 
     @classmethod
-    def from_dict(cls, data: dict | None) -> Acceptance | None:
+    def from_dict(cls, data: dict[str, Any] | None) -> Acceptance | None:
         """Read :meth:`to_dict`'s output (None when the mask has none)."""
         if not data:
             return None

@@ -22,7 +22,7 @@ so offline reports and the node's decisions are the same numbers.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -83,7 +83,7 @@ class DecisionSettings:
         sequence = acceptance.sequence.threshold if acceptance.sequence else single
         return cls(rule, single, sequence, SOURCE_CALIBRATED)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         """Return the settings for reports."""
         return {'rule': self.rule, 'threshold': self.threshold,
                 'single_threshold': self.single_threshold,
@@ -99,7 +99,7 @@ class DecisionRun:
     accepted: np.ndarray
     basis: list[str]
 
-    def summary(self, right: ArrayLike) -> dict:
+    def summary(self, right: ArrayLike) -> dict[str, Any]:
         """Return precision, accepted fraction and false accepts given right flags (M,).
 
         Precision is None when nothing was accepted (JSON has no NaN).

@@ -32,6 +32,10 @@ class Describer(Protocol):
     num_maps: int
     batch_size: int
 
+    @property
+    def layer(self) -> str:
+        """Return the layer described."""
+
     def describe(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """Return pooled descriptors (N, C, 5) of a batch of images."""
 
@@ -39,7 +43,7 @@ class Describer(Protocol):
                         layers: Sequence[str]) -> dict[str, np.ndarray]:
         """Return pooled descriptors of several layers of a batch of images."""
 
-    def metadata(self) -> dict:
+    def metadata(self) -> dict[str, Any]:
         """Return what produced the descriptors."""
 
 
@@ -52,7 +56,8 @@ def describe_stream(extractor: Describer, images: Iterable[np.ndarray],
     ``extractor`` is a :class:`fmap_vpr.cluster.RayDescriber`). ``total`` sizes the progress
     bar.
     """
-    return _describe_batches(extractor, None, images, total, desc, progress)
+    pooled: np.ndarray = _describe_batches(extractor, None, images, total, desc, progress)
+    return pooled
 
 
 def describe_stream_layers(extractor: Describer, images: Iterable[np.ndarray],
@@ -83,7 +88,7 @@ def _describe_batches(extractor: Describer, layers: list[str] | None,
     An extractor with ``map_batches`` (a cluster) describes them in parallel; the batches
     are the same either way, so are the descriptors.
     """
-    out: list = []
+    out: list[Any] = []
     batches = _batches(images, extractor.batch_size)
     mapper = getattr(extractor, 'map_batches', None)
     if mapper is not None:
@@ -111,17 +116,18 @@ def describe_paths(extractor: Describer, paths: Sequence[str | Path], desc: str 
     With ``cache_dir``, results are stored under a key made of the extractor's metadata and
     the files' names, sizes and modification times, and reused when nothing changed.
     """
-    paths = [Path(p) for p in paths]
+    files = [Path(p) for p in paths]
     cache_file = None
     if cache_dir is not None:
         key = hashlib.sha256(json.dumps({
             'extractor': extractor.metadata(),
             'files': [(str(p.resolve()), p.stat().st_size, p.stat().st_mtime_ns)
-                      for p in paths]}, sort_keys=True, default=str).encode()).hexdigest()
+                      for p in files]}, sort_keys=True, default=str).encode()).hexdigest()
         cache_file = Path(cache_dir) / f'{extractor.backbone}-{key[:20]}.npy'
         if cache_file.is_file():
-            return np.load(cache_file)
-    pooled = describe_stream(extractor, (read_image(p) for p in paths), len(paths), desc,
+            cached: np.ndarray = np.load(cache_file)
+            return cached
+    pooled = describe_stream(extractor, (read_image(p) for p in files), len(files), desc,
                              progress)
     if cache_file is not None:
         os.makedirs(cache_file.parent, exist_ok=True)
@@ -166,7 +172,8 @@ def database_from_images(extractor: Describer, folder: str | Path,
                              positions=positions, position_frame=frame, other_layers=others)
 
 
-def source_metadata(extractor: Describer, source: dict, width: int, height: int) -> dict:
+def source_metadata(extractor: Describer, source: dict[str, Any], width: int,
+                    height: int) -> dict[str, Any]:
     """Return a database's metadata: the extractor's, ``source`` and the source image size."""
     meta = extractor.metadata()
     return dict(meta, source=source, source_image={'size': [int(width), int(height)],

@@ -17,6 +17,9 @@ class DescriptorNet(nn.Module):
     regions, V = 5, whose quadrants ``overlap`` chooses).
     """
 
+    mean: torch.Tensor
+    std: torch.Tensor
+
     def __init__(self, model: Backbone, layer: str, normalisation: Normalisation,
                  overlap: bool = True, pooling: str | Pooling | None = None) -> None:
         super().__init__()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -61,7 +62,7 @@ class RunScores:
     best: np.ndarray
     quality: np.ndarray
     topk: np.ndarray
-    figures: dict
+    figures: dict[str, Any]
     curve: PRCurve
     match_ms: float
     sequence: SequenceRun | None = None
@@ -73,12 +74,12 @@ class RunScores:
 class EvaluationResult:
     """Everything ``evaluate_descriptors`` measured (``*_sequence`` with ``sequence``)."""
 
-    report: dict
+    report: dict[str, Any]
     mask: FeatureMask
     baseline: RunScores
     filtered: RunScores
     test_indices: np.ndarray
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
     baseline_sequence: RunScores | None = None
     filtered_sequence: RunScores | None = None
 
@@ -142,8 +143,10 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     return RunScores(best, quality, topk, figures, curve, match_ms, run, similarity)
 
 
-def sequence_report(params: SequenceParams, base: RunScores, filt: RunScores) -> dict:
+def sequence_report(params: SequenceParams, base: RunScores, filt: RunScores) -> dict[str, Any]:
     """Return the report block of sequence matching: settings, figures, warm-up, resets."""
+    if base.sequence is None or filt.sequence is None:
+        raise FmapVprError('a sequence report needs the sequence runs of both configurations')
     return {
         'params': params.as_dict(),
         'baseline': {k: base.figures[k] for k in REPORT_KEYS},
@@ -157,7 +160,8 @@ def sequence_report(params: SequenceParams, base: RunScores, filt: RunScores) ->
 
 
 def select_calibration_pairs(calibration_indices: ArrayLike, found: TrueReferences,
-                             tolerance: float | None) -> tuple[np.ndarray, np.ndarray, dict]:
+                             tolerance: float | None
+                             ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Keep the calibration frames whose true reference is within ``tolerance``.
 
     A frame without a true reference, or whose nearest reference is farther than the
@@ -274,7 +278,7 @@ DECISION_RULES = (('sequence, calibrated', RULE_SEQUENCE, True),
 def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.ndarray,
                      test_indices: np.ndarray, gt_matrix: np.ndarray, window: int,
                      fixed_threshold: float | None = None,
-                     sequence: SequenceParams | None = None) -> list[dict]:
+                     sequence: SequenceParams | None = None) -> list[dict[str, Any]]:
     """Return the report's ``decisions``: each rule run as the recognition node runs it.
 
     Every entry feeds the test queries in order (stamps = query frame numbers) through
@@ -294,6 +298,7 @@ def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.
         runs.append((f'sequence, fixed {t:g}',
                      DecisionSettings.resolve(RULE_SEQUENCE, None, t), False))
     queries = query_pooled[test_indices]
+    assert db.indices is not None  # filled when the database is made
     entries = []
     for name, settings, default in runs:
         recognizer = PlaceRecognizer(db, window, mask=mask, top_k=1, sequence=sequence,
@@ -333,8 +338,8 @@ def add_sequence_scores(result: EvaluationResult, base_db: ReferenceDatabase,
 
 
 def _report(db: ReferenceDatabase, mask: FeatureMask, base: RunScores, filt: RunScores,
-            test_indices: np.ndarray, calibration_indices: np.ndarray, pairs: dict,
-            calib_ms: float) -> dict:
+            test_indices: np.ndarray, calibration_indices: np.ndarray, pairs: dict[str, Any],
+            calib_ms: float) -> dict[str, Any]:
     """Return the JSON report of an evaluation (both runs, the mask, the timing)."""
     return {
         'backbone': db.backbone,
@@ -359,7 +364,7 @@ def evaluate_feml(plain_db: ReferenceDatabase, plain_queries: ArrayLike,
                   zeroed_db: ReferenceDatabase, zeroed_queries: ArrayLike, gt: GroundTruth,
                   calibration_indices: ArrayLike, test_indices: ArrayLike, mask: FeatureMask,
                   *, window: int, soft_gt: GroundTruth | None = None,
-                  pairs: dict | None = None,
+                  pairs: dict[str, Any] | None = None,
                   sequence: SequenceParams | None = None) -> EvaluationResult:
     """Score Filter Early, Match Late: the extraction layer without and with zeroed maps.
 

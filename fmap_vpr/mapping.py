@@ -17,6 +17,7 @@ import os
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -120,7 +121,7 @@ class MapBuilder:
     safe: the worker adds, the executor saves.
     """
 
-    def __init__(self, metadata: dict, frame: PositionFrame | None, session: str = '',
+    def __init__(self, metadata: dict[str, Any], frame: PositionFrame | None, session: str = '',
                  existing: ReferenceDatabase | None = None) -> None:
         """Check that ``existing`` can be continued or appended to; DatabaseMismatchError."""
         self.metadata = dict(metadata)
@@ -240,7 +241,7 @@ class MapBuilder:
             return self.base
         return append_session(self.base, run, self.session or 'session1')
 
-    def save(self, path: str | os.PathLike) -> ReferenceDatabase | None:
+    def save(self, path: str | os.PathLike[str]) -> ReferenceDatabase | None:
         """Write the database atomically to ``path`` if keyframes were added; return it."""
         with self._lock:
             if not self._dirty:

@@ -91,7 +91,7 @@ class TorchRuntime:
 
     name = 'torch'
 
-    def __init__(self, net: DescriptorNet, device: torch.device) -> None:
+    def __init__(self, net: DescriptorNet, device: str | torch.device) -> None:
         self.net = net.eval().to(device)
         self.device = device
 
@@ -101,7 +101,8 @@ class TorchRuntime:
 
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(batch)).to(self.device)
-            return self.net(x).float().cpu().numpy()
+            pooled: np.ndarray = self.net(x).float().cpu().numpy()
+            return pooled
 
 
 @contextlib.contextmanager
@@ -132,7 +133,7 @@ class OpenVINORuntime:
 
     name = 'openvino'
 
-    def __init__(self, net: DescriptorNet | None, input_size: tuple[int, int], key: dict,
+    def __init__(self, net: DescriptorNet | None, input_size: tuple[int, int], key: dict[str, Any],
                  threads: int, cache: Path | None = None) -> None:
         """Compile ``net`` for ``threads`` CPU threads, through the cache.
 
@@ -167,7 +168,7 @@ class OpenVINORuntime:
             raise FmapVprError(f'OpenVINO cannot compile {self._what}: {exc}') from exc
 
     @classmethod
-    def from_cache(cls, key: dict, input_size: tuple[int, int], threads: int,
+    def from_cache(cls, key: dict[str, Any], input_size: tuple[int, int], threads: int,
                    cache: Path | None = None) -> OpenVINORuntime | None:
         """Return the runtime of the cached model of ``key``; None if it is not cached.
 
@@ -179,7 +180,7 @@ class OpenVINORuntime:
             return None  # not there, or damaged: the caller builds the network
 
     def _converted(self, ov: Any, core: Any, net: DescriptorNet | None,
-                   input_size: tuple[int, int], key: dict) -> Any:
+                   input_size: tuple[int, int], key: dict[str, Any]) -> Any:
         """Return the converted model: from the cache, or converted now and cached."""
         xml = model_cache_path(key, self.cache)
         folder = xml.parent
@@ -229,7 +230,7 @@ class _NotCached(Exception):
     """The compiled-model cache has no usable entry (and there is no network to convert)."""
 
 
-def model_cache_path(key: dict, cache: Path | None = None) -> Path:
+def model_cache_path(key: dict[str, Any], cache: Path | None = None) -> Path:
     """Return where the converted model of ``key`` is (or would be) cached (``.xml``)."""
     root = cache_dir() if cache is None else cache
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:24]
@@ -245,7 +246,8 @@ def _distribution_version(name: str) -> str | None:
 
 def compiled_model_key(backbone: str, layer: str, overlap: bool, input_size: tuple[int, int],
                        weights: str, normalisation: Normalisation,
-                       zeroed: list[float] | None = None, pooling: str = 'pool5') -> dict:
+                       zeroed: list[float] | None = None,
+                       pooling: str = 'pool5') -> dict[str, Any]:
     """Return what identifies a converted model: network, weights, graph, versions.
 
     ``weights`` is :func:`model_fingerprint`; ``zeroed`` the keep-vector of Filter Early,
@@ -281,8 +283,8 @@ def make_runtime(name: str, net: DescriptorNet, device: str | torch.device,
     """Build runtime ``name`` (resolved with :func:`resolve_runtime`) for ``net``."""
     if resolve_runtime(name, device) == 'torch':
         return TorchRuntime(net, device)
-    zeroed = (net.model.zeroed_maps_keep.flatten().tolist()
-              if hasattr(net.model, 'zeroed_maps_keep') else None)
+    keep: torch.Tensor | None = getattr(net.model, 'zeroed_maps_keep', None)
+    zeroed = keep.flatten().tolist() if keep is not None else None
     key = compiled_model_key(net.model.spec.name, net.layer, net.overlap, input_size,
                              model_fingerprint(net.model), net.normalisation, zeroed,
                              net.pooling.name)

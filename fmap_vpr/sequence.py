@@ -67,7 +67,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -156,7 +158,7 @@ class SequenceParams:
         """Return how many consecutive poor frames reset the sequence."""
         return int(self.length if self.reset_frames is None else self.reset_frames)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         """Return the settings as a plain dict (for reports)."""
         return asdict(self)
 
@@ -289,7 +291,8 @@ def velocity_patterns(offsets: ArrayLike, params: SequenceParams) -> np.ndarray:
     return np.unique(patterns, axis=0)
 
 
-def line_scores(buffer: np.ndarray, rows: ArrayLike, patterns: np.ndarray) -> np.ndarray:
+def line_scores(buffer: np.ndarray, rows: Sequence[int] | np.ndarray,
+                patterns: np.ndarray) -> np.ndarray:
     """Return the best line sum per end reference (N_refs,), +inf where no line fits.
 
     ``buffer`` (slots, N_refs) holds contrast-normalised frames, ``rows`` the slots of the
@@ -598,7 +601,7 @@ class SequenceRun:
     warming_up: np.ndarray
     resets: np.ndarray
 
-    def reset_counts(self) -> dict:
+    def reset_counts(self) -> dict[str, Any]:
         """Return how many resets of each reason the run made."""
         return {r: int((self.resets == r).sum()) for r in RESET_REASONS}
 

@@ -22,11 +22,14 @@ import contextlib
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from fmap_vpr.errors import FmapVprError
+
+if TYPE_CHECKING:
+    from fmap_vpr.extractor import FeatureExtractor
 
 #: Restarts of a dead worker, and resubmissions of its batches, before the run fails.
 RETRIES = 3
@@ -34,7 +37,7 @@ RETRIES = 3
 IN_FLIGHT = 2
 
 
-def _ray():  # noqa: ANN202 - the module, imported only for a cluster run
+def _ray() -> Any:  # the module, imported only for a cluster run
     try:
         import ray
     except ImportError as exc:  # pragma: no cover - ray is a pinned dependency
@@ -45,13 +48,13 @@ def _ray():  # noqa: ANN202 - the module, imported only for a cluster run
 class _Worker:
     """One extractor on a Ray worker (wrapped by ``ray.remote`` in :class:`RayDescriber`)."""
 
-    def __init__(self, factory: Callable[[], Any]) -> None:
+    def __init__(self, factory: Callable[[], FeatureExtractor]) -> None:
         self.extractor = factory()
 
     def describe(self, batch: list[np.ndarray]) -> np.ndarray:
         return self.extractor.describe(batch)
 
-    def describe_layers(self, batch: list[np.ndarray], layers: Sequence[str]) -> dict:
+    def describe_layers(self, batch: list[np.ndarray], layers: Sequence[str]) -> dict[str, Any]:
         return self.extractor.describe_layers(batch, layers)
 
     def pid(self) -> int:
@@ -67,7 +70,7 @@ class RayDescriber:
     Use as a context manager: leaving it stops the workers (and a local cluster).
     """
 
-    def __init__(self, factory: Callable[[], Any], address: str = 'local',
+    def __init__(self, factory: Callable[[], FeatureExtractor], address: str = 'local',
                  workers: int | None = None, cpus_per_worker: float = 1.0,
                  log: Callable[[str], object] | None = None) -> None:
         """Connect to (or start) the cluster and start the workers."""
@@ -139,7 +142,7 @@ class RayDescriber:
         """Return the extractor's runtime (what its workers run)."""
         return self._extractor.runtime
 
-    def metadata(self) -> dict:
+    def metadata(self) -> dict[str, Any]:
         """Return the extractor's metadata (the workers' are the same)."""
         return self._extractor.metadata()
 
@@ -155,13 +158,14 @@ class RayDescriber:
     def worker_pids(self) -> list[int]:
         """Return the process ids of the workers (tests kill one)."""
         ray = _ray()
-        return ray.get([w.pid.remote() for w in self.workers])
+        pids: list[int] = ray.get([w.pid.remote() for w in self.workers])
+        return pids
 
     def map_batches(self, batches: Iterable[list[np.ndarray]],
                     layers: Sequence[str] | None = None) -> Iterator[Any]:
         """Describe ``batches`` round the workers; yield the results in input order."""
         ray = _ray()
-        pending: deque = deque()
+        pending: deque[Any] = deque()
         limit = IN_FLIGHT * len(self.workers)
         try:
             for k, batch in enumerate(batches):

@@ -22,6 +22,7 @@ import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -49,22 +50,22 @@ class ReferenceDatabase:
     """
 
     descriptors: np.ndarray
-    metadata: dict
+    metadata: dict[str, Any]
     stamps: np.ndarray | None = None
     indices: np.ndarray | None = None
     positions: np.ndarray | None = None
     position_frame: PositionFrame = field(default_factory=PositionFrame.route)
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
     other_layers: dict[str, np.ndarray] = field(default_factory=dict)
     sessions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         """Check shapes and fill defaults."""
         self.descriptors = np.ascontiguousarray(self.descriptors, dtype=np.float32)
-        values = Pooling.parse(self.metadata.get('pooling')).values
-        if self.descriptors.ndim != 3 or self.descriptors.shape[2] != values:
+        pooled = Pooling.parse(self.metadata.get('pooling')).values
+        if self.descriptors.ndim != 3 or self.descriptors.shape[2] != pooled:
             raise FmapVprError(
-                f'descriptors must be (N, C, {values}) ({self.pooling} pooling), got '
+                f'descriptors must be (N, C, {pooled}) ({self.pooling} pooling), got '
                 f'{self.descriptors.shape}')
         if not np.isfinite(self.descriptors).all():
             rows = np.flatnonzero(~np.isfinite(self.descriptors).all(axis=(1, 2)))
@@ -123,11 +124,13 @@ class ReferenceDatabase:
     @property
     def session_names(self) -> list[str]:
         """Return the sessions (teach runs) in the order of their rows."""
+        assert self.sessions is not None  # filled by __post_init__
         return list(dict.fromkeys(self.sessions.tolist()))
 
     def session_ids(self) -> np.ndarray:
         """Return each reference's session as an integer (its place in session_names)."""
         names = {name: k for k, name in enumerate(self.session_names)}
+        assert self.sessions is not None  # filled by __post_init__
         return np.array([names[s] for s in self.sessions.tolist()], dtype=np.int64)
 
     @property
@@ -187,6 +190,7 @@ class ReferenceDatabase:
             source = {k: v for k, v in (self.metadata.get('source') or {}).items()
                       if not k.endswith('path')}
             arrays = [self.stamps, self.indices, self.positions]
+            assert self.sessions is not None  # filled by __post_init__
             if (self.sessions != '').any():  # one unnamed session keeps the fingerprint it had
                 arrays.append(self.sessions)
             if not source:
@@ -201,7 +205,7 @@ class ReferenceDatabase:
         return str(value)
 
     @property
-    def source_image(self) -> dict | None:
+    def source_image(self) -> dict[str, Any] | None:
         """Return the source images' ``{'size': [width, height], 'crop': [top, bottom]}``.
 
         Recorded by ``build-db`` (the first reference image's size; the crop the extractor
@@ -236,11 +240,13 @@ class ReferenceDatabase:
         """Return True when every reference has a known position."""
         return self.positions is not None and bool(np.isfinite(self.positions).all())
 
-    def save(self, path: str | os.PathLike) -> Path:
+    def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the database atomically to ``path`` (.npz)."""
         path = Path(path)
         _ = self.fingerprint  # computed into the metadata before it is written
-        arrays = {
+        assert self.stamps is not None and self.indices is not None  # by __post_init__
+        assert self.sessions is not None
+        arrays: dict[str, np.ndarray] = {
             'descriptors': self.descriptors,
             'stamps': self.stamps,
             'indices': self.indices,
@@ -256,12 +262,13 @@ class ReferenceDatabase:
         for layer, values in self.other_layers.items():
             arrays[f'{OTHER_LAYER_PREFIX}{layer}'] = values
         with atomic_path(path, suffix='.npz') as tmp, open(tmp, 'wb') as f:
-            np.savez(f, **arrays)
+            # numpy's stub matches **arrays against allow_pickle too (no key is that)
+            np.savez(f, **arrays)  # type: ignore[arg-type]
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, backbone: str | None = None, layer: str | None = None
-             ) -> ReferenceDatabase:
+    def load(cls, path: str | os.PathLike[str], backbone: str | None = None,
+             layer: str | None = None) -> ReferenceDatabase:
         """Read a database; if ``backbone``/``layer`` are given, check they match."""
         path = Path(path)
         if not path.is_file():
@@ -305,7 +312,7 @@ class ReferenceDatabase:
             raise DatabaseMismatchError(
                 f'reference database has {self.num_maps} maps per image, not {num_maps}')
 
-    def check_extractor(self, metadata: dict) -> None:
+    def check_extractor(self, metadata: dict[str, Any]) -> None:
         """Raise :class:`DatabaseMismatchError` unless ``metadata`` describes as this DB did.
 
         ``metadata`` is :meth:`fmap_vpr.extractor.FeatureExtractor.metadata`: backbone, layer,
@@ -390,6 +397,7 @@ def append_session(db: ReferenceDatabase, new: ReferenceDatabase,
             f'the new session\'s positions are in the {new.position_frame.describe()}, the '
             f'database\'s in the {db.position_frame.describe()}: the sessions of one map must '
             'share one frame (GPS fixes are converted into it; poses must carry its frame id)')
+    assert db.sessions is not None  # filled by __post_init__
     sessions = db.sessions.copy()
     if not (sessions != '').any():
         sessions = np.full(len(db), db.metadata.get('session') or 'session0')

@@ -134,7 +134,8 @@ class ArrayRows:
 
     def take(self, ids: np.ndarray) -> np.ndarray:
         """Return rows ``ids`` (sorted or not) in the stored dtype."""
-        return self.units[ids]
+        rows: np.ndarray = self.units[ids]
+        return rows
 
     def blocks(self, size: int = _BLOCK) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(start, rows)`` blocks in order."""
@@ -149,7 +150,7 @@ class FileRows:
     and they never count in the process's resident memory.
     """
 
-    def __init__(self, path: str | os.PathLike, limit: int | None = None) -> None:
+    def __init__(self, path: str | os.PathLike[str], limit: int | None = None) -> None:
         """Open ``path`` (a 2-D C-order .npy file); ``limit``: only its first rows."""
         self.path = Path(path)
         try:
@@ -221,7 +222,7 @@ class FileRows:
 
 
 def unit_rows(references: np.ndarray, store: str = 'float32',
-              path: str | os.PathLike | None = None) -> ArrayRows | FileRows:
+              path: str | os.PathLike[str] | None = None) -> ArrayRows | FileRows:
     """Return the unit-norm rows of ``references`` (N, D), in memory or written to ``path``.
 
     Normalised block by block (norms accumulated in float64), so ``references`` may be a
@@ -251,7 +252,7 @@ def unit_rows(references: np.ndarray, store: str = 'float32',
 
 
 # ------------------------------------------------------------------------------ index
-def _faiss():  # noqa: ANN202 - the module, imported on first use (about 0.3 s)
+def _faiss() -> Any:  # the module, imported on first use (about 0.3 s)
     try:
         import faiss
     except ImportError as exc:  # pragma: no cover - faiss-cpu is a pinned dependency
@@ -353,7 +354,8 @@ class ApproximateIndex:
     def search(self, units: np.ndarray, k: int) -> np.ndarray:
         """Return (M, k) reference ids most similar to unit queries (M, D); -1 = none."""
         k = max(1, min(int(k), self.num_references))
-        return self.index.search(self._project(units), k)[1]
+        ids: np.ndarray = self.index.search(self._project(units), k)[1]
+        return ids
 
     def shortlists(self, units: np.ndarray, near: int, far: int) -> list[np.ndarray]:
         """Per query: sorted unique ids of the ``near`` most and ``far`` least similar."""
@@ -368,7 +370,7 @@ class ApproximateIndex:
             out.append(np.unique(both[both >= 0]))
         return out
 
-    def meta(self) -> dict:
+    def meta(self) -> dict[str, Any]:
         """Return what :func:`save_index` records about the index."""
         return {'kind': self.kind, 'params': asdict(self.params),
                 'num_references': self.num_references, 'dim': self.dim,
@@ -376,13 +378,13 @@ class ApproximateIndex:
 
 
 # ------------------------------------------------------------------------------ storage
-def index_directory(database_path: str | os.PathLike) -> Path:
+def index_directory(database_path: str | os.PathLike[str]) -> Path:
     """Return the folder of the indexes kept beside a database file (``DB.index``)."""
     return Path(f'{database_path}.index')
 
 
 def index_key(database_fingerprint: str, mask_fingerprint: str | None, layer: str,
-              kind: str, metadata: dict | None = None) -> str:
+              kind: str, metadata: dict[str, Any] | None = None) -> str:
     """Return the name of a stored index: database, mask (``all``), layer and kind.
 
     ``metadata`` (the database's: network, weights, pooling) adds 8 hex digits of its hash:
@@ -397,8 +399,8 @@ def index_key(database_fingerprint: str, mask_fingerprint: str | None, layer: st
     return key
 
 
-def save_index(folder: str | os.PathLike, key: str, rows: np.ndarray,
-               index: ApproximateIndex | None = None, extra: dict | None = None,
+def save_index(folder: str | os.PathLike[str], key: str, rows: np.ndarray,
+               index: ApproximateIndex | None = None, extra: dict[str, Any] | None = None,
                build: Callable[[FileRows], ApproximateIndex] | None = None
                ) -> tuple[FileRows, ApproximateIndex]:
     """Write unit ``rows`` and the index as ``folder/key/`` atomically; return them loaded.
@@ -436,7 +438,7 @@ def save_index(folder: str | os.PathLike, key: str, rows: np.ndarray,
     return loaded
 
 
-def load_index(folder: str | os.PathLike, key: str, mmap: bool = True
+def load_index(folder: str | os.PathLike[str], key: str, mmap: bool = True
                ) -> tuple[FileRows, ApproximateIndex] | None:
     """Return the rows and index stored as ``folder/key`` (None when there is none).
 

@@ -69,7 +69,7 @@ def normalise_distances(d: np.ndarray, obs_threshold: float = OBS_THRESHOLD) -> 
     lo, hi = d.min(), d.max()
     if hi - lo <= 0:
         return np.full(d.shape, FLOOR)
-    o = (hi - d) / (hi - lo) - FLOOR
+    o: np.ndarray = (hi - d) / (hi - lo) - FLOOR
     o[o < obs_threshold] = FLOOR
     return o
 
@@ -94,7 +94,7 @@ def check_finite(values: np.ndarray, what: str) -> np.ndarray:
     return values
 
 
-def cosine_distances(query: np.ndarray, references: np.ndarray) -> np.ndarray:
+def cosine_distances(query: ArrayLike, references: ArrayLike) -> np.ndarray:
     """Return 1 - cosine similarity between one query (D,) and references (N, D)."""
     q = check_finite(np.asarray(query, dtype=np.float64), 'the query descriptor')
     r = check_finite(np.asarray(references, dtype=np.float64), 'the reference descriptors')
@@ -103,7 +103,8 @@ def cosine_distances(query: np.ndarray, references: np.ndarray) -> np.ndarray:
                            '(N >= 1, D)')
     sims = r @ q / (np.maximum(np.linalg.norm(r, axis=1), _EPS)
                     * max(np.linalg.norm(q), _EPS))
-    return 1.0 - sims
+    distances: np.ndarray = 1.0 - sims
+    return distances
 
 
 def match(query_descriptor: ArrayLike, reference_descriptors: ArrayLike, window: int,
@@ -263,10 +264,11 @@ class Matcher:
             return self._refs @ q if q.ndim == 1 else q @ self._refs.T
         import torch
 
-        q = torch.from_numpy(np.ascontiguousarray(units, dtype=np.float16))
+        t = torch.from_numpy(np.ascontiguousarray(units, dtype=np.float16))
         with torch.inference_mode():
-            sims = self._torch_refs @ q if q.ndim == 1 else q @ self._torch_refs.T
-        return sims.float().numpy()
+            sims = self._torch_refs @ t if t.ndim == 1 else t @ self._torch_refs.T
+        out = sims.float().numpy()
+        return out
 
     def __len__(self) -> int:
         """Return the number of references."""
@@ -439,7 +441,9 @@ class Matcher:
         if queries.ndim != 2 or queries.shape[1] != self.dim:
             raise FmapVprError(f'queries must be (M, {self.dim}), got {queries.shape}')
         check_finite(queries, 'the query descriptors')
-        return queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True), _EPS)
+        units: np.ndarray = queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True),
+                                                 _EPS)
+        return units
 
     def batch_similarities(self, query_descriptors: ArrayLike
                             ) -> tuple[np.ndarray, np.ndarray]:
@@ -520,7 +524,8 @@ def distinct_top(scores: np.ndarray, k: int, radius: int, first: int | None = No
     order = part[np.lexsort((part, -scores[part]))]
     if first is not None:
         order = np.concatenate([[int(first)], order[order != first]])
-    return order[greedy_distinct(order, k, radius)].astype(np.int64)
+    distinct: np.ndarray = order[greedy_distinct(order, k, radius)].astype(np.int64)
+    return distinct
 
 
 def greedy_distinct(ranked: np.ndarray, k: int, radius: int) -> np.ndarray:

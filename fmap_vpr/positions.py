@@ -141,7 +141,7 @@ class PositionFrame:
 
     def describe(self) -> str:
         """One line for logs: kind, anchor and frame id."""
-        if self.kind == 'enu':
+        if self.kind == 'enu' and self.origin is not None:
             lat, lon, alt = self.origin
             return (f'ENU at {lat:.7f},{lon:.7f} (alt {alt:g} m), frame {self.frame_id!r}')
         if self.kind == 'utm':
@@ -164,9 +164,9 @@ class PositionFrame:
         lon = np.atleast_1d(np.asarray(lon, dtype=np.float64))
         alt_arr = (np.full(lat.shape, np.nan) if alt is None
                    else np.broadcast_to(np.asarray(alt, dtype=np.float64), lat.shape))
-        if self.kind == 'enu':
+        if self.kind == 'enu' and self.origin is not None:
             return np.atleast_2d(enu_from_latlon(lat, lon, alt_arr, self.origin))
-        if self.kind == 'utm':
+        if self.kind == 'utm' and self.zone is not None:
             en = utm_from_latlon(lat, lon, int(self.zone), self.south)
             e0, n0, a0 = self.offset
             up = np.where(np.isfinite(alt_arr), alt_arr - a0, 0.0)
@@ -177,7 +177,7 @@ class PositionFrame:
     def to_latlon(self, positions: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Latitude, longitude of (N, 2+) positions of a ``utm`` frame (tests, tools)."""
         p = np.atleast_2d(np.asarray(positions, dtype=np.float64))
-        if self.kind != 'utm':
+        if self.kind != 'utm' or self.zone is None:
             raise FmapVprError(f'to_latlon needs a utm frame, not the {self.describe()}')
         return latlon_from_utm(p[:, 0] + self.offset[0], p[:, 1] + self.offset[1],
                                int(self.zone), self.south)
@@ -186,9 +186,9 @@ class PositionFrame:
     def to_dict(self) -> dict[str, Any]:
         """Return a JSON-able dict (database metadata, bag ``custom_data``)."""
         out: dict[str, Any] = {'kind': self.kind, 'frame_id': self.frame_id}
-        if self.kind == 'enu':
+        if self.kind == 'enu' and self.origin is not None:
             out['origin'] = list(self.origin)
-        if self.kind == 'utm':
+        if self.kind == 'utm' and self.zone is not None:
             out.update(zone=int(self.zone), south=bool(self.south), offset=list(self.offset))
         return out
 
@@ -293,8 +293,8 @@ def interpolate_track(stamps: ArrayLike, positions: ArrayLike, at: ArrayLike,
 
 
 # --------------------------------------------------------------------------- CSV files
-def load_positions_csv(path: str | Path, origin: tuple | None = None
-                       ) -> tuple[np.ndarray, tuple | None]:
+def load_positions_csv(path: str | Path, origin: tuple[float, ...] | None = None
+                       ) -> tuple[np.ndarray, tuple[float, ...] | None]:
     """Read positions from a CSV with a header: ``x,y[,z]`` metres or ``lat,lon[,alt]``.
 
     Other columns (index, timestamp, ...) are ignored. Returns (N, 3) local metres and the
@@ -302,6 +302,7 @@ def load_positions_csv(path: str | Path, origin: tuple | None = None
     """
     table = read_positions_csv(path)
     if table.latlon is None:
+        assert table.xyz is not None  # a table holds one of the two
         return table.xyz, None
     lat, lon, alt = table.latlon
     if origin is None:
@@ -320,6 +321,7 @@ def load_positions_with_frame(path: str | Path, frame: PositionFrame | None = No
     """
     table = read_positions_csv(path)
     if table.latlon is None:
+        assert table.xyz is not None  # a table holds one of the two
         return table.xyz, frame if frame is not None else PositionFrame.metric()
     lat, lon, alt = table.latlon
     if frame is None:

@@ -7,7 +7,7 @@ import os
 import sys
 import time
 from collections.abc import Iterable, Iterator, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,10 +33,13 @@ from fmap_vpr.runtime import (
 from fmap_vpr.threads import available_cores
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     import torch
 
     from fmap_vpr.backbones.nets.base import Backbone
     from fmap_vpr.descriptor_net import DescriptorNet
+    from fmap_vpr.runtime import Runtime
 
 __all__ = ['DEFAULT_BACKBONE', 'FeatureExtractor', 'layers_table']
 
@@ -93,7 +96,7 @@ def _threads(num_threads: int | None) -> int:
     if num_threads is not None:
         return int(num_threads)
     if lazy_torch.is_loaded():
-        return sys.modules['torch'].get_num_threads()
+        return int(sys.modules['torch'].get_num_threads())
     return available_cores()
 
 
@@ -115,7 +118,7 @@ class FeatureExtractor:
     """
 
     def __init__(self, backbone: str = DEFAULT_BACKBONE, layer: str | None = None,
-                 weights: str | os.PathLike | None = None, crop: tuple[int, int] = (0, 0),
+                 weights: str | os.PathLike[str] | None = None, crop: tuple[int, int] = (0, 0),
                  device: str | torch.device = 'cpu', batch_size: int = 16,
                  overlap: bool = True, model: Backbone | None = None,
                  runtime: str = 'auto', num_threads: int | None = None,
@@ -161,20 +164,21 @@ class FeatureExtractor:
         self._net: DescriptorNet | None = None
         self.zeroed: tuple[str, list[int]] | None = None
         self.normalisation = self.spec.normalisation
-        self.weights_path: os.PathLike | None = None
-        self.runtime = None
+        self.weights_path: Path | None = None
+        chosen: Runtime | None = None
         if model is None and zeroed is None and self.spec.family != 'caffe':
             # (a Caffe model's mean is in its file: only loading it tells the graph)
-            self.runtime = self._cached_runtime(runtime, num_threads)
-        if self.runtime is None:
+            chosen = self._cached_runtime(runtime, num_threads)
+        if chosen is None:
             if model is not None:
                 self._model = model.eval().to(self.device)
                 self._check_weights()
             self.zeroed = None if zeroed is None else self._zero_maps(*zeroed)
             self.normalisation = self._normalisation()
             self.weights_path = self.model.weights_path
-            self.runtime = make_runtime(runtime, self.net, self.device, self.input_size,
-                                        _threads(num_threads))
+            chosen = make_runtime(runtime, self.net, self.device, self.input_size,
+                                  _threads(num_threads))
+        self.runtime: Runtime = chosen
 
     def _cached_runtime(self, runtime: str, num_threads: int | None) -> OpenVINORuntime | None:
         """Return OpenVINO on the cached compiled model of these settings, else None."""
@@ -211,7 +215,7 @@ class FeatureExtractor:
     def _check_weights(self) -> None:
         import torch
 
-        model = self._model
+        model = self.model
         bad = [name for name, t in [*model.named_parameters(), *model.named_buffers()]
                if t.is_floating_point() and not torch.isfinite(t).all()]
         if bad:
@@ -244,10 +248,10 @@ class FeatureExtractor:
         self.model.register_buffer('zeroed_maps_keep', keep)
         fired: list[bool] = []
 
-        def zero(_module: torch.nn.Module, _args: tuple, output: torch.Tensor
+        def zero(_module: torch.nn.Module, _args: tuple[Any, ...], output: torch.Tensor
                  ) -> torch.Tensor:
             fired.append(True)
-            return output * self.model.zeroed_maps_keep
+            return output * self.model.get_buffer('zeroed_maps_keep')
         module.register_forward_hook(zero)
         with torch.inference_mode():
             h, w = self.input_size
@@ -346,7 +350,8 @@ class FeatureExtractor:
 
     def describe_one(self, image: np.ndarray) -> np.ndarray:
         """Pooled descriptor (C, V) of one image."""
-        return self.describe([image])[0]
+        pooled: np.ndarray = self.describe([image])[0]
+        return pooled
 
     def classify(self, images: np.ndarray | Iterable[np.ndarray]) -> torch.Tensor:
         """Full-network classifier outputs (N, classes) (where the weights have a head)."""
@@ -355,7 +360,7 @@ class FeatureExtractor:
         with torch.inference_mode():
             return torch.cat([self.model.classify(x).cpu() for x in self._inputs(images)])
 
-    def metadata(self) -> dict:
+    def metadata(self) -> dict[str, Any]:
         """Describe what produced the descriptors (stored with databases, checked on match)."""
         path = self.weights_path
         return {

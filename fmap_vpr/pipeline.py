@@ -11,6 +11,7 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -55,6 +56,7 @@ def negative_candidates(db: ReferenceDatabase,
         return None
     if len(frames) != 2 or frames[0] > frames[1]:
         raise FmapVprError(f'negative frames must be [first, last], got {list(frames)}')
+    assert db.indices is not None  # filled when the database is made
     rows = np.flatnonzero((db.indices >= frames[0]) & (db.indices <= frames[1]))
     if rows.size == 0:
         raise FmapVprError(f'negative frames {list(frames)}: no DB frame in that range')
@@ -154,7 +156,7 @@ def matching_database(db: ReferenceDatabase, mask: FeatureMask | None) -> Refere
 
 def build_matcher(db: ReferenceDatabase, kept: ArrayLike | None, window: int,
                   store: str = 'float32', index: str = 'auto',
-                  index_dir: str | os.PathLike | None = None,
+                  index_dir: str | os.PathLike[str] | None = None,
                   mask_fingerprint: str | None = None, params: IndexParams | None = None,
                   segments: ArrayLike | None = None,
                   log: Callable[[str], None] | None = None) -> Matcher:
@@ -226,7 +228,7 @@ class PlaceRecognizer:
     def __init__(self, db: ReferenceDatabase, window: int, mask: FeatureMask | None = None,
                  top_k: int = 5, threshold: float = DEFAULT_THRESHOLD, store: str = 'float32',
                  sequence: SequenceParams | None = None, index: str = 'auto',
-                 index_dir: str | os.PathLike | None = None,
+                 index_dir: str | os.PathLike[str] | None = None,
                  log: Callable[[str], None] | None = None,
                  decision: DecisionSettings | None = None) -> None:
         """Prepare the matcher for ``db`` with ``mask`` (None = all maps).
@@ -249,7 +251,7 @@ class PlaceRecognizer:
         self.threshold = float(threshold)
         self.sequence_params = sequence
         self.mask: FeatureMask | None = None
-        self._matcher: Matcher | None = None
+        self._matcher: Matcher  # set_mask sets it
         self._sequence: SequenceMatcher | None = None
         self.set_mask(mask)
 
@@ -322,11 +324,13 @@ class PlaceRecognizer:
         db = self.db
         positions = db.positions if db.has_positions else None
         sessions = db.session_ids()
+        assert db.stamps is not None and db.indices is not None  # filled when it is made
         return [replace(c, reference_stamp=float(db.stamps[c.reference_index]),
                         reference_frame=int(db.indices[c.reference_index]),
                         session=int(sessions[c.reference_index]),
                         position=(c.position if positions is None else
-                                  tuple(float(v) for v in positions[c.reference_index])))
+                                  cast('tuple[float, float, float]',  # positions are (N, 3)
+                                       tuple(float(v) for v in positions[c.reference_index]))))
                 for c in candidates]
 
     def recognise(self, pooled: ArrayLike, rows: ArrayLike | None = None,
@@ -384,8 +388,10 @@ class PlaceRecognizer:
                 rows: ArrayLike | None = None) -> Recognition:
         """One frame under the decision rule (see :mod:`fmap_vpr.decisions`)."""
         rule = self.decision
+        assert rule is not None  # recognise_frame decides only with decision settings
         if rule.rule != RULE_SEQUENCE:
             return Recognition(self.recognise(pooled, rows, rule.single_threshold))
+        assert self._sequence is not None  # the sequence rule has sequence settings
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
                                       rule.sequence_threshold, self.window, rows)
         previous, self._previous_best = self._previous_best, (result.best, stamp)
@@ -406,6 +412,8 @@ class PlaceRecognizer:
         """
         if previous is None:
             return False
+        # only the sequence rule asks, and it has sequence settings
+        assert self.sequence_params is not None and self._sequence is not None
         params, period = self.sequence_params, self._sequence.frame_period
         frames = 1.0 if not period else max(1.0, round((stamp - previous[1]) / period))
         advance = best - previous[0]

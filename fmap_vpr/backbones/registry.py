@@ -22,6 +22,8 @@ from fmap_vpr.backbones.weights import locate_weights as _locate
 from fmap_vpr.errors import FmapVprError
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     import torch
 
     from fmap_vpr.backbones.nets.base import Backbone
@@ -76,7 +78,7 @@ def create_model(name: str) -> Backbone:
     return get_spec(name).factory().eval()
 
 
-def locate_weights(name: str, weights: str | os.PathLike | None = None) -> os.PathLike:
+def locate_weights(name: str, weights: str | os.PathLike | None = None) -> Path:
     """Find the weights file of backbone ``name`` (see :func:`weights.locate_weights`)."""
     return _locate(get_spec(name), weights)
 

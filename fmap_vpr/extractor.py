@@ -118,7 +118,7 @@ class FeatureExtractor:
     """
 
     def __init__(self, backbone: str = DEFAULT_BACKBONE, layer: str | None = None,
-                 weights: str | os.PathLike[str] | None = None, crop: tuple[int, int] = (0, 0),
+                 weights: str | os.PathLike[str] | None = None, crop: Sequence[int] = (0, 0),
                  device: str | torch.device = 'cpu', batch_size: int = 16,
                  overlap: bool = True, model: Backbone | None = None,
                  runtime: str = 'auto', num_threads: int | None = None,

@@ -50,7 +50,7 @@ class GroundTruth:
         return GroundTruth(self.matrix[np.asarray(query_indices)])
 
     @classmethod
-    def from_frames(cls, num_queries: int, num_references: int, tolerance: int,
+    def from_frames(cls, num_queries: int, num_references: int, tolerance: float,
                     query_frames: ArrayLike | None = None,
                     reference_frames: ArrayLike | None = None) -> GroundTruth:
         """Match where |query_frame - reference_frame| <= tolerance (aligned traverses).

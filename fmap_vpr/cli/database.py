@@ -124,7 +124,7 @@ def run_build_db(args: argparse.Namespace) -> int:
           f'({db.backbone} {", ".join(db.layers)}, positions: {where}, fingerprint '
           f'{db.fingerprint})')
     if existing is not None:
-        print('sessions: ' + ', '.join(f'{name} {int((db.sessions == name).sum())}'
+        print('sessions: ' + ', '.join(f'{name} {int(np.sum(db.sessions == name))}'
                                         for name in db.session_names))
     on_ray = f', on Ray {args.ray}' if getattr(args, 'ray', None) else ''
     print(f'described {described} images in {seconds:.2f} s: {described / seconds:.1f} '

@@ -252,9 +252,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
                   soft_gt=proto.soft, allow_overlap=args.allow_overlap)
     mask = None
     if args.feml:
+        assert layers is not None  # --feml chose them
         return _run_feml(args, extractor, layers, ref, query, proto, calib_idx, test_idx,
                          sequence)
     if args.auto:
+        assert layers is not None  # --auto chose them
         frames, refs, _ = select_calibration_pairs(calib_idx, proto.calibration_references,
                                                    proto.tolerance)
         pairs = CalibrationPairs({k: v[frames] for k, v in query.items()}, refs,
@@ -286,6 +288,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.plot:
         curves = {'baseline': result.baseline.curve, 'filtered': result.filtered.curve}
         if sequence is not None:
+            # evaluate_descriptors scores both sequences when it is given settings
+            assert result.baseline_sequence is not None and result.filtered_sequence is not None
             curves[f'baseline, sequence {sequence.length}'] = result.baseline_sequence.curve
             curves[f'filtered, sequence {sequence.length}'] = result.filtered_sequence.curve
         title = (f'{report["backbone"]} {report["layer"]}: '
@@ -294,13 +298,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f'plot: {args.plot}')
         runs = [('baseline', result.baseline), ('filtered', result.filtered)]
         if sequence is not None:
+            assert result.baseline_sequence is not None and result.filtered_sequence is not None
             runs = [(f'{k}, sequence {sequence.length}', v) for k, v in
                     (('baseline', result.baseline_sequence),
                      ('filtered', result.filtered_sequence))]
         q_paths, r_paths = list_images(args.query), list_images(args.reference)
         test = result.test_indices
         written = write_match_figures(
-            {k: (r.similarity, r.best, r.quality) for k, r in runs},
+            {k: (r.similarity, r.best, r.quality) for k, r in runs if r.similarity is not None},
             proto.gt.matrix[test], args.threshold, args.plot,
             lambda row: read_image(q_paths[test[row]]), lambda j: read_image(r_paths[j]),
             test, title)

@@ -225,11 +225,15 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     t0 = time.monotonic()
     if (reference_bag is None) == (reference_db is None):
         raise FmapVprError('give a reference bag or a reference database, not both')
-    db_path = Path(reference_db) if reference_db is not None else build_or_load_db(
-        reference_bag, out_dir, rec.get('backbone') or None, rec.get('layer') or None,
-        rec.get('weights') or None, rec.get('crop') or (0, 0))
+    if reference_db is not None:
+        db_path = Path(reference_db)
+    else:
+        assert reference_bag is not None  # exactly one of the two was given
+        db_path = build_or_load_db(
+            reference_bag, out_dir, rec.get('backbone') or None, rec.get('layer') or None,
+            rec.get('weights') or None, rec.get('crop') or (0, 0))
     db = ReferenceDatabase.load(db_path)
-    if not db.has_positions:
+    if not db.has_positions or db.positions is None:
         raise FmapVprError('the reference bag has no positions (/ground_truth/pose or GPS)')
     log(f'reference database: {len(db)} places x {db.num_maps} maps ({db.backbone} '
         f'{db.layer}), {time.monotonic() - t0:.1f} s')
@@ -244,6 +248,8 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     # its poses are in another frame).
     query = describe_bag(extractor, query_bag, progress=False, into=db.position_frame)
     q_pooled, q_stamps, q_pos = query.descriptors, query.stamps, query.positions
+    assert q_stamps is not None  # filled when the database is made
+    assert q_pos is not None  # run_replay refuses a query bag without positions
     stamp_ns = np.round(q_stamps * 1e9).astype(np.int64)
     index_of = {int(s): i for i, s in enumerate(stamp_ns)}
     test_idx = np.array([index_of[s] for s in record.test_stamps])
@@ -301,7 +307,7 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
         queries, references = ReferenceImages(query), ReferenceImages(db)
         report['figures'] = {k: str(v) for k, v in write_match_figures(
             {k: (r.similarity, r.best, r.quality) for k, r in
-             (('baseline', off_base), ('filtered', off_filt))},
+             (('baseline', off_base), ('filtered', off_filt)) if r.similarity is not None},
             rows, float(rec.get('threshold') or DEFAULT_THRESHOLD), out_dir / 'experiment_pr.png',
             lambda row: queries.get(int(test_idx[row]), wait=True),
             lambda j: references.get(j, wait=True), test_idx, title).items()}

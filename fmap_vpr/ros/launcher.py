@@ -17,7 +17,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,9 +36,9 @@ from fmap_vpr.ros.recognition_node import RecognitionNode
 NODE_MODULES = {'calibration_node': 'fmap_vpr.ros.calibration_node',
                 'recognition_node': 'fmap_vpr.ros.recognition_node',
                 'mapping_node': 'fmap_vpr.ros.mapping_node'}
-NODE_CLASSES: dict[str, type[Node]] = {'calibration_node': CalibrationNode,
-                                       'recognition_node': RecognitionNode,
-                                       'mapping_node': MappingNode}
+NODE_CLASSES: dict[str, Callable[..., Node]] = {'calibration_node': CalibrationNode,
+                                               'recognition_node': RecognitionNode,
+                                               'mapping_node': MappingNode}
 #: Log line layout of node processes: the time is parsed by :meth:`NodeProcess.log_times`.
 LOG_FORMAT = '[{severity}] [{time}] [{name}]: {message}'
 

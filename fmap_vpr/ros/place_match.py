@@ -92,7 +92,7 @@ def encode_place_match(header: Header, matches: Sequence[PlaceMatch],
     positioned = all(c.position is not None for c in matches) and bool(matches)
     for i, c in enumerate(matches):
         idx = int(c.reference_index)
-        if positioned:
+        if positioned and c.position is not None:
             points[i]['x'], points[i]['y'], points[i]['z'] = c.position
         else:
             points[i]['x'] = float(idx)

@@ -132,7 +132,7 @@ class BagPlayer:
         self.error: BaseException | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._iter: Iterator[tuple[Connection, int, bytes]] | None = None
+        self._iter: Iterator[tuple[str, int, bytes]] | None = None
         with open_bag(self.bag_path) as reader:
             if reader.message_count == 0:
                 raise BagError(f'bag {self.bag_path} has no messages')

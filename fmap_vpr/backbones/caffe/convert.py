@@ -8,6 +8,7 @@ the Caffe backbones (:mod:`fmap_vpr.backbones.caffe_nets`) load it.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -35,7 +36,7 @@ def _transform_mean(prototxt: str) -> tuple[float, ...] | None:
 
 def convert_caffe(prototxt: str | os.PathLike, caffemodel: str | os.PathLike,
                   out: str | os.PathLike, mean_file: str | os.PathLike | None = None,
-                  mean_bgr: tuple[float, float, float] | None = None) -> Path:
+                  mean_bgr: Sequence[float] | None = None) -> Path:
     """Convert a Caffe deploy prototxt + caffemodel into a torch file ``out``; return it.
 
     The file holds the state dict, the prototxt text (to rebuild the network) and the

@@ -298,6 +298,13 @@ def test_weight_problems_are_named(tmp_path, params):
         read_caffemodel(junk)
     with pytest.raises(WeightsError, match='not found'):
         read_caffemodel(tmp_path / 'nope.caffemodel')
+    # a layer 'a' whose blob holds its data (field 5) as a number, not as bytes
+    blob = bytes([5 << 3 | 0, 1])
+    layer = bytes([1 << 3 | 2, 1]) + b'a' + bytes([7 << 3 | 2, len(blob)]) + blob
+    number_data = tmp_path / 'number.caffemodel'
+    number_data.write_bytes(bytes([0xA2, 0x06, len(layer)]) + layer)  # field 100, wire 2
+    with pytest.raises(WeightsError, match='a number where'):
+        read_caffemodel(number_data)
     not_converted = tmp_path / 'plain.pt'
     torch.save({'a': torch.zeros(1)}, not_converted)
     with pytest.raises(WeightsError, match='convert-caffe'):

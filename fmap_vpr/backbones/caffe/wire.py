@@ -34,6 +34,7 @@ def _fields(buf: memoryview) -> Iterator[tuple[int, int, int | memoryview]]:
     while pos < end:
         key, pos = _varint(buf, pos)
         number, wire = key >> 3, key & 7
+        value: int | memoryview
         if wire == 0:
             value, pos = _varint(buf, pos)
         elif wire == 1:
@@ -50,8 +51,15 @@ def _fields(buf: memoryview) -> Iterator[tuple[int, int, int | memoryview]]:
         yield number, wire, value
 
 
+def _message(value: int | memoryview) -> memoryview:
+    """Return a field's bytes; WeightsError where a varint stands in their place."""
+    if isinstance(value, int):
+        raise WeightsError('caffemodel: a number where a message or an array belongs')
+    return value
+
+
 def _packed_varints(value: int | memoryview, wire: int) -> list[int]:
-    if wire == 0:
+    if isinstance(value, int):  # wire type 0
         return [value]
     out, pos = [], 0
     while pos < len(value):
@@ -67,15 +75,15 @@ def decode_blob(buf: memoryview) -> np.ndarray:
     floats: list[np.ndarray] = []
     doubles: list[np.ndarray] = []
     for number, wire, value in _fields(buf):
-        if number in (1, 2, 3, 4) and wire == 0:
+        if number in (1, 2, 3, 4) and isinstance(value, int):  # wire type 0
             legacy[number] = value
         elif number == 5:
-            floats.append(np.frombuffer(value, '<f4'))
+            floats.append(np.frombuffer(_message(value), '<f4'))
         elif number == 8:
-            doubles.append(np.frombuffer(value, '<f8'))
+            doubles.append(np.frombuffer(_message(value), '<f8'))
         elif number == 7 and wire == 2:
             shape = []
-            for n2, w2, v2 in _fields(value):
+            for n2, w2, v2 in _fields(_message(value)):
                 if n2 == 1:
                     shape += _packed_varints(v2, w2)
     data = (np.concatenate(floats) if floats else
@@ -100,11 +108,11 @@ def read_caffemodel(path: str | os.PathLike) -> dict[str, list[np.ndarray]]:
                 continue
             name_field, blob_field = (1, 7) if number == 100 else (4, 6)
             name, blobs = None, []
-            for n2, w2, v2 in _fields(value):
+            for n2, w2, v2 in _fields(_message(value)):
                 if n2 == name_field and w2 == 2:
-                    name = bytes(v2).decode('utf-8')
+                    name = bytes(_message(v2)).decode('utf-8')
                 elif n2 == blob_field and w2 == 2:
-                    blobs.append(decode_blob(v2))
+                    blobs.append(decode_blob(_message(v2)))
             if name is not None and blobs:
                 layers[name] = blobs
     except (IndexError, UnicodeDecodeError) as exc:

@@ -151,3 +151,25 @@ def test_invalid_arguments():
         syn.render_place(5, 5)
     with pytest.raises(ValueError):
         syn.write_demo_dataset('/nonexistent', query_condition='rain')
+
+
+@pytest.mark.parametrize('condition, car_s, behind', [('day', 213.0877, 1.23),
+                                                       ('night', 346.2735, 1.22)])
+def test_a_car_at_the_near_plane_on_a_bend_draws_its_visible_parts(condition, car_s, behind):
+    # A car of seed 0 seen from just behind: its body lies beyond the near plane, a wheel
+    # (0.75 m off its line, the road bending) before it; the renderer skips that wheel.
+    from fmap_vpr.synthetic.camera import Camera
+    from fmap_vpr.synthetic.render import LOOKS, Renderer
+    from fmap_vpr.synthetic.route import _traverse_id
+    from fmap_vpr.synthetic.world import LANE, NEAR, make_cars, make_world
+
+    world = make_world(0, 2000.0)
+    cars = make_cars(0, _traverse_id(condition, None), 2000.0)
+    car = cars[np.argmin(np.abs(cars['s'] - car_s))]
+    cam = Camera(world, float(car['s']) - behind, SMALL, lateral=LANE)
+    s, d = float(car['s']), float(car['side']) * float(car['d'])
+    depths = [float(cam.ground(s, d + ox)[1]) for ox in (0.0, -0.75, 0.75)]
+    assert depths[0] > NEAR and min(depths[1:]) <= NEAR  # the case, not a neighbour
+    r = Renderer(world, cars, cam, LOOKS[condition], np.random.default_rng(0))
+    assert car in r.visible(cars, 's', 's')  # objects() draws it
+    r.car(car)  # raised a TypeError drawing the wheel behind the near plane

@@ -87,13 +87,14 @@ class Renderer:
         self.world, self.cars, self.cam, self.look, self.rng = world, cars, cam, look, rng
         h, w = cam.h, cam.w
         self.img = np.zeros((h, w, 3), np.uint8)
-        self.emit = np.zeros((h, w, 3), np.uint8) if look.night else None
-        self.light = np.zeros((h, w), np.float32) if look.night else None
+        # the night's light sources and the light they spill (None by day)
+        self.emit: np.ndarray | None = np.zeros((h, w, 3), np.uint8) if look.night else None
+        self.light: np.ndarray | None = np.zeros((h, w), np.float32) if look.night else None
         self.sun = float(world.sun)
 
     # -- helpers ------------------------------------------------------------------------
 
-    def fogged(self, color: ArrayLike, z: float) -> np.ndarray:
+    def fogged(self, color: ArrayLike, z: float | np.ndarray) -> np.ndarray:
         """Blend ``color`` at depth ``z`` with the condition's fog colour."""
         a = float(np.exp(-max(float(z), 0.0) / self.look.fog_dist))
         return a * np.asarray(color, np.float32) + (1 - a) * np.asarray(self.look.fog, np.float32)
@@ -117,7 +118,7 @@ class Renderer:
         sky = (1 - t) * np.array(lk.sky_top, np.float32) + t * np.array(lk.sky_horizon, np.float32)
         self.img[:] = (np.broadcast_to(sky[:, None, :], (h, w, 3)) * 255).astype(np.uint8)
         self.sky = self.img.copy()  # pixels still equal to this at the end show the sky
-        if lk.night:  # a few stars
+        if self.emit is not None:  # night: a few stars
             n = 25
             ys = self.rng.integers(0, max(int(cy) - 10, 1), n)
             xs = self.rng.integers(0, w, n)
@@ -262,7 +263,8 @@ class Renderer:
             _poly(self.img, uvr, self.fogged(roof_col if lk.snow else color * 0.6, zc))
         self.windows(b, s0c, d0, zc, facade_lit)
 
-    def windows(self, b: np.void, s0c: float, d0: float, zc: float, lit: float) -> None:
+    def windows(self, b: np.void, s0c: float, d0: float, zc: float | np.ndarray,
+                lit: float) -> None:
         """Draw the window grid of a facade (lit ones glow at night)."""
         cam, lk = self.cam, self.look
         s0, s1, h = float(b['s0']), float(b['s1']), float(b['h'])
@@ -270,19 +272,19 @@ class Renderer:
         ncol = max(int((s1 - s0) // float(b['win_w'])), 1)
         cw = (s1 - s0) / ncol
         fh = float(b['floor_h'])
-        j, i = np.meshgrid(np.arange(ncol), np.arange(floors))
-        j, i = j.ravel(), i.ravel()
+        grid_j, grid_i = np.meshgrid(np.arange(ncol), np.arange(floors))
+        j, i = grid_j.ravel(), grid_i.ravel()
         if b['shop']:  # ground floor is a shop front with a sign band
             keep = i > 0
             j, i = j[keep], i[keep]
             a0, a1 = max(s0 + 0.5, s0c), s1 - 0.5
             if a1 > a0:
                 uv, _ = self.quad(a0, a1, d0, d0, 0.3, fh * 0.7)
-                glass = (0.15, 0.18, 0.22) if not lk.night else (0.05, 0.05, 0.06)
-                _poly(self.img, uv, self.fogged(np.array(glass), zc))
+                shop = (0.15, 0.18, 0.22) if not lk.night else (0.05, 0.05, 0.06)
+                _poly(self.img, uv, self.fogged(np.array(shop), zc))
                 uvs, _ = self.quad(a0, a1, d0, d0, fh * 0.72, fh * 0.95)
                 _poly(self.img, uvs, self.fogged(np.asarray(b['shop_color']) * lit, zc))
-                if lk.night:
+                if self.emit is not None:  # night
                     _poly(self.emit, uv, np.array([0.55, 0.5, 0.4]) * self.emit_gain(zc))
                     _poly(self.emit, uvs, np.asarray(b['shop_color']) * 0.6 * self.emit_gain(zc))
         if len(j) == 0:
@@ -304,7 +306,7 @@ class Renderer:
                ^ (i.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F)))
         hsh = (hsh * np.uint64(0xBF58476D1CE4E5B9)) >> np.uint64(40)
         on = (hsh % np.uint64(100)) < _LIT_PERCENT
-        if lk.night:
+        if self.emit is not None:  # night
             _poly(self.img, uv[~on], self.fogged(np.array([0.03, 0.03, 0.04]), zc))
             _poly(self.img, uv[on], np.array([0.9, 0.75, 0.45]))
             _poly(self.emit, uv[on], np.array([1.0, 0.80, 0.50]) * self.emit_gain(zc))
@@ -318,7 +320,7 @@ class Renderer:
                 [hh[:, :2], np.repeat(mid, 2, 1)], 1))
             _poly(self.img, uvl, self.fogged(frame * lit, zc))
 
-    def emit_gain(self, z: float) -> float:
+    def emit_gain(self, z: float | np.ndarray) -> float:
         """Return the brightness of a light source at depth ``z`` (farther ones are dimmer)."""
         return float(np.clip(1.2 - z / 140.0, 0.3, 1.0))
 
@@ -339,7 +341,8 @@ class Renderer:
                    half_w: float) -> tuple[np.ndarray | None, float]:
         """Screen rectangle of an upright object (facing the camera) or None."""
         cam = self.cam
-        x, z = cam.ground(s, d)
+        x, depth = cam.ground(s, d)
+        z = float(depth)
         if z <= NEAR:
             return None, z
         u = cam.cx + cam.f * x / z
@@ -401,7 +404,7 @@ class Renderer:
         if head is None:
             return
         _poly(self.img, head, self.fogged(np.array([0.8, 0.8, 0.75]), z))
-        if self.look.night:
+        if self.emit is not None and self.light is not None:  # night
             gain = self.emit_gain(z)
             _poly(self.emit, head, np.array([1.0, 0.85, 0.55]) * gain)
             c = head.mean(0)
@@ -430,15 +433,19 @@ class Renderer:
             return
         _poly(self.img, pole, self.fogged(np.array([0.5, 0.5, 0.52]), z))
         panel, _ = self._billboard(s, d, h, h + 0.7 * w, w / 2)
+        if panel is None:  # at the pole's depth: never while the pole is seen
+            return
         color = np.asarray(g['color'])
         _poly(self.img, panel, self.fogged(color, z))
         stripes = []
         for k in range(int(g['stripes'])):
             a = h + 0.7 * w * (0.2 + 0.25 * k)
             st, _ = self._billboard(s, d, a, a + 0.07 * w, w * 0.38)
+            if st is None:  # as the panel
+                continue
             stripes.append(st)
             _poly(self.img, st, self.fogged(np.array([0.97, 0.97, 0.97]), z))
-        if self.look.night and z < 60:  # retro-reflection of the headlights
+        if self.emit is not None and z < 60:  # night: retro-reflection of the headlights
             gain = float(np.clip(1.0 - z / 60.0, 0, 1)) * 0.9
             _poly(self.emit, panel, color * gain)
             for st in stripes:
@@ -453,17 +460,22 @@ class Renderer:
             return
         _poly(self.img, body, self.fogged(color, z))
         cabin, _ = self._billboard(s, d, 1.0, 1.45, 0.65)
-        _poly(self.img, cabin, self.fogged(np.array([0.15, 0.18, 0.22]), z))
+        if cabin is not None:  # at the body's depth: always
+            _poly(self.img, cabin, self.fogged(np.array([0.15, 0.18, 0.22]), z))
         for ox in (-0.75, 0.75):
+            # off the body's line: on a bend a wheel may lie behind the near plane
             wheel, _ = self._billboard(s, d + ox, 0.0, 0.35, 0.16)
-            _poly(self.img, wheel, self.fogged(np.array([0.05, 0.05, 0.05]), z))
-        if self.look.night and z < 50:  # rear reflectors
+            if wheel is not None:
+                _poly(self.img, wheel, self.fogged(np.array([0.05, 0.05, 0.05]), z))
+        if self.emit is not None and z < 50:  # night: rear reflectors
             for ox in (-0.7, 0.7):
                 rl, _ = self._billboard(s, d + ox, 0.7, 0.85, 0.1)
-                _poly(self.emit, rl, np.array([0.9, 0.05, 0.02]))
+                if rl is not None:
+                    _poly(self.emit, rl, np.array([0.9, 0.05, 0.02]))
 
     def oncoming(self) -> None:
         """Night only: headlights of an oncoming car in the opposite lane (per frame)."""
+        assert self.emit is not None  # a night renderer has it
         if self.rng.random() > 0.35:
             return
         z = self.rng.uniform(12.0, 90.0)
@@ -496,7 +508,8 @@ def finish(r: Renderer, condition: str) -> np.ndarray:
     h, w = img.shape[:2]
     if condition == 'night':
         px = w / 320.0  # blur radii are tuned for 320 px wide images
-        light = cv2.GaussianBlur(r.light, (0, 0), 6.0 * px)
+        assert r.light is not None and r.emit is not None  # a night renderer has them
+        light: np.ndarray = cv2.GaussianBlur(r.light, (0, 0), 6.0 * px)
         light += _NIGHT_CONE * _headlight_cone(h, w, r.cam.cy, r.cam.f)
         illum = _NIGHT_AMBIENT + light
         # The night sky is self-luminous (urban sky glow), not lit by the ambient light.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -180,7 +181,8 @@ def make_world(seed: int, length: float) -> World:
     def district(x: float) -> float:
         return float(np.clip(0.5 + 0.9 * np.interp(x, s, dist_phase), 0.0, 1.0))
 
-    objs = {k: [] for k in ('buildings', 'trees', 'lamps', 'signs', 'fences')}
+    objs: dict[str, list[tuple[Any, ...]]] = {
+        k: [] for k in ('buildings', 'trees', 'lamps', 'signs', 'fences')}
     for rng, side in ((r_left, -1), (r_right, 1)):
         part = _generate_side(rng, length + FAR, side, district)
         for k in objs:
@@ -189,8 +191,8 @@ def make_world(seed: int, length: float) -> World:
               'fences': _FENCE}
     arrays = {k: np.array(v, dtype=dtypes[k]) if v else np.zeros(0, dtype=dtypes[k])
               for k, v in objs.items()}
-    k = np.arange(1, 9)
-    hills = np.stack([r_hills.uniform(0.004, 0.02, 8) / np.sqrt(k), k,
+    octave = np.arange(1, 9)
+    hills = np.stack([r_hills.uniform(0.004, 0.02, 8) / np.sqrt(octave), octave,
                       r_hills.uniform(0, 2 * np.pi, 8)], axis=1)
     return World(xy=xy, heading=heading, hills=hills, length=float(length),
                   sun=1 if r_hills.random() < 0.5 else -1, **arrays)

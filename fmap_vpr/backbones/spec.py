@@ -12,7 +12,7 @@ import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from fmap_vpr.errors import FmapVprError
 
@@ -83,9 +83,9 @@ class Deferred:
 
     module: str
     name: str
-    args: tuple = ()
+    args: tuple[Any, ...] = ()
 
-    def __call__(self, *args: object, **kwargs: object) -> object:
+    def __call__(self, *args: object, **kwargs: object) -> Any:
         """Import the target and call it with ``args`` first, then the call's arguments."""
         target = getattr(importlib.import_module(self.module), self.name)
         return target(*self.args, *args, **kwargs)

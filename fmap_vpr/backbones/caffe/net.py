@@ -97,6 +97,10 @@ def _module_key(name: str, taken: set[str]) -> str:
 class CaffeNet(nn.Module):
     """A torch network built from a Caffe deploy prototxt (weights loaded separately)."""
 
+    #: BGR mean and origin of a converted network (set by its loader, absent otherwise)
+    mean_bgr: list[float] | None
+    source: dict[str, object]
+
     def __init__(self, prototxt: str,
                  input_shape: tuple[int, int, int, int] | None = None) -> None:
         super().__init__()
@@ -285,7 +289,7 @@ class CaffeNet(nn.Module):
         return x  # Dropout (inference), Split
 
     def forward(self, x: torch.Tensor, stop: str | None = None,
-                collect: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+                collect: dict[str, torch.Tensor | None] | None = None) -> torch.Tensor:
         """Run the network; with ``stop`` (a layer name) return that layer's output early.
 
         ``collect`` (layer name -> None) is filled with the outputs of the layers it names.
@@ -314,7 +318,8 @@ class CaffeNet(nn.Module):
             if layer.name not in blobs:
                 missing.append(layer.name)
                 continue
-            params = [module.weight] + ([module.bias] if module.bias is not None else [])
+            params = [module.get_parameter('weight')] + (
+                [module.get_parameter('bias')] if module.bias is not None else [])
             found = blobs[layer.name]
             if len(found) < len(params):
                 problems.append(f'{layer.name}: {len(found)} blobs, need {len(params)}')

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from typing import Any
 
 from fmap_vpr.errors import FmapVprError
 
@@ -107,7 +108,7 @@ def parse_prototxt(text: str) -> Message:
     return message(None)
 
 
-def get_field(msg: Message, key: str, default: object = None) -> object:
+def get_field(msg: Message, key: str, default: object = None) -> Any:
     """Return the first value of field ``key`` of a parsed message (``default`` if absent)."""
     values = msg.get(key)
     return values[0] if values else default

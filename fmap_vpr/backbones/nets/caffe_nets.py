@@ -57,9 +57,14 @@ class CaffeBackbone(Backbone):
             raise FmapVprError(f'{self.spec.name} has no layer {unknown[0]!r}')
         order = list(self.spec.layers)
         deepest = max(layers, key=order.index)
-        caught: dict[str, torch.Tensor] = {self.taps[layer]: None for layer in layers}
+        caught: dict[str, torch.Tensor | None] = {self.taps[layer]: None for layer in layers}
         self.net(x, stop=self.taps[deepest], collect=caught)
-        return {layer: caught[self.taps[layer]] for layer in layers}
+        out: dict[str, torch.Tensor] = {}
+        for layer in layers:
+            value = caught[self.taps[layer]]
+            assert value is not None  # every layer up to the deepest ran
+            out[layer] = value
+        return out
 
     def logits(self, x: torch.Tensor) -> torch.Tensor:
         """Output of the last layer (probabilities if the prototxt ends in Softmax)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -102,7 +103,8 @@ class EfficientNetLite(Backbone):
             last = int(parts[1])
         for i in range(last + 1):
             if i == last and parts and parts[0] == '_blocks':
-                return self._blocks[i].run_to(x, parts[2:] or None)
+                block = cast(MBConvBlock, self._blocks[i])  # a ModuleList item is a Module
+                return block.run_to(x, parts[2:] or None)
             x = self._blocks[i](x)
         x = self._head_act(self._bn1(self._conv_head(x)))
         if parts and parts[0] != '_head_act':

@@ -127,13 +127,15 @@ def _span(source: Source, sel: Selection) -> tuple[int, int]:
 
 def _events(source: Source, sel: Selection) -> Iterator[tuple[int, int, SourceFrame | GpsFix]]:
     """Frames and separate GPS fixes merged in stamp order (frames first on ties)."""
-    frames = ((f.stamp_ns, 0, f) for f in source.frames(sel))
+    frames: Iterator[tuple[int, int, SourceFrame | GpsFix]] = (
+        (f.stamp_ns, 0, f) for f in source.frames(sel))
     if not source.has_gps or type(source).gps_fixes is Source.gps_fixes:
         yield from frames
         return
     t0, t1 = _span(source, sel)
-    yield from heapq.merge(frames, ((g.stamp_ns, 1, g) for g in source.gps_fixes(t0, t1)),
-                           key=lambda e: (e[0], e[1]))
+    fixes: Iterator[tuple[int, int, SourceFrame | GpsFix]] = (
+        (g.stamp_ns, 1, g) for g in source.gps_fixes(t0, t1))
+    yield from heapq.merge(frames, fixes, key=lambda e: (e[0], e[1]))
 
 
 def convert(source: Source, out: str | os.PathLike, options: ConvertOptions | None = None

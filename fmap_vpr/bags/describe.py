@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -88,8 +89,9 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
     frame = track.frame if has_track and track.frame is not None else PositionFrame.route()
     extra = {'bag': str(bag), 'position_topic': track.topic,
              'images_without_position': left_out}
-    source = {'kind': 'bag', 'path': str(Path(bag).resolve()), 'topic': image_topic,
-              'position_topic': position_topic, 'max_position_gap': max_position_gap}
+    source: dict[str, Any] = {
+        'kind': 'bag', 'path': str(Path(bag).resolve()), 'topic': image_topic,
+        'position_topic': position_topic, 'max_position_gap': max_position_gap}
     if into is not None:
         source['into'] = into.to_dict()
     return ReferenceDatabase(pooled, source_metadata(extractor, source, *size),

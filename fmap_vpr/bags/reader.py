@@ -16,7 +16,7 @@ import sqlite3
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import yaml
@@ -36,6 +36,9 @@ from fmap_vpr.positions import (
     PositionFrame,
     interpolate_track,
 )
+
+if TYPE_CHECKING:
+    from typing_extensions import TypeIs
 
 #: File suffix of ROS 1 bags.
 ROS1_SUFFIX = '.bag'
@@ -61,7 +64,7 @@ class Frame:
     source_index: int = -1
 
 
-def is_ros1(reader: Any) -> bool:
+def is_ros1(reader: Any) -> TypeIs[Ros1Reader]:
     """Whether ``reader`` reads a ROS 1 bag."""
     return isinstance(reader, Ros1Reader)
 
@@ -160,7 +163,7 @@ def custom_data(reader: Reader | Ros1Reader) -> dict[str, str]:
     metadata = getattr(getattr(reader, 'storage', None), 'metadata', None)
     if metadata is not None and getattr(metadata, 'custom', None):
         return dict(metadata.custom)
-    path = Path(reader.path)
+    path = Path(str(reader.path))  # a Path, typed as rosbags' path protocol
     if path.is_file() and path.suffix == '.mcap':
         with contextlib.suppress(Exception), open(path, 'rb') as f:
             for record in make_reader(f).iter_metadata():
@@ -293,6 +296,7 @@ def position_track(reader: Reader | Ros1Reader, position_topic: str | None = Non
     track = _load_track(reader, conns)
     recorded = recorded_position_frame(custom_data(reader))
     if track.latlon is None:
+        assert track.frame is not None  # _load_track frames poses
         if recorded is not None and recorded.frame_id == track.frame.frame_id:
             track.frame = recorded
         if into is None or into.compatible(track.frame):
@@ -360,7 +364,8 @@ def read_bag_frames(bag_path: str | Path, image_topic: str | None = None,
                 position = got[0] if ok[0] else None
             if len(gps):
                 got, ok = gps.at(stamp, max_position_gap, gps.latlon)
-                navsat = tuple(float(v) for v in got[0]) if ok[0] else None
+                navsat = (cast('tuple[float, float, float]', tuple(float(v) for v in got[0]))
+                          if ok[0] else None)  # lat, lon, alt
             source = int(sources[index]) if sources is not None else index
             yield Frame(stamp / 1e9, index, image_message_to_rgb(msg, depth), position, navsat,
                         source)

@@ -18,13 +18,14 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from rosbags.interfaces import Connection, Qos
 from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.rosbag2.storage_mcap import get_qos
+from rosbags.rosbag2.storage_mcap import McapWriter, get_qos
 
 from fmap_vpr.bags.messages import typestore
 from fmap_vpr.errors import BagError
@@ -102,7 +103,7 @@ class RecordingWriter:
         self._writer.write(self._conns[topic], int(stamp_ns), data)
         self.stats.counts[topic] += 1
         self.stats.bytes += len(data)
-        storage = self._writer.storage
+        storage = cast(McapWriter, self._writer.storage)  # the MCAP plugin's, open
         if len(storage.chunks) != self._chunks_seen:  # rosbags closed a full chunk itself
             self._sync()
         self.flush_if_due()
@@ -111,13 +112,14 @@ class RecordingWriter:
         """Close the chunk being filled and sync it, once ``chunk_period`` has passed."""
         if self._writer is None or time.monotonic() - self._last_flush < self.chunk_period:
             return
-        storage = self._writer.storage
+        storage = cast(McapWriter, self._writer.storage)
         if storage.chunk.bio.tell():
             storage.close_chunk()
         self._sync()
 
     def _sync(self) -> None:
-        storage = self._writer.storage
+        assert self._writer is not None, 'recording closed'
+        storage = cast(McapWriter, self._writer.storage)
         storage.bio.flush()
         os.fsync(storage.bio.fileno())
         self._chunks_seen = len(storage.chunks)

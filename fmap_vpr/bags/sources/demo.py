@@ -6,6 +6,7 @@ to the bag, with its exact position (metres, ``map`` frame) as ``/ground_truth/p
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,7 @@ class DemoRouteSource(Source):
                 return
             if selection.keep(index):
                 yield SourceFrame(index, synthetic_stamp_ns(index, self.fps),
-                                  lambda i=index: self.traverse.render(i, self.num_places),
+                                  functools.partial(self.traverse.render, index, self.num_places),
                                   position=(float(xy[index, 0]), float(xy[index, 1]), 0.0))
 
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import csv
+import functools
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -42,7 +44,8 @@ class FrameAlignedFolder(Source):
                 return
             if selection.keep(index):
                 yield SourceFrame(index, synthetic_stamp_ns(index, self.fps),
-                                  lambda p=path: read_image(p), position=(float(index), 0.0, 0.0))
+                                  functools.partial(read_image, path),
+                                  position=(float(index), 0.0, 0.0))
 
 
 def nordland_source(path: Path, sequence: str | None = None, fps: float = 10.0) -> Source:
@@ -107,9 +110,11 @@ class CsvFolder(Source):
                 return
             if not selection.keep(index):
                 continue
-            pos = tuple(float(v) for v in self.positions[index]) if self.has_pose else None
-            nav = tuple(float(v) for v in self.navsats[index]) if self.has_gps else None
-            yield SourceFrame(index, self.stamps_ns[index], lambda p=path: read_image(p),
+            pos = (None if self.positions is None else cast(  # (N, 3) rows
+                'tuple[float, float, float]', tuple(float(v) for v in self.positions[index])))
+            nav = (None if self.navsats is None else cast(
+                'tuple[float, float, float]', tuple(float(v) for v in self.navsats[index])))
+            yield SourceFrame(index, self.stamps_ns[index], functools.partial(read_image, path),
                               position=pos, navsat=nav)
 
 

@@ -16,10 +16,12 @@ Layout (as extracted from the dataset's per-sensor ``.tar`` chunks into one fold
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -139,11 +141,11 @@ class RobotCarSource(Source):
             if not path.is_file():
                 continue
             pos = orient = None
-            if table is not None:
+            if table is not None and xyz is not None:
                 t = table['timestamp']
                 got, ok = interpolate_track(t, xyz, [float(stamp)], MAX_POSE_GAP_NS)
                 if ok[0]:
-                    pos = tuple(float(v) for v in got[0])
+                    pos = cast('tuple[float, float, float]', tuple(float(v) for v in got[0]))
                     near = int(np.clip(np.searchsorted(t, stamp), 0, len(t) - 1))
                     if near > 0 and abs(t[near - 1] - stamp) < abs(t[near] - stamp):
                         near -= 1
@@ -152,7 +154,7 @@ class RobotCarSource(Source):
                         orient = quaternion_from_rpy(float(table['roll'][near]),
                                                      -float(table['pitch'][near]),
                                                      math.pi / 2 - float(table['yaw'][near]))
-            yield SourceFrame(index, int(stamp), lambda p=path: read_bayer(p, self.pattern),
+            yield SourceFrame(index, int(stamp), functools.partial(read_bayer, path, self.pattern),
                               position=pos, orientation=orient)
 
     def gps_fixes(self, t0_ns: int, t1_ns: int) -> Iterator[GpsFix]:

@@ -18,6 +18,7 @@ fix every ``fps / gps_rate`` frames, at its own time, independent of the frame s
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -148,7 +149,7 @@ class StLuciaSource(Source):
                 if selection.past_end(index):
                     return
                 if selection.keep(index):
-                    yield self._frame(index, lambda p=path: read_image(p))
+                    yield self._frame(index, functools.partial(read_image, path))
             return
         cap = cv2.VideoCapture(str(self.video))
         if not cap.isOpened():
@@ -157,7 +158,7 @@ class StLuciaSource(Source):
             index = 0
             while not selection.past_end(index) and cap.grab():
                 if selection.keep(index):
-                    yield self._frame(index, lambda i=index: self._retrieve(cap, i))
+                    yield self._frame(index, functools.partial(self._retrieve, cap, index))
                 index += 1
         finally:
             cap.release()

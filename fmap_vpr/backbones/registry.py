@@ -78,12 +78,12 @@ def create_model(name: str) -> Backbone:
     return get_spec(name).factory().eval()
 
 
-def locate_weights(name: str, weights: str | os.PathLike | None = None) -> Path:
+def locate_weights(name: str, weights: str | os.PathLike[str] | None = None) -> Path:
     """Find the weights file of backbone ``name`` (see :func:`weights.locate_weights`)."""
     return _locate(get_spec(name), weights)
 
 
-def load_backbone(name: str, weights: str | os.PathLike | None = None,
+def load_backbone(name: str, weights: str | os.PathLike[str] | None = None,
                   device: str | torch.device = 'cpu') -> Backbone:
     """Backbone ``name`` with its weights loaded and checked, in eval mode on ``device``.
 

@@ -47,7 +47,7 @@ class Normalisation:
         return (f'{self.channel_order}, x*{self.scale:g} ({rng}), (x - {list(self.mean)})'
                 f' / {list(self.std)}')
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         """Plain-data form for metadata files."""
         return {'channel_order': self.channel_order, 'scale': self.scale,
                 'mean': list(self.mean), 'std': list(self.std)}
@@ -116,7 +116,7 @@ class BackboneSpec:
     loader: Callable[[BackboneSpec, Path], Backbone] | None = None
     notes: str = ''
     has_classifier: bool = True
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         """Check the aliases and the default layer."""

@@ -50,7 +50,7 @@ def weights_dir_file(filename: str) -> Path | None:
     return candidate if candidate.is_file() else None
 
 
-def explicit_file(weights: str | os.PathLike, backbone: str) -> Path:
+def explicit_file(weights: str | os.PathLike[str], backbone: str) -> Path:
     """Check that a user-given weights path exists."""
     path = Path(weights).expanduser()
     if not path.is_file():
@@ -141,7 +141,7 @@ def load_checked(model: nn.Module, state: Mapping[str, torch.Tensor], source: st
     return absent_prefixes
 
 
-def locate_weights(spec: BackboneSpec, weights: str | os.PathLike | None = None) -> Path:
+def locate_weights(spec: BackboneSpec, weights: str | os.PathLike[str] | None = None) -> Path:
     """Find the weights file of ``spec``: ``weights`` if given, else its default places.
 
     Defaults (:class:`~fmap_vpr.backbones.spec.WeightsLocation`): the pip package that ships

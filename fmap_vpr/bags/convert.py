@@ -138,7 +138,7 @@ def _events(source: Source, sel: Selection) -> Iterator[tuple[int, int, SourceFr
     yield from heapq.merge(frames, fixes, key=lambda e: (e[0], e[1]))
 
 
-def convert(source: Source, out: str | os.PathLike, options: ConvertOptions | None = None
+def convert(source: Source, out: str | os.PathLike[str], options: ConvertOptions | None = None
             ) -> ConvertStats:
     """Write ``source`` to the bag folder ``out``; returns counts, wall time and size."""
     opts = options or ConvertOptions()

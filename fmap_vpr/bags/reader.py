@@ -108,7 +108,8 @@ def open_bag(bag_path: str | Path) -> Iterator[Reader | Ros1Reader]:
             reader.close()
 
 
-def iter_raw(reader: Reader | Ros1Reader, connections: list[Connection] | tuple = (),
+def iter_raw(reader: Reader | Ros1Reader,
+             connections: list[Connection] | tuple[Connection, ...] = (),
              start: int | None = None, stop: int | None = None
              ) -> Iterator[tuple[Connection, int, bytes]]:
     """``reader.messages`` as ROS 2 CDR bytes, storage failures as BagError.

@@ -18,7 +18,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Schema
@@ -57,7 +57,7 @@ class RecordingWriter:
     bag. ``custom_data`` goes to ``metadata.yaml``.
     """
 
-    def __init__(self, path: str | os.PathLike, chunk_period: float = CHUNK_PERIOD_S,
+    def __init__(self, path: str | os.PathLike[str], chunk_period: float = CHUNK_PERIOD_S,
                  custom_data: dict[str, str] | None = None) -> None:
         """Create the bag folder and its MCAP file (BagError if ``path`` exists)."""
         self.path = Path(path)
@@ -137,9 +137,9 @@ class RecordingWriter:
         fsync_path(self.path)
 
 
-def _stream_records(path: Path) -> tuple[list, str]:
+def _stream_records(path: Path) -> tuple[list[Any], str]:
     """Return the records of an MCAP file up to its cut, and why reading stopped ('')."""
-    records: list = []
+    records: list[Any] = []
     with open(path, 'rb') as f:
         try:
             for record in StreamReader(f, skip_magic=False, emit_chunks=False).records:
@@ -161,7 +161,7 @@ def _offered_qos(text: str) -> list[Qos]:
         return []
 
 
-def recover_recording(bag: str | os.PathLike) -> dict:
+def recover_recording(bag: str | os.PathLike[str]) -> dict[str, Any]:
     """Rewrite an interrupted MCAP recording as a valid bag, in place; return a summary.
 
     ``bag`` is the recording's folder (or its ``.mcap`` file). The messages of every complete

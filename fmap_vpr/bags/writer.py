@@ -56,7 +56,7 @@ class BagWriter:
     is an error unless ``overwrite`` is set, in which case it is replaced only on success.
     """
 
-    def __init__(self, path: str | os.PathLike, storage: str = 'mcap', compress: bool = False,
+    def __init__(self, path: str | os.PathLike[str], storage: str = 'mcap', compress: bool = False,
                  overwrite: bool = False) -> None:
         if storage not in STORAGES:
             raise FmapVprError(f'unknown bag storage {storage!r} (use mcap or sqlite3)')

@@ -41,7 +41,7 @@ KINDS = {
 }
 
 
-def add_parsers(subparsers: argparse._SubParsersAction) -> None:
+def add_parsers(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``convert`` and ``play``."""
     _add_convert(subparsers)
     _add_play(subparsers)
@@ -78,7 +78,7 @@ def _common_convert_options() -> argparse.ArgumentParser:
     return p
 
 
-def _add_convert(subparsers: argparse._SubParsersAction) -> None:
+def _add_convert(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     conv = subparsers.add_parser('convert', help='convert a dataset to a rosbag2 bag',
                                  description='Convert a VPR dataset in its published on-disk '
                                              'layout to a rosbag2 bag (MCAP or sqlite3).')
@@ -185,7 +185,7 @@ def run_convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_play(subparsers: argparse._SubParsersAction) -> None:
+def _add_play(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     play = subparsers.add_parser('play', help='publish a bag with its recorded timing',
                                  description='Play a rosbag2 bag (MCAP or sqlite3) into ROS 2.')
     play.add_argument('bag', type=Path, help='bag folder, .mcap or .db3')

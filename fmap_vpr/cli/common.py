@@ -86,7 +86,7 @@ def add_calibration_args(p: argparse.ArgumentParser) -> None:
     p.add_argument('--seed', type=int, default=0)
 
 
-def calibration_kwargs(args: argparse.Namespace) -> dict:
+def calibration_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     """Return the calibration options as :class:`fmap_vpr.methods.MethodSettings` fields."""
     return {'seed': args.seed, 'delta': args.delta,
             'delta_mode': 'relative' if args.scale_free else 'absolute',

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import functools
 import time
+from typing import Any
 
 import numpy as np
 
@@ -19,7 +20,7 @@ from fmap_vpr.mask import FeatureMask
 from fmap_vpr.positions import MAX_POSITION_GAP_S
 
 
-def add_parsers(sub: argparse._SubParsersAction) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``build-db``."""
     p = sub.add_parser('build-db', help='build a reference database')
     p.add_argument('--images', default=None, help='reference image folder')
@@ -63,7 +64,7 @@ def add_ray_args(p: argparse.ArgumentParser) -> None:
 
 
 def cluster_extractor(args: argparse.Namespace, zeroed: tuple[str, list[int]] | None = None,
-                      layer: str | None = None) -> contextlib.AbstractContextManager:
+                      layer: str | None = None) -> contextlib.AbstractContextManager[Any]:
     """Return a context giving the extractor of ``args``: plain, or on Ray with ``--ray``."""
     if not getattr(args, 'ray', None):
         return contextlib.nullcontext(make_extractor(args, layer, zeroed))

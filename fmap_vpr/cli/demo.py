@@ -7,7 +7,7 @@ import argparse
 from fmap_vpr.synthetic import write_demo_dataset
 
 
-def add_parsers(sub: argparse._SubParsersAction) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``generate-demo``."""
     p = sub.add_parser('generate-demo', help='render the embedded demo route')
     p.add_argument('--out', required=True)

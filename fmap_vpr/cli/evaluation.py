@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -57,7 +58,7 @@ AUTO_LAYERS = ('conv1', 'conv2', 'conv3', 'conv4', 'conv5')
 SOFT_FACTOR = 4
 
 
-def add_parsers(sub: argparse._SubParsersAction) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``evaluate`` and ``calibrate``."""
     p = sub.add_parser('evaluate', help='calibrate and evaluate on two image folders')
     p.add_argument('--reference', required=True, help='reference image folder')
@@ -373,7 +374,7 @@ def _soft(soft: float | None, hard: float) -> float:
     return soft
 
 
-def report_rows(report: dict) -> list[tuple[str, dict]]:
+def report_rows(report: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     """Return the (label, figures) rows of a report: single frame, then sequence if any."""
     rows = [(name, report[name]) for name in ('baseline', 'filtered')]
     seq = report.get('sequence')
@@ -383,7 +384,7 @@ def report_rows(report: dict) -> list[tuple[str, dict]]:
     return rows
 
 
-def format_report(report: dict) -> str:
+def format_report(report: dict[str, Any]) -> str:
     """Format an evaluation report as a small table."""
     rows = report_rows(report)
     lines = [f'{report["backbone"]} {report["layer"]}: {report["maps_kept"]}/'
@@ -421,7 +422,7 @@ def format_report(report: dict) -> str:
     return '\n'.join(lines)
 
 
-def format_decisions(report: dict) -> str:
+def format_decisions(report: dict[str, Any]) -> str:
     """Format the report's decisions (precision of what the node would accept)."""
     if not report.get('decisions'):
         return ''

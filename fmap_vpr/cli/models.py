@@ -8,7 +8,7 @@ from fmap_vpr.backbones import convert_caffe, layers_table, list_backbones
 from fmap_vpr.errors import FmapVprError
 
 
-def add_parsers(sub: argparse._SubParsersAction) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``layers`` and ``convert-caffe``."""
     p = sub.add_parser('layers', help='list backbones and tap-able layers')
     p.add_argument('--backbone', default=None)

@@ -23,7 +23,7 @@ DRAIN_POLL_S = 0.1
 DRAIN_MAX_S = 2.0
 
 
-def add_parsers(subparsers: argparse._SubParsersAction) -> None:
+def add_parsers(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``record`` and ``reindex``."""
     p = subparsers.add_parser(
         'record', help='record topics into an MCAP bag (like ros2 bag record)',

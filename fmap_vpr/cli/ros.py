@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 import yaml
 
@@ -12,7 +13,7 @@ from fmap_vpr.ros.echo import echo_place_match
 from fmap_vpr.ros.experiment import format_experiment, run_experiment
 
 
-def add_parsers(subparsers: argparse._SubParsersAction) -> None:
+def add_parsers(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``experiment``, ``echo`` and ``dds-profile``."""
     p = subparsers.add_parser(
         'experiment', help='replay a query bag through the nodes and score the matches',
@@ -48,7 +49,7 @@ def add_parsers(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=lambda args: print(shm_profile_path()) or 0)
 
 
-def parse_sets(items: list[str]) -> dict:
+def parse_sets(items: list[str]) -> dict[str, Any]:
     """Parse ``NAME=VALUE`` items (values as YAML scalars/lists)."""
     out = {}
     for item in items:

@@ -499,7 +499,8 @@ def _headlight_cone(h: int, w: int, cy: float, f: float) -> np.ndarray:
     z = f * CAM_H / below  # ground depth of each row
     x = (u - w / 2.0) * z / f  # lateral offset of each pixel on the ground
     cone = np.exp(-(x / (1.0 + 0.22 * z)) ** 2) * np.exp(-z / 30.0) * (v > cy + 1)
-    return (0.75 * cone).astype(np.float32)
+    lit: np.ndarray = (0.75 * cone).astype(np.float32)
+    return lit
 
 
 def finish(r: Renderer, condition: str) -> np.ndarray:
@@ -533,7 +534,8 @@ def finish(r: Renderer, condition: str) -> np.ndarray:
         img[flakes] = 0.95
     else:
         img = img + r.rng.normal(0.0, 0.008, img.shape).astype(np.float32)
-    return (np.clip(img, 0, 1) * 255.0 + 0.5).astype(np.uint8)
+    out: np.ndarray = (np.clip(img, 0, 1) * 255.0 + 0.5).astype(np.uint8)
+    return out
 
 
 def jitter(img: np.ndarray, rng: np.random.Generator, shift_px: float, deg: float,

@@ -6,6 +6,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -173,11 +174,11 @@ def demo_traverses(query_condition: str = 'night', seed: int = 0,
     return reference, query
 
 
-def write_demo_dataset(out_dir: str | os.PathLike, num_places: int = 200,
+def write_demo_dataset(out_dir: str | os.PathLike[str], num_places: int = 200,
                        query_condition: str = 'night',
                        seed: int = 0, size: tuple[int, int] = DEFAULT_SIZE,
                        jitter_px: float = 4.0, along_track_jitter_m: float = 0.6,
-                       place_spacing_m: float = DEFAULT_SPACING_M) -> dict:
+                       place_spacing_m: float = DEFAULT_SPACING_M) -> dict[str, Any]:
     """Write a day reference traverse and a ``query_condition`` query traverse to ``out_dir``.
 
     Layout: ``out_dir/reference/000000.png ...`` and ``out_dir/query/000000.png ...``, each

@@ -80,7 +80,7 @@ def _smooth_noise(rng: np.random.Generator, s: np.ndarray,
 
 
 def _generate_side(rng: np.random.Generator, length: float, side: int,
-                   district: Callable[[float], float]) -> dict:
+                   district: Callable[[float], float]) -> dict[str, Any]:
     """Generate the lots along one side of the road, sequentially from s = -BEHIND."""
     buildings, trees, lamps, signs, fences = [], [], [], [], []
     s = -BEHIND

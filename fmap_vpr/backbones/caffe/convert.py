@@ -34,8 +34,8 @@ def _transform_mean(prototxt: str) -> tuple[float, ...] | None:
     return None
 
 
-def convert_caffe(prototxt: str | os.PathLike, caffemodel: str | os.PathLike,
-                  out: str | os.PathLike, mean_file: str | os.PathLike | None = None,
+def convert_caffe(prototxt: str | os.PathLike[str], caffemodel: str | os.PathLike[str],
+                  out: str | os.PathLike[str], mean_file: str | os.PathLike[str] | None = None,
                   mean_bgr: Sequence[float] | None = None) -> Path:
     """Convert a Caffe deploy prototxt + caffemodel into a torch file ``out``; return it.
 
@@ -66,7 +66,7 @@ def convert_caffe(prototxt: str | os.PathLike, caffemodel: str | os.PathLike,
     return out
 
 
-def load_converted(path: str | os.PathLike, backbone: str = 'caffe') -> CaffeNet:
+def load_converted(path: str | os.PathLike[str], backbone: str = 'caffe') -> CaffeNet:
     """Rebuild a network saved by :func:`convert_caffe` (``.mean_bgr``, ``.source`` set)."""
     path = Path(path)
     if not path.is_file():

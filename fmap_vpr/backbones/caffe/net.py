@@ -261,7 +261,8 @@ class CaffeNet(nn.Module):
         t, x = layer.type, xs[0]
         if t in ('Convolution', 'InnerProduct'):
             module = self.blocks[self._keys[layer.name]]
-            return module(x.flatten(1) if t == 'InnerProduct' else x)
+            out: torch.Tensor = module(x.flatten(1) if t == 'InnerProduct' else x)
+            return out
         if t == 'ReLU':
             slope = float(get_field(layer.param('relu_param'), 'negative_slope', 0.0))
             return F.leaky_relu(x, slope) if slope else F.relu(x)

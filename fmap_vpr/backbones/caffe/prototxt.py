@@ -7,7 +7,7 @@ from typing import Any
 
 from fmap_vpr.errors import FmapVprError
 
-Message = dict[str, list]
+Message = dict[str, list[Any]]
 
 _TOKEN = re.compile(r'''\s+|\#[^\n]*|("(?:[^"\\]|\\.)*"|'(?:[^'\\]|\\.)*')|([{}:;,\[\]<>])|'''
                     r'''([^\s{}:;,"'\#\[\]<>]+)''')

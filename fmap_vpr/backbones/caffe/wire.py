@@ -95,7 +95,7 @@ def decode_blob(buf: memoryview) -> np.ndarray:
     return data.astype(np.float32).reshape(shape)
 
 
-def read_caffemodel(path: str | os.PathLike) -> dict[str, list[np.ndarray]]:
+def read_caffemodel(path: str | os.PathLike[str]) -> dict[str, list[np.ndarray]]:
     """Blobs per layer name of a binary ``.caffemodel`` (NetParameter; V1 or current)."""
     path = Path(path)
     if not path.is_file():
@@ -122,7 +122,7 @@ def read_caffemodel(path: str | os.PathLike) -> dict[str, list[np.ndarray]]:
     return layers
 
 
-def read_mean_binaryproto(path: str | os.PathLike) -> tuple[float, ...]:
+def read_mean_binaryproto(path: str | os.PathLike[str]) -> tuple[float, ...]:
     """Per-channel mean (stored channel order, i.e. BGR for Caffe) of a mean.binaryproto."""
     blob = decode_blob(memoryview(Path(path).read_bytes()))
     blob = blob.reshape(-1, *blob.shape[-2:]) if blob.ndim >= 3 else blob.reshape(1, 1, -1)

@@ -28,4 +28,5 @@ class AlexNet(FeaturesBackbone):
     def logits(self, x: torch.Tensor) -> torch.Tensor:
         """ImageNet logits."""
         x = self.avgpool(self.features(x)).flatten(1)
-        return self.classifier(x)
+        logits: torch.Tensor = self.classifier(x)
+        return logits

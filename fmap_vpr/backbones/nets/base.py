@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -19,7 +20,8 @@ def run_path(module: nn.Module, x: torch.Tensor, parts: list[str]) -> torch.Tens
     other modules must implement ``run_to(x, parts)``. Nothing after the tap is computed.
     """
     if not parts:
-        return module(x)
+        out: torch.Tensor = module(x)
+        return out
     if isinstance(module, nn.Sequential):
         index = int(parts[0])
         for i in range(index):
@@ -28,7 +30,8 @@ def run_path(module: nn.Module, x: torch.Tensor, parts: list[str]) -> torch.Tens
     run_to = getattr(module, 'run_to', None)
     if run_to is None:
         raise FmapVprError(f'cannot tap inside {type(module).__name__} at {".".join(parts)}')
-    return run_to(x, parts)
+    tapped: torch.Tensor = run_to(x, parts)
+    return tapped
 
 
 class Backbone(nn.Module):
@@ -60,7 +63,7 @@ class Backbone(nn.Module):
         caught: dict[str, torch.Tensor] = {}
         handles = []
         for layer in set(layers) - {deepest}:
-            def keep(_module: nn.Module, _args: tuple, output: torch.Tensor,
+            def keep(_module: nn.Module, _args: tuple[Any, ...], output: torch.Tensor,
                      name: str = layer) -> None:
                 caught[name] = output
             handles.append(self.get_submodule(layer).register_forward_hook(keep))

@@ -48,7 +48,8 @@ class CaffeBackbone(Backbone):
         """Activations of canonical ``layer``; the network stops there."""
         if layer not in self.taps:
             raise FmapVprError(f'{self.spec.name} has no layer {layer!r}')
-        return self.net(x, stop=self.taps[layer])
+        out: torch.Tensor = self.net(x, stop=self.taps[layer])
+        return out
 
     def forward_layers(self, x: torch.Tensor, layers: Sequence[str]) -> dict[str, torch.Tensor]:
         """Activations of several canonical ``layers`` in one pass (up to the deepest)."""
@@ -68,7 +69,8 @@ class CaffeBackbone(Backbone):
 
     def logits(self, x: torch.Tensor) -> torch.Tensor:
         """Output of the last layer (probabilities if the prototxt ends in Softmax)."""
-        return self.net(x)
+        out: torch.Tensor = self.net(x)
+        return out
 
 
 def random_network(name: str) -> CaffeBackbone:

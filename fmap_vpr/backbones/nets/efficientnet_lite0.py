@@ -56,7 +56,7 @@ class MBConvBlock(nn.Module):
     def run_to(self, x: torch.Tensor, parts: list[str] | None = None) -> torch.Tensor:
         """Forward, stopping at ``_act0`` or ``_act1`` when ``parts`` names one."""
         stop = parts[0] if parts else None
-        h = x
+        h: torch.Tensor = x
         if self.expand:
             h = self._act0(self._bn0(self._expand_conv(h)))
             if stop == '_act0':
@@ -115,7 +115,8 @@ class EfficientNetLite(Backbone):
         """ImageNet logits."""
         x = self.run_to(x)
         x = F.adaptive_avg_pool2d(x, 1).flatten(1)
-        return self._fc(self._dropout(x))
+        logits: torch.Tensor = self._fc(self._dropout(x))
+        return logits
 
 
 class EfficientNetLite0(EfficientNetLite):

@@ -37,7 +37,7 @@ class InvertedResidual(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Block output (with the residual connection where shapes allow)."""
-        out = self.conv(x)
+        out: torch.Tensor = self.conv(x)
         return x + out if self.use_res_connect else out
 
     def run_to(self, x: torch.Tensor, parts: list[str]) -> torch.Tensor:
@@ -63,4 +63,5 @@ class MobileNetV2(FeaturesBackbone):
         """ImageNet logits."""
         x = self.features(x)
         x = nn.functional.adaptive_avg_pool2d(x, 1).flatten(1)
-        return self.classifier(x)
+        logits: torch.Tensor = self.classifier(x)
+        return logits

@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Mapping
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -96,7 +96,7 @@ class RateWindow:
 
 
 def make_status(name: str, hardware_id: str, level: bytes | int, message: str,
-                values: dict) -> DiagnosticStatus:
+                values: dict[str, Any]) -> DiagnosticStatus:
     """Build a ``DiagnosticStatus``; ``values`` become string key/value pairs.
 
     ``level`` is :data:`OK`, :data:`WARN` or :data:`ERROR` (bytes, as in the message) or an

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -52,8 +53,8 @@ EXPERIMENT_KEY = 'fmap_vpr_experiment'
 class ExperimentConfig:
     """Parameters of a replay experiment (from a ``config/*.yaml`` params file)."""
 
-    calibration: dict = field(default_factory=dict)
-    recognition: dict = field(default_factory=dict)
+    calibration: dict[str, Any] = field(default_factory=dict)
+    recognition: dict[str, Any] = field(default_factory=dict)
     tolerance: float = 10.0
     test_start: int | None = None
     test_stop: int | None = None
@@ -61,8 +62,8 @@ class ExperimentConfig:
     answer_timeout: float = 60.0
 
     @classmethod
-    def from_yaml(cls, path: str | Path, overrides: dict | None = None,
-                  node_params: dict | None = None) -> ExperimentConfig:
+    def from_yaml(cls, path: str | Path, overrides: dict[str, Any] | None = None,
+                  node_params: dict[str, Any] | None = None) -> ExperimentConfig:
         """Read the node sections and the ``fmap_vpr_experiment`` section of a params file.
 
         ``overrides`` replace experiment settings, ``node_params`` node parameters.
@@ -75,7 +76,7 @@ class ExperimentConfig:
         except yaml.YAMLError as exc:
             raise FmapVprError(f'{path} is not valid YAML: {exc}') from None
 
-        def section(name: str) -> dict:
+        def section(name: str) -> dict[str, Any]:
             for key in (name, f'/{name}', '/**', '**'):
                 if (isinstance(data.get(key), dict) and 'ros__parameters' in data[key]
                         and key in (name, f'/{name}')):
@@ -127,8 +128,8 @@ class ReplayRecord:
 
     mask_path: Path
     test_stamps: list[int]
-    baseline: dict
-    filtered: dict
+    baseline: dict[int, Any]
+    filtered: dict[int, Any]
     calibration_s: float
     recognition_s: float
 
@@ -172,7 +173,8 @@ def run_replay(query_bag: str | Path, db_path: Path, cfg: ExperimentConfig, out_
 
 
 # --------------------------------------------------------------------------- scoring
-def _figures_from_hypotheses(results: dict, stamps: list[int], gt_rows: np.ndarray) -> dict:
+def _figures_from_hypotheses(results: dict[int, Any], stamps: list[int],
+                             gt_rows: np.ndarray) -> dict[str, Any]:
     best = np.array([results[s][0].reference_index for s in stamps])
     quality = np.array([results[s][0].quality for s in stamps])
     k = min(len(results[s]) for s in stamps)
@@ -181,8 +183,8 @@ def _figures_from_hypotheses(results: dict, stamps: list[int], gt_rows: np.ndarr
 
 
 def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentConfig,
-                     pooled: np.ndarray, stamps: np.ndarray, hypotheses: dict,
-                     test_stamps: list[int], gt_rows: np.ndarray, window: int) -> dict:
+                     pooled: np.ndarray, stamps: np.ndarray, hypotheses: dict[int, Any],
+                     test_stamps: list[int], gt_rows: np.ndarray, window: int) -> dict[str, Any]:
     """Return the filtered node's accept decisions beside the same rule run offline.
 
     Offline: :func:`fmap_vpr.decisions.run_decisions` with the node's mask (its acceptance
@@ -210,9 +212,10 @@ def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentCo
 
 def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
                    config: str | Path, out_dir: str | Path, processes: bool = False,
-                   overrides: dict | None = None, node_params: dict | None = None,
+                   overrides: dict[str, Any] | None = None,
+                   node_params: dict[str, Any] | None = None,
                    plot: bool = True, log: Callable[[str], object] = print,
-                   reference_db: str | Path | None = None) -> dict:
+                   reference_db: str | Path | None = None) -> dict[str, Any]:
     """Run the whole replay experiment; returns (and writes) the JSON report.
 
     ``reference_db`` (a database built otherwise, e.g. by mapping_node) is used instead of
@@ -315,12 +318,12 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     return report
 
 
-def _precision(summary: dict) -> str:
+def _precision(summary: dict[str, Any]) -> str:
     """Return a decisions summary's precision for the table (none when nothing is accepted)."""
     return 'none' if summary['precision'] is None else f'{summary["precision"]:.3f}'
 
 
-def format_experiment(report: dict) -> str:
+def format_experiment(report: dict[str, Any]) -> str:
     """Format the experiment report as a table (ROS replay vs offline)."""
     lines = [f'{report["backbone"]} {report["layer"]}: {report["maps_kept"]}/'
              f'{report["maps_total"]} maps kept, {report["num_test_queries"]} test queries, '

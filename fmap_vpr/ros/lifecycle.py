@@ -88,7 +88,8 @@ class ManagedNode(NodeLogic, LifecycleNode):
         self._declare()
 
     def _publisher(self, msg_type: Any, topic: str, qos: QoSProfile) -> Publisher:
-        return self.create_lifecycle_publisher(msg_type, topic, qos)
+        publisher: Publisher = self.create_lifecycle_publisher(msg_type, topic, qos)
+        return publisher
 
     def _destroy_publisher(self, publisher: Publisher) -> None:
         self.destroy_lifecycle_publisher(cast(LifecyclePublisher, publisher))

@@ -71,7 +71,7 @@ class ParameterSpec:
 
 
 def check_array(name: str, kind: str, value: Any,
-                length: Sequence[int] | None = None) -> list | None:
+                length: Sequence[int] | None = None) -> list[Any] | None:
     """Return array parameter ``value`` as a list of ``kind`` (``'float[]'``...); None if unset.
 
     Integers are accepted for ``float[]`` (YAML ``[1, 2]``); raises StartupError with the
@@ -238,7 +238,7 @@ def declare(node: Node, name: str, default: bool | int | float | str, descriptio
     return value
 
 
-def declare_input_parameters(target: NodeParameters | Node) -> dict:
+def declare_input_parameters(target: NodeParameters | Node) -> dict[str, Any]:
     """Declare the parameters both nodes share (database, backbone checks, image type)."""
     params = target if isinstance(target, NodeParameters) else NodeParameters(target)
     d = params.declare

@@ -48,7 +48,8 @@ def message_class(msgtype: str) -> type:
     if len(parts) != 3:
         raise BagError(f'malformed message type {msgtype!r}')
     try:
-        return getattr(importlib.import_module(f'{parts[0]}.{parts[1]}'), parts[2])
+        cls: type = getattr(importlib.import_module(f'{parts[0]}.{parts[1]}'), parts[2])
+        return cls
     except (ImportError, AttributeError):
         raise BagError(f'unknown message type {msgtype!r}: no installed ROS 2 Python package '
                        f'provides it') from None

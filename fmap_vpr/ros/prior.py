@@ -51,7 +51,7 @@ def declare_prior_parameters(params: NodeParameters) -> None:
 class PriorInput:
     """The newest prior of a node and the gate over its database (thread safe)."""
 
-    def __init__(self, node: Node, db: ReferenceDatabase, p: dict) -> None:
+    def __init__(self, node: Node, db: ReferenceDatabase, p: dict[str, Any]) -> None:
         """Check that the database can be gated; StartupError otherwise."""
         self.node = node
         self.topic = p['prior_topic']
@@ -118,7 +118,7 @@ class PriorInput:
             self.last_reason = reason
         return rows
 
-    def status(self) -> dict:
+    def status(self) -> dict[str, Any]:
         """Return the counters and the last decision for /diagnostics."""
         with self._lock:
             return dict(self.counts, prior=self.last_reason,

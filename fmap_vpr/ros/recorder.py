@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -30,7 +31,7 @@ GRAPH_TOPICS = frozenset({'/rosout', '/parameter_events'})
 RECORD_DEPTH = 100
 
 
-def subscription_qos(publishers: Sequence) -> QoSProfile:
+def subscription_qos(publishers: Sequence[Any]) -> QoSProfile:
     """Return the QoS receiving from every publisher of ``publishers`` (endpoint infos)."""
     profiles = [p.qos_profile for p in publishers]
     reliable = bool(profiles) and all(

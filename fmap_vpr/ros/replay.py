@@ -86,7 +86,7 @@ class QueryBag:
         """Whether the images are ``CompressedImage``."""
         return self.image_type == m.COMPRESSED_IMAGE
 
-    def image_remap(self) -> tuple[str, dict]:
+    def image_remap(self) -> tuple[str, dict[str, Any]]:
         """Return the nodes' ``image`` remapping and the parameters that go with it.
 
         Raw images: ``image:=<topic>``. CompressedImage on ``<base>/compressed`` (what our

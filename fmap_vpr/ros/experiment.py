@@ -252,7 +252,9 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     query = describe_bag(extractor, query_bag, progress=False, into=db.position_frame)
     q_pooled, q_stamps, q_pos = query.descriptors, query.stamps, query.positions
     assert q_stamps is not None  # filled when the database is made
-    assert q_pos is not None  # run_replay refuses a query bag without positions
+    if q_pos is None:
+        raise FmapVprError(f'the query bag {query_bag} has no positions to score against '
+                           '(/ground_truth/pose or GPS)')
     stamp_ns = np.round(q_stamps * 1e9).astype(np.int64)
     index_of = {int(s): i for i, s in enumerate(stamp_ns)}
     test_idx = np.array([index_of[s] for s in record.test_stamps])

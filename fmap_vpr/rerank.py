@@ -32,7 +32,8 @@ SPATIAL_TOLERANCE = 1
 def unit_positions(activations: ArrayLike) -> np.ndarray:
     """(..., C, H, W) activations -> (..., H, W, C) float32 local descriptors of unit norm."""
     a = np.moveaxis(np.asarray(activations, dtype=np.float32), -3, -1)
-    return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    unit: np.ndarray = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    return unit
 
 
 def _check(query: ArrayLike, references: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
@@ -69,7 +70,8 @@ def mutual_nn_count(query: ArrayLike, references: ArrayLike) -> np.ndarray:
 
     Returns (K,) int counts (0..H*W); see :func:`mutual_neighbours`.
     """
-    return mutual_neighbours(query, references)[1].sum(axis=1)
+    counts: np.ndarray = mutual_neighbours(query, references)[1].sum(axis=1)
+    return counts
 
 
 def spatial_score(query: ArrayLike, references: ArrayLike,
@@ -134,7 +136,8 @@ def whitening(references: ArrayLike, dims: int) -> Callable[[ArrayLike], np.ndar
     axes = vt[:dims].T / np.maximum(scale, 1e-12)
 
     def apply(values: ArrayLike) -> np.ndarray:
-        return (np.asarray(values, dtype=np.float64) - mean) @ axes
+        out: np.ndarray = (np.asarray(values, dtype=np.float64) - mean) @ axes
+        return out
 
     return apply
 

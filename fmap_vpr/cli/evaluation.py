@@ -6,6 +6,7 @@ import argparse
 import json
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -62,7 +63,7 @@ AUTO_LAYERS = ('conv1', 'conv2', 'conv3', 'conv4', 'conv5')
 SOFT_FACTOR = 4
 
 
-def add_parsers(sub: argparse._SubParsersAction) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``evaluate`` and ``calibrate``."""
     p = sub.add_parser('evaluate', help='calibrate and evaluate on two image folders')
     p.add_argument('--reference', required=True, help='reference image folder')
@@ -272,9 +273,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
                   soft_gt=proto.soft, allow_overlap=args.allow_overlap)
     mask = None
     if args.feml:
+        assert layers is not None  # --feml chose them
         return _run_feml(args, extractor, layers, ref, query, proto, calib_idx, test_idx,
                          sequence)
     if args.auto:
+        assert layers is not None  # --auto chose them
         frames, refs, _ = select_calibration_pairs(calib_idx, proto.calibration_references,
                                                    proto.tolerance)
         pairs = CalibrationPairs({k: v[frames] for k, v in query.items()}, refs,
@@ -308,6 +311,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.plot:
         curves = {'baseline': result.baseline.curve, 'filtered': result.filtered.curve}
         if sequence is not None:
+            # evaluate_descriptors scores both sequences when it is given settings
+            assert result.baseline_sequence is not None and result.filtered_sequence is not None
             curves[f'baseline, sequence {sequence.length}'] = result.baseline_sequence.curve
             curves[f'filtered, sequence {sequence.length}'] = result.filtered_sequence.curve
         title = (f'{report["backbone"]} {report["layer"]}: '
@@ -316,13 +321,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f'plot: {args.plot}')
         runs = [('baseline', result.baseline), ('filtered', result.filtered)]
         if sequence is not None:
+            assert result.baseline_sequence is not None and result.filtered_sequence is not None
             runs = [(f'{k}, sequence {sequence.length}', v) for k, v in
                     (('baseline', result.baseline_sequence),
                      ('filtered', result.filtered_sequence))]
         q_paths, r_paths = list_images(args.query), list_images(args.reference)
         test = result.test_indices
         written = write_match_figures(
-            {k: (r.similarity, r.best, r.quality) for k, r in runs},
+            {k: (r.similarity, r.best, r.quality) for k, r in runs if r.similarity is not None},
             proto.gt.matrix[test], args.threshold, args.plot,
             lambda row: read_image(q_paths[test[row]]), lambda j: read_image(r_paths[j]),
             test, title)
@@ -331,8 +337,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 
 def _rerank(args: argparse.Namespace, extractor: FeatureExtractor, result: EvaluationResult,
-            proto: Protocol,
-            test_idx: np.ndarray) -> dict:
+            proto: Protocol, test_idx: np.ndarray) -> dict[str, Any]:
     """Figures of the filtered single-frame match re-ranked with local descriptors."""
     local = {}
     for name, folder in (('reference', args.reference), ('query', args.query)):
@@ -342,6 +347,8 @@ def _rerank(args: argparse.Namespace, extractor: FeatureExtractor, result: Evalu
         local[name] = np.concatenate([extractor.local_descriptors(
             [read_image(p) for p in paths[b:b + 64]], args.rerank)
             for b in range(0, len(paths), 64)])
+    if result.filtered.similarity is None:
+        raise FmapVprError('the filtered run kept no similarity matrix to re-rank')
     t0 = time.perf_counter()
     sims, _ = rerank_shortlists(result.filtered.similarity.T, local['query'],
                                 local['reference'], args.rerank_k, args.rerank_weight,
@@ -416,7 +423,7 @@ def _soft(soft: float | None, hard: float) -> float:
     return soft
 
 
-def report_rows(report: dict) -> list[tuple[str, dict]]:
+def report_rows(report: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     """Return the (label, figures) rows of a report: single frame, then sequence if any."""
     rows = [(name, report[name]) for name in ('baseline', 'filtered')]
     seq = report.get('sequence')
@@ -428,7 +435,7 @@ def report_rows(report: dict) -> list[tuple[str, dict]]:
     return rows
 
 
-def format_report(report: dict) -> str:
+def format_report(report: dict[str, Any]) -> str:
     """Format an evaluation report as a small table."""
     rows = report_rows(report)
     lines = [f'{report["backbone"]} {report["layer"]}: {report["maps_kept"]}/'
@@ -466,7 +473,7 @@ def format_report(report: dict) -> str:
     return '\n'.join(lines)
 
 
-def format_decisions(report: dict) -> str:
+def format_decisions(report: dict[str, Any]) -> str:
     """Format the report's decisions (precision of what the node would accept)."""
     if not report.get('decisions'):
         return ''

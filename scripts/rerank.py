@@ -288,6 +288,14 @@ def section_lines(data: dict) -> list[str]:
                      + ' | '.join(_f(complete[key][n]['score']) for n in sel_sets) + ' | '
                      + ' | '.join(_f(hb[n]['score']) if n in hb else 'not run'
                                   for n in held_sets) + ' |')
+    partial = {k: v for k, v in sel.items() if k not in complete}
+    if partial:
+        lines += ['', 'Not run on every selection data set (whitening needs more references '
+                  'than dimensions; the two-layer concatenation was tried on Gardens Point and '
+                  'the corridor only): ' + '; '.join(
+                      f'{k[0]} {k[1]}: ' + ', '.join(f'{n} {_f(v[n]["score"])}' for n in sel_sets
+                                                     if n in v) for k, v in partial.items())
+                  + '.']
     lines += ['', f'**Chosen on the selection data: {chosen[0]}, {chosen[1]}.** The held-back '
               'data sets were run for the chosen variant and the earlier default only.', '']
     if costs:
@@ -331,6 +339,16 @@ def section_lines(data: dict) -> list[str]:
                   if fa[k] < fb[k] - 1e-9]
     lines += ['', 'Pairings where the chosen variant is below the earlier default (max F1, '
               'R@1): ' + ('; '.join(worse) if worse else 'none') + '.', '']
+    gp = held.get(chosen, {}).get('gardens_point day_right->night_right')
+    if gp:
+        f = gp['figures']
+        lines += [f'Targets on Gardens Point day_right -> night_right (held back), single '
+                  f'frame: multi-match AUC >= 0.74: {_f(f["auc_multi"])}; R@1 >= 0.85: '
+                  f'{_f(f["recall_at_1_exact"])} with the exact frame against every other '
+                  f'reference, {_f(f["recall_at_1_exact_soft_ignored"])} as VPR_Tutorial\'s '
+                  '`recallAtK` with its soft ground truth. Re-ranking is an option of '
+                  '`fmap-vpr evaluate` (`--rerank _blocks.9`), not yet of the database and the '
+                  'nodes: the default of the nodes is unchanged.', '']
     return lines
 
 

@@ -1,4 +1,4 @@
-"""Describing images on a Ray cluster: the same descriptors as one process, batch by batch.
+"""Work on a Ray cluster: describing images batch by batch, and independent tasks.
 
 :class:`RayDescriber` stands in for an extractor in :func:`fmap_vpr.describe.describe_stream`
 (and its bag and multi-layer forms): each Ray worker (an actor) builds its own extractor from
@@ -10,6 +10,9 @@ A worker that dies (its process killed, its node lost) is restarted and its batc
 again (``max_restarts`` / ``max_task_retries``); a batch that still fails raises, and the
 caller writes nothing (databases are written only whole, atomically).
 
+:func:`map_tasks` runs independent calls (the layer sweep of ``make results``: one task per
+layer and pairing) as Ray tasks, in input order, with the same retries.
+
 ``address`` is ``'local'`` (a Ray cluster of ``workers`` CPUs started for the run and
 stopped after it; a process already connected to Ray uses that one) or the address of a
 running cluster (``ray start --head`` on one machine,
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
@@ -32,6 +36,8 @@ from fmap_vpr.errors import FmapVprError
 RETRIES = 3
 #: Batches in flight per worker (the driver decodes ahead, the object store holds them).
 IN_FLIGHT = 2
+#: Task arguments of at least this many bytes (arrays) are put in the object store once.
+SHARE_BYTES = 1 << 20
 
 
 def _ray():  # noqa: ANN202 - the module, imported only for a cluster run
@@ -40,6 +46,99 @@ def _ray():  # noqa: ANN202 - the module, imported only for a cluster run
     except ImportError as exc:  # pragma: no cover - ray is a pinned dependency
         raise FmapVprError(f'--ray needs the ray package ({exc})') from None
     return ray
+
+
+def connect(address: str, workers: int | None = None) -> bool:
+    """Join the Ray cluster at ``address``, or start a local one of ``workers`` CPUs.
+
+    Returns True when this call started (or joined) it and must :func:`disconnect`; a
+    process already connected to Ray keeps that connection (False).
+    """
+    ray = _ray()
+    if ray.is_initialized():
+        return False
+    if address == 'local':
+        ray.init(num_cpus=workers or os.cpu_count() or 1, include_dashboard=False,
+                 logging_level='warning', log_to_driver=False)
+    else:
+        ray.init(address=address, logging_level='warning', log_to_driver=False)
+    return True
+
+
+@contextlib.contextmanager
+def session(address: str, workers: int | None = None) -> Iterator[None]:
+    """Keep one Ray connection (:func:`connect`) for the runs inside the block."""
+    started = connect(address, workers)
+    try:
+        yield
+    finally:
+        if started:
+            _ray().shutdown()
+
+
+def _call(fn: Callable[..., Any], *args: Any) -> Any:
+    """Run one task of :func:`map_tasks` on a worker."""
+    return fn(*args)
+
+
+def map_tasks(fn: Callable[..., Any], items: Sequence[Any], address: str = 'local',
+              workers: int | None = None, cpus_per_task: float = 1.0,
+              log: Callable[[str], object] | None = None, label: str = 'task',
+              ship_module: bool = False) -> list[Any]:
+    """Return ``[fn(item) for item in items]`` computed as Ray tasks, in input order.
+
+    A tuple item is unpacked into the arguments; arrays of :data:`SHARE_BYTES` or more are
+    put in the object store once, however many tasks take them. ``fn`` and the items are
+    pickled to the workers (``fn`` must be importable there, or defined in the script that
+    runs). A task whose worker dies is run again, up to :data:`RETRIES` times; an exception
+    raised by ``fn`` itself is not retried: it stops the run (the tasks still queued are cancelled)
+    and is raised as :class:`~fmap_vpr.errors.FmapVprError`. ``log`` gets a progress line
+    as each task comes back. ``ship_module``: ``fn``'s module is sent by value (a script,
+    e.g. ``scripts/results.py``, that the workers cannot import).
+    """
+    ray = _ray()
+    if ship_module and fn.__module__ != '__main__':  # __main__ always goes by value
+        import ray.cloudpickle
+
+        ray.cloudpickle.register_pickle_by_value(sys.modules[fn.__module__])
+    started = connect(address, workers)
+    try:
+        remote = ray.remote(num_cpus=cpus_per_task, max_retries=RETRIES)(_call)
+        stored: dict[int, Any] = {}
+
+        def put(value: Any) -> Any:  # a large array shared by tasks goes to the store once
+            if isinstance(value, np.ndarray) and value.nbytes >= SHARE_BYTES:
+                if id(value) not in stored:
+                    stored[id(value)] = ray.put(value)
+                return stored[id(value)]
+            return value
+
+        fn_ref = ray.put(fn)
+        refs = [remote.remote(fn_ref, *(put(a) for a in (item if isinstance(item, tuple)
+                                                          else (item,))))
+                for item in items]
+        if log is not None:
+            log(f'ray: {len(refs)} {label}s on {ray.cluster_resources().get("CPU", 0):g} '
+                f'CPUs of {len(ray.nodes())} node(s) ({address})')
+        position = {ref: k for k, ref in enumerate(refs)}
+        out: list[Any] = [None] * len(refs)
+        waiting = list(refs)
+        try:
+            while waiting:
+                done, waiting = ray.wait(waiting, num_returns=1)
+                out[position[done[0]]] = ray.get(done[0])
+                if log is not None:
+                    log(f'ray: {len(refs) - len(waiting)}/{len(refs)} {label}s done')
+        except ray.exceptions.RayError as exc:
+            for ref in waiting:
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref)
+            raise FmapVprError(f'a Ray {label} failed (a lost worker is retried {RETRIES} '
+                               f'times): {exc}') from None
+        return out
+    finally:
+        if started:
+            ray.shutdown()
 
 
 class _Worker:
@@ -72,15 +171,7 @@ class RayDescriber:
                  log: Callable[[str], object] | None = None) -> None:
         """Connect to (or start) the cluster and start the workers."""
         ray = _ray()
-        self._local = address == 'local'
-        self._started = False
-        if not ray.is_initialized():
-            if self._local:
-                ray.init(num_cpus=workers or os.cpu_count() or 1, include_dashboard=False,
-                         logging_level='warning', log_to_driver=False)
-            else:
-                ray.init(address=address, logging_level='warning', log_to_driver=False)
-            self._started = True
+        self._started = connect(address, workers)
         self._extractor = factory()
         free = ray.available_resources().get('CPU', 0.0)
         count = workers or max(1, int(free // cpus_per_worker))

@@ -9,7 +9,7 @@ scored with both metric families, baseline and filtered.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -32,7 +32,12 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
 )
 from fmap_vpr.pooling import flatten_descriptors
-from fmap_vpr.sequence import SequenceParams, SequenceRun, match_sequence
+from fmap_vpr.sequence import (
+    SequenceParams,
+    SequenceRun,
+    match_sequence,
+    match_sequence_descriptors,
+)
 from fmap_vpr.triplets import TrueReferences
 
 #: Figures of a run that go into the report.
@@ -105,8 +110,9 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     (the window stays within one, as in the node).
 
     ``index`` is the matcher's search (:class:`~fmap_vpr.matching.Matcher`): with an
-    approximate one the best references and qualities are the index's (single frames); the
-    standard metrics and the top-k still come from the exact similarity matrix.
+    approximate one the best references and qualities are the index's (single frames, or
+    the sparse sequence matching of :mod:`fmap_vpr.sequence_index`); the standard metrics
+    and the top-k still come from the exact similarity matrix (sequence scores).
     """
     values = np.shape(ref_pooled)[-1]  # V of the pooling (5: the paper's)
     matcher = Matcher(flatten_descriptors(ref_pooled, kept, values), window, segments=segments,
@@ -126,12 +132,20 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
         topk = topk_rows(sims, 10)
         similarity = sims.T
     else:
+        if matcher.index is not None:  # the node's sparse sequence matching
+            indexed = match_sequence_descriptors(matcher, queries, stamps, sequence)
+            match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
         _, sims = matcher.batch_similarities(queries)
         distances = 1.0 - sims.astype(np.float64)
         run = match_sequence(distances, stamps, window, sequence, matcher.obs_threshold)
-        match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
+        if matcher.index is None:
+            match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
         best, quality, topk = run.best, run.quality, run.topk(10)
         similarity = run.similarity_matrix()
+        if matcher.index is not None:
+            best, quality = indexed.best, indexed.quality
+            run = replace(run, best=best, quality=quality, warming_up=indexed.warming_up,
+                          resets=indexed.resets, frames_used=indexed.frames_used)
     gt_rows = np.asarray(gt_rows, dtype=bool)
     correct = gt_rows[np.arange(best.size), best]
     curve = pr_curve(quality, correct, gt_rows.any(axis=1))

@@ -219,6 +219,11 @@ class Matcher:
         """Return the approximate index (None for the exact scan)."""
         return self._index
 
+    @property
+    def rows(self) -> ArrayRows | FileRows:
+        """Return the stored unit references (in memory or read from their file)."""
+        return self._rows
+
     def restricted(self, rows: ArrayLike, segments: ArrayLike | None = None) -> Matcher:
         """Return a matcher over the references ``rows`` only (sorted indices), sharing dtype.
 
@@ -289,7 +294,7 @@ class Matcher:
         return normalise_distances(1.0 - self.similarities(query_descriptor),
                                    self.obs_threshold)
 
-    def _unit_query(self, query_descriptor: ArrayLike) -> np.ndarray:
+    def unit_query(self, query_descriptor: ArrayLike) -> np.ndarray:
         """Return the query as a unit float64 vector (checked)."""
         q = np.asarray(query_descriptor, dtype=np.float64).ravel()
         if q.shape[0] != self.dim:
@@ -298,7 +303,7 @@ class Matcher:
         return q / max(float(np.linalg.norm(q)), _EPS)
 
     def _prepare(self, query_descriptor: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-        q64 = self._unit_query(query_descriptor)
+        q64 = self.unit_query(query_descriptor)
         return q64, self._similarities(q64)
 
     def _exact(self, index: int, q64: np.ndarray) -> float:
@@ -364,7 +369,7 @@ class Matcher:
         ranking of its shortlist.
         """
         if self._index is not None:
-            q64 = self._unit_query(query_descriptor)
+            q64 = self.unit_query(query_descriptor)
             p = self._index.params
             ids = self._index.shortlists(q64[None], p.shortlist, p.far)[0]
             return self._shortlist_candidates(q64, ids, top_k, threshold, distinct)

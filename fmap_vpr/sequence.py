@@ -60,13 +60,16 @@ the references (fewer references than the span), the longest run of newest frame
 is used; ``frames_used`` says how many frames a result rests on.
 
 :func:`match_sequence` runs a whole query sequence offline through the same online code, so
-its results equal feeding :class:`SequenceMatcher` frame by frame.
+its results equal feeding :class:`SequenceMatcher` frame by frame;
+:func:`match_sequence_descriptors` does so from descriptors through a ``Matcher``, whose
+approximate index (large maps) gives the sparse matcher of :mod:`fmap_vpr.sequence_index`.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -419,7 +422,7 @@ class SequenceMatcher:
         self._contrast = (LocalContrast(self.num_references, self.params.contrast_window)
                           if self.params.contrast_window else None)
         length = self.params.length
-        self._buffer = np.zeros((length, self.num_references), dtype=BUFFER_DTYPE)
+        self._buffer = self._new_buffer()
         self._stamps = np.zeros(length)
         self._head = 0  # slot the next frame goes to
         self._count = 0  # frames buffered
@@ -429,10 +432,22 @@ class SequenceMatcher:
         self._patterns: dict[tuple[int, ...], np.ndarray] = {}
         self.resets = dict.fromkeys(RESET_REASONS, 0)
 
+    def _new_buffer(self) -> np.ndarray:
+        """Return the frame buffer (``length x N_refs``; subclasses keep other state)."""
+        return np.zeros((self.params.length, self.num_references), dtype=BUFFER_DTYPE)
+
     @classmethod
     def from_matcher(cls, matcher: Matcher, params: SequenceParams | None = None
                      ) -> SequenceMatcher:
-        """Wrap a prepared single-frame ``Matcher`` (same references, window, threshold)."""
+        """Wrap a prepared single-frame ``Matcher`` (same references, window, threshold).
+
+        A matcher with an approximate index gets the sparse sequence matcher of
+        :mod:`fmap_vpr.sequence_index` (the same API; it never scans every reference).
+        """
+        if matcher.index is not None and cls is SequenceMatcher:
+            from fmap_vpr.sequence_index import IndexedSequenceMatcher
+
+            return IndexedSequenceMatcher(matcher, params)
         return cls(len(matcher), matcher.window, params, matcher.obs_threshold, matcher)
 
     @property
@@ -630,17 +645,42 @@ def match_sequence(distances: ArrayLike, stamps: ArrayLike | None, window: int,
     d = np.asarray(distances, dtype=np.float64)
     if d.ndim != 2 or d.shape[0] < 1:
         raise FmapVprError(f'distances must be (M >= 1, N_refs), got {d.shape}')
-    m = d.shape[0]
+    online = SequenceMatcher(d.shape[1], window, params, obs_threshold)
+    return _run_sequence(lambda i, stamp: online.update(d[i], stamp, top_k=1), d.shape,
+                         stamps)
+
+
+def match_sequence_descriptors(matcher: Matcher, queries: ArrayLike,
+                               stamps: ArrayLike | None = None,
+                               params: SequenceParams | None = None) -> SequenceRun:
+    """Match a query sequence of descriptors (M, D) through ``matcher``, as a node would.
+
+    The online matcher of :meth:`SequenceMatcher.from_matcher`: with an approximate index
+    the sparse one of :mod:`fmap_vpr.sequence_index` (its ``scores`` are +inf where no end
+    was scored), else the exhaustive one (the same results as :func:`match_sequence` of
+    the distances).
+    """
+    q = np.asarray(queries)
+    if q.ndim != 2 or q.shape[0] < 1:
+        raise FmapVprError(f'queries must be (M >= 1, D), got {q.shape}')
+    online = SequenceMatcher.from_matcher(matcher, params)
+    return _run_sequence(lambda i, stamp: online.match(q[i], stamp, top_k=1),
+                         (q.shape[0], len(matcher)), stamps)
+
+
+def _run_sequence(step: Callable[[int, float], SequenceResult], shape: tuple[int, int],
+                  stamps: ArrayLike | None) -> SequenceRun:
+    """Run ``step(i, stamp)`` over the M frames of ``shape`` (M, N_refs); collect a run."""
+    m = shape[0]
     stamps = np.arange(m, dtype=np.float64) if stamps is None else np.asarray(stamps, float)
     if stamps.shape != (m,):
         raise FmapVprError(f'{stamps.shape[0]} stamps for {m} frames')
-    online = SequenceMatcher(d.shape[1], window, params, obs_threshold)
-    scores = np.empty(d.shape, dtype=BUFFER_DTYPE)
+    scores = np.empty(shape, dtype=BUFFER_DTYPE)
     best, used = np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64)
     quality, warming = np.empty(m), np.empty(m, dtype=bool)
     resets = np.full(m, '', dtype=object)
     for i in range(m):
-        res = online.update(d[i], stamps[i], top_k=1)
+        res = step(i, stamps[i])
         scores[i], best[i], quality[i] = res.scores, res.best, res.quality
         used[i], warming[i], resets[i] = res.frames_used, res.warming_up, res.reset or ''
     return SequenceRun(scores, best, quality, used, warming, resets)

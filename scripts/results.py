@@ -25,6 +25,8 @@ Descriptors are cached per backbone, dataset and layer under ``--cache`` (float3
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import json
 import os
 import platform
@@ -119,11 +121,14 @@ def folder_images(folder: str) -> list[Path]:
 
 
 def cached_descriptors(backbone: str, folder: str, layers: list[str], cache: Path,
-                       transform: str = '', log=print) -> dict[str, np.ndarray]:
+                       transform: str = '', log=print, ray: str | None = None,
+                       ray_workers: int | None = None) -> dict[str, np.ndarray]:
     """Pooled descriptors of every image of ``folder`` for ``layers``, cached per layer.
 
     ``transform='lanczos4'`` shrinks the images to the network input with OpenCV's
-    (aliasing) Lanczos first: the preprocessing before the antialiasing fix.
+    (aliasing) Lanczos first: the preprocessing before the antialiasing fix. With ``ray``
+    (``local`` or a cluster address) the batches are described on Ray workers
+    (:class:`fmap_vpr.cluster.RayDescriber`, one thread each): the same descriptors.
     """
     tag = f'{folder.replace("/", "_")}{"-" + transform if transform else ""}'
     root = cache / backbone / tag
@@ -136,26 +141,42 @@ def cached_descriptors(backbone: str, folder: str, layers: list[str], cache: Pat
             out[layer] = np.load(path)
         else:
             todo.append(layer)
-    if todo:
-        paths = folder_images(folder)
-        extractor = FeatureExtractor(backbone, batch_size=16)
-        h, w = extractor.input_size
-        for start in range(0, len(todo), LAYER_GROUP):
-            group = todo[start:start + LAYER_GROUP]
-            t0 = time.time()
-            parts: dict[str, list[np.ndarray]] = {layer: [] for layer in group}
+    if not todo:
+        return out
+    paths = folder_images(folder)
+    with contextlib.ExitStack() as stack:
+        if ray:
+            from fmap_vpr.cluster import RayDescriber
+
+            factory = functools.partial(FeatureExtractor, backbone, batch_size=16,
+                                        num_threads=1)
+            extractor = stack.enter_context(RayDescriber(factory, ray, ray_workers, log=log))
+        else:
+            extractor = FeatureExtractor(backbone, batch_size=16)
+        h, w = FeatureExtractor(backbone).input_size if transform else (0, 0)
+
+        def batches():
             for b in range(0, len(paths), 64):
                 images = [read_image(p) for p in paths[b:b + 64]]
                 if transform == 'lanczos4':
                     images = [cv2.resize(im, (w, h), interpolation=cv2.INTER_LANCZOS4)
                               for im in images]
-                for layer, pooled in extractor.describe_layers(images, group).items():
+                yield images
+
+        for start in range(0, len(todo), LAYER_GROUP):
+            group = todo[start:start + LAYER_GROUP]
+            t0 = time.time()
+            parts: dict[str, list[np.ndarray]] = {layer: [] for layer in group}
+            described = (extractor.map_batches(batches(), group) if ray else
+                         (extractor.describe_layers(images, group) for images in batches()))
+            for result in described:
+                for layer, pooled in result.items():
                     parts[layer].append(pooled)
             for layer in group:
                 out[layer] = np.concatenate(parts[layer])
                 np.save(root / f'{layer}.npy', out[layer])
             log(f'  described {len(paths)} images of {folder} at {len(group)} {backbone} '
-                f'layers in {time.time() - t0:.0f} s')
+                f'layers in {time.time() - t0:.0f} s{" on Ray" if ray else ""}')
     return out
 
 
@@ -191,9 +212,12 @@ def pairing_inputs(p: Pairing, num_queries: int, num_references: int
 
 
 def evaluate(name: str, backbone: str, layer: str, ref: np.ndarray, qry: np.ndarray,
-             meta: dict, rules=RULES) -> dict:
-    """Baseline and filtered figures (both families) of one layer on one pairing."""
-    p = PAIRINGS[name]
+             meta: dict, rules=RULES, pairing: Pairing | None = None) -> dict:
+    """Baseline and filtered figures (both families) of one layer on one pairing.
+
+    ``pairing``: instead of ``PAIRINGS[name]`` (a Ray worker gets it with the task).
+    """
+    p = PAIRINGS[name] if pairing is None else pairing
     gt, soft, tolerance, calib, test, found = pairing_inputs(p, len(qry), len(ref))
     db = ReferenceDatabase(ref, meta)
     row: dict = {'dataset': name, 'backbone': backbone, 'layer': layer,
@@ -240,24 +264,47 @@ def layer_score(row: dict) -> float:
     return float(np.mean(parts))
 
 
-def sweep(backbones, cache: Path, log=print) -> list[dict]:
-    """Every layer of every backbone on every pairing."""
+def sweep(backbones, cache: Path, log=print, ray: str | None = None,
+          ray_workers: int | None = None, pairings: dict[str, Pairing] | None = None,
+          layers: dict[str, list[str]] | None = None) -> list[dict]:
+    """Every layer of every backbone on every pairing.
+
+    With ``ray`` (``local`` or a cluster address) the images are described on Ray workers
+    and each (layer, pairing) evaluation is a Ray task (:func:`fmap_vpr.cluster.map_tasks`):
+    the same rows, in the same order. ``pairings`` and ``layers`` (per backbone) restrict
+    the sweep to a section.
+    """
+    pairings = PAIRINGS if pairings is None else pairings
     rows = []
-    for backbone in backbones:
-        layers = list(get_spec(backbone).layers)
-        meta = FeatureExtractor(backbone).metadata()
-        folders = sorted({f for p in PAIRINGS.values() for f in (p.reference, p.query)})
-        log(f'{backbone}: {len(layers)} layers x {len(folders)} image folders')
-        desc = {f: cached_descriptors(backbone, f, layers, cache, log=log) for f in folders}
-        for layer in layers:
-            m = {**meta, 'layer': layer, 'num_maps': int(desc[folders[0]][layer].shape[1])}
-            for name, p in PAIRINGS.items():
-                row = evaluate(name, backbone, layer, desc[p.reference][layer],
-                               desc[p.query][layer], m)
-                rows.append(row)
-            scores = [layer_score(r) for r in rows[-len(PAIRINGS):]]
-            log(f'  {layer:22s} score {np.mean(scores):.3f} ('
-                + ', '.join(f'{s:.2f}' for s in scores) + ')')
+    with contextlib.ExitStack() as stack:
+        if ray:
+            from fmap_vpr.cluster import map_tasks, session
+
+            stack.enter_context(session(ray, ray_workers))
+        for backbone in backbones:
+            names = list(get_spec(backbone).layers) if layers is None else layers[backbone]
+            meta = FeatureExtractor(backbone).metadata()
+            folders = sorted({f for p in pairings.values() for f in (p.reference, p.query)})
+            log(f'{backbone}: {len(names)} layers x {len(folders)} image folders')
+            desc = {f: cached_descriptors(backbone, f, names, cache, log=log, ray=ray,
+                                          ray_workers=ray_workers) for f in folders}
+            tasks = []
+            for layer in names:
+                m = {**meta, 'layer': layer,
+                     'num_maps': int(desc[folders[0]][layer].shape[1])}
+                tasks += [(name, backbone, layer, desc[p.reference][layer],
+                           desc[p.query][layer], m, RULES, p) for name, p in pairings.items()]
+            if ray:
+                done = map_tasks(evaluate, tasks, ray, ray_workers, log=log,
+                                 label='evaluation', ship_module=True)
+            else:
+                done = [evaluate(*task) for task in tasks]
+            for k, layer in enumerate(names):
+                part = done[k * len(pairings):(k + 1) * len(pairings)]
+                rows += part
+                scores = [layer_score(r) for r in part]
+                log(f'  {layer:22s} score {np.mean(scores):.3f} ('
+                    + ', '.join(f'{s:.2f}' for s in scores) + ')')
     return rows
 
 
@@ -861,8 +908,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--out', default='docs')
     parser.add_argument('--cache', default='out/cache')
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: all)')
-    parser.add_argument('--only', choices=('decisions',), default=None,
-                        help='run one section and rewrite its block of results.md')
+    parser.add_argument('--only', choices=('decisions', 'sweep'), default=None,
+                        help='run one section: decisions (rewrites its block of results.md) '
+                             'or sweep (the layer sweep alone: prints its wall time, writes '
+                             '--json)')
+    parser.add_argument('--ray', default=None, metavar='local|ADDRESS',
+                        help='run the layer sweep on Ray: a local cluster for the run, or '
+                             'join the cluster at ADDRESS (docs/cluster.md)')
+    parser.add_argument('--ray-workers', type=int, default=None, metavar='N',
+                        help='Ray workers (default: the cluster\'s CPUs)')
+    parser.add_argument('--pairings', nargs='+', default=None, metavar='TEXT',
+                        help='--only sweep: the pairings whose name contains TEXT')
+    parser.add_argument('--layers', type=int, default=None, metavar='K',
+                        help='--only sweep: the first K layers of each backbone')
+    parser.add_argument('--backbones', nargs='+', default=list(BACKBONES),
+                        choices=BACKBONES, help='--only sweep: these backbones')
+    parser.add_argument('--json', default=None, help='--only sweep: write the rows here')
     args = parser.parse_args(argv)
     if not SHARED.is_dir():
         print(f'{SHARED} not found', file=sys.stderr)
@@ -876,7 +937,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f'rewrote the decisions section of {args.out}/results.md in '
               f'{time.time() - t0:.0f} s')
         return 0
-    rows = sweep(BACKBONES, cache)
+    if args.only == 'sweep':
+        pairings = {k: p for k, p in PAIRINGS.items()
+                    if args.pairings is None or any(t in k for t in args.pairings)}
+        layers = (None if args.layers is None else
+                  {b: list(get_spec(b).layers)[:args.layers] for b in args.backbones})
+        rows = sweep(args.backbones, cache, ray=args.ray, ray_workers=args.ray_workers,
+                     pairings=pairings, layers=layers)
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1), encoding='utf-8')
+        print(f'sweep: {len(rows)} rows ({len(pairings)} pairings) in '
+              f'{time.time() - t0:.1f} s{" on Ray " + args.ray if args.ray else ""}')
+        return 0
+    rows = sweep(BACKBONES, cache, ray=args.ray, ray_workers=args.ray_workers)
     ranked = ranking(rows)
     default = choose_default(ranked)
     print(f'default by the protocol: {default["backbone"]} {default["layer"]} '

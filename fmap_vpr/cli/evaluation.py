@@ -91,8 +91,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--test', default='50:', help='query slice A:B[:S]')
     p.add_argument('--window', type=int, default=10, help='quality window Rwindow')
     p.add_argument('--index', default='exact', choices=KINDS,
-                   help='single-frame search: exact (default), ivf (approximate index, '
-                        'shortlist re-ranked exactly) or auto (docs/large_maps.md)')
+                   help='search: exact (default), ivf (approximate index, shortlist '
+                        're-ranked exactly; sequences scored where the shortlists point) '
+                        'or auto (docs/large_maps.md)')
     add_sequence_args(p)
     add_acceptance_args(p)
     p.add_argument('--json', default=None, help='write the report as JSON')

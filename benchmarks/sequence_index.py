@@ -1,0 +1,156 @@
+"""Sequence matching with an approximate index vs the exhaustive sequence matcher.
+
+Two parts (``python -m benchmarks.sequence_index --help``):
+
+- ``agreement``: real query sequences (Nordland tiny winter 1500:2500 against all summer
+  references, Gardens Point night_right against day_right), the default network and layer,
+  all maps, the default sequence settings. Per frame: the same best sequence end as the
+  exhaustive matcher, the quality's relative difference, and the same accepted decision at
+  thresholds that accept a quarter and a half of the exhaustive run's full-sequence frames.
+- ``cost``: per-frame wall time of ``SequenceMatcher.match`` (exhaustive, the float16 exact
+  matcher) and of the indexed one at 100k references made as ``benchmarks/scale.py`` makes
+  them (real summer descriptors plus blends), 200 consecutive real winter queries, with the
+  agreement of the two on that map.
+
+Descriptors are described once and cached under ``--cache`` (Nordland as
+``benchmarks/scale.py``, Gardens Point as ``scripts/results.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.scale import nordland, write_references
+from benchmarks.timing import summary
+from fmap_vpr.backbones import DEFAULT_BACKBONE, get_spec
+from fmap_vpr.index import FileRows, set_threads
+from fmap_vpr.matching import Matcher
+from fmap_vpr.pooling import flatten_descriptors
+from fmap_vpr.sequence import SequenceMatcher, SequenceParams
+from scripts.results import cached_descriptors
+
+WINDOW = 10
+
+
+def _log(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.ndarray,
+            stamps: np.ndarray | None = None) -> dict:
+    """Feed both matchers the same frames; return per-frame bests, qualities and times."""
+    m = len(queries)
+    stamps = np.arange(m, dtype=float) if stamps is None else stamps
+    out = {k: np.empty(m) for k in ('best_a', 'best_b', 'q_a', 'q_b', 'ms_a', 'ms_b')}
+    warm = np.empty(m, dtype=bool)
+    for i, q in enumerate(queries):
+        t0 = time.perf_counter()
+        a = exhaustive.match(q, stamps[i], top_k=1)
+        t1 = time.perf_counter()
+        b = indexed.match(q, stamps[i], top_k=1)
+        t2 = time.perf_counter()
+        out['best_a'][i], out['q_a'][i], out['ms_a'][i] = a.best, a.quality, (t1 - t0) * 1e3
+        out['best_b'][i], out['q_b'][i], out['ms_b'][i] = b.best, b.quality, (t2 - t1) * 1e3
+        warm[i] = a.warming_up
+    full = ~warm
+    same = out['best_a'] == out['best_b']
+    rel = np.abs(out['q_b'] - out['q_a']) / np.maximum(out['q_a'], 1e-12)
+    report = {'frames': int(m), 'full_sequence_frames': int(full.sum()),
+              'same_best': float(same[full].mean()),
+              'quality_rel_diff_median': float(np.median(rel[full & same])),
+              'quality_rel_diff_p95': float(np.percentile(rel[full & same], 95)),
+              'exhaustive_ms': summary(out['ms_a'][full]),
+              'indexed_ms': summary(out['ms_b'][full])}
+    for share in (0.25, 0.5):
+        t = float(np.quantile(out['q_a'][full], share))
+        acc_a, acc_b = out['q_a'][full] <= t, out['q_b'][full] <= t
+        report[f'accept_{share:g}'] = {
+            'threshold': t, 'same_decision': float((acc_a == acc_b).mean()),
+            'accepted_exhaustive': int(acc_a.sum()), 'accepted_indexed': int(acc_b.sum()),
+            'accepted_both_same_best': int((acc_a & acc_b & same[full]).sum())}
+    return report
+
+
+def agreement(cache: Path, log=_log) -> dict:
+    """Real sections: exhaustive vs indexed sequence matching (default index settings)."""
+    summer, winter = nordland(cache / 'descriptors')
+    layer = get_spec(DEFAULT_BACKBONE).default_layer
+
+    def gardens_point(folder: str) -> np.ndarray:
+        pooled = cached_descriptors(DEFAULT_BACKBONE, f'gardens_point/{folder}', [layer],
+                                    cache / 'results', log=log)[layer]
+        return flatten_descriptors(pooled, None)
+
+    sections = {'nordland_tiny summer->winter 1500:2500': (summer, winter[1500:2500]),
+                'gardens_point day_right->night_right': (
+                    gardens_point('day_right'), gardens_point('night_right'))}
+    out = {}
+    set_threads(1)
+    for name, (refs, queries) in sections.items():
+        params = SequenceParams()
+        exhaustive = SequenceMatcher.from_matcher(Matcher(refs, WINDOW, index='exact'), params)
+        matcher = Matcher(refs, WINDOW, index='ivf')
+        indexed = SequenceMatcher.from_matcher(matcher, params)
+        out[name] = {'references': int(len(refs)), 'index': matcher.index.meta()['params'],
+                     **compare(exhaustive, indexed, queries)}
+        log(f'{name}: {json.dumps(out[name]["accept_0.25"])} same best '
+            f'{out[name]["same_best"]:.3f}')
+    return out
+
+
+def cost(workdir: Path, n: int = 100_000, frames: int = 200, log=_log) -> dict:
+    """Per-frame cost and agreement at ``n`` references (made as benchmarks/scale.py)."""
+    import torch
+
+    summer, winter = nordland(workdir / 'descriptors')
+    path = write_references(summer, n, workdir / 'sequence_references.npy')
+    try:
+        refs = np.load(path, mmap_mode='r')
+        torch.set_num_threads(1)
+        set_threads(1)
+        exact = Matcher(np.asarray(refs), WINDOW, store='float16', index='exact')
+        t0 = time.perf_counter()
+        matcher = Matcher(FileRows(path), WINDOW, index='ivf')
+        build_s = time.perf_counter() - t0
+        params = SequenceParams()
+        report = compare(SequenceMatcher.from_matcher(exact, params),
+                         SequenceMatcher.from_matcher(matcher, params),
+                         winter[1500:1500 + frames])
+        report.update(references=n, index_build_s=build_s)
+        log(f'N={n}: exhaustive {report["exhaustive_ms"]["median_ms"]:.1f} ms, indexed '
+            f'{report["indexed_ms"]["median_ms"]:.2f} ms per frame, same best '
+            f'{report["same_best"]:.3f}')
+        return report
+    finally:
+        path.unlink(missing_ok=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the parts asked for; print JSON."""
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--only', choices=('agreement', 'cost'), default=None)
+    parser.add_argument('--cache', default=str(Path(tempfile.gettempdir()) / 'fmap_vpr_seqidx'))
+    parser.add_argument('--references', type=int, default=100_000)
+    args = parser.parse_args(argv)
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    result = {}
+    if args.only in (None, 'agreement'):
+        result['agreement'] = agreement(cache)
+    if args.only in (None, 'cost'):
+        result['cost'] = cost(cache, args.references)
+    json.dump(result, sys.stdout, indent=1)
+    print()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

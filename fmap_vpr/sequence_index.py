@@ -1,0 +1,343 @@
+"""Sequence matching over an approximate index: lines scored only where a shortlist points.
+
+:class:`~fmap_vpr.sequence.SequenceMatcher` contrast-normalises every frame's distances to
+all N references and scores a line ending at each of them: an exact scan per frame, which a
+large map cannot afford. :class:`IndexedSequenceMatcher` does the same arithmetic on a sparse
+difference matrix:
+
+1. each frame's unit query is kept (``length x D`` values, not ``length x N``) with its
+   **anchors**: the index's shortlist of that frame (the ``shortlist`` most and ``far`` least
+   similar references, :meth:`fmap_vpr.index.ApproximateIndex.shortlists`);
+2. the **ends** scored are the references whose line passes through an anchor of some
+   buffered frame: ``a + round(v f_k)`` for anchor ``a`` of the frame ``f_k`` frames back and
+   each velocity pattern (the lines the exhaustive matcher would score there);
+3. for each buffered frame only the rows those lines read, and their contrast windows
+   (``+- contrast_window // 2``), get an exact similarity (one matrix product of the missing
+   rows with the buffered queries; rows already computed for a frame are kept while its
+   lines still need them), and the local contrast normalisation is computed there, as
+   :class:`~fmap_vpr.sequence.LocalContrast` does on the whole vector;
+4. the candidates and their quality (min-max normalised scores, the best outside the
+   window) are those of :func:`~fmap_vpr.sequence.sequence_candidates` over the ends.
+
+Where the ends cover every reference (an index whose shortlist holds them all) the result is
+the exhaustive matcher's. Otherwise the best end and the best outside its window are the
+method's whenever their lines pass an anchor (the shortlists of recent frames); the worst
+line, which only sets the scale of the normalisation, is the worst among the ends (the far
+anchors' lines), which can shift the quality a little: docs/large_maps.md has the measured
+agreement. The per-frame mean of the contrast-normalised vector (over all N references)
+is not known from a shortlist; it is a constant per frame that changes neither the ranking
+nor the quality of a frame, so it is left out (the scores differ from the exhaustive ones by
+a per-frame constant). Without contrast normalisation the mean distance is exact (the
+query's product with the mean reference).
+
+A prior gate (``rows``) of at most :data:`GATE_EXACT` references scores every allowed end,
+so the gated result is the exhaustive gated one; a wider gate keeps the ends among ``rows``.
+"""
+
+from __future__ import annotations
+
+import math
+from statistics import NormalDist
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from fmap_vpr.errors import FmapVprError
+from fmap_vpr.matching import FLOOR, Matcher, PlaceMatch, greedy_distinct, normalise_distances
+from fmap_vpr.sequence import (
+    BUFFER_DTYPE,
+    RESET_POOR_QUALITY,
+    SequenceMatcher,
+    SequenceParams,
+    SequenceResult,
+    frame_offsets,
+)
+
+#: A prior gate of at most this many references: every allowed end is scored (exact).
+GATE_EXACT = 4096
+#: Sample blocks of consecutive ends, moved one reference per frame (so that their older
+#: frames' rows stay computed), whose line sums estimate the worst line of the map.
+SAMPLE_BLOCKS, SAMPLE_SPAN = 24, 16
+#: Rounding error of a float32 similarity: a window whose distances spread less is flat
+#: (identical references, e.g. a vehicle standing still, differ only by it).
+_NOISE = 1e-6
+_EMPTY_ROWS = np.empty(0, dtype=np.int64)
+_EMPTY_VALUES = np.empty(0, dtype=np.float64)
+
+
+def sparse_candidates(ends: np.ndarray, scores: np.ndarray, similarities: np.ndarray,
+                      window: int, obs_threshold: float, top_k: int = 5,
+                      threshold: float | None = None, distinct: int | None = None,
+                      bulk: tuple[float, float] | None = None) -> list[PlaceMatch]:
+    """:func:`~fmap_vpr.sequence.sequence_candidates` over the scored ``ends`` only.
+
+    ``ends`` (sorted reference indices), their ``scores`` (+inf: no line fits) and the
+    current frame's ``similarities`` at them. Ends not scored count as invalid (the floor),
+    unless ``bulk`` gives the expected (best, worst) scores of the ends not scored: the
+    worst then tops the min-max normalisation when above the scored ones, and the best
+    competes as the best outside a candidate's window when better than the scored ones.
+    """
+    finite = np.isfinite(scores)
+    if not finite.any():
+        return []
+    e, s, sim = ends[finite], scores[finite], similarities[finite]
+    lo, hi = float(s.min()), float(s.max())
+    o_bulk = FLOOR
+    if bulk is not None:
+        hi = max(hi, bulk[1])
+        if hi > lo:  # the unscored ends' best, normalised as the others
+            o_bulk = (hi - max(bulk[0], lo)) / (hi - lo) - FLOOR
+            o_bulk = o_bulk if o_bulk >= obs_threshold else FLOOR
+    o = normalise_distances(np.append(s, hi), obs_threshold)[:-1]
+    order = np.lexsort((e, s))  # best first, the lower index on ties
+    if distinct is not None:
+        order = order[greedy_distinct(e[order], top_k, distinct)]
+    out = []
+    for pos in order[:max(1, int(top_k))]:
+        j = int(e[pos])
+        outside = o[np.abs(e - j) > window]
+        o_out = max(float(outside.max(initial=FLOOR)), o_bulk)
+        quality = float(np.log(o[pos]) / np.log(o_out))
+        out.append(PlaceMatch(j, float(sim[pos]), quality,
+                              threshold is not None and quality <= threshold))
+    return out
+
+
+class IndexedSequenceMatcher(SequenceMatcher):
+    """Online sequence matching that reads only the references a shortlist points to.
+
+    The same API as :class:`~fmap_vpr.sequence.SequenceMatcher` for descriptors
+    (:meth:`match`); built by :meth:`SequenceMatcher.from_matcher` for a matcher with an
+    approximate index. Memory: ``length`` queries and their anchors, and the exact distances
+    the current lines need (a few thousand per frame), never ``length x N``.
+    """
+
+    def __init__(self, matcher: Matcher, params: SequenceParams | None = None,
+                 anchors: int | None = None) -> None:
+        """Wrap ``matcher`` (which must have an approximate index).
+
+        ``anchors``: shortlist length per frame (default: the index's ``shortlist``).
+        """
+        if matcher.index is None:
+            raise FmapVprError('IndexedSequenceMatcher needs a matcher with an approximate '
+                               'index (use SequenceMatcher for the exact scan)')
+        super().__init__(len(matcher), matcher.window, params, matcher.obs_threshold, matcher)
+        length = self.params.length
+        self._index = matcher.index
+        self.anchors = int(anchors or matcher.index.params.shortlist)
+        if self.anchors < 1:
+            raise FmapVprError(f'anchors must be >= 1, got {anchors}')
+        self._queries = np.zeros((length, matcher.dim), dtype=np.float32)
+        self._anchors: list[np.ndarray] = [_EMPTY_ROWS] * length
+        # Per slot: sorted rows with an exact distance to that frame's query, and the values.
+        self._known: list[tuple[np.ndarray, np.ndarray]] = [(_EMPTY_ROWS, _EMPTY_VALUES)] * length
+        self._centres = np.zeros(length)
+        self._mean_row: np.ndarray | None = None
+        self._rng = np.random.default_rng(0)
+        self._samples = self._draw_samples(SAMPLE_BLOCKS)
+        #: Ends scored and exact similarities computed in the last frame (diagnostics).
+        self.last_ends = 0
+        self.last_computed = 0
+
+    def _new_buffer(self) -> np.ndarray:
+        """No ``length x N`` buffer: the sparse state is kept per slot."""
+        return np.zeros((0, 0), dtype=BUFFER_DTYPE)
+
+    @property
+    def buffer_nbytes(self) -> int:
+        """Return the bytes of the buffered queries, anchors and exact distances."""
+        known = sum(r.nbytes + d.nbytes for r, d in self._known)
+        return int(self._queries.nbytes + known + sum(a.nbytes for a in self._anchors))
+
+    def update(self, distances: ArrayLike, stamp: float, top_k: int = 5,
+               threshold: float | None = None, distinct: int | None = None,
+               rows: ArrayLike | None = None) -> SequenceResult:
+        """Refuse full distance vectors: this matcher takes descriptors (:meth:`match`)."""
+        raise FmapVprError('an indexed sequence matcher matches descriptors (match()); use '
+                           'SequenceMatcher for full distance vectors')
+
+    def match(self, query_descriptor: ArrayLike, stamp: float, top_k: int = 5,
+              threshold: float | None = None, distinct: int | None = None,
+              rows: ArrayLike | None = None) -> SequenceResult:
+        """Add one flattened query descriptor taken at ``stamp``; return its candidates.
+
+        As :meth:`SequenceMatcher.update` (``rows``: the ends a prior allows), with the
+        lines scored where the index's shortlists point (see the module docstring).
+        ``scores`` holds the scored ends' sums (+inf elsewhere).
+        """
+        q64 = self._matcher.unit_query(query_descriptor)
+        stamp = float(stamp)
+        if not math.isfinite(stamp):
+            raise FmapVprError(f'the stamp must be finite, got {stamp}')
+        reason = self._admit(stamp)
+        self._push_query(q64, stamp)
+        slots = self._rows(self._count)
+        offsets = frame_offsets(self._stamps[slots], self.frame_period)
+        n = self.num_references
+        for used in range(self._count, 0, -1):
+            patterns = self._velocity_patterns(offsets[-used:])
+            if patterns[:, 0].min() < n:
+                break
+        slots, span = slots[-used:], int(offsets[-used])
+        self._move_samples()
+        first = int(patterns[:, 0].min())  # every end from here on has a line
+        sampled = (self._samples[:, None] + np.arange(SAMPLE_SPAN)).ravel()
+        sampled = np.unique(sampled[(sampled >= first) & (sampled < n)])
+        ends = np.union1d(self._ends(slots, patterns), sampled)
+        pool = None  # the ends a candidate may take: all, or a prior's
+        if rows is not None:
+            allowed = np.unique(np.asarray(rows, dtype=np.int64))
+            pool = allowed[(allowed >= first) & (allowed < n)]
+            if pool.size <= GATE_EXACT:
+                ends = np.union1d(ends, pool)
+        line = self._line_scores(slots, patterns, ends)
+        known_rows, known_d = self._known[slots[-1]]
+        sims = 1.0 - known_d[np.searchsorted(known_rows, ends)]
+        pick = np.ones(ends.size, dtype=bool)
+        possible = n - first
+        if pool is not None and pool.size:
+            gated = np.isin(ends, pool)
+            if np.isfinite(line[gated]).any():
+                pick, possible = gated, pool.size
+        bulk = self._bulk(line[pick], np.isin(ends[pick], sampled), possible)
+        candidates = sparse_candidates(ends[pick], line[pick], sims[pick], self.window,
+                                       self.obs_threshold, top_k, threshold, distinct, bulk)
+        scores = np.full(n, np.inf, dtype=BUFFER_DTYPE)
+        scores[ends] = line
+        self.last_ends = int(ends.size)
+        warming_up = self._count < self.params.length
+        if not warming_up and self._poor_quality(candidates[0].quality):
+            self._clear(RESET_POOR_QUALITY, keep_newest=True)
+            reason = RESET_POOR_QUALITY
+        return SequenceResult(candidates, scores, used, span, warming_up, reason)
+
+    # -------------------------------------------------------------------- internals
+    def _draw_samples(self, count: int) -> np.ndarray:
+        """Return ``count`` random first ends of sample blocks."""
+        return self._rng.integers(0, max(1, self.num_references - SAMPLE_SPAN + 1), count)
+
+    def _move_samples(self) -> None:
+        """Move the sample blocks on by one reference; redraw those that left the map."""
+        self._samples += 1
+        out = self._samples + SAMPLE_SPAN > self.num_references
+        if out.any():
+            self._samples[out] = self._draw_samples(int(out.sum()))
+
+    @staticmethod
+    def _bulk(scores: np.ndarray, sampled: np.ndarray, possible: int
+              ) -> tuple[float, float] | None:
+        """Return the expected best and worst line scores of the ends not scored.
+
+        None when every one of the ``possible`` ends was scored. Line sums are sums of
+        ``length`` contrast-normalised values, close to normal: the sample blocks' mean
+        and spread give the expected extremes of the ``u`` ends not scored (the normal
+        quantile ``1 - 1 / (u + 1)`` either side).
+        """
+        finite = np.isfinite(scores)
+        unscored = possible - int(finite.sum())
+        values = scores[finite & sampled]
+        if unscored < 1 or values.size < 2:
+            return None
+        mean, spread = float(values.mean()), float(values.std(ddof=1))
+        reach = spread * NormalDist().inv_cdf(1 - 1 / (unscored + 1))
+        return mean - reach, mean + reach
+
+    def _push_query(self, q64: np.ndarray, stamp: float) -> None:
+        """Keep the unit query and its anchors in the next slot."""
+        slot = self._head
+        self._queries[slot] = q64
+        ids = self._index.search(q64[None], self.anchors)[0]
+        self._anchors[slot] = np.unique(ids[ids >= 0])
+        self._known[slot] = (_EMPTY_ROWS, _EMPTY_VALUES)
+        if not self.params.contrast_window:  # the mean distance over all N: 1 - q . mean row
+            self._centres[slot] = 1.0 - float(q64 @ self._mean_reference())
+        self._stamps[slot] = stamp
+        self._head = (self._head + 1) % self.params.length
+        self._count = min(self._count + 1, self.params.length)
+
+    def _mean_reference(self) -> np.ndarray:
+        """Return the mean unit reference (one pass over the rows, on first use)."""
+        if self._mean_row is None:
+            total = np.zeros(self._matcher.dim)
+            for _, block in self._matcher.rows.blocks():
+                total += block.astype(np.float64).sum(axis=0)
+            self._mean_row = total / self.num_references
+        return self._mean_row
+
+    def _ends(self, slots: np.ndarray, patterns: np.ndarray) -> np.ndarray:
+        """Return the sorted ends whose line passes an anchor of a buffered frame."""
+        parts = [(self._anchors[slot][:, None] + patterns[:, i][None, :]).ravel()
+                 for i, slot in enumerate(slots)]
+        ends = np.unique(np.concatenate(parts))
+        return ends[(ends >= patterns[:, 0].min()) & (ends < self.num_references)]
+
+    def _line_scores(self, slots: np.ndarray, patterns: np.ndarray,
+                     ends: np.ndarray) -> np.ndarray:
+        """Return the best line sum / length per end (+inf where no line fits)."""
+        n = self.num_references
+        half = self.params.contrast_window // 2
+        reads, needs = [], []
+        for i in range(len(slots)):
+            read = np.unique((ends[:, None] - patterns[:, i][None, :]).ravel())
+            read = read[(read >= 0) & (read < n)]
+            reads.append(read)
+            if self.params.contrast_window:
+                need = np.unique((read[:, None] + np.arange(-half, half + 1)).ravel())
+                need = need[(need >= 0) & (need < n)]
+            else:
+                need = read
+            needs.append(need)
+        self._fill(slots, needs)
+        z = [self._contrast_at(slot, read) for slot, read in zip(slots, reads, strict=True)]
+        best = np.full(ends.size, np.inf)
+        for pattern in patterns:
+            fit = ends >= pattern[0]
+            if not fit.any():
+                continue
+            e = ends[fit]
+            acc = np.zeros(e.size)
+            for i, off in enumerate(pattern):
+                acc += z[i][np.searchsorted(reads[i], e - off)]
+            best[fit] = np.minimum(best[fit], acc)
+        return best / self.params.length
+
+    def _fill(self, slots: np.ndarray, needs: list[np.ndarray]) -> None:
+        """Compute the exact distances each slot's lines need; drop those no longer needed."""
+        missing = []
+        for slot, need in zip(slots, needs, strict=True):
+            known = self._known[slot][0]
+            pos = np.minimum(np.searchsorted(known, need), max(known.size - 1, 0))
+            have = (known[pos] == need) if known.size else np.zeros(need.size, dtype=bool)
+            missing.append(need[~have])
+        todo = np.unique(np.concatenate(missing)) if missing else _EMPTY_ROWS
+        self.last_computed = int(sum(m.size for m in missing))
+        block = (np.asarray(self._matcher.rows.take(todo), dtype=np.float32) if todo.size
+                 else None)
+        for slot, need, new in zip(slots, needs, missing, strict=True):
+            known, values = self._known[slot]
+            keep = np.isin(known, need, assume_unique=True)
+            fresh = _EMPTY_VALUES
+            if new.size:  # the newest frame needs most of the rows: no copy for it
+                part = block if new.size == todo.size else block[np.searchsorted(todo, new)]
+                fresh = 1.0 - (part @ self._queries[slot]).astype(np.float64)
+            merged = np.concatenate([known[keep], new])
+            order = np.argsort(merged, kind='stable')
+            self._known[slot] = (merged[order], np.concatenate([values[keep], fresh])[order])
+
+    def _contrast_at(self, slot: int, read: np.ndarray) -> np.ndarray:
+        """Return the slot's contrast-normalised (or centred) distances at rows ``read``."""
+        known, values = self._known[slot]
+        d = values[np.searchsorted(known, read)]
+        if not self.params.contrast_window:
+            return d - self._centres[slot]
+        half, n = self.params.contrast_window // 2, self.num_references
+        rows = read[:, None] + np.arange(-half, half + 1)
+        inside = (rows >= 0) & (rows < n)
+        window = np.where(inside, values[np.searchsorted(known, np.clip(rows, 0, n - 1))], 0.0)
+        count = inside.sum(axis=1)
+        mean = window.sum(axis=1) / count
+        dev = np.where(inside, window - mean[:, None], 0.0)
+        ss = np.einsum('ij,ij->i', dev, dev)  # (count - 1) x variance
+        flat = (count <= 1) | (ss <= count * _NOISE ** 2)
+        std = np.sqrt(np.where(flat, 1.0, ss / np.maximum(count - 1, 1)))
+        return np.where(flat, 0.0, (d - mean) / std)

@@ -1,0 +1,137 @@
+"""Sequence matching over an approximate index against the exhaustive sequence matcher.
+
+Real Nordland frames (the test network): 400 summer places, then blends of them as the
+scale benchmark makes them (4000 references), and 120 consecutive winter frames driving the
+same stretch. The exhaustive :class:`SequenceMatcher` (every reference scored) is the
+independent reference; per-frame costs at 100k references come from
+``benchmarks/sequence_index.py``, not from tests.
+"""
+
+import numpy as np
+import pytest
+
+from benchmarks.scale import write_references
+from fmap_vpr.errors import FmapVprError
+from fmap_vpr.images import list_images
+from fmap_vpr.index import IndexParams
+from fmap_vpr.matching import Matcher
+from fmap_vpr.pooling import flatten_descriptors
+from fmap_vpr.sequence import (
+    SequenceMatcher,
+    SequenceParams,
+    match_sequence,
+    match_sequence_descriptors,
+)
+from fmap_vpr.sequence_index import GATE_EXACT, IndexedSequenceMatcher
+
+REAL = 400
+REFERENCES = 4000
+WINDOW = 10
+FIRST, FRAMES = 100, 120  # winter frames 100..219 drive summer places 100..219
+
+
+@pytest.fixture(scope='module')
+def nordland(shared_datasets, extractor, tmp_path_factory):
+    """(references (4000, D): 400 real summer first, winter queries (120, D) in order)."""
+    root = shared_datasets / 'nordland_tiny'
+    if not root.is_dir():
+        pytest.skip(f'no {root}')
+    from fmap_vpr.describe import describe_paths
+
+    summer = list_images(root / 'summer')[:REAL]
+    winter = list_images(root / 'winter')[FIRST:FIRST + FRAMES]
+    ref = flatten_descriptors(describe_paths(extractor, summer, progress=False))
+    qry = flatten_descriptors(describe_paths(extractor, winter, progress=False))
+    path = write_references(ref, REFERENCES, tmp_path_factory.mktemp('seq_index') / 'r.npy')
+    return np.load(path), qry
+
+
+def feed(exhaustive, indexed, queries, rows=None, distinct=None, threshold=0.02):
+    """Both matchers' results, frame by frame."""
+    out = []
+    for i, q in enumerate(queries):
+        out.append((exhaustive.match(q, float(i), 5, threshold, distinct, rows),
+                    indexed.match(q, float(i), 5, threshold, distinct, rows)))
+    return out
+
+
+@pytest.mark.parametrize('contrast', [10, 0])
+def test_equal_to_the_exhaustive_matcher_when_the_shortlist_covers_every_reference(
+        nordland, contrast):
+    refs, queries = nordland[0][:REAL], nordland[1][:40]
+    params = SequenceParams(length=10, contrast_window=contrast)
+    everything = IndexParams(shortlist=REAL, far=1)
+    indexed = SequenceMatcher.from_matcher(
+        Matcher(refs, WINDOW, index='ivf', index_params=everything), params)
+    assert isinstance(indexed, IndexedSequenceMatcher)
+    exhaustive = SequenceMatcher.from_matcher(Matcher(refs, WINDOW, index='exact'), params)
+    for a, b in feed(exhaustive, indexed, queries, distinct=WINDOW):
+        assert [c.reference_index for c in b.candidates] == \
+            [c.reference_index for c in a.candidates]
+        for ca, cb in zip(a.candidates, b.candidates, strict=True):
+            assert cb.quality == pytest.approx(ca.quality, rel=1e-4)
+            assert cb.similarity == pytest.approx(ca.similarity, abs=1e-6)
+            assert cb.accepted == ca.accepted
+        assert (b.frames_used, b.span_frames, b.warming_up) == \
+            (a.frames_used, a.span_frames, a.warming_up)
+        # The scores differ by the per-frame centring only: a constant per frame.
+        fin = np.isfinite(a.scores)
+        assert np.array_equal(fin, np.isfinite(b.scores))
+        shift = (b.scores[fin] - a.scores[fin]).astype(np.float64)
+        assert np.ptp(shift) < 1e-4
+
+
+def test_high_agreement_with_the_exhaustive_matcher_on_a_real_section(nordland):
+    refs, queries = nordland[0][:REAL], nordland[1]  # the real places only
+    params = SequenceParams()
+    matcher = Matcher(refs, WINDOW, index='ivf')  # the default settings: 64 of 400
+    indexed = SequenceMatcher.from_matcher(matcher, params)
+    exhaustive = SequenceMatcher.from_matcher(Matcher(refs, WINDOW, index='exact'), params)
+    pairs = [(a, b) for a, b in feed(exhaustive, indexed, queries) if not a.warming_up]
+    same = np.array([a.best == b.best for a, b in pairs])
+    assert same.mean() >= 0.95
+    qa = np.array([a.quality for a, _ in pairs])
+    qb = np.array([b.quality for _, b in pairs])
+    threshold = float(np.median(qa))  # accepts half of the exhaustive run's frames
+    assert ((qa <= threshold) == (qb <= threshold)).mean() >= 0.9
+    # Where both accept, they accept the same place.
+    both = (qa <= threshold) & (qb <= threshold)
+    assert all(a.best == b.best for (a, b), ok in zip(pairs, both, strict=True) if ok)
+
+
+def test_a_prior_gate_gives_the_exhaustive_gated_result(nordland):
+    refs, queries = nordland
+    params = SequenceParams()
+    indexed = SequenceMatcher.from_matcher(Matcher(refs, WINDOW, index='ivf'), params)
+    exhaustive = SequenceMatcher.from_matcher(Matcher(refs, WINDOW, index='exact'), params)
+    gate = np.arange(150, 260)  # the prior around the true stretch (and beyond its end)
+    assert gate.size <= GATE_EXACT
+    for a, b in feed(exhaustive, indexed, queries, rows=gate):
+        assert b.best == a.best
+        assert gate[0] <= b.best <= gate[-1] or not np.isfinite(a.scores[gate]).any()
+        assert b.quality == pytest.approx(a.quality, rel=1e-3)  # float32 sums there
+
+
+def test_offline_run_through_the_index_is_the_online_one(nordland):
+    refs, queries = nordland[0], nordland[1][:30]
+    matcher = Matcher(refs, WINDOW, index='ivf')
+    run = match_sequence_descriptors(matcher, queries)
+    online = SequenceMatcher.from_matcher(matcher)
+    for i, q in enumerate(queries):
+        res = online.match(q, float(i))
+        assert (res.best, res.quality) == (run.best[i], run.quality[i])
+    # Without an index it is match_sequence of the exact distances.
+    exact = Matcher(refs, WINDOW, index='exact')
+    plain = match_sequence(1.0 - exact.batch_similarities(queries)[1].astype(np.float64),
+                           None, WINDOW)
+    through = match_sequence_descriptors(exact, queries)
+    assert np.array_equal(plain.best, through.best)
+    assert np.allclose(plain.quality, through.quality, rtol=1e-2)  # batch vs one-query products
+
+
+def test_full_distance_vectors_are_refused(nordland):
+    indexed = SequenceMatcher.from_matcher(Matcher(nordland[0], WINDOW, index='ivf'))
+    with pytest.raises(FmapVprError, match='descriptors'):
+        indexed.update(np.zeros(REFERENCES), 0.0)
+    with pytest.raises(FmapVprError, match='approximate index'):
+        IndexedSequenceMatcher(Matcher(nordland[0], WINDOW, index='exact'))

@@ -124,6 +124,7 @@ class IndexedSequenceMatcher(SequenceMatcher):
         super().__init__(len(matcher), matcher.window, params, matcher.obs_threshold, matcher)
         length = self.params.length
         self._index = matcher.index
+        self._source: Matcher = matcher  # typed: the base class's matcher is optional
         self.anchors = int(anchors or matcher.index.params.shortlist)
         if self.anchors < 1:
             raise FmapVprError(f'anchors must be >= 1, got {anchors}')
@@ -165,7 +166,7 @@ class IndexedSequenceMatcher(SequenceMatcher):
         lines scored where the index's shortlists point (see the module docstring).
         ``scores`` holds the scored ends' sums (+inf elsewhere).
         """
-        q64 = self._matcher.unit_query(query_descriptor)
+        q64 = self._source.unit_query(query_descriptor)
         stamp = float(stamp)
         if not math.isfinite(stamp):
             raise FmapVprError(f'the stamp must be finite, got {stamp}')
@@ -258,8 +259,8 @@ class IndexedSequenceMatcher(SequenceMatcher):
     def _mean_reference(self) -> np.ndarray:
         """Return the mean unit reference (one pass over the rows, on first use)."""
         if self._mean_row is None:
-            total = np.zeros(self._matcher.dim)
-            for _, block in self._matcher.rows.blocks():
+            total = np.zeros(self._source.dim)
+            for _, block in self._source.rows.blocks():
                 total += block.astype(np.float64).sum(axis=0)
             self._mean_row = total / self.num_references
         return self._mean_row
@@ -311,13 +312,13 @@ class IndexedSequenceMatcher(SequenceMatcher):
             missing.append(need[~have])
         todo = np.unique(np.concatenate(missing)) if missing else _EMPTY_ROWS
         self.last_computed = int(sum(m.size for m in missing))
-        block = (np.asarray(self._matcher.rows.take(todo), dtype=np.float32) if todo.size
+        block = (np.asarray(self._source.rows.take(todo), dtype=np.float32) if todo.size
                  else None)
         for slot, need, new in zip(slots, needs, missing, strict=True):
             known, values = self._known[slot]
             keep = np.isin(known, need, assume_unique=True)
             fresh = _EMPTY_VALUES
-            if new.size:  # the newest frame needs most of the rows: no copy for it
+            if new.size and block is not None:  # the newest frame needs most rows: no copy
                 part = block if new.size == todo.size else block[np.searchsorted(todo, new)]
                 fresh = 1.0 - (part @ self._queries[slot]).astype(np.float64)
             merged = np.concatenate([known[keep], new])

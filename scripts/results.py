@@ -20,6 +20,8 @@ Sections:
   in both metric families; the recommendation is the best by the same protocol.
 
 Descriptors are cached per backbone, dataset and layer under ``--cache`` (float32 .npy).
+``--ray local|ADDRESS`` runs the sweep on Ray (docs/cluster.md): the images described on the
+workers, one task per (layer, pairing), the same rows; ``--only sweep`` runs it alone.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ import pytest
 from node_testing import TEST_BACKBONE
 
 ray = pytest.importorskip('ray')
+pytestmark = pytest.mark.slow
 FRAMES = 30
 
 

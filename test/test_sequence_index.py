@@ -28,6 +28,7 @@ REAL = 400
 REFERENCES = 4000
 WINDOW = 10
 FIRST, FRAMES = 100, 120  # winter frames 100..219 drive summer places 100..219
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope='module')

@@ -145,6 +145,30 @@ def describe_cached(extractor, folder: Path, indices, cache: Path) -> np.ndarray
     return pooled
 
 
+def nordland_map(shared_datasets: Path, extractor, real: int, winter: slice, references: int,
+                 folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Real Nordland summer places then blends (``benchmarks/scale.py``), winter queries.
+
+    Returns the unit float16 references (``references``, D; the first ``real`` summer
+    frames first) and the flattened winter frames ``winter``; skips without the data.
+    """
+    import pytest
+
+    from benchmarks.scale import write_references
+    from fmap_vpr.describe import describe_paths
+    from fmap_vpr.images import list_images
+    from fmap_vpr.pooling import flatten_descriptors
+
+    root = Path(shared_datasets) / 'nordland_tiny'
+    if not root.is_dir():
+        pytest.skip(f'no {root}')
+    summer = list_images(root / 'summer')[:real]
+    queries = list_images(root / 'winter')[winter]
+    ref = flatten_descriptors(describe_paths(extractor, summer, progress=False))
+    qry = flatten_descriptors(describe_paths(extractor, queries, progress=False))
+    return np.load(write_references(ref, references, Path(folder) / 'refs.npy')), qry
+
+
 def recognition_client(context: Context, image_qos: QoSProfile | int = SENSOR_QOS
                        ) -> tuple[Node, object, object, Collector]:
     """A client of a recognition node: image and mask publishers, a place_match collector.

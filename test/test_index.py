@@ -11,10 +11,8 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks.scale import write_references
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError
-from fmap_vpr.images import list_images
 from fmap_vpr.index import (
     AUTO_EXACT_MAX_VALUES,
     ApproximateIndex,
@@ -31,6 +29,8 @@ from fmap_vpr.matching import Matcher, match
 from fmap_vpr.pipeline import PlaceRecognizer, build_matcher
 from fmap_vpr.pooling import flatten_descriptors
 
+from node_testing import nordland_map
+
 REAL = 400
 REFERENCES = 4000
 WINDOW = 10
@@ -44,18 +44,8 @@ ALL_LISTS = IndexParams(projection_dim=64, probes=10_000, far_probes=10_000, far
 @pytest.fixture(scope='module')
 def nordland(shared_datasets, extractor, tmp_path_factory):
     """(references (4000, D) unit float16 with 400 real summer first, winter queries (40, D)."""
-    root = shared_datasets / 'nordland_tiny'
-    if not root.is_dir():
-        pytest.skip(f'no {root}')
-    summer = list_images(root / 'summer')[:REAL]
-    winter = list_images(root / 'winter')[:REAL:10]
-    from fmap_vpr.describe import describe_paths
-
-    base = tmp_path_factory.mktemp('nordland_index')
-    ref = flatten_descriptors(describe_paths(extractor, summer, progress=False))
-    qry = flatten_descriptors(describe_paths(extractor, winter, progress=False))
-    path = write_references(ref, REFERENCES, base / 'refs.npy')
-    return np.load(path), qry
+    return nordland_map(shared_datasets, extractor, REAL, slice(0, REAL, 10), REFERENCES,
+                        tmp_path_factory.mktemp('nordland_index'))
 
 
 @pytest.fixture(scope='module')

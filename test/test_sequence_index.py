@@ -10,12 +10,9 @@ independent reference; per-frame costs at 100k references come from
 import numpy as np
 import pytest
 
-from benchmarks.scale import write_references
 from fmap_vpr.errors import FmapVprError
-from fmap_vpr.images import list_images
 from fmap_vpr.index import IndexParams
 from fmap_vpr.matching import Matcher
-from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.sequence import (
     SequenceMatcher,
     SequenceParams,
@@ -23,6 +20,8 @@ from fmap_vpr.sequence import (
     match_sequence_descriptors,
 )
 from fmap_vpr.sequence_index import GATE_EXACT, IndexedSequenceMatcher
+
+from node_testing import nordland_map
 
 REAL = 400
 REFERENCES = 4000
@@ -34,17 +33,8 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope='module')
 def nordland(shared_datasets, extractor, tmp_path_factory):
     """(references (4000, D): 400 real summer first, winter queries (120, D) in order)."""
-    root = shared_datasets / 'nordland_tiny'
-    if not root.is_dir():
-        pytest.skip(f'no {root}')
-    from fmap_vpr.describe import describe_paths
-
-    summer = list_images(root / 'summer')[:REAL]
-    winter = list_images(root / 'winter')[FIRST:FIRST + FRAMES]
-    ref = flatten_descriptors(describe_paths(extractor, summer, progress=False))
-    qry = flatten_descriptors(describe_paths(extractor, winter, progress=False))
-    path = write_references(ref, REFERENCES, tmp_path_factory.mktemp('seq_index') / 'r.npy')
-    return np.load(path), qry
+    return nordland_map(shared_datasets, extractor, REAL, slice(FIRST, FIRST + FRAMES),
+                        REFERENCES, tmp_path_factory.mktemp('seq_index'))
 
 
 def feed(exhaustive, indexed, queries, rows=None, distinct=None, threshold=0.02):

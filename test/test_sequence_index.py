@@ -121,6 +121,8 @@ def test_offline_run_through_the_index_is_the_online_one(nordland):
 
 
 def test_full_distance_vectors_are_refused(nordland):
+    # The exact scan keeps the exhaustive matcher (auto: the exact scan for this small map).
+    assert type(SequenceMatcher.from_matcher(Matcher(nordland[0], WINDOW))) is SequenceMatcher
     indexed = SequenceMatcher.from_matcher(Matcher(nordland[0], WINDOW, index='ivf'))
     with pytest.raises(FmapVprError, match='descriptors'):
         indexed.update(np.zeros(REFERENCES), 0.0)

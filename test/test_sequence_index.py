@@ -128,3 +128,20 @@ def test_full_distance_vectors_are_refused(nordland):
         indexed.update(np.zeros(REFERENCES), 0.0)
     with pytest.raises(FmapVprError, match='approximate index'):
         IndexedSequenceMatcher(Matcher(nordland[0], WINDOW, index='exact'))
+
+
+def test_evaluation_with_the_index_scores_the_sequence_through_it(nordland):
+    from fmap_vpr.evaluation import score_queries
+
+    refs, queries = nordland[0][:REAL], nordland[1][:40]
+    pooled = (refs.astype(np.float32).reshape(REAL, -1, 5),
+              queries.reshape(len(queries), -1, 5))
+    gt = np.abs(np.arange(len(queries))[:, None] + FIRST - np.arange(REAL)[None, :]) <= WINDOW
+    exact = score_queries(*pooled, gt, None, WINDOW, sequence=SequenceParams(), index='exact')
+    indexed = score_queries(*pooled, gt, None, WINDOW, sequence=SequenceParams(), index='ivf')
+    online = match_sequence_descriptors(Matcher(refs, WINDOW, index='ivf'), queries)
+    assert np.array_equal(indexed.best, online.best)
+    assert np.allclose(indexed.quality, online.quality, rtol=1e-2)
+    # The standard metrics come from the exhaustive sequence scores in both.
+    assert indexed.figures['standard'] == exact.figures['standard']
+    assert (indexed.best == exact.best).mean() >= 0.9

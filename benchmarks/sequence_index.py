@@ -23,6 +23,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ import numpy as np
 from benchmarks.scale import nordland, write_references
 from benchmarks.timing import summary
 from fmap_vpr.backbones import DEFAULT_BACKBONE, get_spec
-from fmap_vpr.index import FileRows, set_threads
+from fmap_vpr.index import FileRows, IndexParams, set_threads
 from fmap_vpr.matching import Matcher
 from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.sequence import SequenceMatcher, SequenceParams
@@ -105,8 +106,13 @@ def agreement(cache: Path, log=_log) -> dict:
     return out
 
 
-def cost(workdir: Path, n: int = 100_000, frames: int = 200, log=_log) -> dict:
-    """Per-frame cost and agreement at ``n`` references (made as benchmarks/scale.py)."""
+def cost(workdir: Path, n: int = 100_000, frames: int = 200, train_size: int | None = None,
+         log=_log) -> dict:
+    """Per-frame cost and agreement at ``n`` references (made as benchmarks/scale.py).
+
+    ``train_size``: train the index on fewer rows than the default (a quicker build; the
+    per-frame cost of the sequence matcher hardly depends on it).
+    """
     import torch
 
     summer, winter = nordland(workdir / 'descriptors')
@@ -117,13 +123,13 @@ def cost(workdir: Path, n: int = 100_000, frames: int = 200, log=_log) -> dict:
         set_threads(1)
         exact = Matcher(np.asarray(refs), WINDOW, store='float16', index='exact')
         t0 = time.perf_counter()
-        matcher = Matcher(FileRows(path), WINDOW, index='ivf')
+        params = IndexParams() if train_size is None else IndexParams(train_size=train_size)
+        matcher = Matcher(FileRows(path), WINDOW, index='ivf', index_params=params)
         build_s = time.perf_counter() - t0
-        params = SequenceParams()
-        report = compare(SequenceMatcher.from_matcher(exact, params),
-                         SequenceMatcher.from_matcher(matcher, params),
+        report = compare(SequenceMatcher.from_matcher(exact, SequenceParams()),
+                         SequenceMatcher.from_matcher(matcher, SequenceParams()),
                          winter[1500:1500 + frames])
-        report.update(references=n, index_build_s=build_s)
+        report.update(references=n, index_build_s=build_s, index=asdict(params))
         log(f'N={n}: exhaustive {report["exhaustive_ms"]["median_ms"]:.1f} ms, indexed '
             f'{report["indexed_ms"]["median_ms"]:.2f} ms per frame, same best '
             f'{report["same_best"]:.3f}')
@@ -139,6 +145,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--only', choices=('agreement', 'cost'), default=None)
     parser.add_argument('--cache', default=str(Path(tempfile.gettempdir()) / 'fmap_vpr_seqidx'))
     parser.add_argument('--references', type=int, default=100_000)
+    parser.add_argument('--frames', type=int, default=200, help='cost: query frames')
+    parser.add_argument('--train-size', type=int, default=None,
+                        help='cost: index training rows (default: the index default)')
     args = parser.parse_args(argv)
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
@@ -146,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, 'agreement'):
         result['agreement'] = agreement(cache)
     if args.only in (None, 'cost'):
-        result['cost'] = cost(cache, args.references)
+        result['cost'] = cost(cache, args.references, args.frames, args.train_size)
     json.dump(result, sys.stdout, indent=1)
     print()
     return 0

@@ -55,6 +55,8 @@ from fmap_vpr.sequence import (
 
 #: A prior gate of at most this many references: every allowed end is scored (exact).
 GATE_EXACT = 4096
+#: Ends scored per frame from the shortlists, at most (those whose lines pass most anchors).
+MAX_ENDS = 1024
 #: Sample blocks of consecutive ends, moved one reference per frame (so that their older
 #: frames' rows stay computed), whose line sums estimate the worst line of the map.
 SAMPLE_BLOCKS, SAMPLE_SPAN = 24, 16
@@ -63,6 +65,15 @@ SAMPLE_BLOCKS, SAMPLE_SPAN = 24, 16
 _NOISE = 1e-6
 _EMPTY_ROWS = np.empty(0, dtype=np.int64)
 _EMPTY_VALUES = np.empty(0, dtype=np.float64)
+
+
+def as_float32(rows: np.ndarray) -> np.ndarray:
+    """Return ``rows`` as float32; float16 through torch (numpy's conversion is 10x slower)."""
+    if rows.dtype != np.float16:
+        return np.asarray(rows, dtype=np.float32)
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(rows)).float().numpy()
 
 
 def sparse_candidates(ends: np.ndarray, scores: np.ndarray, similarities: np.ndarray,
@@ -266,11 +277,21 @@ class IndexedSequenceMatcher(SequenceMatcher):
         return self._mean_row
 
     def _ends(self, slots: np.ndarray, patterns: np.ndarray) -> np.ndarray:
-        """Return the sorted ends whose line passes an anchor of a buffered frame."""
-        parts = [(self._anchors[slot][:, None] + patterns[:, i][None, :]).ravel()
+        """Return the sorted ends whose line passes anchors of two buffered frames.
+
+        And the newest frame's anchors (a line through only an older frame's anchor is
+        scattered noise of the shortlists: kept, every frame would need the rows around
+        each such end). At most :data:`MAX_ENDS`, those whose lines pass most anchors.
+        """
+        parts = [np.unique((self._anchors[slot][:, None] + patterns[:, i][None, :]).ravel())
                  for i, slot in enumerate(slots)]
-        ends = np.unique(np.concatenate(parts))
-        return ends[(ends >= patterns[:, 0].min()) & (ends < self.num_references)]
+        ends, votes = np.unique(np.concatenate(parts), return_counts=True)
+        keep = (votes >= 2) | np.isin(ends, self._anchors[slots[-1]])
+        keep &= (ends >= patterns[:, 0].min()) & (ends < self.num_references)
+        ends, votes = ends[keep], votes[keep]
+        if ends.size > MAX_ENDS:
+            ends = np.sort(ends[np.argsort(-votes, kind='stable')[:MAX_ENDS]])
+        return ends
 
     def _line_scores(self, slots: np.ndarray, patterns: np.ndarray,
                      ends: np.ndarray) -> np.ndarray:
@@ -312,8 +333,7 @@ class IndexedSequenceMatcher(SequenceMatcher):
             missing.append(need[~have])
         todo = np.unique(np.concatenate(missing)) if missing else _EMPTY_ROWS
         self.last_computed = int(sum(m.size for m in missing))
-        block = (np.asarray(self._source.rows.take(todo), dtype=np.float32) if todo.size
-                 else None)
+        block = as_float32(self._source.rows.take(todo)) if todo.size else None
         for slot, need, new in zip(slots, needs, missing, strict=True):
             known, values = self._known[slot]
             keep = np.isin(known, need, assume_unique=True)

@@ -45,8 +45,13 @@ def _log(line: str) -> None:
 
 
 def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.ndarray,
-            stamps: np.ndarray | None = None) -> dict:
-    """Feed both matchers the same frames; return per-frame bests, qualities and times."""
+            stamps: np.ndarray | None = None, truth: np.ndarray | None = None,
+            tolerance: int = 0) -> dict:
+    """Feed both matchers the same frames; return agreement, times and precisions.
+
+    ``truth`` (M,): the true reference of each frame; then the precision of the accepted
+    frames (best within ``tolerance`` of the truth) of both matchers.
+    """
     m = len(queries)
     stamps = np.arange(m, dtype=float) if stamps is None else stamps
     out = {k: np.empty(m) for k in ('best_a', 'best_b', 'q_a', 'q_b', 'ms_a', 'ms_b')}
@@ -76,6 +81,12 @@ def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.n
             'threshold': t, 'same_decision': float((acc_a == acc_b).mean()),
             'accepted_exhaustive': int(acc_a.sum()), 'accepted_indexed': int(acc_b.sum()),
             'accepted_both_same_best': int((acc_a & acc_b & same[full]).sum())}
+        if truth is not None:
+            for key, acc, best in (('exhaustive', acc_a, out['best_a']),
+                                   ('indexed', acc_b, out['best_b'])):
+                right = np.abs(best[full] - truth[full]) <= tolerance
+                report[f'accept_{share:g}'][f'precision_{key}'] = (
+                    float(right[acc].mean()) if acc.any() else None)
     return report
 
 
@@ -89,18 +100,22 @@ def agreement(cache: Path, log=_log) -> dict:
                                     cache / 'results', log=log)[layer]
         return flatten_descriptors(pooled, None)
 
-    sections = {'nordland_tiny summer->winter 1500:2500': (summer, winter[1500:2500]),
+    # (references, queries, true references, tolerance: the pairings of scripts/results.py)
+    sections = {'nordland_tiny summer->winter 1500:2500': (
+                    summer, winter[1500:2500], np.arange(1500, 2500), 10),
                 'gardens_point day_right->night_right': (
-                    gardens_point('day_right'), gardens_point('night_right'))}
+                    gardens_point('day_right'), gardens_point('night_right'), np.arange(200),
+                    2)}
     out = {}
     set_threads(1)
-    for name, (refs, queries) in sections.items():
+    for name, (refs, queries, truth, tolerance) in sections.items():
         params = SequenceParams()
         exhaustive = SequenceMatcher.from_matcher(Matcher(refs, WINDOW, index='exact'), params)
         matcher = Matcher(refs, WINDOW, index='ivf')
         indexed = SequenceMatcher.from_matcher(matcher, params)
         out[name] = {'references': int(len(refs)), 'index': matcher.index.meta()['params'],
-                     **compare(exhaustive, indexed, queries)}
+                     **compare(exhaustive, indexed, queries, truth=truth,
+                               tolerance=tolerance)}
         log(f'{name}: {json.dumps(out[name]["accept_0.25"])} same best '
             f'{out[name]["same_best"]:.3f}')
     return out

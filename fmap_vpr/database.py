@@ -29,6 +29,7 @@ from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.fileio import atomic_path
 from fmap_vpr.pooling import Pooling
 from fmap_vpr.positions import ROUTE_FRAME, PositionFrame
+from fmap_vpr.rig import ReferenceRig
 
 #: Version 1 throughout: the position frame is one more metadata key, and a database
 #: without it (written before frames were recorded) loads with :meth:`PositionFrame.legacy`.
@@ -45,7 +46,9 @@ class ReferenceDatabase:
     metric frame of the user's); ``indices`` are the frames' indices in their full source
     sequence (the bag's order when the bag does not record them). ``sessions`` names the
     teach run of each reference ('' for a database of one unnamed run); the rows of one
-    session are contiguous (:func:`append_session`).
+    session are contiguous (:func:`append_session`). ``yaws`` are the references' recorded
+    yaws in the frame (rad, NaN = unknown; None = none recorded) and ``rig`` what the
+    positions are of (None: a database written before it was recorded).
     """
 
     descriptors: np.ndarray
@@ -57,6 +60,8 @@ class ReferenceDatabase:
     extra: dict = field(default_factory=dict)
     other_layers: dict[str, np.ndarray] = field(default_factory=dict)
     sessions: np.ndarray | None = None
+    yaws: np.ndarray | None = None
+    rig: ReferenceRig | None = None
 
     def __post_init__(self) -> None:
         """Check shapes and fill defaults."""
@@ -85,6 +90,11 @@ class ReferenceDatabase:
                 rows = np.flatnonzero(~np.isfinite(self.positions).all(axis=1))
                 raise FmapVprError(f'{rows.size} reference positions are NaN/inf (first: row '
                                    f'{rows[0]}): give every reference a position, or none')
+        if self.yaws is not None:
+            self.yaws = np.asarray(self.yaws, dtype=np.float64).reshape(-1)
+            if self.positions is None or self.yaws.shape != (n,):
+                raise FmapVprError(f'yaws need positions and one entry per reference ({n}), '
+                                   f'got {self.yaws.shape}')
         for layer, values in list(self.other_layers.items()):
             values = np.ascontiguousarray(values, dtype=np.float32)
             if values.ndim != 3 or values.shape[0] != n or values.shape[2] != self.values:
@@ -167,7 +177,7 @@ class ReferenceDatabase:
                     num_maps=int(self.other_layers[layer].shape[1]))
         return ReferenceDatabase(self.other_layers[layer], meta, self.stamps, self.indices,
                                  self.positions, self.position_frame, dict(self.extra), others,
-                                 self.sessions)
+                                 self.sessions, self.yaws, self.rig)
 
     @property
     def fingerprint(self) -> str:
@@ -247,10 +257,13 @@ class ReferenceDatabase:
             'metadata': np.array(json.dumps({
                 'format_version': FORMAT_VERSION, 'frame_id': self.frame_id,
                 'position_frame': self.position_frame.to_dict(),
+                **({'rig': self.rig.to_dict()} if self.rig is not None else {}),
                 'extra': self.extra, **self.metadata})),
         }
         if self.positions is not None:
             arrays['positions'] = self.positions
+        if self.yaws is not None:
+            arrays['yaws'] = self.yaws
         if (self.sessions != '').any():
             arrays['sessions'] = self.sessions
         for layer, values in self.other_layers.items():
@@ -275,11 +288,13 @@ class ReferenceDatabase:
                 db = cls(z['descriptors'], pooling, z['stamps'], z['indices'],
                          z['positions'] if 'positions' in z.files else None,
                          other_layers=others,
-                         sessions=z['sessions'] if 'sessions' in z.files else None)
+                         sessions=z['sessions'] if 'sessions' in z.files else None,
+                         yaws=z['yaws'] if 'yaws' in z.files else None)
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
             raise FmapVprError(f'{path} is not a reference database: {exc}') from None
         frame_id = meta.pop('frame_id', ROUTE_FRAME)
         frame = meta.pop('position_frame', None)
+        rig = meta.pop('rig', None)
         db.extra = meta.pop('extra', {})
         if meta.get('format_version') != FORMAT_VERSION:
             raise FmapVprError(f'{path}: unsupported database format '
@@ -290,6 +305,7 @@ class ReferenceDatabase:
             db.position_frame = PositionFrame.legacy(
                 frame_id, meta.get('origin') or db.extra.get('origin'))
         db.metadata = meta
+        db.rig = ReferenceRig.from_dict(rig) if isinstance(rig, dict) else None
         db.check(backbone, layer)
         return db
 
@@ -390,6 +406,10 @@ def append_session(db: ReferenceDatabase, new: ReferenceDatabase,
             f'the new session\'s positions are in the {new.position_frame.describe()}, the '
             f'database\'s in the {db.position_frame.describe()}: the sessions of one map must '
             'share one frame (GPS fixes are converted into it; poses must carry its frame id)')
+    if db.positions is not None and db.rig != new.rig and None not in (db.rig, new.rig):
+        raise DatabaseMismatchError(
+            f'the new session\'s rig ({new.rig.describe()}) is not the database\'s '
+            f'({db.rig.describe()}): the sessions of one map share one rig geometry')
     sessions = db.sessions.copy()
     if not (sessions != '').any():
         sessions = np.full(len(db), db.metadata.get('session') or 'session0')
@@ -404,4 +424,13 @@ def append_session(db: ReferenceDatabase, new: ReferenceDatabase,
         np.concatenate([db.stamps, new.stamps]), np.concatenate([db.indices, new.indices]),
         None if db.positions is None else np.concatenate([db.positions, new.positions]),
         db.position_frame, dict(db.extra), others,
-        np.concatenate([sessions.astype(str), np.full(len(new), session)]))
+        np.concatenate([sessions.astype(str), np.full(len(new), session)]),
+        concatenate_yaws(db, new), db.rig or new.rig)
+
+
+def concatenate_yaws(first: ReferenceDatabase, second: ReferenceDatabase) -> np.ndarray | None:
+    """Return the yaws of ``first`` then ``second`` (NaN for a part without; None: neither)."""
+    if first.yaws is None and second.yaws is None:
+        return None
+    return np.concatenate([np.full(len(d), np.nan) if d.yaws is None else d.yaws
+                           for d in (first, second)])

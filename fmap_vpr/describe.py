@@ -23,6 +23,7 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.fileio import atomic_path
 from fmap_vpr.images import list_images, read_image
 from fmap_vpr.positions import PositionFrame, load_positions_with_frame
+from fmap_vpr.rig import rig_of_source
 
 
 class Describer(Protocol):
@@ -162,8 +163,10 @@ def database_from_images(extractor: Describer, folder: str | Path,
     source = {'kind': 'images', 'path': str(Path(folder).resolve()), 'names_sha256': names,
               'positions_path': (str(Path(positions_csv).resolve()) if positions_csv
                                  else None)}
+    rig = rig_of_source('csv') if positions is not None else None
     return ReferenceDatabase(pooled, source_metadata(extractor, source, width, height),
-                             positions=positions, position_frame=frame, other_layers=others)
+                             positions=positions, position_frame=frame, other_layers=others,
+                             rig=rig)
 
 
 def source_metadata(extractor: Describer, source: dict, width: int, height: int) -> dict:

@@ -97,6 +97,40 @@ def enu_from_latlon(lat: ArrayLike, lon: ArrayLike, alt: ArrayLike | None,
     return d @ rotation.T
 
 
+def latlon_from_ecef(ecef: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """WGS84 latitude, longitude (degrees) and ellipsoidal height of ECEF (..., 3) metres.
+
+    Fixed-point iteration on the latitude (converges to well below a millimetre in a few
+    steps for any point near the earth's surface).
+    """
+    p = np.asarray(ecef, dtype=np.float64)
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    lon = np.arctan2(y, x)
+    r = np.hypot(x, y)
+    phi = np.arctan2(z, r * (1.0 - WGS84_E2))
+    for _ in range(8):
+        n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(phi) ** 2)
+        h = r / np.cos(phi) - n
+        phi = np.arctan2(z, r * (1.0 - WGS84_E2 * n / (n + h)))
+    n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(phi) ** 2)
+    h = r / np.cos(phi) - n
+    return np.degrees(phi), np.degrees(lon), h
+
+
+def latlon_from_enu(enu: ArrayLike, origin: Sequence[float]
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse of :func:`enu_from_latlon`: latitude, longitude, height of ENU (..., 3) metres."""
+    lat0, lon0 = float(origin[0]), float(origin[1])
+    alt0 = float(origin[2]) if len(origin) > 2 and math.isfinite(float(origin[2])) else 0.0
+    phi0, lam0 = math.radians(lat0), math.radians(lon0)
+    sp, cp, sl, cl = math.sin(phi0), math.cos(phi0), math.sin(lam0), math.cos(lam0)
+    rotation = np.array([[-sl, cl, 0.0],
+                         [-sp * cl, -sp * sl, cp],
+                         [cp * cl, cp * sl, sp]])
+    d = np.asarray(enu, dtype=np.float64) @ rotation
+    return latlon_from_ecef(d + ecef_from_latlon(lat0, lon0, alt0))
+
+
 def latlon_to_local(lat: ArrayLike, lon: ArrayLike, alt: ArrayLike | None = None,
                     origin: Sequence[float] | None = None) -> np.ndarray:
     """Convert degrees to local ENU metres about ``origin`` (lat0, lon0[, alt0]).

@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fmap_vpr.database import ReferenceDatabase, append_session
+from fmap_vpr.database import ReferenceDatabase, append_session, concatenate_yaws
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.positions import PositionFrame
+from fmap_vpr.rig import ReferenceRig
 
 #: Why a frame was not made a keyframe (the counters' names).
 SKIP_REASONS = ('spacing', 'period', 'every', 'mapped_already')
@@ -115,17 +116,21 @@ class MapBuilder:
 
     ``metadata`` is the extractor's (:meth:`~fmap_vpr.extractor.FeatureExtractor.metadata`)
     with the run's ``source``; ``frame`` the frame of this run's positions (None: no
-    positions). ``existing`` is the database on disk: when ``session`` is its last session
+    positions); ``rig`` what they are of (:class:`fmap_vpr.rig.ReferenceRig`). ``existing``
+    is the database on disk: when ``session`` is its last session
     (or both are unnamed) this run continues it, else it appends ``session`` to it. Thread
     safe: the worker adds, the executor saves.
     """
 
     def __init__(self, metadata: dict, frame: PositionFrame | None, session: str = '',
-                 existing: ReferenceDatabase | None = None) -> None:
+                 existing: ReferenceDatabase | None = None,
+                 rig: ReferenceRig | None = None) -> None:
         """Check that ``existing`` can be continued or appended to; DatabaseMismatchError."""
         self.metadata = dict(metadata)
         self.session = session
         self.frame = frame
+        self.rig = rig if frame is not None else None
+        self._yaws: list[float] = []
         self._lock = threading.Lock()
         self._rows: list[np.ndarray] = []
         self._stamps: list[float] = []
@@ -205,8 +210,8 @@ class MapBuilder:
             return self._dirty
 
     def add(self, pooled: np.ndarray, stamp: float, index: int,
-            position: np.ndarray | None) -> None:
-        """Add one described keyframe (pooled (C, 5))."""
+            position: np.ndarray | None, yaw: float | None = None) -> None:
+        """Add one described keyframe (pooled (C, 5)) with its yaw (None = unknown)."""
         pooled = np.asarray(pooled, dtype=np.float32)
         if (self.frame is None) != (position is None):
             raise FmapVprError('a keyframe of this run must have a position' if self.frame
@@ -217,6 +222,7 @@ class MapBuilder:
             self._indices.append(int(index))
             if position is not None:
                 self._positions.append(np.asarray(position, dtype=np.float64))
+                self._yaws.append(np.nan if yaw is None else float(yaw))
             self._dirty = True
 
     def database(self) -> ReferenceDatabase | None:
@@ -224,6 +230,7 @@ class MapBuilder:
         with self._lock:
             rows, stamps = list(self._rows), list(self._stamps)
             indices, positions = list(self._indices), list(self._positions)
+            yaws = np.asarray(self._yaws, dtype=np.float64)
         run = None
         if rows:
             run = ReferenceDatabase(
@@ -231,7 +238,8 @@ class MapBuilder:
                 np.asarray(indices, dtype=np.int64),
                 np.stack(positions) if positions else None,
                 position_frame=self.frame or PositionFrame.route(),
-                sessions=np.full(len(rows), self.session))
+                sessions=np.full(len(rows), self.session),
+                yaws=yaws if np.isfinite(yaws).any() else None, rig=self.rig)
         if self.continued is not None:
             run = self.continued if run is None else _concatenate(self.continued, run)
         if self.base is None:
@@ -270,7 +278,8 @@ def _rows(db: ReferenceDatabase, rows: slice) -> ReferenceDatabase:
     return ReferenceDatabase(
         db.descriptors[rows], meta, np.asarray(db.stamps)[rows], np.asarray(db.indices)[rows],
         None if db.positions is None else db.positions[rows], db.position_frame,
-        dict(db.extra), {k: v[rows] for k, v in db.other_layers.items()}, sessions[rows])
+        dict(db.extra), {k: v[rows] for k, v in db.other_layers.items()}, sessions[rows],
+        None if db.yaws is None else db.yaws[rows], db.rig)
 
 
 def _concatenate(stored: ReferenceDatabase, run: ReferenceDatabase) -> ReferenceDatabase:
@@ -283,4 +292,5 @@ def _concatenate(stored: ReferenceDatabase, run: ReferenceDatabase) -> Reference
         None if stored.positions is None else np.concatenate([stored.positions,
                                                               run.positions]),
         stored.position_frame, dict(stored.extra), {},
-        np.concatenate([stored.sessions, run.sessions]))
+        np.concatenate([stored.sessions, run.sessions]), concatenate_yaws(stored, run),
+        stored.rig or run.rig)

@@ -12,23 +12,26 @@ off the match may be:
   rest): everything is scaled by ``(1 + q / threshold)^2``.
 
 So ``cov_xy = (sigma^2 I + spread) (1 + q / threshold)^2``. Yaw comes from the reference's
-heading (INS orientation where the database has one, else the direction of the reference
-track, :func:`track_headings`), with ``yaw_sigma`` scaled the same way; without a heading
-the yaw variance is :data:`UNKNOWN_VARIANCE` ("do not use"). A static camera offset
-(camera pose in ``base_link``) turns the camera's pose into the robot's.
+yaw (the orientation the database recorded where it has one, else the direction of the
+reference track: :func:`reference_yaws`), with ``yaw_sigma`` scaled the same way; without a
+yaw the yaw variance is :data:`UNKNOWN_VARIANCE` ("do not use"). The rig geometry
+(:class:`fmap_vpr.rig.PoseGeometry`: antenna lever, query rig against reference rig) turns
+the tracked frame's pose into the published one.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.matching import PlaceMatch
+from fmap_vpr.rig import PoseGeometry
 
 #: Variance (m^2 or rad^2) of a quantity the estimate does not know: "do not use".
 UNKNOWN_VARIANCE = 1e6
@@ -83,14 +86,23 @@ def candidate_spread(candidates: Sequence[PlaceMatch], best: PlaceMatch) -> np.n
     return d.T @ d / len(points)
 
 
+def reference_yaws(positions: ArrayLike, yaws: ArrayLike | None = None,
+                   baseline_m: float = HEADING_BASELINE_M) -> np.ndarray:
+    """Return each reference's yaw: the recorded one where finite, else the track heading."""
+    heading = track_headings(positions, baseline_m)
+    if yaws is None:
+        return heading
+    y = np.asarray(yaws, dtype=np.float64)
+    return np.where(np.isfinite(y), y, heading)
+
+
 def estimate_pose(candidates: Sequence[PlaceMatch], *, sigma: float, threshold: float,
                   heading: float | None = None, yaw_sigma: float = 0.3,
-                  camera_offset: Sequence[float] = (0.0, 0.0, 0.0)) -> PoseEstimate:
+                  geometry: PoseGeometry | None = None) -> PoseEstimate:
     """Return the pose of the best candidate (``candidates[0]``, which needs a position).
 
-    ``heading`` is the reference's direction (rad, None = unknown); ``camera_offset`` =
-    ``(x, y, yaw)`` of the camera in ``base_link``: the estimate is then ``base_link``'s pose
-    (needs the heading unless the offset is a pure yaw of 0 and no translation).
+    ``heading`` is the reference's yaw (rad, None = unknown: :func:`reference_yaws`);
+    ``geometry`` turns the tracked frame's pose into the published one (default: as it is).
     """
     if not candidates or candidates[0].position is None:
         raise FmapVprError('a pose needs a best candidate with a position')
@@ -101,22 +113,53 @@ def estimate_pose(candidates: Sequence[PlaceMatch], *, sigma: float, threshold: 
     cov = np.zeros((6, 6))
     cov[:3, :3] = (sigma ** 2 * np.eye(3) + candidate_spread(candidates, best)) * scale
     cov[3, 3] = cov[4, 4] = UNKNOWN_VARIANCE
-    position = np.asarray(best.position, dtype=np.float64).copy()
-    dx, dy, dyaw = (float(v) for v in camera_offset)
-    yaw = None
-    if heading is not None and math.isfinite(heading):
-        yaw = _wrap(heading - dyaw)
-        c, s = math.cos(yaw), math.sin(yaw)
-        position[:2] -= (c * dx - s * dy, s * dx + c * dy)
-        cov[5, 5] = yaw_sigma ** 2 * scale
-    else:
-        cov[5, 5] = UNKNOWN_VARIANCE
-        if dx or dy:  # the offset's direction is unknown: it adds to the uncertainty
-            cov[0, 0] += dx * dx + dy * dy
-            cov[1, 1] += dx * dx + dy * dy
+    known = heading is not None and math.isfinite(heading)
+    position, yaw, extra = (geometry or PoseGeometry()).apply(best.position,
+                                                              heading if known else None)
+    cov[0, 0] += extra   # a lever of unknown direction
+    cov[1, 1] += extra
+    cov[5, 5] = yaw_sigma ** 2 * scale if yaw is not None else UNKNOWN_VARIANCE
     return PoseEstimate((float(position[0]), float(position[1]), float(position[2])), yaw, cov)
 
 
-def _wrap(angle: float) -> float:
-    """Wrap an angle to (-pi, pi]."""
-    return math.atan2(math.sin(angle), math.cos(angle))
+@dataclass
+class AcceptedEstimate:
+    """The newest pose estimate of an accepted decision, for a relocalization on request.
+
+    :meth:`update` is called with each accepted frame's estimate (any payload: the message to
+    publish) at monotonic time ``now``; :meth:`current` returns it while it is at most
+    ``max_age`` seconds old, else None and the reason. Thread safe.
+    """
+
+    max_age: float = 2.0
+    _value: object = None
+    _since: float = math.nan
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def __post_init__(self) -> None:
+        """Check ``max_age``."""
+        if not self.max_age > 0:
+            raise FmapVprError(f'the largest age of an estimate must be > 0 s, got '
+                               f'{self.max_age}')
+
+    def update(self, value: object, now: float) -> None:
+        """Keep ``value`` as the newest accepted estimate, made at ``now`` (s, monotonic)."""
+        with self._lock:
+            self._value, self._since = value, float(now)
+
+    def clear(self) -> None:
+        """Forget the estimate (the node was deactivated)."""
+        with self._lock:
+            self._value, self._since = None, math.nan
+
+    def current(self, now: float) -> tuple[object | None, str]:
+        """Return (estimate, '') while fresh, else (None, why there is none)."""
+        with self._lock:
+            value, since = self._value, self._since
+        if value is None:
+            return None, 'no accepted place yet'
+        age = float(now) - since
+        if age > self.max_age:
+            return None, (f'the last accepted place is {age:.1f} s old (relocalize_max_age '
+                          f'{self.max_age:g} s): no decision was accepted since')
+        return value, ''

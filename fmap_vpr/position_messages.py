@@ -19,6 +19,7 @@ import numpy as np
 
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.positions import ROUTE_FRAME, PositionFrame
+from fmap_vpr.rig import yaw_of_quaternion
 
 #: Position sources (the calibration node's ``position_source``) and their message types.
 POSITION_SOURCES: dict[str, str] = {
@@ -27,6 +28,16 @@ POSITION_SOURCES: dict[str, str] = {
     'pose_cov': 'geometry_msgs/msg/PoseWithCovarianceStamped',
     'odometry': 'nav_msgs/msg/Odometry',
 }
+def source_of_type(msgtype: str | None) -> str:
+    """Return the position source of a message type (a key of :data:`POSITION_SOURCES`)."""
+    for source, name in POSITION_SOURCES.items():
+        if name == msgtype or (msgtype or '').replace('/msg/', '/') == name.replace('/msg/',
+                                                                                 '/'):
+            return source
+    raise FmapVprError(f'{msgtype!r} is not a position message type '
+                       f'({", ".join(POSITION_SOURCES.values())})')
+
+
 #: ``sensor_msgs/NavSatStatus.STATUS_NO_FIX``.
 STATUS_NO_FIX = -1
 
@@ -59,6 +70,40 @@ def pose_of(msg: Any) -> tuple[str, np.ndarray]:
     if not np.isfinite(xyz).all():
         raise PositionMessageError('pose position is NaN/inf')
     return str(msg.header.frame_id), xyz
+
+
+def quaternion_of(msg: Any) -> tuple[float, float, float, float]:
+    """(x, y, z, w) orientation of a PoseStamped, PoseWithCovarianceStamped or Odometry."""
+    pose = msg.pose
+    if hasattr(pose, 'pose'):
+        pose = pose.pose
+    o = pose.orientation
+    return float(o.x), float(o.y), float(o.z), float(o.w)
+
+
+def yaw_of(msg: Any) -> float:
+    """Return the yaw (rad) of a pose message; NaN when it carries no orientation.
+
+    Converters and simulators without an orientation write the identity quaternion, so the
+    identity means "unknown" (a robot then gets the track heading), as does a zero one.
+    """
+    q = quaternion_of(msg)
+    if q == (0.0, 0.0, 0.0, 1.0):
+        return float('nan')
+    return yaw_of_quaternion(*q)
+
+
+def tracked_frame_of(msg: Any) -> str:
+    """Return the frame a position message's position is of ('' = not named).
+
+    ``Odometry``: its ``child_frame_id``; ``NavSatFix``: its ``header.frame_id`` (the
+    antenna); poses name none (the robot's base_link by convention).
+    """
+    if hasattr(msg, 'child_frame_id'):
+        return str(msg.child_frame_id)
+    if hasattr(msg, 'latitude'):
+        return str(msg.header.frame_id)
+    return ''
 
 
 @dataclass
@@ -103,3 +148,7 @@ class PositionConverter:
                     f'{self.frame.frame_id!r} or set require_pose_frame false)')
             self.other_frames.add(frame_id)
         return xyz
+
+    def yaw(self, msg: Any) -> float:
+        """Return the yaw of ``msg`` in the frame (:func:`yaw_of`; NaN for fixes)."""
+        return float('nan') if self.source == 'navsat' else yaw_of(msg)

@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.geo import (
     enu_from_latlon,
+    latlon_from_enu,
     latlon_from_utm,
     utm_from_latlon,
     utm_zone,
@@ -181,6 +182,21 @@ class PositionFrame:
             raise FmapVprError(f'to_latlon needs a utm frame, not the {self.describe()}')
         return latlon_from_utm(p[:, 0] + self.offset[0], p[:, 1] + self.offset[1],
                                int(self.zone), self.south)
+
+    def to_fix(self, positions: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Latitude, longitude (degrees) and altitude (m) of (N, 3) positions of this frame.
+
+        The inverse of :meth:`from_latlon` (an ``enu`` frame exactly, a ``utm`` frame's
+        altitude is z plus its offset); FmapVprError for frames without a geodetic anchor.
+        """
+        p = np.atleast_2d(np.asarray(positions, dtype=np.float64))
+        if self.kind == 'enu':
+            return latlon_from_enu(p[:, :3], self.origin)
+        if self.kind == 'utm':
+            lat, lon = self.to_latlon(p)
+            return np.asarray(lat), np.asarray(lon), p[:, 2] + self.offset[2]
+        raise FmapVprError(f'positions in the {self.describe()} have no latitude/longitude: it '
+                           'has no geodetic anchor')
 
     # -------------------------------------------------------------- serialisation
     def to_dict(self) -> dict[str, Any]:

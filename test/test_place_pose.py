@@ -40,23 +40,13 @@ def test_covariance_grows_with_the_quality_and_ignores_rejected_candidates():
     assert doubtful.covariance[0, 0] == pytest.approx(9.0 * 4)  # (1 + q/tau)^2 = 4
 
 
-def test_heading_and_camera_offset_give_the_base_pose():
-    # camera 1 m ahead of base_link and 0.5 m to its left, looking forward
+def test_heading_gives_the_yaw_and_its_variance():
     est = estimate_pose(_cands([(10, 20)], [0.0]), sigma=1.0, threshold=0.1,
-                        heading=math.pi / 2, yaw_sigma=0.2, camera_offset=(1.0, 0.5, 0.0))
-    # heading north: the base is 1 m south and 0.5 m east of the camera
-    assert est.position[:2] == pytest.approx((10.5, 19.0))
-    assert est.yaw == pytest.approx(math.pi / 2)
+                        heading=math.pi / 2, yaw_sigma=0.2)
+    # the tracked frame's pose as it is (rig geometry: test_rig.py)
+    assert est.position == (10.0, 20.0, 0.0) and est.yaw == pytest.approx(math.pi / 2)
     assert est.quaternion == pytest.approx((0, 0, math.sin(math.pi / 4), math.cos(math.pi / 4)))
     assert est.covariance[5, 5] == pytest.approx(0.04)
-    # a camera looking to the left (yaw +90 deg in base_link): the robot faces east
-    side = estimate_pose(_cands([(0, 0)], [0.0]), sigma=1.0, threshold=0.1,
-                         heading=math.pi / 2, camera_offset=(0.0, 0.0, math.pi / 2))
-    assert side.yaw == pytest.approx(0.0)
-    # unknown heading: the offset's size adds to the position variance
-    blind = estimate_pose(_cands([(0, 0)], [0.0]), sigma=1.0, threshold=0.1,
-                          camera_offset=(3.0, 4.0, 0.0))
-    assert blind.position == (0.0, 0.0, 0.0) and blind.covariance[0, 0] == pytest.approx(26.0)
     with pytest.raises(FmapVprError, match='position'):
         estimate_pose([PlaceMatch(0, 1.0, 0.0, True, None)], sigma=1.0, threshold=0.1)
 

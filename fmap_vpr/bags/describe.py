@@ -18,7 +18,9 @@ from fmap_vpr.describe import (
     source_metadata,
 )
 from fmap_vpr.errors import FmapVprError
+from fmap_vpr.position_messages import source_of_type
 from fmap_vpr.positions import MAX_POSITION_GAP_S, PositionFrame
+from fmap_vpr.rig import rig_of_source
 
 
 def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None = None,
@@ -39,6 +41,8 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
     ``log`` (a callable) is told how many. ``into`` (another database's frame) puts the
     positions in that frame, e.g. a query traverse scored against a database.
     With ``layers`` (the extractor's layer first) the database holds all of them. The bag,
+    its topics and ``max_position_gap`` are recorded; the database records what the
+    positions are of (:func:`fmap_vpr.rig.rig_of_source`) and the poses' yaws. The bag,
     its topics and ``max_position_gap`` are recorded as the database's ``source`` (its
     fingerprint, and what :func:`redescribe_database` reads).
     """
@@ -49,6 +53,7 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
     stamps: list[float] = []
     indices: list[int] = []
     positions: list[np.ndarray | None] = []
+    yaws: list[float] = []
     has_track = len(track) > 0
     size: list[int] = []
 
@@ -61,6 +66,7 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
             stamps.append(frame.stamp)
             indices.append(frame.source_index)
             positions.append(frame.position)
+            yaws.append(np.nan if frame.yaw is None else frame.yaw)
             if not size:
                 size.extend(frame.image.shape[1::-1])
             yield frame.image
@@ -86,6 +92,9 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
             f'(outside the track or in a gap > {max_position_gap:g} s): left out')
     pos = np.asarray(kept, dtype=np.float64) if has_track else None
     frame = track.frame if has_track and track.frame is not None else PositionFrame.route()
+    yaw = np.asarray(yaws, dtype=np.float64)
+    rig = (rig_of_source(source_of_type(track.msgtype), track.tracked_frame)
+           if has_track and frame.is_metric else None)
     extra = {'bag': str(bag), 'position_topic': track.topic,
              'images_without_position': left_out}
     source = {'kind': 'bag', 'path': str(Path(bag).resolve()), 'topic': image_topic,
@@ -94,7 +103,9 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
         source['into'] = into.to_dict()
     return ReferenceDatabase(pooled, source_metadata(extractor, source, *size),
                              np.asarray(stamps), np.asarray(indices), pos, position_frame=frame,
-                             extra=extra, other_layers=by_layer)
+                             extra=extra, other_layers=by_layer,
+                             yaws=yaw if pos is not None and np.isfinite(yaw).any() else None,
+                             rig=rig)
 
 
 def redescribe_database(db: ReferenceDatabase, extractor: Describer,
@@ -127,4 +138,4 @@ def redescribe_database(db: ReferenceDatabase, extractor: Describer,
                            'other names/stamps)')
     return ReferenceDatabase(new.descriptors, dict(new.metadata, fingerprint=db.fingerprint),
                              db.stamps, db.indices, db.positions, db.position_frame,
-                             dict(db.extra))
+                             dict(db.extra), yaws=db.yaws, rig=db.rig)

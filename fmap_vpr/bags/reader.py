@@ -12,6 +12,7 @@ interpolated between the two bracketing samples of the position track (:class:`P
 from __future__ import annotations
 
 import contextlib
+import functools
 import sqlite3
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -29,7 +30,13 @@ from fmap_vpr.bags import messages as m
 from fmap_vpr.bags.metadata import recorded_frame_indices, recorded_position_frame
 from fmap_vpr.errors import BagError, FmapVprError
 from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
-from fmap_vpr.position_messages import PositionMessageError, fix_of, pose_of
+from fmap_vpr.position_messages import (
+    PositionMessageError,
+    fix_of,
+    pose_of,
+    tracked_frame_of,
+    yaw_of,
+)
 from fmap_vpr.positions import (
     MAX_POSITION_GAP_S,
     ROUTE_FRAME,
@@ -50,7 +57,8 @@ class Frame:
     stamp in seconds; ``image`` is RGB uint8 HxWx3; ``position`` is in the track's frame
     (metric x, y, z or, for frame-aligned sets, (frame index, 0, 0)), interpolated at the
     stamp; ``navsat`` is (lat, lon, alt) likewise. Either may be None (no bracketing samples
-    within the gap).
+    within the gap). ``yaw`` is the pose track's yaw interpolated likewise (None: the track
+    has none there).
     """
 
     stamp: float
@@ -59,6 +67,7 @@ class Frame:
     position: np.ndarray | None
     navsat: tuple[float, float, float] | None
     source_index: int = -1
+    yaw: float | None = None
 
 
 def is_ros1(reader: Any) -> bool:
@@ -214,7 +223,10 @@ class PositionTrack:
     """The position samples of one topic of a bag, in one frame, sorted by header stamp.
 
     ``positions`` (M, 3) are in ``frame``; ``latlon`` (M, 3) holds the fixes themselves for
-    a GPS topic. ``skipped`` counts fixes without a fix or with NaN positions.
+    a GPS topic. ``skipped`` counts fixes without a fix or with NaN positions. ``yaws``
+    (M,) are the poses' yaws (NaN = none, :func:`fmap_vpr.position_messages.yaw_of`; None
+    for GPS); ``tracked_frame`` the frame the samples are of (Odometry's child frame, the
+    fixes' frame id; '' = not named).
     """
 
     topic: str | None = None
@@ -224,6 +236,8 @@ class PositionTrack:
     frame: PositionFrame | None = None
     latlon: np.ndarray | None = None
     skipped: int = 0
+    yaws: np.ndarray | None = None
+    tracked_frame: str = ''
 
     def __len__(self) -> int:
         """Return the number of samples."""
@@ -235,11 +249,29 @@ class PositionTrack:
         return interpolate_track(self.stamps_ns, self.positions if values is None else values,
                                  np.asarray(stamps_ns, dtype=np.float64), max_gap_s * 1e9)
 
+    @functools.cached_property
+    def _unit_yaws(self) -> np.ndarray | None:
+        # cos/sin interpolate through the shorter arc; a NaN neighbour gives NaN
+        if self.yaws is None or not np.isfinite(self.yaws).any():
+            return None
+        return np.column_stack([np.cos(self.yaws), np.sin(self.yaws)])
+
+    def yaw_at(self, stamp_ns: int, max_gap_s: float = MAX_POSITION_GAP_S) -> float | None:
+        """Return the yaw at a stamp (interpolated on the circle); None where unknown."""
+        unit = self._unit_yaws
+        if unit is None:
+            return None
+        got, ok = self.at(stamp_ns, max_gap_s, unit)
+        c, s = got[0]
+        if not ok[0] or not (np.isfinite(c) and np.isfinite(s)) or c * c + s * s < 1e-12:
+            return None
+        return float(np.arctan2(s, c))
+
 
 def _load_track(reader: Reader | Ros1Reader, conns: list[Connection]) -> PositionTrack:
     """Every usable sample of ``conns`` (one topic), sorted; positions not yet framed."""
     track = PositionTrack(conns[0].topic, conns[0].msgtype) if conns else PositionTrack()
-    stamps, values, frame_ids = [], [], []
+    stamps, values, frame_ids, yaws, tracked = [], [], [], [], set()
     for conn, _, raw in iter_raw(reader, conns):
         msg = m.deserialize(raw, conn.msgtype)
         try:
@@ -249,10 +281,16 @@ def _load_track(reader: Reader | Ros1Reader, conns: list[Connection]) -> Positio
                 frame_id, xyz = pose_of(msg)
                 values.append(tuple(xyz))
                 frame_ids.append(frame_id)
+                yaws.append(yaw_of(msg))
         except PositionMessageError:
             track.skipped += 1
             continue
+        tracked.add(tracked_frame_of(msg))
         stamps.append(m.stamp_ns_of(msg))
+    if len(tracked - {''}) > 1:
+        raise BagError(f'the samples on {track.topic} are of several frames '
+                       f'{sorted(tracked - {""})}: positions of one database are of one frame')
+    track.tracked_frame = next(iter(tracked - {''}), '')
     order = np.argsort(np.array(stamps, dtype=np.int64), kind='stable')
     track.stamps_ns = np.array(stamps, dtype=np.int64)[order]
     vals = np.array(values, dtype=np.float64).reshape(-1, 3)[order]
@@ -260,6 +298,7 @@ def _load_track(reader: Reader | Ros1Reader, conns: list[Connection]) -> Positio
         track.latlon = vals
     else:
         track.positions = vals
+        track.yaws = np.array(yaws, dtype=np.float64)[order]
         pose_frames = sorted(set(frame_ids))
         if len(pose_frames) > 1:
             raise BagError(f'poses on {track.topic} come in several frames {pose_frames}: '
@@ -354,15 +393,16 @@ def read_bag_frames(bag_path: str | Path, image_topic: str | None = None,
         for index, (conn, _, raw) in enumerate(iter_raw(reader, img_conns)):
             msg = m.deserialize(raw, conn.msgtype)
             stamp = m.stamp_ns_of(msg)
-            position = navsat = None
+            position = navsat = yaw = None
             if len(track):
                 got, ok = track.at(stamp, max_position_gap)
                 position = got[0] if ok[0] else None
+                yaw = track.yaw_at(stamp, max_position_gap)
             if len(gps):
                 got, ok = gps.at(stamp, max_position_gap, gps.latlon)
                 navsat = tuple(float(v) for v in got[0]) if ok[0] else None
             source = int(sources[index]) if sources is not None else index
             yield Frame(stamp / 1e9, index, image_message_to_rgb(msg, depth), position, navsat,
-                        source)
+                        source, yaw)
         if index < 0:
             raise BagError(f'bag {bag_path} has no images on {img_conns[0].topic}')

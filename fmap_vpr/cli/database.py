@@ -17,6 +17,7 @@ from fmap_vpr.describe import database_from_images
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.positions import MAX_POSITION_GAP_S
+from fmap_vpr.rig import declare_offsets
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -53,6 +54,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 def add_ray_args(p: argparse.ArgumentParser) -> None:
     """Add ``--ray`` and ``--ray-workers`` (describe on a Ray cluster)."""
+    p.add_argument('--antenna-offset', type=float, nargs=3, default=None,
+                   metavar=('X', 'Y', 'Z'),
+                   help='GNSS positions: the antenna in base_link (m); place_pose is then '
+                        'base_link\'s pose, not the antenna\'s')
+    p.add_argument('--camera-offset', type=float, nargs=3, default=None,
+                   metavar=('X', 'Y', 'YAW'),
+                   help='the reference camera in base_link (m, m, rad), recorded so that a '
+                        'query robot whose camera sits elsewhere gets its base_link pose')
     p.add_argument('--ray', default=None, metavar='local|ADDRESS',
                    help='describe on Ray: local = a local cluster for this run, else the '
                         'address of a running one (HOST:6379); the database is the same as '
@@ -114,6 +123,7 @@ def run_build_db(args: argparse.Namespace) -> int:
                               and existing.has_positions else None)
         seconds = time.perf_counter() - t0
     described = len(db)
+    db.rig = declare_offsets(db.rig, args.antenna_offset, args.camera_offset)
     if existing is not None:
         db = append_session(existing, db, args.session)
     elif args.session:
@@ -123,6 +133,9 @@ def run_build_db(args: argparse.Namespace) -> int:
     print(f'wrote {args.out}: {len(db)} references x {db.num_maps} maps '
           f'({db.backbone} {", ".join(db.layers)}, positions: {where}, fingerprint '
           f'{db.fingerprint})')
+    if db.rig is not None:
+        print(f'rig: {db.rig.describe()}' + (', yaws recorded' if db.yaws is not None
+                                             else ', yaw = track heading'))
     if existing is not None:
         print('sessions: ' + ', '.join(f'{name} {int((db.sessions == name).sum())}'
                                         for name in db.session_names))

@@ -25,6 +25,7 @@ keyframes, the distance mapped, the frames skipped and why, and the position gap
 
 from __future__ import annotations
 
+import dataclasses
 import queue
 import threading
 import time
@@ -47,8 +48,15 @@ from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import image_message_to_rgb
 from fmap_vpr.mapping import SKIP_REASONS, KeyframeRule, KeyframeSelector, MapBuilder
-from fmap_vpr.position_messages import POSITION_SOURCES, PositionConverter, fix_of, pose_of
+from fmap_vpr.position_messages import (
+    POSITION_SOURCES,
+    PositionConverter,
+    fix_of,
+    pose_of,
+    tracked_frame_of,
+)
 from fmap_vpr.positions import MAX_POSITION_GAP_S, ROUTE_FRAME, PositionFrame
+from fmap_vpr.rig import declare_offsets, rig_of_source
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.calibration_node import POSITION_MESSAGES
 from fmap_vpr.ros.images import subscribe_images
@@ -100,6 +108,12 @@ class MappingLogic(NodeLogic):
         d('position_topic', 'position', 'Topic of the position source')
         d('navsat_origin', 'float[]', '[lat, lon(, alt)]: fixes in ENU at this origin; unset = '
           'output_db\'s frame, else ENU at the first fix (as build-db --bag)')
+        d('antenna_offset', 'float[]', 'navsat: [x, y, z] of the GNSS antenna in base_link '
+          '(m), recorded in the map: place_pose is then base_link\'s pose; unset = the '
+          'antenna\'s', length=(3,))
+        d('camera_offset', 'float[]', '[x, y, yaw] of this robot\'s camera in base_link, '
+          'recorded in the map (a query robot whose camera sits elsewhere is corrected by the '
+          'difference); unset = not recorded', length=(3,))
         d('require_pose_frame', True, 'Poses must all carry one frame_id (the map\'s); false '
           '= use them as they are, with one warning')
         d('max_position_gap', MAX_POSITION_GAP_S, 'Largest gap (s) between the two position '
@@ -152,6 +166,12 @@ class MappingLogic(NodeLogic):
                         'session': p['session'], 'position_source': p['position_source']}
         self._converter: PositionConverter | None = None
         self.builder: MapBuilder | None = None
+        try:  # the rig geometry is checked now, not at the first position
+            declare_offsets(None if p['position_source'] == 'none'
+                            else rig_of_source(p['position_source']),
+                            p['antenna_offset'], p['camera_offset'])
+        except FmapVprError as exc:
+            raise StartupError(f'rig geometry: {exc}') from None
         frame = self._known_frame(p, existing)
         if p['position_source'] == 'none' or frame is not None:
             self._start_map(frame)
@@ -277,8 +297,10 @@ class MappingLogic(NodeLogic):
             if frame is not None:
                 self._converter = PositionConverter(frame, p['position_source'],
                                                     p['require_pose_frame'])
+            rig = declare_offsets(rig_of_source(p['position_source']), p['antenna_offset'],
+                                  p['camera_offset']) if frame is not None else None
             self.builder = MapBuilder(dict(self.extractor.metadata(), source=self._source),
-                                      frame, p['session'], self._existing)
+                                      frame, p['session'], self._existing, rig)
         except FmapVprError as exc:
             raise StartupError(f'output_db {self._path}: {exc}') from None
         last = self.builder.last_keyframe
@@ -322,6 +344,12 @@ class MappingLogic(NodeLogic):
             converter = self._converter
             assert converter is not None, 'the map starts with its first position'
             position = converter(msg)
+            yaw = converter.yaw(msg)
+            builder = self.builder
+            tracked = tracked_frame_of(msg)
+            if builder is not None and builder.rig is not None and tracked \
+                    and builder.rig.frame != tracked:  # the child frame the source names
+                builder.rig = dataclasses.replace(builder.rig, frame=tracked)
         except (FmapVprError, StartupError) as exc:
             with self._lock:
                 self._counts['rejected_positions'] += 1
@@ -332,8 +360,10 @@ class MappingLogic(NodeLogic):
             self._counts['positions_in'] += 1
             warn = bool(converter.other_frames) and not self._warned_frame
             self._warned_frame = self._warned_frame or warn
+            # the yaw travels as (cos, sin): interpolated through the shorter arc
             self._offer_pairs(self._sync.add_position(stamp_to_sec(msg.header.stamp),
-                                                      position))
+                                                      np.concatenate([position, [
+                                                          np.cos(yaw), np.sin(yaw)]])))
         if warn:
             self.get_logger().warning(
                 f'poses in frame {next(iter(converter.other_frames))!r}, the map in '
@@ -355,9 +385,13 @@ class MappingLogic(NodeLogic):
     def _offer_pairs(self, pairs: Iterable[Pair]) -> None:
         # The lock is held.
         for pair in pairs:
-            self._offer(pair.stamp, pair.image, pair.position)
+            c, s = pair.position[3:]
+            yaw = float(np.arctan2(s, c)) if np.isfinite(c + s) and c * c + s * s > 1e-12 \
+                else None
+            self._offer(pair.stamp, pair.image, pair.position[:3], yaw)
 
-    def _offer(self, stamp: float, item: tuple[int, Any], position: np.ndarray | None) -> None:
+    def _offer(self, stamp: float, item: tuple[int, Any], position: np.ndarray | None,
+               yaw: float | None = None) -> None:
         # The lock is held: the keyframe decision is cheap, the description is the worker's.
         if self._selector.offer(stamp, position):
             return
@@ -368,7 +402,7 @@ class MappingLogic(NodeLogic):
         last = self.builder.last_keyframe if self.builder is not None else None
         if last is not None:
             index = max(index, last[2] + 1)
-        self._jobs.put((stamp, index, msg, position))
+        self._jobs.put((stamp, index, msg, position, yaw))
 
     # ----------------------------------------------------------------- worker
     def _work(self) -> None:
@@ -376,7 +410,7 @@ class MappingLogic(NodeLogic):
             job = self._jobs.get()
             if job is None:
                 return
-            stamp, index, msg, position = job
+            stamp, index, msg, position, yaw = job
             builder = self.builder
             assert builder is not None, 'keyframes are selected once the map has begun'
             try:
@@ -385,7 +419,7 @@ class MappingLogic(NodeLogic):
                     builder.metadata = source_metadata(self.extractor, self._source,
                                                        rgb.shape[1], rgb.shape[0])
                 pooled = self.extractor.describe_one(rgb)
-                builder.add(pooled, stamp, index, position)
+                builder.add(pooled, stamp, index, position, yaw)
             except FmapVprError as exc:
                 with self._lock:
                     self._counts['rejected_images'] += 1

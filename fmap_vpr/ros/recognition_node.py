@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseArray
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
@@ -29,18 +29,18 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.index import KINDS, index_directory
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.matching import STORES, PlaceMatch
+from fmap_vpr.matching import STORES
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance, matching_database
-from fmap_vpr.place_pose import estimate_pose, track_headings
 from fmap_vpr.positions import ROUTE_FRAME
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
 from fmap_vpr.ros.mask_msg import msg_to_mask
 from fmap_vpr.ros.match_image import MatchImagePublisher
+from fmap_vpr.ros.nav_outputs import NavOutputs, declare_nav_parameters, metric_positions
 from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
 from fmap_vpr.ros.place_match import encode_place_match
-from fmap_vpr.ros.place_messages import candidates_pose_array, heading_of, pose_message
+from fmap_vpr.ros.place_messages import candidates_pose_array
 from fmap_vpr.ros.prior import PriorInput, declare_prior_parameters
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
 from fmap_vpr.ros.recognizers import (
@@ -75,11 +75,6 @@ MAX_FEML_CACHE_FILES = 4
 #: Seconds cleanup waits for each worker to finish the item in hand.
 WORKER_STOP_TIMEOUT_S = 10.0
 ALL_MAPS = 'all maps (no mask yet)'
-
-
-def metric_positions(db: ReferenceDatabase) -> bool:
-    """Return True when the DB's positions are metres (not route indices): poses make sense."""
-    return db.has_positions and db.frame_id != ROUTE_FRAME
 
 
 def extractor_key(db: ReferenceDatabase) -> tuple:
@@ -122,8 +117,10 @@ class RecognitionLogic(NodeLogic):
         d('map_frame', MAP_FRAME_DEFAULT, 'Frame id of place_match, ~/candidates and '
           'place_pose when the database has positions (a frame of its own, not the robot\'s '
           'map: publish a static transform map -> map_frame)')
-        d('camera_offset', 'float[]', '[x, y, yaw] of the camera in base_link: place_pose is '
-          'then base_link\'s pose; unset = the camera\'s', length=(3,))
+        d('camera_offset', 'float[]', '[x, y, yaw] of the camera in base_link; it moves '
+          'place_pose only where it differs from the reference robot\'s camera '
+          '(reference_camera_offset); unset = the same rig', length=(3,))
+        declare_nav_parameters(params)
         d('diagnostics_period', 1.0, 'Seconds between /diagnostics messages', minimum=0.01)
         defaults = SequenceParams()
         d('sequence_length', defaults.length, 'Frames matched as one sequence (SeqSLAM-'
@@ -184,9 +181,6 @@ class RecognitionLogic(NodeLogic):
         self._extractors: BoundedCache[tuple, FeatureExtractor] = BoundedCache(MAX_EXTRACTORS)
         self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
         self._feml_dbs: BoundedCache[str, ReferenceDatabase] = BoundedCache(MAX_FEML_DATABASES)
-        positions = self.db.positions
-        self._headings = (track_headings(positions) if positions is not None
-                          and metric_positions(self.db) else None)
         self._slots = RecognizerSlots()
         self._preparing = ''
         self._preparing_since = 0.0
@@ -209,7 +203,7 @@ class RecognitionLogic(NodeLogic):
             raise
         self._match_pub = self._publisher(PointCloud2, 'place_match', OUTPUT_QOS)
         self._candidates_pub = self._publisher(PoseArray, '~/candidates', OUTPUT_QOS)
-        self._pose_pub = self._publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS)
+        self._nav = NavOutputs(self, self.db, p, self._publisher)
         self._match_image = MatchImagePublisher(self, self.db, self._publisher)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
@@ -249,7 +243,8 @@ class RecognitionLogic(NodeLogic):
         self._stop_workers()
         self.destroy_timer(self._diag_timer)
         self._match_image.stop()
-        for pub in (self._match_pub, self._candidates_pub, self._pose_pub,
+        self._nav.destroy()
+        for pub in (self._match_pub, self._candidates_pub, *self._nav.publishers,
                     self._match_image.publisher):
             self._destroy_publisher(pub)
         self.destroy_publisher(self._diag_pub)
@@ -488,20 +483,11 @@ class RecognitionLogic(NodeLogic):
         self._match_pub.publish(encode_place_match(
             header, candidates, frame, None if mask is None else mask.fingerprint))
         self._candidates_pub.publish(candidates_pose_array(header, candidates, frame,
-                                                           self._headings))
-        if metric and candidates[0].accepted:
-            self._pose_pub.publish(self._pose(header, candidates, recognizer))
-
-    def _pose(self, header: Header, candidates: list[PlaceMatch],
-              recognizer: PlaceRecognizer) -> PoseWithCovarianceStamped:
-        p = self.params
+                                                           self._nav.yaws))
         threshold = (recognizer.threshold if recognizer.decision is None
                      else recognizer.decision.threshold)
-        estimate = estimate_pose(
-            candidates, sigma=p['position_sigma'], threshold=threshold,
-            heading=heading_of(self._headings, candidates[0].reference_index),
-            yaw_sigma=p['yaw_sigma'], camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0))
-        return pose_message(header, estimate, p['map_frame'])
+        self._nav.publish(header, candidates, threshold, self.params['position_sigma'],
+                          self.params['yaw_sigma'])
 
     # ----------------------------------------------------------------- diagnostics
     def _mask_label(self) -> str:

@@ -1,0 +1,158 @@
+"""The recognition node's outputs for a navigation stack: place_pose, place_fix, relocalize.
+
+For an accepted decision on a database with metric positions the node publishes
+``place_pose`` (``geometry_msgs/PoseWithCovarianceStamped`` in ``map_frame``: the pose of
+the frame the database's positions are of, moved by the rig geometry,
+:func:`fmap_vpr.rig.resolve_geometry`) and, for databases in an ENU or UTM frame,
+``place_fix`` (``sensor_msgs/NavSatFix`` of the same position, for navsat_transform). The
+``~/relocalize`` service (``std_srvs/Trigger``) publishes the newest accepted estimate on
+``initialpose``, as AMCL and RViz's "2D Pose Estimate" take it, or answers why there is none.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import NavSatFix, NavSatStatus
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.errors import FmapVprError, StartupError
+from fmap_vpr.matching import PlaceMatch
+from fmap_vpr.place_pose import AcceptedEstimate, PoseEstimate, estimate_pose, reference_yaws
+from fmap_vpr.positions import ROUTE_FRAME
+from fmap_vpr.rig import resolve_geometry
+from fmap_vpr.ros.parameters import NodeParameters
+from fmap_vpr.ros.place_messages import heading_of, pose_message
+from fmap_vpr.ros.qos import OUTPUT_QOS
+
+#: ``initialpose`` as AMCL subscribes it (system default: reliable, volatile): a late
+#: subscriber must not get an old pose.
+INITIALPOSE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def declare_nav_parameters(params: NodeParameters) -> None:
+    """Declare the parameters of the navigation outputs (beside ``camera_offset``)."""
+    d = params.declare
+    d('reference_camera_offset', 'float[]', '[x, y, yaw] of the reference robot\'s camera in '
+      'its base_link; unset = what the database records, else the same as camera_offset '
+      '(one rig: the offsets cancel)', length=(3,))
+    d('relocalize_max_age', 2.0, '~/relocalize publishes the newest accepted estimate only '
+      'if it is at most this many seconds old', minimum=0.001)
+
+
+def metric_positions(db: ReferenceDatabase) -> bool:
+    """Return True when the DB's positions are metres (not route indices): poses make sense."""
+    return db.has_positions and db.frame_id != ROUTE_FRAME
+
+
+def check_frame_id(name: str, frame: str) -> str:
+    """Return ``frame`` if it is a usable tf2 frame id, else StartupError saying why."""
+    if not frame or frame != frame.strip() or ' ' in frame or frame.startswith('/'):
+        raise StartupError(f'parameter {name} {frame!r}: a tf2 frame id is a non-empty name '
+                           'without spaces or a leading "/"')
+    return frame
+
+
+def fix_message(header: Header, estimate: PoseEstimate, db: ReferenceDatabase,
+                frame_id: str) -> NavSatFix:
+    """Return ``estimate`` as a NavSatFix (covariance: the pose's x, y, z as east, north, up)."""
+    lat, lon, alt = db.position_frame.to_fix([estimate.position])
+    msg = NavSatFix()
+    msg.header.stamp, msg.header.frame_id = header.stamp, frame_id
+    msg.status.status = NavSatStatus.STATUS_FIX
+    msg.latitude, msg.longitude, msg.altitude = float(lat[0]), float(lon[0]), float(alt[0])
+    msg.position_covariance = [float(v) for v in estimate.covariance[:3, :3].ravel()]
+    msg.position_covariance_type = NavSatFix.COVARIANCE_TYPE_KNOWN
+    return msg
+
+
+class NavOutputs:
+    """place_pose, place_fix and ``~/relocalize`` of one node (configured, then destroyed)."""
+
+    def __init__(self, node: Any, db: ReferenceDatabase, p: Any,
+                 publisher: Callable[[Any, str, QoSProfile], Any]) -> None:
+        """Check the geometry parameters (StartupError) and create the outputs."""
+        self.node, self.db = node, db
+        self.map_frame = check_frame_id('map_frame', p['map_frame'])
+        self.metric = metric_positions(db)
+        try:
+            self.geometry, notes = resolve_geometry(
+                db.rig if self.metric else None, p['camera_offset'],
+                p['reference_camera_offset'])
+        except FmapVprError as exc:
+            raise StartupError(f'rig geometry: {exc}') from None
+        if not self.metric and (p['camera_offset'] or p['reference_camera_offset']):
+            node.get_logger().warning('the database has no metric positions: no place_pose, '
+                                      'camera offsets unused')
+        self.yaws = (reference_yaws(db.positions, db.yaws)
+                     if self.metric and db.positions is not None else None)
+        self._publishers = [publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS),
+                            publisher(PoseWithCovarianceStamped, 'initialpose',
+                                      INITIALPOSE_QOS)]
+        self._pose_pub, self._initial_pub = self._publishers
+        self._fix_pub = None
+        if self.metric and db.position_frame.is_geodetic:
+            self._fix_pub = publisher(NavSatFix, 'place_fix', OUTPUT_QOS)
+            self._publishers.append(self._fix_pub)
+        self.latest = AcceptedEstimate(p['relocalize_max_age'])
+        self._srv = node.create_service(Trigger, '~/relocalize', self._on_relocalize)
+        if self.metric:
+            rig = db.rig.describe() if db.rig is not None else 'no rig recorded'
+            yaw = ('recorded yaws, track heading where none' if db.yaws is not None
+                   else 'track heading')
+            node.get_logger().info(f'place_pose: the pose of {self.geometry.frame!r} in '
+                                   f'{self.map_frame!r} ({rig}; yaw: {yaw})')
+            for note in notes:
+                node.get_logger().info(f'place_pose: {note}')
+
+    @property
+    def publishers(self) -> list[Any]:
+        """Return the publishers (the node destroys them at cleanup)."""
+        return list(self._publishers)
+
+    def publish(self, header: Header, candidates: list[PlaceMatch], threshold: float,
+                sigma: float, yaw_sigma: float) -> PoseWithCovarianceStamped | None:
+        """Publish the pose (and fix) of an accepted best candidate; return it (else None)."""
+        if not self.metric or not candidates or not candidates[0].accepted:
+            return None
+        best = candidates[0]
+        estimate = estimate_pose(candidates, sigma=sigma, threshold=threshold,
+                                 heading=heading_of(self.yaws, best.reference_index),
+                                 yaw_sigma=yaw_sigma, geometry=self.geometry)
+        msg = pose_message(header, estimate, self.map_frame)
+        self._pose_pub.publish(msg)
+        if self._fix_pub is not None:
+            self._fix_pub.publish(fix_message(header, estimate, self.db, self.geometry.frame))
+        self.latest.update(msg, time.monotonic())
+        return msg
+
+    def _on_relocalize(self, request: Trigger.Request,
+                       response: Trigger.Response) -> Trigger.Response:
+        if not self.metric:
+            response.success = False
+            response.message = 'the database has no metric positions: there is no pose'
+            return response
+        msg, why = self.latest.current(time.monotonic())
+        if msg is None:
+            response.success, response.message = False, why
+            return response
+        assert isinstance(msg, PoseWithCovarianceStamped)
+        self._initial_pub.publish(msg)
+        p = msg.pose.pose.position
+        response.success = True
+        response.message = (f'published on {self._initial_pub.topic_name}: x {p.x:.2f} y '
+                            f'{p.y:.2f} in {msg.header.frame_id!r} (stamp '
+                            f'{msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d})')
+        self.node.get_logger().info(f'relocalize: {response.message}')
+        return response
+
+    def destroy(self) -> None:
+        """Destroy the service (the publishers are the node's to destroy) and forget."""
+        self.node.destroy_service(self._srv)
+        self.latest.clear()

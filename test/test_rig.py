@@ -1,0 +1,263 @@
+"""Rig geometry: what positions are of, the query robot's pose, recorded yaws, validation.
+
+Expectations are worked by hand on the drawing of each rig (REP-103: x forward, y left).
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from fmap_vpr.bags import messages as m
+from fmap_vpr.bags.reader import read_bag_frames
+from fmap_vpr.bags.writer import BagWriter
+from fmap_vpr.database import ReferenceDatabase, append_session
+from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
+from fmap_vpr.geo import enu_from_latlon, latlon_from_enu
+from fmap_vpr.matching import PlaceMatch
+from fmap_vpr.place_pose import (
+    UNKNOWN_VARIANCE,
+    AcceptedEstimate,
+    estimate_pose,
+    reference_yaws,
+)
+from fmap_vpr.position_messages import yaw_of
+from fmap_vpr.positions import PositionFrame
+from fmap_vpr.rig import (
+    Pose2D,
+    ReferenceRig,
+    declare_offsets,
+    resolve_geometry,
+    rig_of_source,
+    yaw_of_quaternion,
+)
+
+
+def _best(x, y, z=0.0):
+    return [PlaceMatch(0, 0.9, 0.0, True, (float(x), float(y), float(z)))]
+
+
+def _pose(rig, x, y, heading, camera=None, reference=None, z=0.0):
+    geometry, notes = resolve_geometry(rig, camera, reference)
+    est = estimate_pose(_best(x, y, z), sigma=1.0, threshold=0.1, heading=heading,
+                        geometry=geometry)
+    return est, geometry, notes
+
+
+def test_one_rig_the_camera_offset_cancels():
+    rig = rig_of_source('odometry', 'base_link', camera_offset=(1.2, 0.3, 0.4))
+    est, geometry, notes = _pose(rig, 10.0, 20.0, 0.7, camera=(1.2, 0.3, 0.4))
+    assert est.position == pytest.approx((10.0, 20.0, 0.0)) and est.yaw == pytest.approx(0.7)
+    assert geometry.difference.is_identity and geometry.frame == 'base_link'
+    # the database records no reference camera: the query rig is taken as the reference's
+    est, geometry, notes = _pose(rig_of_source('pose'), 10.0, 20.0, 0.7, camera=(2.0, 1.0, 0.5))
+    assert est.position == pytest.approx((10.0, 20.0, 0.0)) and est.yaw == pytest.approx(0.7)
+    assert any('cancels' in n for n in notes)
+
+
+def test_a_side_camera_on_the_query_robot_gives_its_base_pose():
+    # reference robot at (10, 20) facing east, its camera 1 m ahead looking forward: the
+    # camera was at (11, 20) facing east. The query robot's camera sits 0.5 m to its left
+    # and looks left (yaw +90 deg); at the same view it is at (11, 20) facing east, so the
+    # query robot faces south, its left is east, and its base is 0.5 m west of the camera:
+    # (10.5, 20).
+    rig = rig_of_source('odometry', 'base_link', camera_offset=(1.0, 0.0, 0.0))
+    est, geometry, notes = _pose(rig, 10.0, 20.0, 0.0, camera=(0.0, 0.5, math.pi / 2))
+    assert est.position == pytest.approx((10.5, 20.0, 0.0))
+    assert est.yaw == pytest.approx(-math.pi / 2)
+    assert any('differs' in n for n in notes)
+    # the same with the reference camera declared on the node instead of recorded
+    est2, _, notes = _pose(rig_of_source('odometry'), 10.0, 20.0, 0.0,
+                           camera=(0.0, 0.5, math.pi / 2), reference=(1.0, 0.0, 0.0))
+    assert est2.position == pytest.approx(est.position) and est2.yaw == pytest.approx(est.yaw)
+    # a declared reference camera overrides the recorded one, and says so
+    _, _, notes = _pose(rig, 0.0, 0.0, 0.0, reference=(0.5, 0.0, 0.0))
+    assert any('overrides' in n for n in notes)
+
+
+def test_gnss_antenna_offset_gives_base_link():
+    # antenna 0.5 m behind base_link and 1.5 m up; the robot drives west (yaw pi): the
+    # antenna is east of the base, so the base is 0.5 m west of it and 1.5 m lower
+    rig = rig_of_source('navsat', 'gps', antenna_offset=(-0.5, 0.0, 1.5))
+    est, geometry, _ = _pose(rig, 100.0, 50.0, math.pi, z=2.0)
+    assert geometry.frame == 'base_link'
+    assert est.position == pytest.approx((99.5, 50.0, 0.5))
+    assert est.yaw == pytest.approx(math.pi)
+    # no antenna offset: the antenna's own pose, said so
+    est, geometry, notes = _pose(rig_of_source('navsat', 'gps'), 100.0, 50.0, math.pi)
+    assert geometry.frame == 'gps' and est.position == pytest.approx((100.0, 50.0, 0.0))
+    assert any('antenna' in n for n in notes)
+    # unknown yaw: the 0.5 m lever's direction is unknown: its square adds to the variance
+    est, _, _ = _pose(rig, 100.0, 50.0, None)
+    assert est.position[:2] == pytest.approx((100.0, 50.0)) and est.yaw is None
+    assert est.covariance[0, 0] == pytest.approx(1.0 + 0.25)
+    assert est.covariance[5, 5] == UNKNOWN_VARIANCE
+
+
+def test_old_database_applies_the_camera_offset_as_before():
+    # positions taken as the camera's: camera 1 m ahead and 0.5 m left of base_link,
+    # heading north: the base is 1 m south and 0.5 m east of the camera
+    est, geometry, notes = _pose(None, 10.0, 20.0, math.pi / 2, camera=(1.0, 0.5, 0.0))
+    assert est.position[:2] == pytest.approx((10.5, 19.0))
+    assert est.yaw == pytest.approx(math.pi / 2)
+    assert any('no rig geometry' in n for n in notes)
+
+
+def test_pose2d_compose_and_inverse():
+    a, b = Pose2D(1.0, 2.0, 0.5), Pose2D(-3.0, 0.25, -2.0)
+    assert a.compose(a.inverse()).is_identity and a.inverse().compose(a).is_identity
+    # (1, 2, 90 deg) then 1 m forward: (1, 3)
+    c = Pose2D(1.0, 2.0, math.pi / 2).compose(Pose2D(1.0, 0.0, 0.0))
+    assert (c.x, c.y, c.yaw) == pytest.approx((1.0, 3.0, math.pi / 2))
+    ab = a.compose(b)
+    back = ab.compose(b.inverse())
+    assert (back.x, back.y, back.yaw) == pytest.approx((a.x, a.y, a.yaw))
+
+
+@pytest.mark.parametrize('camera, reference, match', [
+    ((0.5, 0.0), None, 'must hold 3 values'),
+    ((0.5, 0.0, float('nan')), None, 'finite'),
+    ((200.0, 0.0, 0.0), None, 'over 50 m'),
+    ((0.1, 0.0, 90.0), None, 'radians'),
+    (None, (0.0, 1500.0, 0.0), 'reference_camera_offset'),
+])
+def test_offsets_are_checked(camera, reference, match):
+    with pytest.raises(FmapVprError, match=match):
+        resolve_geometry(rig_of_source('pose'), camera, reference)
+
+
+def test_rig_records_are_checked_and_round_trip():
+    with pytest.raises(FmapVprError, match='antenna offset needs GNSS'):
+        rig_of_source('odometry', antenna_offset=(0.0, 0.0, 1.0))
+    with pytest.raises(FmapVprError, match='metric positions'):
+        declare_offsets(None, camera_offset=(1.0, 0.0, 0.0))
+    rig = declare_offsets(rig_of_source('navsat', 'gps'), (0.1, 0.2, 1.0), (1.0, 0.0, 0.1))
+    assert rig == ReferenceRig('gps', 'navsat', (0.1, 0.2, 1.0), (1.0, 0.0, 0.1))
+    assert ReferenceRig.from_dict(rig.to_dict()) == rig
+    assert rig_of_source('pose').frame == 'base_link'
+    assert rig_of_source('navsat').frame == 'gps'
+
+
+def test_quaternion_yaw():
+    for yaw in (0.3, -2.0, math.pi / 2):
+        assert yaw_of_quaternion(0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)) \
+            == pytest.approx(yaw)
+    # roll 180 deg about x then yaw: a quaternion with x, y parts (upside-down robot)
+    assert math.isnan(yaw_of_quaternion(0.0, 0.0, 0.0, 0.0))
+
+    class Msg:
+        class pose:  # noqa: N801 - message-shaped
+            class orientation:  # noqa: N801
+                x = y = z = 0.0
+                w = 1.0
+    assert math.isnan(yaw_of(Msg))  # identity: what a source without orientation writes
+
+
+def test_reference_yaws_prefer_the_recorded_ones():
+    positions = np.column_stack([np.arange(6.0) * 3, np.zeros(6), np.zeros(6)])  # east
+    recorded = np.array([0.5, np.nan, 0.5, np.nan, 0.5, np.nan])
+    yaws = reference_yaws(positions, recorded)
+    assert yaws == pytest.approx([0.5, 0.0, 0.5, 0.0, 0.5, 0.0])
+    assert reference_yaws(positions) == pytest.approx(np.zeros(6))
+
+
+def test_accepted_estimate_freshness():
+    latest = AcceptedEstimate(max_age=2.0)
+    assert latest.current(0.0) == (None, 'no accepted place yet')
+    latest.update('pose', 10.0)
+    assert latest.current(11.5) == ('pose', '')
+    value, why = latest.current(12.6)
+    assert value is None and '2.6 s old' in why
+    with pytest.raises(FmapVprError):
+        AcceptedEstimate(max_age=0.0)
+
+
+def test_enu_inverse():
+    origin = (-27.47, 153.03, 20.0)
+    # 1 m east at the equator is 1 / a radians of longitude
+    lat, lon, alt = latlon_from_enu(np.array([[1.0, 0.0, 0.0]]), (0.0, 0.0, 0.0))
+    assert lon[0] == pytest.approx(math.degrees(1.0 / 6378137.0), rel=1e-6)
+    assert lat[0] == pytest.approx(0.0, abs=1e-12) and alt[0] == pytest.approx(0.0, abs=1e-6)
+    pts = np.array([[0.0, 0.0, 0.0], [1500.0, -800.0, 12.0], [-20000.0, 35000.0, -3.0]])
+    lat, lon, alt = latlon_from_enu(pts, origin)
+    assert enu_from_latlon(lat, lon, alt, origin) == pytest.approx(pts, abs=1e-6)
+    frame = PositionFrame.enu(*origin)
+    lat2, lon2, alt2 = frame.to_fix(pts)
+    assert lat2 == pytest.approx(lat) and alt2 == pytest.approx(alt)
+    with pytest.raises(FmapVprError, match='geodetic'):
+        PositionFrame.metric().to_fix(pts)
+
+
+def _db(n, rig, yaws=None, session=''):
+    desc = np.random.default_rng(0).random((n, 4, 5)).astype(np.float32)
+    positions = np.column_stack([np.arange(n) * 2.0, np.zeros(n), np.zeros(n)])
+    return ReferenceDatabase(desc, {'backbone': 'b', 'layer': 'l'},
+                             positions=positions, position_frame=PositionFrame.metric('odom'),
+                             yaws=yaws, rig=rig, sessions=np.full(n, session) if session
+                             else None)
+
+
+def test_database_records_rig_and_yaws(tmp_path):
+    rig = rig_of_source('odometry', 'base_footprint', camera_offset=(0.3, 0.0, 0.0))
+    db = _db(4, rig, [0.1, np.nan, 0.3, 0.4])
+    db.save(tmp_path / 'db.npz')
+    back = ReferenceDatabase.load(tmp_path / 'db.npz')
+    assert back.rig == rig
+    np.testing.assert_array_equal(back.yaws, db.yaws)
+    assert back.fingerprint == _db(4, None).fingerprint  # the references are the same
+    # an old database (no rig, no yaws) loads as before
+    _db(4, None).save(tmp_path / 'old.npz')
+    old = ReferenceDatabase.load(tmp_path / 'old.npz')
+    assert old.rig is None and old.yaws is None
+    # sessions: yaws concatenate (NaN where a part has none); rigs must agree
+    both = append_session(_db(4, rig, [0.1] * 4, 's1'), _db(2, rig), 's2')
+    np.testing.assert_array_equal(both.yaws, [0.1] * 4 + [np.nan] * 2)
+    assert both.rig == rig
+    with pytest.raises(DatabaseMismatchError, match='rig'):
+        append_session(_db(4, rig, None, 's1'), _db(2, rig_of_source('pose')), 's2')
+    with pytest.raises(FmapVprError, match='yaws'):
+        _db(4, rig, [0.0, 0.0])
+
+
+def test_bag_odometry_records_child_frame_and_yaws(tmp_path):
+    ts = m.typestore()
+    t = ts.types
+    path = tmp_path / 'odom_bag'
+    with BagWriter(path) as bag:
+        bag.add_topic('/camera/image_raw', m.IMAGE)
+        bag.add_topic('/odom', m.ODOMETRY)
+        for i in range(6):
+            stamp = 10**9 + i * 10**8
+            yaw = 3.0 + 0.1 * i       # crosses +pi between samples 1 and 2
+            header = t['std_msgs/msg/Header'](
+                stamp=t['builtin_interfaces/msg/Time'](sec=stamp // 10**9,
+                                                       nanosec=stamp % 10**9),
+                frame_id='odom')
+            pose = t['geometry_msgs/msg/Pose'](
+                position=t['geometry_msgs/msg/Point'](x=float(i), y=0.0, z=0.0),
+                orientation=t['geometry_msgs/msg/Quaternion'](
+                    x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
+            zero = t['geometry_msgs/msg/Vector3'](x=0.0, y=0.0, z=0.0)
+            odom = t[m.ODOMETRY](
+                header=header, child_frame_id='base_footprint',
+                pose=t['geometry_msgs/msg/PoseWithCovariance'](
+                    pose=pose, covariance=np.zeros(36)),
+                twist=t['geometry_msgs/msg/TwistWithCovariance'](
+                    twist=t['geometry_msgs/msg/Twist'](linear=zero, angular=zero),
+                    covariance=np.zeros(36)))
+            bag.write('/odom', stamp, m.serialize(odom))
+            # images half-way between the samples
+            bag.write('/camera/image_raw', stamp + 5 * 10**7,
+                      m.image_msg(np.full((4, 6, 3), i, np.uint8), stamp + 5 * 10**7))
+    frames = list(read_bag_frames(path))
+    assert len(frames) == 6
+    # half-way between 3.0 + 0.1 i and 3.0 + 0.1 (i + 1) on the circle, wrapped
+    for i, f in enumerate(frames[:5]):
+        want = math.atan2(math.sin(3.05 + 0.1 * i), math.cos(3.05 + 0.1 * i))
+        assert f.yaw == pytest.approx(want, abs=1e-9)
+        assert f.position[0] == pytest.approx(i + 0.5)
+    assert frames[5].yaw is None  # after the last sample: never extrapolated
+    from fmap_vpr.bags.reader import open_bag, position_track
+    with open_bag(path) as reader:
+        track = position_track(reader)
+    assert track.tracked_frame == 'base_footprint'

@@ -19,6 +19,7 @@ from fmap_vpr.errors import DatabaseMismatchError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.mapping import KeyframeRule, KeyframeSelector, MapBuilder
 from fmap_vpr.positions import PositionFrame
+from fmap_vpr.rig import ReferenceRig
 from fmap_vpr.ros.mapping_node import ManagedMappingNode, MappingNode
 from fmap_vpr.ros.player import BagPlayer
 
@@ -115,7 +116,10 @@ def test_builder_continues_the_last_session_and_appends_a_new_one(tmp_path):
 # --------------------------------------------------------------------------- node
 @pytest.fixture(scope='module')
 def teach_bag(gp, tmp_path_factory):
-    """Real frames (Gardens Point day, 320x180) with poses 1 m apart in 'map', 10 Hz."""
+    """Real frames (Gardens Point day, 320x180) with poses 1 m apart in 'map', 10 Hz.
+
+    The poses carry a yaw (:func:`_yaw`), which the map records.
+    """
     out = tmp_path_factory.mktemp('mapping') / 'teach'
     frames = [cv2.resize(f, (320, 180), interpolation=cv2.INTER_AREA)
               for f in gardens_point_images(gp / 'day_right', range(N))]
@@ -124,9 +128,14 @@ def teach_bag(gp, tmp_path_factory):
         writer.add_topic('/pose', m.POSE_STAMPED)
         for i, rgb in enumerate(frames):
             writer.write('/camera/image_raw', T0 + i * DT, m.image_msg(rgb, T0 + i * DT))
-            writer.write('/pose', T0 + i * DT + 1, m.pose_msg((i * STEP, 0.5 * i, 0.0),
-                                                              T0 + i * DT, 'map'))
+            writer.write('/pose', T0 + i * DT + 1, m.pose_msg(
+                (i * STEP, 0.5 * i, 0.0), T0 + i * DT, 'map', m.quaternion_from_rpy(
+                    0.0, 0.0, _yaw(i))))
     return out, frames
+
+
+def _yaw(i):
+    return 0.46 + 0.01 * i
 
 
 def _map(context, bag, output, stop_after=None, node_class=MappingNode, **params):
@@ -187,8 +196,9 @@ def test_node_map_equals_build_db_of_the_same_keyframes(context, teach_bag, tmp_
             if i in picked:
                 writer.write('/camera/image_raw', T0 + i * DT,
                              m.image_msg(frames[i], T0 + i * DT))
-            writer.write('/pose', T0 + i * DT + 1, m.pose_msg((i * STEP, 0.5 * i, 0.0),
-                                                              T0 + i * DT, 'map'))
+            writer.write('/pose', T0 + i * DT + 1, m.pose_msg(
+                (i * STEP, 0.5 * i, 0.0), T0 + i * DT, 'map', m.quaternion_from_rpy(
+                    0.0, 0.0, _yaw(i))))
     describe_bag(FeatureExtractor(TEST_BACKBONE, TEST_LAYER), kept,
                  progress=False).save(tmp_path / 'built.npz')
     built = ReferenceDatabase.load(tmp_path / 'built.npz')
@@ -196,6 +206,10 @@ def test_node_map_equals_build_db_of_the_same_keyframes(context, teach_bag, tmp_
     np.testing.assert_array_equal(live.indices, built.indices)
     np.testing.assert_allclose(live.positions, built.positions, rtol=0, atol=1e-9)
     assert live.position_frame == built.position_frame == PositionFrame.metric('map')
+    # both record the poses' yaws and that the positions are base_link's
+    np.testing.assert_allclose(live.yaws, [_yaw(i) for i in picked], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(built.yaws, live.yaws, rtol=0, atol=1e-12)
+    assert live.rig == built.rig == ReferenceRig('base_link', 'pose')
     np.testing.assert_allclose(live.descriptors, built.descriptors, rtol=1e-5, atol=1e-6)
     strip = ('source', 'fingerprint')
     assert {k: v for k, v in live.metadata.items() if k not in strip} == \

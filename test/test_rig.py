@@ -146,8 +146,8 @@ def test_quaternion_yaw():
     assert math.isnan(yaw_of_quaternion(0.0, 0.0, 0.0, 0.0))
 
     class Msg:
-        class pose:  # noqa: N801 - message-shaped
-            class orientation:  # noqa: N801
+        class pose:
+            class orientation:
                 x = y = z = 0.0
                 w = 1.0
     assert math.isnan(yaw_of(Msg))  # identity: what a source without orientation writes

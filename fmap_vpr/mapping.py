@@ -129,7 +129,7 @@ class MapBuilder:
         self.metadata = dict(metadata)
         self.session = session
         self.frame = frame
-        self.rig = rig if frame is not None else None
+        self.rig = rig if frame is not None and frame.is_metric else None
         self._yaws: list[float] = []
         self._lock = threading.Lock()
         self._rows: list[np.ndarray] = []
@@ -239,7 +239,8 @@ class MapBuilder:
                 np.stack(positions) if positions else None,
                 position_frame=self.frame or PositionFrame.route(),
                 sessions=np.full(len(rows), self.session),
-                yaws=yaws if np.isfinite(yaws).any() else None, rig=self.rig)
+                yaws=yaws if self.rig is not None and np.isfinite(yaws).any() else None,
+                rig=self.rig)
         if self.continued is not None:
             run = self.continued if run is None else _concatenate(self.continued, run)
         if self.base is None:

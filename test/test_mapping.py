@@ -331,3 +331,16 @@ def test_node_without_positions_takes_every_nth_frame(context, teach_bag, tmp_pa
     db = ReferenceDatabase.load(out)
     assert db.indices.tolist() == [0, 5, 10, 15, 20] and db.positions is None
     assert status['skipped_every'] == N - 5 and status['positions_in'] == 0
+
+
+@pytest.mark.parametrize('params, match', [
+    ({'position_source': 'pose', 'antenna_offset': [0.0, 0.0, 1.5]}, 'antenna offset needs GNSS'),
+    ({'position_source': 'navsat', 'antenna_offset': [0.0, 0.0, 1500.0]}, 'over 50 m'),
+    ({'position_source': 'odometry', 'camera_offset': [0.3, 0.0, 180.0]}, 'radians'),
+    ({'position_source': 'none', 'camera_offset': [0.3, 0.0, 0.0]}, 'metric positions'),
+])
+def test_node_checks_the_rig_geometry_at_start_up(context, tmp_path, params, match):
+    from fmap_vpr.errors import StartupError
+    with pytest.raises(StartupError, match=f'rig geometry: .*{match}'):
+        MappingNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in {
+            'output_db': str(tmp_path / 'map.npz'), **params}.items()]).destroy_node()

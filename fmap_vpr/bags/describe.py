@@ -104,7 +104,7 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
     return ReferenceDatabase(pooled, source_metadata(extractor, source, *size),
                              np.asarray(stamps), np.asarray(indices), pos, position_frame=frame,
                              extra=extra, other_layers=by_layer,
-                             yaws=yaw if pos is not None and np.isfinite(yaw).any() else None,
+                             yaws=yaw if rig is not None and np.isfinite(yaw).any() else None,
                              rig=rig)
 
 

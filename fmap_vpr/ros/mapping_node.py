@@ -136,6 +136,12 @@ class MappingLogic(NodeLogic):
         if not p['output_db']:
             raise StartupError('parameter output_db is not set (the database to write)')
         self._path = Path(p['output_db'])
+        try:  # the rig geometry is checked now, not at the first position
+            declare_offsets(None if p['position_source'] == 'none'
+                            else rig_of_source(p['position_source']),
+                            p['antenna_offset'], p['camera_offset'])
+        except FmapVprError as exc:
+            raise StartupError(f'rig geometry: {exc}') from None
         existing = None
         if self._path.exists():
             try:
@@ -166,12 +172,6 @@ class MappingLogic(NodeLogic):
                         'session': p['session'], 'position_source': p['position_source']}
         self._converter: PositionConverter | None = None
         self.builder: MapBuilder | None = None
-        try:  # the rig geometry is checked now, not at the first position
-            declare_offsets(None if p['position_source'] == 'none'
-                            else rig_of_source(p['position_source']),
-                            p['antenna_offset'], p['camera_offset'])
-        except FmapVprError as exc:
-            raise StartupError(f'rig geometry: {exc}') from None
         frame = self._known_frame(p, existing)
         if p['position_source'] == 'none' or frame is not None:
             self._start_map(frame)

@@ -42,10 +42,13 @@ def test_nav_consumer_receives_matches_and_poses_from_two_cameras(demo, tmp_path
     nodes = [NodeProcess('recognition_node', [
         '--params-file', str(REPO / 'config' / 'demo.yaml'), '-r', f'__ns:={ns}',
         '-r', 'image:=/camera/image_raw', '-p', f'reference_db:={demo / "db.npz"}',
-        '-p', 'threshold:=1.0'], cwd=tmp_path) for ns in ('/cam1', '/cam2')]
+        '-p', 'threshold:=1.0', '-p', 'relocalize_max_age:=10.0'], cwd=tmp_path)
+        for ns in ('/cam1', '/cam2')]  # a loaded host may answer the service late
+    # the first consumer also asks its node to relocalize once 3 poses arrived
     consumers = [NodeProcess('nav_consumer', command=[
         sys.executable, str(REPO / 'examples' / 'nav_consumer.py'), '--ns', ns, '--timeout',
-        '20'], cwd=tmp_path) for ns in ('/cam1', '/cam2')]
+        '20', *extra], cwd=tmp_path)
+        for ns, extra in (('/cam1', ['--relocalize-after', '3']), ('/cam2', []))]
     try:
         for proc in nodes + consumers:
             proc.wait_for_line('ready:' if proc in nodes else 'listening:')
@@ -100,3 +103,12 @@ def test_nav_consumer_receives_matches_and_poses_from_two_cameras(demo, tmp_path
         near = sum(abs(best - frame) <= 2 for frame, best in found)
         assert near >= len(found) // 2, found
         assert f'received {len(matches)} place_match and {len(matches)} place_pose' in out
+    # ~/relocalize sent the newest accepted estimate on initialpose: one of the poses
+    out = consumers[0].output
+    assert 'relocalize: success True: published on /cam1/initialpose' in out, out
+    initial = re.findall(r'initialpose stamp (\S+) frame (\S+) x (\S+) y (\S+) yaw (\S+) deg '
+                         r'sigma_xy (\S+) m', out)
+    poses = {p[0]: p for p in re.findall(r'place_pose  stamp (\S+) frame (\S+) x (\S+) y '
+                                         r'(\S+) yaw (\S+) deg sigma_xy (\S+) m', out)}
+    assert len(initial) == 1 and initial[0] == poses[initial[0][0]]
+    assert 'initialpose' not in consumers[1].output

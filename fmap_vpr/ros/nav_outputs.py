@@ -73,11 +73,15 @@ def fix_message(header: Header, estimate: PoseEstimate, db: ReferenceDatabase,
 
 
 class NavOutputs:
-    """place_pose, place_fix and ``~/relocalize`` of one node (configured, then destroyed)."""
+    """place_pose, place_fix and ``~/relocalize`` of one node.
 
-    def __init__(self, node: Any, db: ReferenceDatabase, p: Any,
-                 publisher: Callable[[Any, str, QoSProfile], Any]) -> None:
-        """Check the geometry parameters (StartupError) and create the outputs."""
+    Made (the parameters checked) early in the node's configuration, before anything that
+    would need undoing; :meth:`open` creates the publishers and the service, :meth:`destroy`
+    the service.
+    """
+
+    def __init__(self, node: Any, db: ReferenceDatabase, p: Any) -> None:
+        """Check the geometry parameters (StartupError) and log what place_pose will be."""
         self.node, self.db = node, db
         self.map_frame = check_frame_id('map_frame', p['map_frame'])
         self.metric = metric_positions(db)
@@ -92,16 +96,7 @@ class NavOutputs:
                                       'camera offsets unused')
         self.yaws = (reference_yaws(db.positions, db.yaws)
                      if self.metric and db.positions is not None else None)
-        self._publishers = [publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS),
-                            publisher(PoseWithCovarianceStamped, 'initialpose',
-                                      INITIALPOSE_QOS)]
-        self._pose_pub, self._initial_pub = self._publishers
-        self._fix_pub = None
-        if self.metric and db.position_frame.is_geodetic:
-            self._fix_pub = publisher(NavSatFix, 'place_fix', OUTPUT_QOS)
-            self._publishers.append(self._fix_pub)
         self.latest = AcceptedEstimate(p['relocalize_max_age'])
-        self._srv = node.create_service(Trigger, '~/relocalize', self._on_relocalize)
         if self.metric:
             rig = db.rig.describe() if db.rig is not None else 'no rig recorded'
             yaw = ('recorded yaws, track heading where none' if db.yaws is not None
@@ -110,6 +105,21 @@ class NavOutputs:
                                    f'{self.map_frame!r} ({rig}; yaw: {yaw})')
             for note in notes:
                 node.get_logger().info(f'place_pose: {note}')
+        self._publishers: list[Any] = []
+        self._fix_pub: Any = None
+        self._srv: Any = None
+
+    def open(self, publisher: Callable[[Any, str, QoSProfile], Any]) -> None:
+        """Create the publishers (with the node's ``publisher`` factory) and the service."""
+        db = self.db
+        self._publishers = [publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS),
+                            publisher(PoseWithCovarianceStamped, 'initialpose',
+                                      INITIALPOSE_QOS)]
+        self._pose_pub, self._initial_pub = self._publishers
+        if self.metric and db.position_frame.is_geodetic:
+            self._fix_pub = publisher(NavSatFix, 'place_fix', OUTPUT_QOS)
+            self._publishers.append(self._fix_pub)
+        self._srv = self.node.create_service(Trigger, '~/relocalize', self._on_relocalize)
 
     @property
     def publishers(self) -> list[Any]:
@@ -154,5 +164,7 @@ class NavOutputs:
 
     def destroy(self) -> None:
         """Destroy the service (the publishers are the node's to destroy) and forget."""
-        self.node.destroy_service(self._srv)
+        if self._srv is not None:
+            self.node.destroy_service(self._srv)
+            self._srv = None
         self.latest.clear()

@@ -192,6 +192,7 @@ class RecognitionLogic(NodeLogic):
         self._last_stamp_age = float('nan')
         self._last_sequence: Any = None
         self._prior = PriorInput(self, self.db, p.values)
+        self._nav = NavOutputs(self, self.db, p)  # checks the geometry parameters
         self._masks = NewestItemWorker(self._prepare_mask, 'fmap_vpr_mask',
                                        self._mask_problem)
         self._frames = NewestItemWorker(self._process_frame, 'fmap_vpr_recognition',
@@ -203,7 +204,7 @@ class RecognitionLogic(NodeLogic):
             raise
         self._match_pub = self._publisher(PointCloud2, 'place_match', OUTPUT_QOS)
         self._candidates_pub = self._publisher(PoseArray, '~/candidates', OUTPUT_QOS)
-        self._nav = NavOutputs(self, self.db, p, self._publisher)
+        self._nav.open(self._publisher)
         self._match_image = MatchImagePublisher(self, self.db, self._publisher)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)

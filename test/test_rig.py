@@ -261,3 +261,43 @@ def test_bag_odometry_records_child_frame_and_yaws(tmp_path):
     with open_bag(path) as reader:
         track = position_track(reader)
     assert track.tracked_frame == 'base_footprint'
+
+
+@pytest.mark.slow  # describes images with a network
+def test_build_db_records_the_antenna_and_camera_offsets(tmp_path, capsys):
+    from fmap_vpr.cli import main
+
+    from node_testing import TEST_BACKBONE, TEST_LAYER
+    bag = tmp_path / 'gps_bag'
+    with BagWriter(bag) as writer:
+        writer.add_topic('/camera/image_raw', m.IMAGE)
+        writer.add_topic('/gps/fix', m.NAVSAT_FIX)
+        for i in range(6):
+            t = 10**9 + i * 10**8
+            writer.write('/gps/fix', t, m.navsat_msg(-27.5 + i * 1e-5, 153.0, 10.0, t,
+                                                     frame_id='gnss'))
+            writer.write('/camera/image_raw', t, m.image_msg(
+                np.full((32, 48, 3), 40 * i, np.uint8), t))
+    common = ['--backbone', TEST_BACKBONE, '--layer', TEST_LAYER, '--quiet']
+    out = tmp_path / 'db.npz'
+    assert main(['build-db', '--bag', str(bag), '--out', str(out), '--antenna-offset', '-0.5',
+                 '0', '1.5', '--camera-offset', '1.0', '0', '0', *common]) == 0
+    assert "rig: positions of 'gnss' (navsat), antenna at [-0.5, 0.0, 1.5]" in \
+        capsys.readouterr().out
+    db = ReferenceDatabase.load(out)
+    assert db.rig == ReferenceRig('gnss', 'navsat', (-0.5, 0.0, 1.5), (1.0, 0.0, 0.0))
+    assert db.yaws is None and db.position_frame.is_geodetic
+    # an antenna offset of poses is refused, with the reason, and nothing is written
+    poses = tmp_path / 'pose_bag'
+    with BagWriter(poses) as writer:
+        writer.add_topic('/camera/image_raw', m.IMAGE)
+        writer.add_topic('/ground_truth/pose', m.POSE_STAMPED)
+        for i in range(3):
+            t = 10**9 + i * 10**8
+            writer.write('/ground_truth/pose', t, m.pose_msg((i, 0.0, 0.0), t, 'map'))
+            writer.write('/camera/image_raw', t, m.image_msg(
+                np.full((32, 48, 3), 40 * i, np.uint8), t))
+    assert main(['build-db', '--bag', str(poses), '--out', str(tmp_path / 'x.npz'),
+                 '--antenna-offset', '0', '0', '1', *common]) != 0
+    assert 'antenna offset needs GNSS' in capsys.readouterr().err
+    assert not (tmp_path / 'x.npz').exists()

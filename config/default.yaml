@@ -32,6 +32,9 @@
     threshold: 0.0          # 0 = the threshold the calibration chose (mask); else accept when quality <= it
     position_sigma: 10.0    # place_pose sigma (m) of a correct match (grows with ambiguity)
     map_frame: vpr_map      # frame of place_match/place_pose (publish map -> vpr_map)
+    relocalize_max_age: 2.0  # s: ~/relocalize sends the accepted estimate while this fresh
+    # camera_offset: [x, y, yaw]            # this camera in base_link; moves place_pose only
+    # reference_camera_offset: [x, y, yaw]  # where it differs from the reference robot's
     sequence_length: 10     # decide on 10-frame sequences (single frames while warming up); 0 = single-frame rule
     redescribe_references: true  # Filter Early, Match Late masks: describe refs again
 

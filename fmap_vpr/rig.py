@@ -240,11 +240,13 @@ def resolve_geometry(rig: ReferenceRig | None, camera_offset: Sequence[float] | 
     reference: tuple[float, ...] | None
     if rig is None:
         reference = declared or (0.0, 0.0, 0.0)
+        taken = ('base_link\'s, the reference camera at reference_camera_offset' if declared
+                 else 'the reference camera\'s'
+                 + (', so camera_offset is applied in full' if query else ''))
         notes.append('the database records no rig geometry (built before it was recorded): '
-                     'its positions are taken as the reference camera\'s'
-                     + (', camera_offset is applied in full' if query else '')
-                     + '; rebuild it to record what its positions are of')
-        frame = BASE_LINK if query else 'camera'
+                     f'its positions are taken as {taken}; rebuild it to record what its '
+                     'positions are of')
+        frame = BASE_LINK if query or declared else 'camera'
         antenna: tuple[float, ...] = (0.0, 0.0, 0.0)
     else:
         if declared is not None and rig.camera_offset is not None \

@@ -80,6 +80,8 @@ def track_headings(positions: ArrayLike, baseline_m: float = HEADING_BASELINE_M
 
 def candidate_spread(candidates: Sequence[PlaceMatch], best: PlaceMatch) -> np.ndarray:
     """Return the 3x3 second moment of the accepted candidates' positions around ``best``."""
+    if best.position is None:
+        raise FmapVprError('the spread needs a best candidate with a position')
     points = np.array([c.position for c in candidates if c.accepted and c.position is not None]
                       or [best.position], dtype=np.float64)
     d = points - np.asarray(best.position, dtype=np.float64)
@@ -109,6 +111,7 @@ def estimate_pose(candidates: Sequence[PlaceMatch], *, sigma: float, threshold: 
     if not (sigma >= 0 and threshold >= 0 and yaw_sigma >= 0):
         raise FmapVprError('sigma, threshold and yaw_sigma must be >= 0')
     best = candidates[0]
+    assert best.position is not None  # checked above
     scale = (1.0 + (best.quality / threshold if threshold > 0 else 0.0)) ** 2
     cov = np.zeros((6, 6))
     cov[:3, :3] = (sigma ** 2 * np.eye(3) + candidate_spread(candidates, best)) * scale

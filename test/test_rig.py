@@ -219,36 +219,41 @@ def test_database_records_rig_and_yaws(tmp_path):
         _db(4, rig, [0.0, 0.0])
 
 
+def _bag(path, topic, msgtype, message, count=6, image_delay_ns=0):
+    """A 10 Hz bag of ``count`` images and position messages ``message(i, stamp_ns)``."""
+    with BagWriter(path) as writer:
+        writer.add_topic('/camera/image_raw', m.IMAGE)
+        writer.add_topic(topic, msgtype)
+        for i in range(count):
+            t = 10**9 + i * 10**8
+            writer.write(topic, t, message(i, t))
+            writer.write('/camera/image_raw', t + image_delay_ns, m.image_msg(
+                np.full((32, 48, 3), 40 * i, np.uint8), t + image_delay_ns))
+    return path
+
+
 def test_bag_odometry_records_child_frame_and_yaws(tmp_path):
-    ts = m.typestore()
-    t = ts.types
-    path = tmp_path / 'odom_bag'
-    with BagWriter(path) as bag:
-        bag.add_topic('/camera/image_raw', m.IMAGE)
-        bag.add_topic('/odom', m.ODOMETRY)
-        for i in range(6):
-            stamp = 10**9 + i * 10**8
-            yaw = 3.0 + 0.1 * i       # crosses +pi between samples 1 and 2
-            header = t['std_msgs/msg/Header'](
-                stamp=t['builtin_interfaces/msg/Time'](sec=stamp // 10**9,
-                                                       nanosec=stamp % 10**9),
-                frame_id='odom')
-            pose = t['geometry_msgs/msg/Pose'](
-                position=t['geometry_msgs/msg/Point'](x=float(i), y=0.0, z=0.0),
-                orientation=t['geometry_msgs/msg/Quaternion'](
-                    x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
-            zero = t['geometry_msgs/msg/Vector3'](x=0.0, y=0.0, z=0.0)
-            odom = t[m.ODOMETRY](
-                header=header, child_frame_id='base_footprint',
-                pose=t['geometry_msgs/msg/PoseWithCovariance'](
-                    pose=pose, covariance=np.zeros(36)),
-                twist=t['geometry_msgs/msg/TwistWithCovariance'](
-                    twist=t['geometry_msgs/msg/Twist'](linear=zero, angular=zero),
-                    covariance=np.zeros(36)))
-            bag.write('/odom', stamp, m.serialize(odom))
-            # images half-way between the samples
-            bag.write('/camera/image_raw', stamp + 5 * 10**7,
-                      m.image_msg(np.full((4, 6, 3), i, np.uint8), stamp + 5 * 10**7))
+    t = m.typestore().types
+
+    def odometry(i, stamp):
+        yaw = 3.0 + 0.1 * i       # crosses +pi between samples 1 and 2
+        header = t['std_msgs/msg/Header'](
+            stamp=t['builtin_interfaces/msg/Time'](sec=stamp // 10**9, nanosec=stamp % 10**9),
+            frame_id='odom')
+        pose = t['geometry_msgs/msg/Pose'](
+            position=t['geometry_msgs/msg/Point'](x=float(i), y=0.0, z=0.0),
+            orientation=t['geometry_msgs/msg/Quaternion'](
+                x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
+        zero = t['geometry_msgs/msg/Vector3'](x=0.0, y=0.0, z=0.0)
+        return m.serialize(t[m.ODOMETRY](
+            header=header, child_frame_id='base_footprint',
+            pose=t['geometry_msgs/msg/PoseWithCovariance'](pose=pose, covariance=np.zeros(36)),
+            twist=t['geometry_msgs/msg/TwistWithCovariance'](
+                twist=t['geometry_msgs/msg/Twist'](linear=zero, angular=zero),
+                covariance=np.zeros(36))))
+
+    # images half-way between the samples
+    path = _bag(tmp_path / 'odom_bag', '/odom', m.ODOMETRY, odometry, image_delay_ns=5 * 10**7)
     frames = list(read_bag_frames(path))
     assert len(frames) == 6
     # half-way between 3.0 + 0.1 i and 3.0 + 0.1 (i + 1) on the circle, wrapped
@@ -268,16 +273,8 @@ def test_build_db_records_the_antenna_and_camera_offsets(tmp_path, capsys):
     from fmap_vpr.cli import main
 
     from node_testing import TEST_BACKBONE, TEST_LAYER
-    bag = tmp_path / 'gps_bag'
-    with BagWriter(bag) as writer:
-        writer.add_topic('/camera/image_raw', m.IMAGE)
-        writer.add_topic('/gps/fix', m.NAVSAT_FIX)
-        for i in range(6):
-            t = 10**9 + i * 10**8
-            writer.write('/gps/fix', t, m.navsat_msg(-27.5 + i * 1e-5, 153.0, 10.0, t,
-                                                     frame_id='gnss'))
-            writer.write('/camera/image_raw', t, m.image_msg(
-                np.full((32, 48, 3), 40 * i, np.uint8), t))
+    bag = _bag(tmp_path / 'gps_bag', '/gps/fix', m.NAVSAT_FIX, lambda i, t: m.navsat_msg(
+        -27.5 + i * 1e-5, 153.0, 10.0, t, frame_id='gnss'))
     common = ['--backbone', TEST_BACKBONE, '--layer', TEST_LAYER, '--quiet']
     out = tmp_path / 'db.npz'
     assert main(['build-db', '--bag', str(bag), '--out', str(out), '--antenna-offset', '-0.5',
@@ -288,15 +285,8 @@ def test_build_db_records_the_antenna_and_camera_offsets(tmp_path, capsys):
     assert db.rig == ReferenceRig('gnss', 'navsat', (-0.5, 0.0, 1.5), (1.0, 0.0, 0.0))
     assert db.yaws is None and db.position_frame.is_geodetic
     # an antenna offset of poses is refused, with the reason, and nothing is written
-    poses = tmp_path / 'pose_bag'
-    with BagWriter(poses) as writer:
-        writer.add_topic('/camera/image_raw', m.IMAGE)
-        writer.add_topic('/ground_truth/pose', m.POSE_STAMPED)
-        for i in range(3):
-            t = 10**9 + i * 10**8
-            writer.write('/ground_truth/pose', t, m.pose_msg((i, 0.0, 0.0), t, 'map'))
-            writer.write('/camera/image_raw', t, m.image_msg(
-                np.full((32, 48, 3), 40 * i, np.uint8), t))
+    poses = _bag(tmp_path / 'pose_bag', '/ground_truth/pose', m.POSE_STAMPED,
+                 lambda i, t: m.pose_msg((i, 0.0, 0.0), t, 'map'), count=3)
     assert main(['build-db', '--bag', str(poses), '--out', str(tmp_path / 'x.npz'),
                  '--antenna-offset', '0', '0', '1', *common]) != 0
     assert 'antenna offset needs GNSS' in capsys.readouterr().err

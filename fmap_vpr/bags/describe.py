@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -97,8 +98,9 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
            if has_track and frame.is_metric else None)
     extra = {'bag': str(bag), 'position_topic': track.topic,
              'images_without_position': left_out}
-    source = {'kind': 'bag', 'path': str(Path(bag).resolve()), 'topic': image_topic,
-              'position_topic': position_topic, 'max_position_gap': max_position_gap}
+    source: dict[str, Any] = {
+        'kind': 'bag', 'path': str(Path(bag).resolve()), 'topic': image_topic,
+        'position_topic': position_topic, 'max_position_gap': max_position_gap}
     if into is not None:
         source['into'] = into.to_dict()
     return ReferenceDatabase(pooled, source_metadata(extractor, source, *size),

@@ -171,6 +171,9 @@ def test_managed_argument_reaches_the_nodes(description):
 def _declared(module) -> set:
     import inspect
 
-    from fmap_vpr.ros import parameters
-    source = inspect.getsource(module) + inspect.getsource(parameters.declare_input_parameters)
+    from fmap_vpr.ros import nav_outputs, parameters, prior
+    # the node module and the shared declaration helpers it calls
+    source = ''.join(inspect.getsource(f) for f in (
+        module, parameters.declare_input_parameters, prior.declare_prior_parameters,
+        nav_outputs.declare_nav_parameters))
     return set(re.findall(r"(?:declare\((?:self|node), |\bd\()'([a-z_]+)'", source))

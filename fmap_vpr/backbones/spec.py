@@ -12,7 +12,7 @@ import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from fmap_vpr.errors import FmapVprError
 
@@ -47,7 +47,7 @@ class Normalisation:
         return (f'{self.channel_order}, x*{self.scale:g} ({rng}), (x - {list(self.mean)})'
                 f' / {list(self.std)}')
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         """Plain-data form for metadata files."""
         return {'channel_order': self.channel_order, 'scale': self.scale,
                 'mean': list(self.mean), 'std': list(self.std)}
@@ -83,9 +83,9 @@ class Deferred:
 
     module: str
     name: str
-    args: tuple = ()
+    args: tuple[Any, ...] = ()
 
-    def __call__(self, *args: object, **kwargs: object) -> object:
+    def __call__(self, *args: object, **kwargs: object) -> Any:
         """Import the target and call it with ``args`` first, then the call's arguments."""
         target = getattr(importlib.import_module(self.module), self.name)
         return target(*self.args, *args, **kwargs)
@@ -116,7 +116,7 @@ class BackboneSpec:
     loader: Callable[[BackboneSpec, Path], Backbone] | None = None
     notes: str = ''
     has_classifier: bool = True
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         """Check the aliases and the default layer."""

@@ -6,29 +6,33 @@ large map cannot afford. :class:`IndexedSequenceMatcher` does the same arithmeti
 difference matrix:
 
 1. each frame's unit query is kept (``length x D`` values, not ``length x N``) with its
-   **anchors**: the index's shortlist of that frame (the ``shortlist`` most and ``far`` least
-   similar references, :meth:`fmap_vpr.index.ApproximateIndex.shortlists`);
-2. the **ends** scored are the references whose line passes through an anchor of some
-   buffered frame: ``a + round(v f_k)`` for anchor ``a`` of the frame ``f_k`` frames back and
-   each velocity pattern (the lines the exhaustive matcher would score there);
+   **anchors**: the index's shortlist of that frame (its ``shortlist`` most similar
+   references, :meth:`fmap_vpr.index.ApproximateIndex.search`);
+2. the **ends** scored are the references whose line passes anchors of two buffered
+   frames (``a + round(v f_k)`` for anchor ``a`` of the frame ``f_k`` frames back and each
+   velocity pattern), or an anchor of the newest frame, at most :data:`MAX_ENDS`; and
+   :data:`SAMPLE_BLOCKS` blocks of :data:`SAMPLE_SPAN` consecutive ends spread over the map
+   (moved one reference per frame, so that their older frames' rows stay computed);
 3. for each buffered frame only the rows those lines read, and their contrast windows
-   (``+- contrast_window // 2``), get an exact similarity (one matrix product of the missing
-   rows with the buffered queries; rows already computed for a frame are kept while its
-   lines still need them), and the local contrast normalisation is computed there, as
-   :class:`~fmap_vpr.sequence.LocalContrast` does on the whole vector;
-4. the candidates and their quality (min-max normalised scores, the best outside the
-   window) are those of :func:`~fmap_vpr.sequence.sequence_candidates` over the ends.
+   (``+- contrast_window // 2``), get an exact similarity (rows already computed for a
+   frame are kept while its lines still need them), and the local contrast normalisation
+   is computed there, as :class:`~fmap_vpr.sequence.LocalContrast` does on the whole vector;
+4. the candidates and their quality are those of
+   :func:`~fmap_vpr.sequence.sequence_candidates` over the scored ends, with the extremes
+   of the ends not scored estimated from the sample blocks (:func:`sparse_candidates`):
+   the worst tops the min-max normalisation, the best competes as the best outside the
+   window.
 
 Where the ends cover every reference (an index whose shortlist holds them all) the result is
-the exhaustive matcher's. Otherwise the best end and the best outside its window are the
-method's whenever their lines pass an anchor (the shortlists of recent frames); the worst
-line, which only sets the scale of the normalisation, is the worst among the ends (the far
-anchors' lines), which can shift the quality a little: docs/large_maps.md has the measured
-agreement. The per-frame mean of the contrast-normalised vector (over all N references)
-is not known from a shortlist; it is a constant per frame that changes neither the ranking
-nor the quality of a frame, so it is left out (the scores differ from the exhaustive ones by
-a per-frame constant). Without contrast normalisation the mean distance is exact (the
-query's product with the mean reference).
+the exhaustive matcher's. Otherwise the best end is the method's whenever its line passes
+the anchors, and the quality rests on estimated extremes: docs/large_maps.md has the
+measured agreement with the exhaustive matcher.
+
+The per-frame mean of the contrast-normalised vector (over all N references) is not known
+from a shortlist; it is a constant per frame that changes neither the ranking nor the
+quality of a frame, so it is left out (the scores differ from the exhaustive ones by a
+per-frame constant). Without contrast normalisation the mean distance is exact (the query's
+product with the mean reference).
 
 A prior gate (``rows``) of at most :data:`GATE_EXACT` references scores every allowed end,
 so the gated result is the exhaustive gated one; a wider gate keeps the ends among ``rows``.
@@ -58,7 +62,7 @@ GATE_EXACT = 4096
 #: Ends scored per frame from the shortlists, at most (those whose lines pass most anchors).
 MAX_ENDS = 1024
 #: Sample blocks of consecutive ends, moved one reference per frame (so that their older
-#: frames' rows stay computed), whose line sums estimate the worst line of the map.
+#: frames' rows stay computed), whose line sums estimate the extremes of the unscored ends.
 SAMPLE_BLOCKS, SAMPLE_SPAN = 24, 16
 #: Rounding error of a float32 similarity: a window whose distances spread less is flat
 #: (identical references, e.g. a vehicle standing still, differ only by it).
@@ -350,7 +354,8 @@ class IndexedSequenceMatcher(SequenceMatcher):
         known, values = self._known[slot]
         d = values[np.searchsorted(known, read)]
         if not self.params.contrast_window:
-            return d - self._centres[slot]
+            centred: np.ndarray = d - self._centres[slot]
+            return centred
         half, n = self.params.contrast_window // 2, self.num_references
         rows = read[:, None] + np.arange(-half, half + 1)
         inside = (rows >= 0) & (rows < n)

@@ -22,6 +22,36 @@ atexit.register(shutil.rmtree, os.environ['FMAP_VPR_CACHE_DIR'], True)
 # nodes and the CLI do (otherwise such frames go as UDP fragments and best effort drops them).
 apply_shm_profile()
 
+
+
+def _convert_on_one_torch_thread() -> None:
+    """Let OpenVINO's converter trace torch networks on one torch thread in this process.
+
+    Each network and layer the suite uses is converted once per session (tens of them), and
+    the trace runs the network on one zero frame: with torch's default (all cores) it took
+    9.5-15.5 s per MobileNetV2 layer on this busy 2-core machine, with one thread 4.4-8.9 s,
+    and the saved model is the same file, byte for byte. Inference keeps its thread counts.
+    """
+    try:
+        import openvino
+    except ImportError:
+        return
+    convert = openvino.convert_model
+
+    def convert_model(*args, **kwargs):
+        import torch
+        before = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return convert(*args, **kwargs)
+        finally:
+            torch.set_num_threads(before)
+
+    openvino.convert_model = convert_model
+
+
+_convert_on_one_torch_thread()
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATASETS = Path(os.environ.get('FMAP_VPR_SHARED', REPO.parent / 'shared')) / 'datasets'
 

@@ -4,6 +4,7 @@ import atexit
 import os
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 
 import pytest
@@ -23,29 +24,30 @@ atexit.register(shutil.rmtree, os.environ['FMAP_VPR_CACHE_DIR'], True)
 apply_shm_profile()
 
 
-
 def _convert_on_one_torch_thread() -> None:
     """Let OpenVINO's converter trace torch networks on one torch thread in this process.
 
     Each network and layer the suite uses is converted once per session (tens of them), and
     the trace runs the network on one zero frame: with torch's default (all cores) it took
     9.5-15.5 s per MobileNetV2 layer on this busy 2-core machine, with one thread 4.4-8.9 s,
-    and the saved model is the same file, byte for byte. Inference keeps its thread counts.
+    and the saved model is the same file, byte for byte (test_runtime.py: 269 s -> 94 s).
+    Inference keeps its thread counts; node processes convert as users' do.
     """
     try:
         import openvino
     except ImportError:
         return
-    convert = openvino.convert_model
+    convert, one_at_a_time = openvino.convert_model, threading.Lock()
 
     def convert_model(*args, **kwargs):
         import torch
-        before = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            return convert(*args, **kwargs)
-        finally:
-            torch.set_num_threads(before)
+        with one_at_a_time:  # two threads converting at once must not restore each other's
+            before = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                return convert(*args, **kwargs)
+            finally:
+                torch.set_num_threads(before)
 
     openvino.convert_model = convert_model
 

@@ -32,8 +32,10 @@ COFFEE = {967, 968, 504}  # espresso, cup, coffee mug
 
 @pytest.fixture(scope='module', autouse=True)
 def few_threads():
+    # One: torch's second thread spins while the other waits for a core on a busy machine
+    # (with test_efficientnet_lite.py: 131 s with 2 threads, 54-67 s with 1, load 4, 2 cores).
     before = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
 

@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_backbones import few_threads  # noqa: F401 (the module's fixture: torch on 1 thread)
 
 from fmap_vpr.backbones import get_spec
 from fmap_vpr.database import ReferenceDatabase

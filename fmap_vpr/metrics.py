@@ -232,14 +232,41 @@ def standard_pr(similarity: ArrayLike, gt_hard: ArrayLike, gt_soft: ArrayLike | 
     return StandardPR(np.concatenate([[1.0], precision]), np.concatenate([[0.0], recall]))
 
 
-def standard_recall_at_k(similarity: ArrayLike, gt_hard: ArrayLike, k: int) -> float:
-    """Fraction of queries with a true reference that have one among their ``k`` most similar.
+def standard_recall_at_k(similarity: ArrayLike, gt_hard: ArrayLike, k: int,
+                         gt_soft: ArrayLike | None = None) -> float:
+    """Recall@K on a similarity matrix, as VPR_Tutorial's ``recallAtK``.
 
-    Queries without a true reference are left out (VPR_Tutorial's ``recallAtK``); ties are
-    broken towards the lower reference index.
+    Parameters
+    ----------
+    similarity : (N, M) array_like
+        S, references x queries; higher = more similar.
+    gt_hard : (N, M) array_like of bool
+        The true pairs.
+    k : int
+        Number of most similar references that must hold a true one (>= 1).
+    gt_soft : (N, M) array_like of bool, optional
+        A wider tolerance. Its pairs that are not hard (``gt_soft & ~gt_hard``) are set to
+        min(S) before ranking, so a neighbour of the true reference within the soft
+        tolerance does not push it out of the top ``k``. Without it every other reference
+        competes: the strict figure.
+
+    Returns
+    -------
+    recall : float
+        Fraction of the queries with a true reference (a column of ``gt_hard`` with one)
+        that have one among their ``k`` most similar references; 0 if no query has one.
+        Queries without a true reference are left out. Ties are broken towards the lower
+        reference index.
     """
-    s = np.asarray(similarity, dtype=np.float64)
+    s = np.array(similarity, dtype=np.float64)
     gt = np.asarray(gt_hard, dtype=bool)
+    if s.ndim != 2 or s.shape != gt.shape or s.size == 0:
+        raise FmapVprError(f'similarity {s.shape} and ground truth {gt.shape} must be equal, '
+                           'non-empty (references x queries) matrices')
+    if int(k) < 1:
+        raise FmapVprError(f'k must be at least 1, got {k}')
+    soft = _soft_only(gt, gt_soft)
+    s[soft] = s.min()
     has = gt.any(axis=0)
     if not has.any():
         return 0.0
@@ -250,10 +277,26 @@ def standard_recall_at_k(similarity: ArrayLike, gt_hard: ArrayLike, k: int) -> f
 
 def standard_figures(similarity: ArrayLike, gt_hard: ArrayLike,
                      gt_soft: ArrayLike | None = None) -> dict[str, Any]:
-    """Return the standard block of a report: AUC (multi, single), R@1/5/10, R@100%P."""
+    """Return the standard block of a report.
+
+    Parameters
+    ----------
+    similarity, gt_hard, gt_soft : (N, M) array_like
+        As :func:`standard_pr` (references x queries).
+
+    Returns
+    -------
+    figures : dict
+        ``auc_pr_multi``, ``auc_pr_single``; ``recall_at_1/5/10`` in VPR_Tutorial's
+        convention (soft-only pairs set to min(S), :func:`standard_recall_at_k` with
+        ``gt_soft``); ``recall_at_1_strict``, R@1 without the soft ground truth (the hard
+        match must also beat its soft-only neighbours; equal to ``recall_at_1`` when
+        ``gt_soft`` adds no pair); ``recall_at_100p_single``.
+    """
     multi = standard_pr(similarity, gt_hard, gt_soft, 'multi')
     single = standard_pr(similarity, gt_hard, gt_soft, 'single')
     return {'auc_pr_multi': multi.auc, 'auc_pr_single': single.auc,
-            **{f'recall_at_{k}': standard_recall_at_k(similarity, gt_hard, k)
+            **{f'recall_at_{k}': standard_recall_at_k(similarity, gt_hard, k, gt_soft)
                for k in (1, 5, 10)},
+            'recall_at_1_strict': standard_recall_at_k(similarity, gt_hard, 1),
             'recall_at_100p_single': single.recall_at_100p}

@@ -134,11 +134,75 @@ def test_standard_recall_at_k_hand_computed():
     assert standard_recall_at_k(tie, truth, 1) == 0.0
     assert standard_recall_at_k(tie, truth, 2) == 1.0
     assert standard_recall_at_k(S, np.zeros_like(HARD), 1) == 0.0
+    # With the soft ground truth, q1's soft-only reference 1 (0.8) drops to min(S) and the
+    # hard match 2 (0.7) comes first (VPR_Tutorial); the strict figure keeps it a miss.
+    assert standard_recall_at_k(S, HARD, 1, SOFT) == 1.0
     figures = standard_figures(S, HARD, SOFT)
     assert figures == pytest.approx({'auc_pr_multi': 1.0, 'auc_pr_single': 1.0,
-                                     'recall_at_1': 0.5, 'recall_at_5': 1.0,
-                                     'recall_at_10': 1.0, 'recall_at_100p_single': 1.0})
+                                     'recall_at_1': 1.0, 'recall_at_5': 1.0,
+                                     'recall_at_10': 1.0, 'recall_at_1_strict': 0.5,
+                                     'recall_at_100p_single': 1.0})
+    assert standard_figures(S, HARD)['recall_at_1'] == 0.5
     with pytest.raises(FmapVprError, match='must be equal'):
         standard_pr(S, HARD[:, :2])
     with pytest.raises(FmapVprError, match='matching must be one of'):
         standard_pr(S, HARD, matching='both')
+
+
+def naive_recall_at_k(s, hard, soft, k):
+    """One query at a time: soft-only pairs at min(S), ranked by (-score, reference)."""
+    low = min(min(col) for col in s.tolist())
+    hits, counted = 0, 0
+    for j in range(s.shape[1]):
+        if not any(hard[i][j] for i in range(s.shape[0])):
+            continue
+        counted += 1
+        scores = [low if soft is not None and soft[i][j] and not hard[i][j] else s[i][j]
+                  for i in range(s.shape[0])]
+        ranked = sorted(range(s.shape[0]), key=lambda i: (-scores[i], i))
+        hits += any(hard[i][j] for i in ranked[:k])
+    return hits / counted if counted else 0.0
+
+
+def test_standard_recall_at_k_with_soft_pairs_on_hand_built_matrices():
+    # References x queries. q0: a soft-only neighbour (0.9) outranks the hard match (0.8);
+    # q1: the hard match (0.6) ties with a non-soft reference of lower index (a miss at 1,
+    # a hit at 2); q2: no hard match, only a soft one (left out); q3: a soft neighbour and
+    # a wrong reference outrank the hard match (a hit at 2 with soft, at 3 without; q0
+    # and q1 are hits at 2 either way).
+    s = np.array([[0.9, 0.6, 0.9, 0.95],
+                  [0.8, 0.6, 0.1, 0.90],
+                  [0.1, 0.2, 0.2, 0.85],
+                  [0.3, 0.1, 0.3, 0.20]])
+    hard = np.zeros((4, 4), dtype=bool)
+    hard[1, 0] = hard[1, 1] = hard[2, 3] = True
+    soft = hard.copy()
+    soft[0, 0] = soft[0, 2] = soft[1, 3] = True
+    want = {(1, True): 1 / 3, (2, True): 1.0, (1, False): 0.0, (2, False): 2 / 3,
+            (3, False): 1.0}
+    for (k, with_soft), value in want.items():
+        gt_soft = soft if with_soft else None
+        assert naive_recall_at_k(s, hard, gt_soft, k) == pytest.approx(value)
+        assert standard_recall_at_k(s, hard, k, gt_soft) == pytest.approx(value), (k, with_soft)
+    figures = standard_figures(s, hard, soft)
+    assert figures['recall_at_1'] == pytest.approx(1 / 3)
+    assert figures['recall_at_1_strict'] == 0.0
+    with pytest.raises(FmapVprError, match='differ'):
+        standard_recall_at_k(s, hard, 1, soft[:, :2])
+    with pytest.raises(FmapVprError, match='at least 1'):
+        standard_recall_at_k(s, hard, 0, soft)
+
+
+def test_standard_recall_at_k_equals_a_naive_loop_on_random_matrices():
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        n, m = rng.integers(3, 12, size=2)
+        s = np.round(rng.random((n, m)), 1)  # coarse values: many ties
+        offset = np.subtract.outer(np.arange(n), rng.integers(0, n, size=m))
+        hard = offset == 0
+        hard[:, rng.random(m) < 0.2] = False  # queries without a hard match
+        soft = np.abs(offset) <= 2
+        for k in (1, 2, 5):
+            for gt_soft in (soft, None):
+                assert standard_recall_at_k(s, hard, k, gt_soft) == pytest.approx(
+                    naive_recall_at_k(s, hard, gt_soft, k)), (trial, k)

@@ -101,7 +101,9 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     (default: the hard one). The figures are the paper's protocol, plus under ``standard``
     the field's metrics on the similarity matrix (:func:`fmap_vpr.metrics.standard_figures`),
     whose hard ground truth is ``standard_rows`` when given (e.g. the exact frame, as
-    VPR_Tutorial, beside a tolerance for the paper's figures; one similarity matrix).
+    VPR_Tutorial, beside a tolerance for the paper's figures; one similarity matrix) and
+    whose soft one is ``soft_rows``: R@K in VPR_Tutorial's convention (soft-only pairs set
+    to min(S)), beside the strict R@1 (``recall_at_1_strict``).
 
     With ``sequence`` the queries are one sequence in this order, taken at ``stamps`` (M,;
     default 0, 1, 2, ...): best, quality and top-k come from sequence matching, and the

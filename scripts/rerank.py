@@ -37,7 +37,6 @@ from fmap_vpr.backbones import get_spec
 from fmap_vpr.evaluation import score_similarities
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.images import read_image
-from fmap_vpr.metrics import standard_recall_at_k
 from fmap_vpr.pooling import Pooling, flatten_descriptors, pool_tensor
 from fmap_vpr.rerank import (
     local_scores,
@@ -89,14 +88,7 @@ def figures_from(d: DataSet, sims: np.ndarray, test: np.ndarray, nq: int, nr: in
     paper, hard, soft = ground_truths(d, nq, nr)
     run = score_similarities(sims, paper.matrix[test], d.window, soft.matrix[test],
                              hard.matrix[test])
-    out = _figures(run.figures)
-    # VPR_Tutorial's recallAtK(S, GThard, GTsoft): the pairs true only in the soft ground
-    # truth get min(S) before ranking (a neighbour of the exact frame is not a miss)
-    s = np.array(sims, dtype=np.float64)
-    h, so = hard.matrix[test], soft.matrix[test]
-    s[so & ~h] = s.min()
-    out['recall_at_1_exact_soft_ignored'] = standard_recall_at_k(s.T, h.T, 1)
-    return out
+    return _figures(run.figures)
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -313,13 +305,13 @@ def section_lines(data: dict) -> list[str]:
                   'per place (float16) to the global descriptor\'s 13 KB.', '']
     lines += ['Before (the earlier default, single frame, filtered) and after (the chosen '
               'variant) on every shared pairing: paper max F1 / R@1 (tolerance), '
-              'VPR_Tutorial multi-match AUC / R@1 of the exact frame (as everywhere in this '
-              'file: the exact frame must beat every other reference) / R@1 as VPR_Tutorial\'s '
-              '`recallAtK(S, GThard, GTsoft)` computes it (the pairs true only in the soft '
-              'ground truth set to min(S) first, so a neighbour of the exact frame within the '
-              'soft tolerance does not count as a miss).', '',
-              '| data set | role | paper max F1 | paper R@1 | std AUC multi | std R@1 exact | '
-              'R@1, soft pairs ignored |', '|---' * 7 + '|']
+              'VPR_Tutorial multi-match AUC / std R@1 as VPR_Tutorial\'s `recallAtK(S, GThard, '
+              'GTsoft)` computes it (the pairs true only in the soft ground truth set to min(S) '
+              'first, so a neighbour of the exact frame within the soft tolerance does not '
+              'count as a miss) / the strict R@1 of the exact frame (it must beat every other '
+              'reference, its soft neighbours included; the score\'s).', '',
+              '| data set | role | paper max F1 | paper R@1 | std AUC multi | std R@1 | '
+              'strict R@1 exact |', '|---' * 7 + '|']
     worse = []
     for d in selection.DATASETS:
         rows = sel if d.role == 'selection' else held
@@ -331,11 +323,12 @@ def section_lines(data: dict) -> list[str]:
         lines.append(f'| {d.name} | {d.role} | '
                      + ' | '.join(f'{_f(fb[k])} -> {_f(fa[k])}' if k in fb and k in fa
                                   else 'n/a' for k in
-                                  ('max_f1', 'recall_at_1', 'auc_multi', 'recall_at_1_exact',
-                                   'recall_at_1_exact_soft_ignored'))
+                                  ('max_f1', 'recall_at_1', 'auc_multi', 'recall_at_1_std',
+                                   'recall_at_1_exact_strict'))
                      + ' |')
         worse += [f'{d.name}: {k} {_f(fb[k])} -> {_f(fa[k])}'
-                  for k in ('max_f1', 'recall_at_1', 'recall_at_1_exact')
+                  for k in ('max_f1', 'recall_at_1', 'recall_at_1_std',
+                            'recall_at_1_exact_strict')
                   if fa[k] < fb[k] - 1e-9]
     lines += ['', 'Pairings where the chosen variant is below the earlier default (max F1, '
               'R@1): ' + ('; '.join(worse) if worse else 'none') + '.', '']
@@ -343,10 +336,11 @@ def section_lines(data: dict) -> list[str]:
     if gp:
         f = gp['figures']
         lines += [f'Targets on Gardens Point day_right -> night_right (held back), single '
-                  f'frame: multi-match AUC >= 0.74: {_f(f["auc_multi"])}; R@1 >= 0.85: '
-                  f'{_f(f["recall_at_1_exact"])} with the exact frame against every other '
-                  f'reference, {_f(f["recall_at_1_exact_soft_ignored"])} as VPR_Tutorial\'s '
-                  '`recallAtK` with its soft ground truth. Re-ranking is an option of '
+                  f'frame: multi-match AUC >= 0.74: {_f(f["auc_multi"])}; R@1 >= 0.85 '
+                  '(VPR_Tutorial\'s `recallAtK` with its soft ground truth, the convention of '
+                  f'HDC-DELF\'s 0.85): {_f(f["recall_at_1_std"])}; strict, the exact frame '
+                  f'against every other reference: {_f(f["recall_at_1_exact_strict"])}. '
+                  'Re-ranking is an option of '
                   '`fmap-vpr evaluate` (`--rerank _blocks.9`), not yet of the database and the '
                   'nodes: the default of the nodes is unchanged.', '']
     return lines

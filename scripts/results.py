@@ -255,14 +255,15 @@ def fixed_examples(res, gt: GroundTruth, test_idx, limit: int = 3) -> list[tuple
 def layer_score(row: dict) -> float:
     """The protocol's figure of one (layer, pairing): mean of six figures in [0, 1].
 
-    Paper max F1, standard single-match AUC-PR and standard R@1, for the baseline (all
+    Paper max F1, standard single-match AUC-PR and the strict standard R@1 (the hard match
+    must beat its soft neighbours too, as when this ranking chose), for the baseline (all
     maps) and for the filtered descriptor (scale-free rule): both metric families, filtered
     and not, weighted alike.
     """
     parts = []
     for part in (row['baseline'], row['rel']):
         parts += [part['max_f1'], part['standard']['auc_pr_single'],
-                  part['standard']['recall_at_1']]
+                  part['standard']['recall_at_1_strict']]
     return float(np.mean(parts))
 
 
@@ -466,6 +467,7 @@ def _figures(f: dict) -> dict:
     return {'max_f1': f['max_f1'], 'recall_at_1': f['recall_at_1'],
             'auc_single': f['standard']['auc_pr_single'],
             'std_recall_at_1': f['standard']['recall_at_1'],
+            'std_recall_at_1_strict': f['standard']['recall_at_1_strict'],
             'recall_at_100p': f['standard']['recall_at_100p_single']}
 
 
@@ -565,8 +567,11 @@ def beyond_paper(default: dict, cache: Path, log=print) -> dict:
 
 
 def beyond_score(row: dict) -> float:
-    """The protocol's figure of one method: mean of paper max F1, std AUC single, std R@1."""
-    return float(np.mean([row['max_f1'], row['auc_single'], row['std_recall_at_1']]))
+    """The protocol's figure of one method: mean of paper max F1, std AUC single, strict R@1.
+
+    The strict standard R@1, as when the recommendation was first made.
+    """
+    return float(np.mean([row['max_f1'], row['auc_single'], row['std_recall_at_1_strict']]))
 
 
 def beyond_ranking(pairings: dict) -> list[dict]:
@@ -621,7 +626,7 @@ def beyond_lines(beyond: dict) -> list[str]:
              'per frame, no contrast normalisation; "seq10-lcn": the same with local contrast '
              f'normalisation over {seq["seq10-lcn"]["contrast_window"]} references; '
              '`evaluate --sequence-length 10 [--contrast-window R]`). Score = mean of paper '
-             'max F1, standard single-match AUC-PR and standard R@1.', '']
+             'max F1, standard single-match AUC-PR and the strict standard R@1.', '']
     ranking = beyond['ranking']
     best = ranking[0]
     everywhere = len(best['best_on']) == len(PAIRINGS)
@@ -637,11 +642,12 @@ def beyond_lines(beyond: dict) -> list[str]:
     for name, entry in beyond['pairings'].items():
         lines += [f'### {name}', '', f'Self-tuning chose {entry["auto_why"]}.', '',
                   '| method | matching | maps | max F1 | R@1 | std AUC single | std R@1 | '
-                  'std R@100%P |', '|---|---|---|---|---|---|---|---|']
+                  'strict R@1 | std R@100%P |', '|---|---|---|---|---|---|---|---|---|']
         for r in entry['rows']:
             lines.append(f'| {r["method"]} | {r["matching"]} | {r["maps"]} | '
                          f'{_f(r["max_f1"])} | {_f(r["recall_at_1"])} | {_f(r["auc_single"])} '
-                         f'| {_f(r["std_recall_at_1"])} | {_f(r["recall_at_100p"])} |')
+                         f'| {_f(r["std_recall_at_1"])} | {_f(r["std_recall_at_1_strict"])} | '
+                         f'{_f(r["recall_at_100p"])} |')
         lines.append('')
     return lines
 
@@ -666,8 +672,8 @@ def figure_table(rows: list[dict], default: tuple[str, str]) -> list[str]:
     """Rows of baseline / abs / rel in both families for one pairing."""
     lines = ['| backbone | layer | maps kept abs / rel | max F1 base / abs / rel | '
              'R@1 base / abs / rel | AUC-PR(paper) base / rel | std AUC multi base / rel | '
-             'std AUC single base / rel | std R@1 base / rel | std R@5 base / rel | '
-             'std R@100%P base / rel |', '|' + '---|' * 11]
+             'std AUC single base / rel | std R@1 base / rel | strict R@1 base / rel | '
+             'std R@5 base / rel | std R@100%P base / rel |', '|' + '---|' * 12]
     for r in rows:
         b, a, s = r['baseline'], r['abs'], r['rel']
         mark = ' **(default)**' if (r['backbone'], r['layer']) == default else ''
@@ -679,6 +685,8 @@ def figure_table(rows: list[dict], default: tuple[str, str]) -> list[str]:
             f'{_f(b["standard"]["auc_pr_multi"])} / {_f(s["standard"]["auc_pr_multi"])} | '
             f'{_f(b["standard"]["auc_pr_single"])} / {_f(s["standard"]["auc_pr_single"])} | '
             f'{_f(b["standard"]["recall_at_1"])} / {_f(s["standard"]["recall_at_1"])} | '
+            f'{_f(b["standard"]["recall_at_1_strict"])} / '
+            f'{_f(s["standard"]["recall_at_1_strict"])} | '
             f'{_f(b["standard"]["recall_at_5"])} / {_f(s["standard"]["recall_at_5"])} | '
             f'{_f(b["standard"]["recall_at_100p_single"])} / '
             f'{_f(s["standard"]["recall_at_100p_single"])} |')
@@ -706,7 +714,9 @@ def _intro_lines() -> list[str]:
             '- **standard** (VPR_Tutorial conventions): the cosine-similarity matrix; hard '
             f'ground truth = the tolerance, soft = {SOFT_FACTOR}x it (pairs in between are '
             'ignored); AUC-PR of multi-match (every entry) and single-best-match curves, '
-            'R@K, recall at 100% precision (single).', '',
+            'R@K as VPR_Tutorial\'s `recallAtK` (the pairs true only in the soft ground truth '
+            'set to min(S) first), the strict R@1 (the hard match must beat those too; the '
+            'scores below use it), recall at 100% precision (single).', '',
             '"abs" = the paper\'s absolute delta 0.1; "rel" = the scale-free rule, delta '
             f'{SCALE_FREE_DELTA}; "base" = all maps.', '']
 

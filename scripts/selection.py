@@ -16,7 +16,9 @@ The protocol (written into docs/results.md by ``--write``):
   accuracy is looked at (their cost is measured, not their accuracy).
 - **Score** of a candidate on one data set: the mean of VPR_Tutorial's multi-match AUC-PR
   (hard ground truth the exact frame, soft +-8 frames, +-10 on Nordland; the ground-truth
-  file on the corridor), R@1 of the exact frame, and the paper's max F1 (tolerance 2 / 10
+  file on the corridor), the strict R@1 of the exact frame (it must beat every other
+  reference, its soft neighbours included; VPR_Tutorial's ``recallAtK`` sets those to
+  min(S) first and is reported beside it), and the paper's max F1 (tolerance 2 / 10
   frames / the file), all filtered. The default is the best mean score over the selection
   data.
 - **Second check, leave one pairing out**: over the four shared pairings (Gardens Point
@@ -245,16 +247,33 @@ def calibrated_mask(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict) ->
 
 
 def _figures(f: dict) -> dict:
+    """The report's figures of a run: ``recall_at_1_std`` is VPR_Tutorial's R@1 (hard = the
+    exact frame, its soft-only neighbours set to min(S)), ``recall_at_1_exact_strict`` the
+    strict one (the exact frame must beat them too)."""
     return {'max_f1': f['max_f1'], 'recall_at_1': f['recall_at_1'],
             'auc_multi': f['standard']['auc_pr_multi'],
             'auc_single': f['standard']['auc_pr_single'],
-            'recall_at_1_exact': f['standard']['recall_at_1']}
+            'recall_at_1_std': f['standard']['recall_at_1'],
+            'recall_at_1_exact_strict': f['standard']['recall_at_1_strict']}
+
+
+#: Keys of figures cached before the strict R@1 was named apart: old name -> new name.
+LEGACY_KEYS = {'recall_at_1_exact': 'recall_at_1_exact_strict',
+               'recall_at_1_exact_soft_ignored': 'recall_at_1_std'}
+
+
+def upgraded(figures: dict) -> dict:
+    """Cached ``figures`` with the keys of :func:`_figures` (older caches renamed)."""
+    return {LEGACY_KEYS.get(k, k): v for k, v in figures.items()}
 
 
 def score(row: dict) -> float:
-    """The protocol's figure: mean of multi-match AUC, exact R@1 and max F1, filtered."""
-    f = row['filtered']
-    return float(np.mean([f['auc_multi'], f['recall_at_1_exact'], f['max_f1']]))
+    """The protocol's figure: mean of multi-match AUC, strict exact R@1 and max F1, filtered.
+
+    The strict R@1, as when the default was chosen (the choice stays reproducible).
+    """
+    f = upgraded(row['filtered'])
+    return float(np.mean([f['auc_multi'], f['recall_at_1_exact_strict'], f['max_f1']]))
 
 
 def describe_one_ms(backbone: str, layer: str, pooling: str, repeats: int = 60) -> dict:
@@ -435,9 +454,10 @@ def report_lines(data: dict) -> list[str]:
              'docs/results.md` (about an hour on this 2-core machine; descriptors cached in '
              '/tmp). The protocol' + doc.rstrip(), '',
              '### Candidates (backbone x layer x pooling)', '',
-             'Score per data set = mean of multi-match AUC-PR (exact frame, soft), R@1 of the '
-             'exact frame and the paper\'s max F1, filtered (scale-free rule). Sorted by the '
-             'selection score; the held-back columns were not used to choose. Cost = '
+             'Score per data set = mean of multi-match AUC-PR (exact frame, soft), the strict '
+             'R@1 of the exact frame and the paper\'s max F1, filtered (scale-free rule). '
+             'Sorted by the selection score; the held-back columns were not used to choose. '
+             'Cost = '
              '`describe_one` of a 960x540 frame at 1 thread (OpenVINO, GeM pyramid, median of '
              '60, timed in turn with the earlier default in the same run): its ratio to the '
              f'earlier default x that default\'s {DEFAULT_DESCRIBE_ONE_MS} ms of `make bench` '
@@ -473,10 +493,15 @@ def report_lines(data: dict) -> list[str]:
               'Each cell: all maps / filtered (scale-free rule). Paper family: max F1 and R@1 '
               'within the pairing\'s tolerance (2 frames, 10 on Nordland, the corridor\'s '
               'file); VPR_Tutorial family: multi-match AUC-PR (hard = exact frame, soft +-8, '
-              '+-10 on Nordland) and R@1 of the exact frame. seq10 = 10-frame sequences '
+              '+-10 on Nordland), R@1 as VPR_Tutorial\'s `recallAtK(S, GThard, GTsoft)` (std '
+              'R@1: the pairs true only in the soft ground truth set to min(S) first, so a '
+              'neighbour of the exact frame within the soft tolerance is not a miss) and the '
+              'strict R@1 of the exact frame (it must beat every other reference, its soft '
+              'neighbours included; the selection score\'s). seq10 = 10-frame sequences '
               '(velocities 0.8..1.2, no contrast normalisation), filtered.', '',
-              '| data set | role | | paper max F1 | paper R@1 | std AUC multi | std R@1 exact '
-              '| seq10 std AUC multi | seq10 std R@1 exact |', '|---' * 9 + '|']
+              '| data set | role | | paper max F1 | paper R@1 | std AUC multi | std R@1 | '
+              'strict R@1 exact | seq10 std AUC multi | seq10 std R@1 | seq10 strict R@1 '
+              'exact |', '|---' * 11 + '|']
     for d in DATASETS:
         for label in ('before', 'after'):
             e = data['before_after'][label][d.name]
@@ -485,14 +510,17 @@ def report_lines(data: dict) -> list[str]:
                 f'| {d.name} | {d.role} | {label} | {_f(b["max_f1"])} / {_f(f["max_f1"])} | '
                 f'{_f(b["recall_at_1"])} / {_f(f["recall_at_1"])} | '
                 f'{_f(b["auc_multi"])} / {_f(f["auc_multi"])} | '
-                f'{_f(b["recall_at_1_exact"])} / {_f(f["recall_at_1_exact"])} | '
-                f'{_f(q["auc_multi"])} | {_f(q["recall_at_1_exact"])} |')
+                f'{_f(b["recall_at_1_std"])} / {_f(f["recall_at_1_std"])} | '
+                f'{_f(b["recall_at_1_exact_strict"])} / {_f(f["recall_at_1_exact_strict"])} | '
+                f'{_f(q["auc_multi"])} | {_f(q["recall_at_1_std"])} | '
+                f'{_f(q["recall_at_1_exact_strict"])} |')
     worse = [f'{d.name}: {label} {_f(before[key])} -> {_f(after[key])}'
              for d in DATASETS
              for before, after in [(data['before_after']['before'][d.name]['filtered'],
                                     data['before_after']['after'][d.name]['filtered'])]
              for key, label in (('max_f1', 'paper max F1'), ('recall_at_1', 'paper R@1'),
-                                ('recall_at_1_exact', 'R@1 of the exact frame'))
+                                ('recall_at_1_std', 'std R@1'),
+                                ('recall_at_1_exact_strict', 'strict R@1 of the exact frame'))
              if after[key] < before[key] - 1e-9]
     lines += ['', 'Filtered figures where the chosen candidate is below the earlier default: '
               + ('; '.join(worse) if worse else 'none') + '.']
@@ -504,11 +532,14 @@ def report_lines(data: dict) -> list[str]:
                   f'--pooling {chosen["pooling"]}`).']
     gp = data['before_after']['after']['gardens_point day_right->night_right']
     lines += ['', 'Targets on Gardens Point day_right -> night_right (held back), single frame, '
-              f'filtered: AUC >= 0.74 (reached: {_f(gp["filtered"]["auc_multi"])}), R@1 of the '
-              f'exact frame >= 0.85 (reached: {_f(gp["filtered"]["recall_at_1_exact"])}); '
-              'HDC-DELF in VPR_Tutorial\'s README: AUC 0.74, R@1 0.85. With 10-frame '
-              f'sequences: AUC {_f(gp["filtered_seq"]["auc_multi"])}, R@1 '
-              f'{_f(gp["filtered_seq"]["recall_at_1_exact"])}.', '']
+              f'filtered: AUC >= 0.74 (reached: {_f(gp["filtered"]["auc_multi"])}), R@1 >= '
+              f'0.85 in VPR_Tutorial\'s convention (reached: '
+              f'{_f(gp["filtered"]["recall_at_1_std"])}; strict, the exact frame beating its '
+              f'soft neighbours too: {_f(gp["filtered"]["recall_at_1_exact_strict"])}); '
+              'HDC-DELF in VPR_Tutorial\'s README (the same convention): AUC 0.74, R@1 0.85. '
+              f'With 10-frame sequences: AUC {_f(gp["filtered_seq"]["auc_multi"])}, R@1 '
+              f'{_f(gp["filtered_seq"]["recall_at_1_std"])} (strict '
+              f'{_f(gp["filtered_seq"]["recall_at_1_exact_strict"])}).', '']
     if data.get('rerank'):
         from rerank import section_lines
 
@@ -535,6 +566,9 @@ def rerank_runs(folder: Path) -> dict | None:
     runs = [json.loads(p.read_text()) for p in sorted(folder.glob('run_*.json'))]
     if not runs:
         return None
+    for run in runs:
+        for row in run['rows']:
+            row['figures'] = upgraded(row['figures'])
     cost = folder / 'cost.json'
     return {'runs': runs, 'costs': json.loads(cost.read_text()) if cost.is_file() else {}}
 
@@ -572,7 +606,9 @@ def main(argv: list[str] | None = None) -> int:
         path.write_text(json.dumps(data, indent=1))
     if args.write:
         chosen = choose(data['rows'], data['costs'])
-        if data.get('chosen') != chosen or 'before_after' not in data:
+        cached = data.get('before_after', {}).get('after', {})
+        stale = any('recall_at_1_std' not in r['filtered'] for r in cached.values())
+        if data.get('chosen') != chosen or not cached or stale:  # figures of older code
             data['before_after'] = before_after(chosen, Path(args.cache))
         data['chosen'] = chosen
         path.write_text(json.dumps(data, indent=1))

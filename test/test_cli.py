@@ -83,9 +83,19 @@ def test_evaluate_report_matches_direct_computation(gp_subset, tmp_path, capsys)
         assert figures['max_f1'] == pytest.approx(best_f1, abs=1e-9)
         assert set(figures['standard']) == {'auc_pr_multi', 'auc_pr_single', 'recall_at_1',
                                             'recall_at_5', 'recall_at_10',
-                                            'recall_at_100p_single'}
-        # The standard R@1 (best similarity) uses the same +-2 hard ground truth.
-        assert figures['standard']['recall_at_1'] == pytest.approx(np.mean(correct))
+                                            'recall_at_1_strict', 'recall_at_100p_single'}
+        # The strict standard R@1 (best similarity) uses the same +-2 hard ground truth.
+        assert figures['standard']['recall_at_1_strict'] == pytest.approx(np.mean(correct))
+        # VPR_Tutorial's: the references 3..8 frames away (soft only, default 4 x 2) do not
+        # compete, the best of the others must lie within +-2.
+        hits = []
+        for i in range(20, 40):
+            q = qry[i][kept].ravel().astype(np.float64)
+            cos = {k: q @ r / (np.linalg.norm(q) * np.linalg.norm(r))
+                   for k, r in enumerate(refs) if not 2 < abs(k - i) <= 8}
+            hits.append(abs(max(cos, key=lambda k: (cos[k], -k)) - i) <= 2)
+        assert figures['standard']['recall_at_1'] == pytest.approx(np.mean(hits))
+        assert figures['standard']['recall_at_1'] >= figures['standard']['recall_at_1_strict']
 
 
 @pytest.mark.slow
@@ -122,7 +132,7 @@ def test_evaluate_with_sequence_matching(gp_subset, tmp_path, capsys):
         run = match_sequence(1.0 - cos, frames, 5, SequenceParams(length=5, v_step=0.1))
         correct = np.abs(run.best - frames) <= 2
         assert seq[part]['recall_at_1'] == pytest.approx(correct.mean())
-        assert seq[part]['standard']['recall_at_1'] == pytest.approx(correct.mean())
+        assert seq[part]['standard']['recall_at_1_strict'] == pytest.approx(correct.mean())
         assert 0.0 <= seq[part]['max_f1'] <= 1.0
     rc = main(['evaluate', '--reference', str(gp_subset / 'ref'), '--query',
                str(gp_subset / 'query'), '--tolerance-frames', '2', '--sequence-length', '5',

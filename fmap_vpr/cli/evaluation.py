@@ -449,13 +449,15 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(f'{name:12s} {f["max_f1"]:7.3f} {f["auc_pr"]:7.3f} '
                      f'{f["recall_at_1"]:6.3f} {f.get("recall_at_5", float("nan")):6.3f} '
                      f'{f.get("recall_at_10", float("nan")):6.3f} {f["recall_at_100p"]:8.3f}')
-    lines.append('standard metrics (VPR_Tutorial conventions, soft ground truth):')
-    lines.append(f'{"":12s} {"AUC-m":>7s} {"AUC-s":>7s} {"R@1":>6s} {"R@5":>6s} {"R@10":>6s} '
-                 f'{"R@100%P":>8s}')
+    lines.append('standard metrics (VPR_Tutorial conventions, soft ground truth; R@1s = '
+                 'strict R@1: the hard match must also beat its soft-only neighbours):')
+    lines.append(f'{"":12s} {"AUC-m":>7s} {"AUC-s":>7s} {"R@1":>6s} {"R@1s":>6s} {"R@5":>6s} '
+                 f'{"R@10":>6s} {"R@100%P":>8s}')
     for name, figures in rows:
         f = figures['standard']
         lines.append(f'{name:12s} {f["auc_pr_multi"]:7.3f} {f["auc_pr_single"]:7.3f} '
-                     f'{f["recall_at_1"]:6.3f} {f["recall_at_5"]:6.3f} '
+                     f'{f["recall_at_1"]:6.3f} {f["recall_at_1_strict"]:6.3f} '
+                     f'{f["recall_at_5"]:6.3f} '
                      f'{f["recall_at_10"]:6.3f} {f["recall_at_100p_single"]:8.3f}')
     seq = report.get('sequence')
     if seq:

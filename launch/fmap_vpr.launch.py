@@ -82,8 +82,10 @@ def generate_launch_description() -> LaunchDescription:
         remaps = list(remap_image)
         if name != 'recognition_node':  # the others may read positions
             remaps.append(('position', LaunchConfiguration('position')))
+        # mapping_node writes output_db: it reads no reference_db
+        given = overrides if name != 'mapping_node' else {}
         actions.append(Node(package=PACKAGE, executable=name, name=name, namespace=namespace,
-                            parameters=[config, overrides], arguments=node_arguments,
+                            parameters=[config, given], arguments=node_arguments,
                             remappings=remaps, condition=IfCondition(PythonExpression(wanted)),
                             output='screen'))
     actions.append(Node(

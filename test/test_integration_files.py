@@ -12,8 +12,9 @@ import pytest
 import yaml
 from rclpy.parameter import Parameter
 
+from fmap_vpr.ros.node_parameters import MAP_FRAME_DEFAULT
 from fmap_vpr.ros.place_match import REQUIRED_FIELDS
-from fmap_vpr.ros.recognition_node import MAP_FRAME_DEFAULT, RecognitionNode
+from fmap_vpr.ros.recognition_node import RecognitionNode
 
 REPO = Path(__file__).resolve().parents[1]
 RVIZ = REPO / 'integration' / 'fmap_vpr.rviz'

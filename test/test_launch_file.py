@@ -7,13 +7,14 @@ The file is executed against recording stand-ins of ``launch``/``launch_ros``: e
 
 import ast
 import importlib.util
-import re
 import sys
 import types
 from pathlib import Path
 
 import pytest
 import yaml
+
+from node_testing import declared_parameters
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH_FILE = REPO / 'launch' / 'fmap_vpr.launch.py'
@@ -96,9 +97,11 @@ def test_launch_file_starts_installed_executables_with_real_parameters(descripti
         module = importlib.import_module(NODE_MODULES[node.kwargs['executable']])
         declared = _declared(module)
         assert set(overrides) <= declared, set(overrides) - declared
-        # remapped names are topics the node subscribes to (the camera via ros/images.py)
-        source = Path(module.__file__).read_text() + (REPO / 'fmap_vpr' / 'ros' /
-                                                     'images.py').read_text()
+        # remapped names are topics the node subscribes to (the camera via ros/images.py,
+        # the position source by its parameter's default)
+        source = Path(module.__file__).read_text() + ''.join(
+            (REPO / 'fmap_vpr' / 'ros' / name).read_text()
+            for name in ('images.py', 'node_parameters.py'))
         for topic, target in node.kwargs['remappings']:
             assert f"'{topic}'" in source, topic
             assert type(target).__name__ == 'LaunchConfiguration' and target.args[0] in arguments
@@ -153,7 +156,7 @@ def test_static_map_transform_argument(description):
     arguments = {a.args[0]: a.kwargs.get('default_value') for a in actions
                  if type(a).__name__ == 'DeclareLaunchArgument'}
     assert arguments['map_transform'] == 'false'
-    from fmap_vpr.ros.recognition_node import MAP_FRAME_DEFAULT
+    from fmap_vpr.ros.node_parameters import MAP_FRAME_DEFAULT
     assert arguments['map_frame'] == MAP_FRAME_DEFAULT
 
 
@@ -169,8 +172,7 @@ def test_managed_argument_reaches_the_nodes(description):
 
 
 def _declared(module) -> set:
-    import inspect
-
-    from fmap_vpr.ros import parameters
-    source = inspect.getsource(module) + inspect.getsource(parameters.declare_input_parameters)
-    return set(re.findall(r"(?:declare\((?:self|node), |\bd\()'([a-z_]+)'", source))
+    """Return the parameters the managed node class of node ``module`` declares."""
+    (managed,) = [v for k, v in vars(module).items() if k.startswith('Managed')
+                  and k.endswith('Node') and v.__module__ == module.__name__]
+    return declared_parameters(managed)

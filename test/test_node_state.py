@@ -54,7 +54,7 @@ def test_state_modules_need_no_rclpy():
 
 
 def test_one_definition_of_the_true_reference_modes():
-    from fmap_vpr.ros.calibration_node import TRUE_REFERENCE_CHOICES
+    from fmap_vpr.ros.node_parameters import TRUE_REFERENCE_CHOICES
     assert set(STREAM_TRUE_REFERENCE_MODES) < set(TRUE_REFERENCE_MODES)
     assert TRUE_REFERENCE_CHOICES == ('auto', 'index', 'position')
 

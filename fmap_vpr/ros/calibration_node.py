@@ -26,15 +26,13 @@ from sensor_msgs.msg import CompressedImage, Image, NavSatFix
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
-from fmap_vpr.acceptance import TARGET_PRECISION
-from fmap_vpr.calibration import DELTA_MODES
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.methods import METHODS, CalibrationPairs, MethodSettings, calibrate
+from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate
 from fmap_vpr.pipeline import matching_database, negative_candidates
 from fmap_vpr.position_messages import POSITION_SOURCES, PositionConverter
-from fmap_vpr.positions import MAX_POSITION_GAP_S, PositionFrame
+from fmap_vpr.positions import PositionFrame
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.collection import (
     CalibrationCollection,
@@ -46,19 +44,17 @@ from fmap_vpr.ros.collection import (
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
 from fmap_vpr.ros.mask_msg import mask_to_msg
-from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
+from fmap_vpr.ros.node_parameters import CALIBRATION
+from fmap_vpr.ros.parameters import NodeParameters
 from fmap_vpr.ros.qos import CALIBRATION_IMAGE_QOS, MASK_QOS, POSITION_QOS
 from fmap_vpr.ros.startup import load_database_and_extractor, run_node
 from fmap_vpr.ros.sync import Pair, stamp_to_sec
-from fmap_vpr.triplets import STREAM_TRUE_REFERENCE_MODES
 
 NODE_NAME = 'calibration_node'
 #: ``position_source`` values and the message classes they subscribe.
 POSITION_MESSAGES: dict[str, type] = {'navsat': NavSatFix, 'pose': PoseStamped,
                                       'pose_cov': PoseWithCovarianceStamped,
                                       'odometry': Odometry}
-#: Values of ``true_reference``: ``auto`` picks one of the stream modes.
-TRUE_REFERENCE_CHOICES = ('auto', *STREAM_TRUE_REFERENCE_MODES)
 #: Selected frames waiting to be described; beyond this the newest are dropped (counted).
 MAX_PENDING_FRAMES = 32
 #: Seconds between two stall warnings in the log.
@@ -73,63 +69,7 @@ class CalibrationLogic(NodeLogic):
     # ----------------------------------------------------------------- parameters
     def _declare(self) -> None:
         params = self.params = NodeParameters(self)
-        declare_input_parameters(params)
-        d = params.declare
-        d('position_source', 'pose', 'navsat = sensor_msgs/NavSatFix, pose = '
-          'geometry_msgs/PoseStamped, pose_cov = geometry_msgs/PoseWithCovarianceStamped, '
-          'odometry = nav_msgs/Odometry', choices=tuple(POSITION_MESSAGES))
-        d('position_topic', 'position', 'Topic of the position source')
-        d('true_reference', 'auto', 'How a frame finds its true reference: position = '
-          'nearest DB position, index = nearest DB frame index to pose x, auto = index for '
-          'poses in the "route" frame or a DB without positions, else position',
-          choices=TRUE_REFERENCE_CHOICES)
-        d('navsat_origin', 'float[]', '[lat, lon(, alt)]: convert fixes to ENU at this origin '
-          'instead of the DB\'s recorded frame (for databases that record none); unset = the '
-          'DB\'s frame', length=(2, 3))
-        d('require_pose_frame', True, 'Poses must carry the DB\'s frame_id (else they are '
-          'rejected and counted); false = use them as they are, with one warning')
-        d('max_position_gap', MAX_POSITION_GAP_S, 'Largest gap (s) between the two position '
-          'samples an image is interpolated between', minimum=0.0)
-        d('pair_tolerance', 30.0, 'Reject a pair whose true reference is farther than this '
-          '(m; frames for frame-aligned route DBs); 0 = accept any. Method auto counts the '
-          'references within it as correct for a pair', minimum=0.0)
-        d('stall_timeout', 10.0, 'Seconds without a new pair (or without images or '
-          'positions) before the collection is reported as stalled (WARN with the reason)',
-          minimum=0.1)
-        d('num_pairs', 50, 'Calibration pairs to collect', minimum=2)
-        d('stride', 10, 'Use every stride-th image', minimum=1)
-        d('skip_frames', 0, 'Images ignored at the start of a collection', minimum=0)
-        d('seed', 0, 'Seed of the negative draw')
-        d('delta', 0.1, 'Stop threshold of the greedy elimination')
-        d('delta_mode', 'absolute', 'absolute (paper) or relative (scale-free) delta',
-          choices=DELTA_MODES)
-        d('exclusion', 20, 'Negatives lie more than this many DB rows from the true reference '
-          '(fmap-vpr calibrate: --exclusion, default the window)', minimum=0)
-        d('exclusion_m', 0.0, 'And more than this many metres from it (0 = off)',
-          minimum=0.0)
-        d('num_negatives', 1, 'Negatives per pair', minimum=1)
-        d('negative_frames', 'int[]', '[first, last] DB frame indices negatives are drawn '
-          'from; unset = the whole DB', length=(2,))
-        d('mask_file', '', 'Write the mask here (YAML if .yaml/.yml, else JSON); empty = do '
-          'not write. A relative path is relative to the working directory of the node '
-          'process')
-        d('auto_start', True, 'Start collecting at start-up (else on ~/recalibrate)')
-        d('diagnostics_period', 1.0, 'Seconds between /diagnostics messages', minimum=0.01)
-        d('method', 'paper', 'paper = the DB\'s layer and the rule above; auto = choose the '
-          'layer (auto_layers) and the stop rule by cross-validation over the pairs; feml = '
-          'Filter Early, Match Late (feml_layers)', choices=METHODS)
-        d('auto_layers', 'str[]', 'Candidate layers of method auto (names or aliases, each '
-          'in the DB); unset = every layer of the DB')
-        d('feml_layers', 'str[]', '[filter, extraction] layers of method feml, e.g. [conv2, '
-          'conv4]; the DB must hold the filter layer', length=(2,))
-        d('window', 20, 'Rwindow of the quality ratio (method auto scores its candidates '
-          'with it)', minimum=0)
-        d('target_precision', TARGET_PRECISION, 'Precision the accepted matches must reach: '
-          'the calibration chooses the recognition node\'s acceptance thresholds for it '
-          '(recorded in the mask; 0 = choose none)', minimum=0.0, maximum=0.999999)
-        d('reuse_mask_file', True, 'At start-up, publish mask_file instead of calibrating '
-          'when it was made for this database (its fingerprint); ~/recalibrate still '
-          'calibrates anew')
+        params.declare_all(CALIBRATION)
         self._worker: threading.Thread | None = None
         self._image_sub: Any = None
         self._pos_sub: Any = None

@@ -18,6 +18,9 @@ from std_msgs.msg import Header
 from fmap_vpr.image_messages import encode_compressed, pack_raw
 from fmap_vpr.ros.qos import SENSOR_QOS
 
+#: Values of the nodes' ``image_type`` parameter.
+IMAGE_TYPES = ('raw', 'compressed')
+
 
 def image_topic(node: Node, image_type: str, compressed_suffix: str = '/compressed') -> str:
     """Return the topic a node's ``image`` input subscribes (image_transport convention).

@@ -35,7 +35,6 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.service import Service
 from rclpy.subscription import Subscription
 from sensor_msgs.msg import CompressedImage, Image
 from std_srvs.srv import Trigger
@@ -48,21 +47,19 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import image_message_to_rgb
 from fmap_vpr.mapping import SKIP_REASONS, KeyframeRule, KeyframeSelector, MapBuilder
 from fmap_vpr.position_messages import POSITION_SOURCES, PositionConverter, fix_of, pose_of
-from fmap_vpr.positions import MAX_POSITION_GAP_S, ROUTE_FRAME, PositionFrame
+from fmap_vpr.positions import ROUTE_FRAME, PositionFrame
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.calibration_node import POSITION_MESSAGES
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
-from fmap_vpr.ros.parameters import IMAGE_TYPES, NodeParameters
+from fmap_vpr.ros.node_parameters import MAPPING
+from fmap_vpr.ros.parameters import NodeParameters
 from fmap_vpr.ros.qos import CALIBRATION_IMAGE_QOS, POSITION_QOS
-from fmap_vpr.ros.startup import EXECUTORS, run_node
+from fmap_vpr.ros.startup import run_node
 from fmap_vpr.ros.sync import InterpolatingSynchroniser, Pair, stamp_to_sec
-from fmap_vpr.runtime import RUNTIMES
 from fmap_vpr.threads import limit_threads, thread_budget
 
 NODE_NAME = 'mapping_node'
-#: ``position_source`` values: the calibration node's, and none (keyframes by time/count).
-POSITION_SOURCE_CHOICES = (*POSITION_MESSAGES, 'none')
 #: Keyframes waiting to be described; beyond this the newest are dropped (counted).
 MAX_PENDING_KEYFRAMES = 64
 
@@ -73,52 +70,15 @@ class MappingLogic(NodeLogic):
     # ----------------------------------------------------------------- parameters
     def _declare(self) -> None:
         params = self.params = NodeParameters(self)
-        d = params.declare
-        d('output_db', '', 'Reference database (.npz) written (and continued when it exists); '
-          'a relative path is relative to the working directory of the node process')
-        d('session', '', 'Name of this teach run: the last session of output_db is continued, '
-          'another name is appended as a new session; empty = one unnamed session')
-        d('backbone', '', f'Backbone; empty = output_db\'s, else {DEFAULT_BACKBONE}')
-        d('layer', '', 'Layer (name or alias); empty = output_db\'s, else the backbone\'s')
-        d('pooling', '', 'Values per map: pool5 (the paper\'s) or a pyramid such as '
-          'max:1,2,3,4 / gem3:1,2,3,4; empty = output_db\'s, else pool5')
-        d('weights', '', 'Weights file for the backbone; empty = default lookup')
-        d('crop', 'int[]', '[top, bottom] px cropped before resizing; unset = output_db\'s, '
-          'else none')
-        d('num_threads', 0, 'CPU threads of the network; 0 = all cores', minimum=0)
-        d('runtime', 'auto', 'Where the network runs: auto, openvino or torch',
-          choices=RUNTIMES)
-        d('executor', 'single_threaded', 'How the process waits for messages',
-          choices=EXECUTORS)
-        d('image_type', 'raw', 'raw = sensor_msgs/Image on image, compressed = '
-          'sensor_msgs/CompressedImage on image + compressed_suffix', choices=IMAGE_TYPES)
-        d('compressed_suffix', '/compressed', 'image_transport suffix of compressed images')
-        d('position_source', 'pose', 'navsat = sensor_msgs/NavSatFix, pose = '
-          'geometry_msgs/PoseStamped, pose_cov = geometry_msgs/PoseWithCovarianceStamped, '
-          'odometry = nav_msgs/Odometry, none = no positions (keyframes by time or count)',
-          choices=POSITION_SOURCE_CHOICES)
-        d('position_topic', 'position', 'Topic of the position source')
-        d('navsat_origin', 'float[]', '[lat, lon(, alt)]: fixes in ENU at this origin; unset = '
-          'output_db\'s frame, else ENU at the first fix (as build-db --bag)')
-        d('require_pose_frame', True, 'Poses must all carry one frame_id (the map\'s); false '
-          '= use them as they are, with one warning')
-        d('max_position_gap', MAX_POSITION_GAP_S, 'Largest gap (s) between the two position '
-          'samples an image is interpolated between', minimum=0.0)
-        d('keyframe_spacing', 2.0, 'With positions: a keyframe every this many metres of '
-          'travelled path (frames for route poses); 0 = every frame', minimum=0.0)
-        d('keyframe_period', 0.0, 'Without positions: a keyframe every this many seconds; '
-          '0 = by keyframe_every', minimum=0.0)
-        d('keyframe_every', 1, 'Without positions and keyframe_period 0: every N-th frame',
-          minimum=1)
-        d('save_period', 10.0, 'Seconds between writes of output_db (also on ~/save and at '
-          'shutdown): what a crash can lose', minimum=0.1)
-        d('diagnostics_period', 1.0, 'Seconds between /diagnostics messages', minimum=0.01)
-        self._p = params.values
+        params.declare_all(MAPPING)
+        self._image_sub: Subscription | None = None
+        self._pos_sub: Subscription | None = None
+        self._worker: threading.Thread | None = None
 
     # ----------------------------------------------------------------- lifecycle steps
     def _configure(self) -> None:
         """Load the extractor and any existing map, create the worker, timers, service."""
-        p = self._p
+        p = self.params
         if not p['output_db']:
             raise StartupError('parameter output_db is not set (the database to write)')
         self._path = Path(p['output_db'])
@@ -156,19 +116,17 @@ class MappingLogic(NodeLogic):
         if p['position_source'] == 'none' or frame is not None:
             self._start_map(frame)
         self._jobs: queue.Queue = queue.Queue()
-        self._worker: threading.Thread | None = threading.Thread(
-            target=self._work, name='fmap_vpr_mapping', daemon=True)
+        self._worker = threading.Thread(target=self._work, name='fmap_vpr_mapping',
+                                        daemon=True)
         self._worker.start()
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._srv: Service | None = self.create_service(Trigger, '~/save', self._on_save)
+        self._srv = self.create_service(Trigger, '~/save', self._on_save)
         self._save_timer = self.create_timer(p['save_period'], lambda: self.save('period'))
         self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
-        self._image_sub: Subscription | None = None
-        self._pos_sub: Subscription | None = None
         self._configured = True
 
     def _activate(self) -> None:
-        p = self._p
+        p = self.params
         images = self._image_sub = subscribe_images(
             self, p['image_type'], p['compressed_suffix'], self._on_image, CALIBRATION_IMAGE_QOS)
         where = 'no positions'
@@ -187,7 +145,7 @@ class MappingLogic(NodeLogic):
             f'{p["save_period"]:g} s, on ~/save and at shutdown')
 
     def _deactivate(self) -> None:
-        for sub in (getattr(self, '_image_sub', None), getattr(self, '_pos_sub', None)):
+        for sub in (self._image_sub, self._pos_sub):
             if sub is not None:
                 self.destroy_subscription(sub)
         self._image_sub = self._pos_sub = None
@@ -195,26 +153,19 @@ class MappingLogic(NodeLogic):
     def _cleanup(self) -> None:
         """Describe the keyframes in hand, write the map, free everything."""
         self._deactivate()
-        worker = getattr(self, '_worker', None)
-        if worker is not None:
-            self._jobs.put(None)
-            if worker.is_alive() and threading.current_thread() is not worker:
-                worker.join(timeout=60.0)
-            self._worker = None
+        self._jobs.put(None)
+        worker, self._worker = self._worker, None
+        if worker is not None and worker.is_alive() and threading.current_thread() is not worker:
+            worker.join(timeout=60.0)
         self.save('shutdown')
-        for name in ('_save_timer', '_diag_timer'):
-            timer = getattr(self, name, None)
-            if timer is not None:
-                self.destroy_timer(timer)
-                setattr(self, name, None)
-        srv = getattr(self, '_srv', None)
-        if srv is not None:
-            self.destroy_service(srv)
-            self._srv = None
+        self.destroy_timer(self._save_timer)
+        self.destroy_timer(self._diag_timer)
+        self.destroy_service(self._srv)
+        self.destroy_publisher(self._diag_pub)
         self._configured = False
 
     # ----------------------------------------------------------------- set-up helpers
-    def _make_extractor(self, p: dict, existing: ReferenceDatabase | None
+    def _make_extractor(self, p: NodeParameters, existing: ReferenceDatabase | None
                         ) -> FeatureExtractor:
         meta = existing.metadata if existing is not None else {}
         crop = p['crop'] if p['crop'] is not None else meta.get('crop', (0, 0))
@@ -239,7 +190,7 @@ class MappingLogic(NodeLogic):
             f'{getattr(extractor.runtime, "name", "torch")} ({threads} threads)')
         return extractor
 
-    def _known_frame(self, p: dict, existing: ReferenceDatabase | None
+    def _known_frame(self, p: NodeParameters, existing: ReferenceDatabase | None
                      ) -> PositionFrame | None:
         """Return the frame of this run's positions if known before the first (else None)."""
         source = p['position_source']
@@ -247,8 +198,6 @@ class MappingLogic(NodeLogic):
             return None
         origin = p['navsat_origin']
         if source == 'navsat' and origin is not None:
-            if len(origin) not in (2, 3):
-                raise StartupError(f'navsat_origin must be [lat, lon(, alt)], got {origin}')
             lat, lon, *alt = (float(v) for v in origin)
             frame = PositionFrame.enu(lat, lon, alt[0] if alt else 0.0)
             if existing is not None and existing.has_positions and \
@@ -272,7 +221,7 @@ class MappingLogic(NodeLogic):
 
     def _start_map(self, frame: PositionFrame | None) -> None:
         """Create the converter and the map builder once the frame is known."""
-        p = self._p
+        p = self.params
         try:
             if frame is not None:
                 self._converter = PositionConverter(frame, p['position_source'],
@@ -293,9 +242,9 @@ class MappingLogic(NodeLogic):
         if self._existing is None:
             return 'a new map'
         if self.builder.continued is not None:
-            return (f'continuing session {self._p["session"] or "(unnamed)"} after '
+            return (f'continuing session {self.params["session"] or "(unnamed)"} after '
                     f'{len(self.builder.continued)} stored keyframes')
-        return (f'appending session {self._p["session"]!r} to {len(self._existing)} '
+        return (f'appending session {self.params["session"]!r} to {len(self._existing)} '
                 f'references of sessions {", ".join(self._existing.session_names)}')
 
     # ----------------------------------------------------------------- callbacks
@@ -310,7 +259,7 @@ class MappingLogic(NodeLogic):
             self._last_image_stamp = stamp
             index = self._image_count
             self._image_count += 1
-            if self._p['position_source'] == 'none':
+            if self.params['position_source'] == 'none':
                 self._offer(stamp, (index, msg), None)
             else:
                 self._offer_pairs(self._sync.add_image(stamp, (index, msg)))
@@ -342,7 +291,7 @@ class MappingLogic(NodeLogic):
 
     def _first_frame(self, msg: Any) -> PositionFrame:
         """Return the frame a new map takes from its first position (as build-db --bag)."""
-        if self._p['position_source'] == 'navsat':
+        if self.params['position_source'] == 'navsat':
             lat, lon, alt = fix_of(msg)
             frame = PositionFrame.enu(lat, lon, alt if np.isfinite(alt) else 0.0)
         else:
@@ -445,7 +394,7 @@ class MappingLogic(NodeLogic):
         builder = self.builder
         values['keyframes_this_run'] = builder.added if builder is not None else 0
         values['references'] = len(builder) if builder is not None else 0
-        values['session'] = self._p['session']
+        values['session'] = self.params['session']
         return values
 
     def diagnostic_status(self) -> tuple[int, str, dict]:
@@ -459,9 +408,9 @@ class MappingLogic(NodeLogic):
         level = diag.OK
         if v['failures'] or v['last_error'].startswith('cannot write'):
             level = diag.ERROR
-        elif (v['images_in'] and self._p['position_source'] != 'none'
+        elif (v['images_in'] and self.params['position_source'] != 'none'
               and not v['positions_in']):
-            level, message = diag.WARN, (f'no positions on {self._pos_sub.topic_name if self._pos_sub else self._p["position_topic"]}: '  # noqa: E501
+            level, message = diag.WARN, (f'no positions on {self._pos_sub.topic_name if self._pos_sub else self.params["position_topic"]}: '  # noqa: E501
                                          f'nothing mapped ({v["rejected_positions"]} refused)')
         elif v['dropped_keyframes'] or v['rejected_images']:
             level = diag.WARN

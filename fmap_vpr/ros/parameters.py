@@ -23,10 +23,6 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from fmap_vpr.errors import StartupError
-from fmap_vpr.ros.startup import EXECUTORS
-from fmap_vpr.runtime import RUNTIMES
-
-IMAGE_TYPES = ('raw', 'compressed')
 
 _TYPE_OF = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
             float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
@@ -34,17 +30,25 @@ _TYPE_OF = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INT
 _ARRAYS: dict[str, type] = {'int[]': int, 'float[]': float, 'str[]': str}
 
 
-@dataclass
+@dataclass(frozen=True)
 class ParameterSpec:
-    """What a parameter accepts: its type (of the default), range, choices, liveness."""
+    """A parameter: name, default, description and what it accepts.
+
+    The type is the default's (or ``'int[]'``, ``'float[]'``, ``'str[]'``: an array,
+    unset unless given, of one of the ``length`` sizes); ``choices``, ``minimum`` /
+    ``maximum`` and ``positive`` (> 0) constrain it; ``live`` ones change at run time.
+    The nodes' tables of them are in :mod:`fmap_vpr.ros.node_parameters`.
+    """
 
     name: str
     default: Any
+    description: str = ''
     choices: Sequence[str] | None = None
     minimum: float | None = None
     maximum: float | None = None
     live: bool = False
     positive: bool = False
+    length: Sequence[int] | None = None
 
     def check(self, value: Any) -> tuple[Any, str | None]:
         """Return ``(value coerced to the parameter's type, None)`` or ``(value, reason)``.
@@ -130,10 +134,17 @@ class NodeParameters:
                         choices=choices, minimum=minimum, maximum=maximum, positive=positive,
                         length=length)
         if not (isinstance(default, str) and default in _ARRAYS):
-            self.specs[name] = ParameterSpec(name, default, choices, minimum, maximum, live,
-                                             positive)
+            self.specs[name] = ParameterSpec(name, default, description, choices, minimum,
+                                             maximum, live, positive)
         self.values[name] = value
         return value
+
+    def declare_all(self, specs: Sequence[ParameterSpec]) -> None:
+        """Declare each of ``specs`` (a node's table) in order."""
+        for s in specs:
+            self.declare(s.name, s.default, s.description, live=s.live, choices=s.choices,
+                         minimum=s.minimum, maximum=s.maximum, positive=s.positive,
+                         length=s.length)
 
     def on_change(self, apply: Callable[[dict[str, Any]], None]) -> None:
         """Call ``apply({name: value})`` after live parameters were set (checked first)."""
@@ -224,55 +235,15 @@ def declare(node: Node, name: str, default: bool | int | float | str, descriptio
         # run time, from the value given (rclpy keeps the overrides in a private dict).
         override = getattr(node, '_parameter_overrides', {}).get(name)
         if override is not None and (minimum is not None or maximum is not None):
-            _, reason = ParameterSpec(name, default, choices, minimum, maximum,
-                                      positive=positive).check(override.value)
+            _, reason = ParameterSpec(name, default, choices=choices, minimum=minimum,
+                                      maximum=maximum, positive=positive).check(override.value)
             if reason:  # the range in our words, not the descriptor's
                 raise StartupError(reason) from None
         raise StartupError(f'parameter {name}: {exc}') from None
-    value, reason = ParameterSpec(name, default, choices, minimum, maximum,
-                                  positive=positive).check(declared.value)
+    value, reason = ParameterSpec(name, default, choices=choices, minimum=minimum,
+                                  maximum=maximum, positive=positive).check(declared.value)
     if reason:
         raise StartupError(reason)
     if isinstance(default, float) and declared.type_ != Parameter.Type.DOUBLE and not read_only:
         node.set_parameters([Parameter(name, Parameter.Type.DOUBLE, value)])
     return value
-
-
-def declare_input_parameters(target: NodeParameters | Node) -> dict:
-    """Declare the parameters both nodes share (database, backbone checks, image type)."""
-    params = target if isinstance(target, NodeParameters) else NodeParameters(target)
-    d = params.declare
-    d('reference_db', '', 'Reference database (.npz) built with fmap-vpr build-db; a '
-      'relative path is relative to the working directory of the node process')
-    d('backbone', '', 'Expected backbone of the DB; empty = use the DB\'s')
-    d('layer', '', 'Layer (name or alias) to match at, one of the DB\'s; empty = the DB\'s '
-      'first')
-    d('weights', '', 'Weights file for the backbone; empty = default lookup')
-    d('pooling', '', 'Expected pooling of the DB (pool5 = the paper\'s, or e.g. '
-      'gem3:1,2,3,4); empty = the DB\'s')
-    d('crop', 'int[]', 'Expected [top, bottom] crop in px of the DB; unset = the DB\'s',
-      length=(2,))
-    d('num_threads', 0, 'CPU threads of the network and the resize (runtime, torch); 0 = all '
-      'cores. The matcher\'s BLAS always gets 1 (its idle threads spin)', minimum=0)
-    d('runtime', 'auto', 'Where the network runs: auto (OpenVINO on CPU when installed, else '
-      'torch), openvino or torch', choices=RUNTIMES)
-    d('executor', 'single_threaded', 'How the process waits for messages (read at start): '
-      'single_threaded = rclpy\'s SingleThreadedExecutor; events = rclpy\'s experimental '
-      'EventsExecutor, less than half the CPU per message (lower latency at high frame '
-      'rates). Used by the node processes; a node built in your own process spins in your '
-      'executor', choices=EXECUTORS)
-    d('image_type', 'raw', 'raw = sensor_msgs/Image on image, compressed = '
-      'sensor_msgs/CompressedImage on image + compressed_suffix', choices=IMAGE_TYPES)
-    d('compressed_suffix', '/compressed', 'image_transport convention: with image_type '
-      'compressed the node subscribes <image>/compressed (image resolved first, so -r '
-      'image:=/cam/image_raw gives /cam/image_raw/compressed); "" = CompressedImage on image '
-      'itself (the earlier behaviour)')
-    d('bit_depth', 0, 'Bits of 16-bit images (rgb16, mono16, bayer_*16, ...): 10 or 12 for '
-      'such sensors\' data in the low bits; 0 = the stream\'s range (the fewest of 8, 10, '
-      '12, 14, 16 bits that hold the brightest value so far); 16 = keep the top byte',
-      minimum=0, maximum=16)
-    return {name: params[name] for name in ('reference_db', 'backbone', 'layer', 'weights',
-                                            'pooling',
-                                            'crop', 'num_threads', 'runtime', 'executor',
-                                            'image_type',
-                                            'compressed_suffix', 'bit_depth')}

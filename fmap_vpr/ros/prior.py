@@ -1,4 +1,4 @@
-"""The recognition node's position prior input: parameters, subscription and gate.
+"""The recognition node's position prior input: subscription and gate.
 
 ``prior_topic`` (empty = off) carries ``nav_msgs/Odometry`` or
 ``geometry_msgs/PoseWithCovarianceStamped`` (``prior_type``) in the database's frame, e.g.
@@ -24,28 +24,10 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.position_messages import PositionMessageError, pose_of
 from fmap_vpr.prior import PositionPrior, PriorGate
-from fmap_vpr.ros.parameters import NodeParameters
 from fmap_vpr.ros.qos import POSITION_QOS
 from fmap_vpr.ros.sync import stamp_to_sec
 
 PRIOR_TYPES = {'odometry': Odometry, 'pose_cov': PoseWithCovarianceStamped}
-
-
-def declare_prior_parameters(params: NodeParameters) -> None:
-    """Declare the prior's parameters on a node."""
-    d = params.declare
-    d('prior_topic', '', 'Position prior (in the database\'s frame) gating the search; '
-      'empty = always search every reference')
-    d('prior_type', 'odometry', 'odometry = nav_msgs/Odometry, pose_cov = '
-      'geometry_msgs/PoseWithCovarianceStamped', choices=tuple(PRIOR_TYPES))
-    d('prior_radius', 50.0, 'Search the references within this many metres of the prior',
-      minimum=0.001)
-    d('prior_sigma', 0.0, 'If > 0: the radius is this many standard deviations of the '
-      'prior\'s own x/y covariance instead (prior_radius when it has none)', minimum=0.0)
-    d('prior_timeout', 1.0, 'A prior further than this (s) from the frame\'s stamp is stale: '
-      'the frame is searched globally', minimum=0.001)
-    d('prior_max_radius', 500.0, 'A prior needing a larger radius is too uncertain: the '
-      'frame is searched globally', minimum=0.001)
 
 
 class PriorInput:

@@ -27,9 +27,9 @@ from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
-from fmap_vpr.index import KINDS, index_directory
+from fmap_vpr.index import index_directory
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.matching import STORES, PlaceMatch
+from fmap_vpr.matching import PlaceMatch
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance, matching_database
 from fmap_vpr.place_pose import estimate_pose, track_headings
 from fmap_vpr.positions import ROUTE_FRAME
@@ -38,11 +38,17 @@ from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
 from fmap_vpr.ros.mask_msg import msg_to_mask
 from fmap_vpr.ros.match_image import MatchImagePublisher
-from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
+from fmap_vpr.ros.node_parameters import RECOGNITION
+from fmap_vpr.ros.parameters import NodeParameters
 from fmap_vpr.ros.place_match import encode_place_match
 from fmap_vpr.ros.place_messages import candidates_pose_array, heading_of, pose_message
-from fmap_vpr.ros.prior import PriorInput, declare_prior_parameters
+from fmap_vpr.ros.prior import PriorInput
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
+from fmap_vpr.ros.recognition_status import (
+    RecognitionSnapshot,
+    mask_label,
+    recognition_status,
+)
 from fmap_vpr.ros.recognizers import (
     BoundedCache,
     MaskRequest,
@@ -62,10 +68,6 @@ from fmap_vpr.runtime import cache_dir
 from fmap_vpr.sequence import RESET_REASONS, SequenceParams
 
 NODE_NAME = 'recognition_node'
-#: Default name of the frame of the reference positions (not ``map``: that is the robot's).
-MAP_FRAME_DEFAULT = 'vpr_map'
-#: Parameters that change at run time.
-LIVE_PARAMETERS = ('threshold', 'top_k', 'window', 'position_sigma', 'wait_for_mask')
 #: Query extractors kept (one per layer and set of zeroed maps, least recently used go).
 MAX_EXTRACTORS = 3
 #: Filter Early, Match Late reference databases kept in memory, and as feml-*.npz files in
@@ -94,60 +96,7 @@ class RecognitionLogic(NodeLogic):
     # ----------------------------------------------------------------- parameters
     def _declare(self) -> None:
         params = self.params = NodeParameters(self)
-        declare_input_parameters(params)
-        declare_prior_parameters(params)
-        d = params.declare
-        d('mask_file', '', 'Mask file (YAML/JSON) to start from; empty = none. Relative '
-          'paths are relative to the working directory of the node process')
-        d('wait_for_mask', False, 'Until a mask arrives: true = skip frames, false = match '
-          'with all maps', live=True)
-        d('window', 20, 'Rwindow: references within +-window of the best are not '
-          'competitors in the quality ratio', live=True, minimum=0)
-        d('top_k', 5, 'Candidates published per frame', live=True, minimum=1)
-        d('reference_store', 'float32', 'How the matcher keeps the references: float32, or '
-          'float16 (half the memory)', choices=STORES)
-        d('index', 'auto', 'How a frame finds its place: exact (scan every reference), ivf '
-          '(approximate index, its shortlist re-ranked exactly), auto (exact while the map '
-          'is small, ivf above)', choices=KINDS)
-        d('index_dir', '', 'Folder of the stored indexes (built once per mask, then loaded); '
-          'empty = REFERENCE_DB.index beside the database')
-        d('threshold', 0.0, 'Accept a match when quality <= threshold; 0 = the threshold '
-          'the calibration chose for its target precision (recorded in the mask; no mask '
-          'with one: nothing is accepted)', live=True, minimum=0.0)
-        d('position_sigma', 10.0, 'place_pose 1-sigma position error (m) of a correct match '
-          '(grows with the candidates\' spread and the quality)', live=True, minimum=0.0,
-          positive=True)
-        d('yaw_sigma', 0.3, 'place_pose 1-sigma yaw error (rad) where headings are known',
-          minimum=0.0, positive=True)
-        d('map_frame', MAP_FRAME_DEFAULT, 'Frame id of place_match, ~/candidates and '
-          'place_pose when the database has positions (a frame of its own, not the robot\'s '
-          'map: publish a static transform map -> map_frame)')
-        d('camera_offset', 'float[]', '[x, y, yaw] of the camera in base_link: place_pose is '
-          'then base_link\'s pose; unset = the camera\'s', length=(3,))
-        d('diagnostics_period', 1.0, 'Seconds between /diagnostics messages', minimum=0.01)
-        defaults = SequenceParams()
-        d('sequence_length', defaults.length, 'Frames matched as one sequence (SeqSLAM-'
-          'style; the decision rule: accept on the sequence, single frames while it warms '
-          'up); 0 = the single-frame rule', minimum=0)
-        d('sequence_v_min', defaults.v_min, 'Slowest velocity, references per frame',
-          minimum=0.0)
-        d('sequence_v_max', defaults.v_max, 'Fastest velocity, references per frame',
-          minimum=0.0)
-        d('sequence_v_step', 0.0, 'Velocity grid step; 0 = the distinct integer advances',
-          minimum=0.0)
-        d('contrast_window', defaults.contrast_window, 'Local contrast normalisation over '
-          'references j +- R/2; 0 = off', minimum=0)
-        d('sequence_frame_period', 0.0, 'Seconds per frame; 0 = the median stamp difference',
-          minimum=0.0)
-        d('sequence_max_gap_frames', 0.0, 'A stamp gap longer than this many frame periods '
-          'restarts the sequence; 0 = sequence_length', minimum=0.0)
-        d('sequence_reset_quality', 0.0, 'Restart the sequence when the best quality stays '
-          'above this (the robot left the route); 0 = never', minimum=0.0)
-        d('sequence_reset_frames', 0, '... for this many frames; 0 = sequence_length',
-          minimum=0)
-        d('redescribe_references', True, 'For a Filter Early, Match Late mask the database '
-          'cannot serve: describe the references again from the source the database records '
-          '(cached under $FMAP_VPR_CACHE_DIR)')
+        params.declare_all(RECOGNITION)
         self._sequence_params = self._make_sequence_params()
         self._image_sub: Any = None
         self._mask_sub: Any = None
@@ -505,13 +454,7 @@ class RecognitionLogic(NodeLogic):
 
     # ----------------------------------------------------------------- diagnostics
     def _mask_label(self) -> str:
-        active = self._slots.active
-        if active is None:
-            return 'none (waiting for feature_mask)'
-        r = active.recognizer
-        if r.mask is None:
-            return f'all {r.db.num_maps} maps of {r.layer}'
-        return f'{r.mask.label} {r.mask.kept.size}/{r.mask.num_maps} maps'
+        return mask_label(self._slots.active)
 
     @property
     def prepared(self) -> bool:
@@ -546,63 +489,23 @@ class RecognitionLogic(NodeLogic):
         """Return (level, message, values) of the node's state now (also for tests)."""
         counts = self.counts()
         self._rates.sample(counts)
-        rates, window = self._rates.rates(), self._rates.increase()
-        active = self._slots.active
-        with self._lock:
-            mean, p95 = self._latency.mean, self._latency.p95
-            seq, age = self._last_sequence, self._last_stamp_age
-        mask = self._mask_label()
-        problem = self._frames.last_problem
-        recent = (self._frames.last_problem_time is not None
-                  and time.monotonic() - self._frames.last_problem_time < diag.RATE_WINDOW_S)
-        frames_window = window.get('frames_in', 0.0)
-        drop_fraction = (window.get('dropped', 0.0) / frames_window if frames_window
-                         else 0.0)
-        level, message = diag.OK, 'matching'
-        if window.get('failed', 0.0) > 0:
-            level, message = diag.ERROR, f'processing failed: {problem}'
-        elif active is None:
-            level, message = diag.WARN, 'waiting for a feature mask'
-        elif drop_fraction > 0.5:
-            level, message = (diag.WARN, f'dropping {100 * drop_fraction:.0f}% of the frames '
-                              '(processing slower than input)')
-        elif window.get('rejected', 0.0) > 0 and recent:
-            level, message = diag.WARN, f'rejecting frames: {problem}'
-        elif counts['frames_in'] and frames_window == 0 and self._rates.span_s >= 2.0:
-            level, message = diag.WARN, 'no images in the last ' \
-                f'{self._rates.span_s:.0f} s'
         preparing = self._preparing
         if preparing:
             preparing += f' ({time.monotonic() - self._preparing_since:.0f} s so far)'
-            message += f'; preparing {preparing}'
-        values = dict(counts, input_rate_hz=rates.get('frames_in', float('nan')),
-                      processed_rate_hz=rates.get('processed', float('nan')),
-                      drop_fraction_window=drop_fraction,
-                      rate_window_s=self._rates.span_s, stamp_age_ms=age * 1e3,
-                      latency_mean_ms=mean * 1e3, latency_p95_ms=p95 * 1e3, mask=mask,
-                      mask_fingerprint=('' if active is None or active.mask is None
-                                        else active.mask.fingerprint),
-                      mask_source='none' if active is None else active.request.source,
-                      preparing=preparing, reference_db=self.params['reference_db'],
-                      database_fingerprint=self.db.fingerprint, backbone=self.db.backbone,
-                      layer=active.recognizer.layer if active is not None else self.db.layer,
-                      references=len(self.db), last_error=problem, **self._sizes.values(),
-                      **self._prior.status(),
-                      index=active.recognizer.matcher.index_kind if active is not None else '')
-        decision = None if active is None else active.recognizer.decision
-        if decision is not None:
-            values.update(decision_rule=decision.rule, threshold=decision.threshold,
-                          threshold_source=decision.source)
-            if decision.source == 'none':
-                level = max(level, diag.WARN)
-                message += ('; nothing is accepted: no calibrated acceptance threshold (no '
-                            'mask, or a mask without one): calibrate, or set threshold')
-        if self._sequence_params is not None:
-            values.update(sequence_length=self._sequence_params.length,
-                          sequence_frames_used=seq.frames_used if seq else 0,
-                          sequence_warming_up=bool(seq.warming_up) if seq else True,
-                          **{f'sequence_resets_{k}': v for k, v in self._resets.items()})
-        return level, message, values
+        problem_time = self._frames.last_problem_time
+        with self._lock:
+            snapshot = RecognitionSnapshot(
+                counts=counts, rates=self._rates.rates(), window=self._rates.increase(),
+                rate_span_s=self._rates.span_s, active=self._slots.active, db=self.db,
+                reference_db=self.params['reference_db'],
+                latency_mean_s=self._latency.mean, latency_p95_s=self._latency.p95,
+                stamp_age_s=self._last_stamp_age, last_problem=self._frames.last_problem,
+                problem_recent=(problem_time is not None
+                                and time.monotonic() - problem_time < diag.RATE_WINDOW_S),
+                preparing=preparing, size_values=self._sizes.values(),
+                prior_values=self._prior.status(), sequence=self._sequence_params,
+                last_sequence=self._last_sequence, resets=dict(self._resets))
+        return recognition_status(snapshot)
 
     def _publish_diagnostics(self) -> None:
         level, message, values = self.diagnostic_status()

@@ -22,7 +22,7 @@
     skip_frames: 0
     exclusion: 10
     delta: 1.0
-    delta_mode: relative       # the scale-free rule (see README)
+    delta_mode: relative       # the scale-free rule (docs/method.md, "Calibration")
     num_negatives: 1
     seed: 0
     mask_file: demo_mask.yaml

@@ -24,7 +24,7 @@
     skip_frames: 0
     exclusion: 10
     delta: 1.0
-    delta_mode: relative    # the scale-free rule (MobileNetV2's ReLU6 scale, see README)
+    delta_mode: relative    # the scale-free rule (MobileNetV2's ReLU6 scale, docs/method.md)
     num_negatives: 1
     seed: 0
     mask_file: gardens_point_mask.yaml

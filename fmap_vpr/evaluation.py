@@ -202,7 +202,7 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
     :func:`fmap_vpr.autotune.choose_calibration`) no calibration runs here. With
     ``sequence``, the test frames are also matched as one sequence (stamps = their query
     frame numbers, so a strided test slice has a period of its stride) and the report gets
-    a ``sequence`` block (README: "Sequence matching"). ``index``: the single-frame search
+    a ``sequence`` block (docs/usage.md, "Sequence matching offline"). ``index``: the single-frame search
     (:func:`score_queries`; ``report['index']`` says which was used). With
     ``target_precision`` the calibration also chooses the acceptance thresholds
     (:mod:`fmap_vpr.acceptance`, recorded in the mask) and the report gets ``decisions``

@@ -22,21 +22,57 @@ def test_every_test_a_document_names_exists(doc):
     assert not missing, f'{doc} names tests that do not exist: {missing}'
 
 
-def _generated_p95_at_60hz() -> set[str]:
-    """The 60 Hz p95 latencies docs/benchmarks.md (made by `make bench`) reports."""
+def _generated_p95_at_60hz() -> dict[str, str]:
+    """The 60 Hz p95 latencies docs/benchmarks.md (made by `make bench`) reports, by row."""
     text = (REPO / 'docs/benchmarks.md').read_text()
-    found = set(re.findall(r'\| p95 latency at 60 Hz[^|]*\| [^|]*\| ([\d.]+) ms \|', text))
-    assert len(found) >= 1, 'docs/benchmarks.md reports no p95 latency at 60 Hz'
+    found = dict(re.findall(r'\| (p95 latency at 60 Hz[^|]*) \| [^|]*\| ([\d.]+) ms \|', text))
+    assert 'p95 latency at 60 Hz (960x540 rgb8, 10 s)' in found, (
+        'docs/benchmarks.md reports no p95 latency at 60 Hz with the defaults')
     return found
 
 
-def test_readme_quotes_the_generated_latency_figures():
-    """Every 60 Hz p95 figure the README gives is one docs/benchmarks.md reports."""
-    readme = (REPO / 'README.md').read_text().replace('\n', ' ')
-    sentences = [s for s in re.split(r'\.\s', readme) if '60 Hz' in s and 'p95' in s]
-    quoted = [q for s in sentences
-              for q in re.findall(r'([\d.]+(?:-[\d.]+)?) ms(?! of CPU)', s.split('p95', 1)[1])]
-    assert quoted, 'the README quotes no 60 Hz p95 latency'
-    generated = _generated_p95_at_60hz()
+def _quoted_p95_at_60hz(text: str) -> list[str]:
+    """The p95 figures (ms) of the sentences of ``text`` about 60 Hz."""
+    text = text.replace('\n', ' ')
+    sentences = [s for s in re.split(r'\.\s', text) if '60 Hz' in s and 'p95' in s]
+    return [q for s in sentences
+            for q in re.findall(r'([\d.]+(?:-[\d.]+)?) ms(?! of CPU)', s.split('p95', 1)[1])]
+
+
+def test_readme_quotes_the_generated_latency_figure():
+    """The README gives one 60 Hz p95 figure: the one docs/benchmarks.md has for the defaults."""
+    quoted = _quoted_p95_at_60hz((REPO / 'README.md').read_text())
+    generated = _generated_p95_at_60hz()['p95 latency at 60 Hz (960x540 rgb8, 10 s)']
+    assert quoted == [generated], (
+        f'README 60 Hz p95 figures {quoted}, docs/benchmarks.md (defaults): {generated}')
+
+
+@pytest.mark.parametrize('doc', sorted(
+    p.name for p in (REPO / 'docs').glob('*.md') if p.name != 'benchmarks.md'))
+def test_docs_quote_no_other_latency_figures(doc):
+    """A hand-written document's 60 Hz p95 figures are ones docs/benchmarks.md reports."""
+    quoted = _quoted_p95_at_60hz((REPO / 'docs' / doc).read_text())
+    generated = set(_generated_p95_at_60hz().values())
     wrong = [q for q in quoted if q not in generated]
-    assert not wrong, f'README 60 Hz p95 figures {wrong} are not in docs/benchmarks.md {generated}'
+    assert not wrong, f'{doc}: 60 Hz p95 figures {wrong} are not in docs/benchmarks.md'
+
+
+def test_readme_links_exist():
+    """Every document the README links to exists (they were moved out of it)."""
+    readme = (REPO / 'README.md').read_text()
+    links = re.findall(r'\]\(([^)#]+)\)', readme)
+    assert len(links) > 10
+    missing = [link for link in links if not (REPO / link).exists()]
+    assert not missing, missing
+
+
+@pytest.mark.parametrize('node', ['RECOGNITION', 'CALIBRATION', 'MAPPING'])
+def test_every_parameter_is_in_the_parameter_tables(node):
+    """docs/ros_nodes.md, the one home of the parameter tables, lists every node parameter."""
+    from fmap_vpr.ros import node_parameters
+    text = (REPO / 'docs/ros_nodes.md').read_text()
+    section = text.split('\n## Parameters\n', 1)[1].split('\n## ', 1)[0]
+    listed = {name for cell in re.findall(r'^\| ([^|]+) \|', section, re.M)
+              for name in re.findall(r'`([a-z_]+)`', cell)}
+    missing = [s.name for s in getattr(node_parameters, node) if s.name not in listed]
+    assert not missing, f'docs/ros_nodes.md has no row for {missing}'

@@ -460,7 +460,7 @@ def test_sequences_improve_recall_on_nordland_summer_to_winter(shared_datasets):
     """Real seasonal change: the paper's Nordland protocol (test 1500:2500, +-10 frames).
 
     Descriptors are SeqSLAM's patch-normalised pixels (fast and network-free; the CNN
-    figures are in the README). Measured (paper protocol R@1 / max F1, standard
+    figures are in docs/method.md). Measured (paper protocol R@1 / max F1, standard
     single-match AUC): single frame 0.145 / 0.253 / 0.037; sequences of 5 frames
     0.625 / 0.769 / 0.597; of 10 frames 0.828 / 0.906 / 0.825.
     """

@@ -202,8 +202,8 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
     :func:`fmap_vpr.autotune.choose_calibration`) no calibration runs here. With
     ``sequence``, the test frames are also matched as one sequence (stamps = their query
     frame numbers, so a strided test slice has a period of its stride) and the report gets
-    a ``sequence`` block (docs/usage.md, "Sequence matching offline"). ``index``: the single-frame search
-    (:func:`score_queries`; ``report['index']`` says which was used). With
+    a ``sequence`` block (docs/usage.md, "Sequence matching offline"). ``index``: the
+    single-frame search (:func:`score_queries`; ``report['index']`` says which was used). With
     ``target_precision`` the calibration also chooses the acceptance thresholds
     (:mod:`fmap_vpr.acceptance`, recorded in the mask) and the report gets ``decisions``
     (:func:`decision_entries`); ``fixed_threshold`` adds entries at that fixed threshold.

@@ -1,6 +1,6 @@
 """fmap_vpr: visual place recognition with Feature Map Filtering (Hausler et al., ACRA 2018).
 
-The core library is ROS-free; ``fmap_vpr.ros`` holds the thin ROS 2 node adapters.
+The core library is ROS-free; ``fmap_vpr.ros`` holds the ROS 2 nodes.
 """
 
 __version__ = '0.1.0'

@@ -1,32 +1,10 @@
 """The acceptance threshold, chosen by the calibration for a target precision.
 
-A navigation stack acts on ``accepted``; a false accept relocalises the robot at the wrong
-place. The quality's scale differs per dataset (Gardens Point's wrong matches reach 0.002,
-Nordland's correct ones rarely go below 0.05), so no fixed threshold serves. The
-calibration chooses it from what it has, never from test frames:
-
-- **genuine** matches: the calibration pairs (query frames with their true references),
-  matched against the database with the calibrated mask. Single frames: each pair's best
-  match and quality. Sequences: the node's calibration pairs are sparse in time (every
-  ``stride``-th frame), so a sequence cannot be replayed; instead each pair ends a
-  *composed* sequence whose earlier frames are the other pairs' distance vectors shifted
-  onto a straight line at one reference per frame (:func:`composed_sequence_distances`):
-  real cross-condition evidence per frame, on the line the sequence matcher scores.
-- **impostors**: matches that are wrong by construction. References matched against the
-  database with their own neighbourhood (``+- exclusion`` rows) removed, single frames and
-  sequences of consecutive references (the route matched against itself, its own stretch
-  removed), and the calibration queries with their true reference's neighbourhood
-  removed. A wrong best match in service has the true place as a strong competitor
-  outside its window; an impostor does not, so its quality is lower (surer) than a real
-  wrong match's: the estimate is on the safe side.
-
-For a threshold ``t`` the estimated precision is ``c G(t) / (c G(t) + w I(t))``: ``c``
-and ``w`` the fractions of genuine matches whose best is right and wrong (Laplace-smoothed),
-``G(t)`` the fraction of the right ones with quality <= t, ``I(t)`` the fraction of
-wrong-by-construction qualities (impostors and the genuine pairs' wrong bests) <= t. The
-chosen threshold is the largest ``t`` whose estimate reaches ``target_precision``; its
-estimated recall is ``G(t)``. The choice, its inputs and its estimates go into the mask
-(``params['acceptance']``), so a recognition node uses it without another calibration.
+From the calibration pairs (genuine matches, single frames and composed sequences) and
+matches wrong by construction (impostors) it estimates the precision of each threshold and
+chooses the largest one that reaches ``target_precision``; the choice, its inputs and its
+estimates go into the mask (``params['acceptance']``). How, and why the estimate is on the
+safe side: docs/method.md, section 8.
 """
 
 from __future__ import annotations

@@ -1,27 +1,11 @@
 """Approximate search for large reference maps: a FAISS index over the masked references.
 
-The exact scan of :class:`fmap_vpr.matching.Matcher` reads every stored reference per
-query, so its cost grows with the map (about 0.48 ms per 1000 references of the default
-3360-value descriptor in float16 here). Above :data:`AUTO_EXACT_MAX_VALUES` stored values the
-matcher's ``index='auto'`` uses an approximate index instead:
-
-1. the unit references are projected onto the ``projection_dim`` leading eigenvectors of
-   their second-moment matrix (uncentred PCA: inner products, not distances to a mean, are
-   what the projection keeps);
-2. a FAISS inverted file (``IVF``, inner-product metric) over the projected rows, stored as
-   8-bit scalars (``ivf``: 128 bytes per reference), searched in ``probes`` of its lists;
-3. the ``shortlist`` best of that search, and the ``far`` least similar (the search of the
-   negated query: the lowest similarity normalises the scores), are re-ranked exactly from
-   the stored rows, so the best place, its similarity and the quality ratio (best vs the best
-   outside the window) are the method's whenever the exact best is in the shortlist.
-
-The rows of the re-rank live in memory (:class:`ArrayRows`) or, for large maps, in a
-``.npy`` file read with ``pread`` (:class:`FileRows`): only the few rows a query needs are
-read, and the operating system's file cache (not the process) holds the rest.
-
-:func:`save_index` / :func:`load_index` keep an index beside its reference database,
-under a key made of the database's and the mask's fingerprints, so a node does not build it
-again at start-up unless the mask changed.
+Above :data:`AUTO_EXACT_MAX_VALUES` stored values, ``Matcher(index='auto')`` searches an
+uncentred-PCA projection of the references in a FAISS inverted file (8-bit codes) and
+re-ranks its shortlist exactly from the stored rows, in memory (:class:`ArrayRows`) or read
+with ``pread`` from a ``.npy`` file (:class:`FileRows`). :func:`save_index` /
+:func:`load_index` keep an index beside its database under the database's and the mask's
+fingerprints. How it works and what it costs: docs/large_maps.md.
 """
 
 from __future__ import annotations

@@ -1,66 +1,11 @@
 """Sequence matching (SeqSLAM-style) on top of single-frame distances.
 
-Single frames are ambiguous under strong appearance change; a robot's frames come in order.
-Following SeqSLAM (Milford & Wyeth, ICRA 2012) and its online form, every frame's distance
-vector to the references is
-
-1. **contrast-normalised** along the references: ``z[j] = (d[j] - mean) / std`` over the
-   references ``j - R//2 .. j + R//2`` (clipped at the ends, sample std ``ddof=1``), computed
-   in O(N_refs) with cumulative sums; a flat window (std 0, or below the rounding error
-   of the cumulative sums: variance <= 16 eps x the vector's sum of squares / (count - 1))
-   gives ``z = 0``. ``contrast_window=0`` turns it off (the raw distances are summed):
-   the normalisation sharpens isolated minima but flattens a true match that is a broad
-   valley (densely sampled routes, where neighbouring references look alike);
-2. centred (its mean over the references removed) and kept in a **ring buffer** of the last
-   ``length`` frames (``length x N_refs`` values, no growth);
-3. scored along **straight lines ending at the current frame**: for end reference ``j`` and
-   velocity ``v`` (references per frame) the score is ``sum_k z_k[j - round(v * f_k)] /
-   length`` over the buffered frames, where ``f_k`` is frame ``k``'s offset (in frames)
-   behind the current one. A line that would start before reference 0 is **invalid** (score
-   ``+inf``), never clipped. The score of ``j`` is the minimum over the velocities (lower =
-   better). Within a frame the centring and the division change neither the ranking nor the
-   quality; across frames they make scores comparable (the standard metrics threshold S
-   over all queries): a frame not yet buffered counts as its typical value 0, so a short
-   warm-up sequence never looks surer than a full one;
-4. turned into candidates with **the single-frame quality ratio**: the finite scores are
-   min-max normalised like distances (:func:`fmap_vpr.matching.normalise_distances`, best =
-   0.999, below ``obs_threshold`` -> 0.001), invalid ends get the floor 0.001, and each
-   candidate's quality is :func:`fmap_vpr.matching.quality_at` (log ratio to the best score
-   outside its window; smaller = more confident). Min-max normalisation makes the ratio
-   independent of the sign and scale of the summed z-scores.
-
-**Velocities.** By default the distinct integer total advances over the buffered span ``F``
-(the oldest frame's offset): ``m = ceil(v_min F) .. floor(v_max F)``, ``v = m / F`` (for
-``length`` 10 and 0.8..1.2: 8/9, 1, 10/9), as OpenSeqSLAM does. With ``v_step`` the grid
-``v_min, v_min + v_step, .. <= v_max`` is used instead; offset patterns that round to the same
-references are scored once. If no integer advance lies in the range the one nearest to its
-middle is used. Offsets round half up.
-
-**Dropped frames.** Each frame comes with its stamp (seconds, or frame numbers). The frame
-period is ``frame_period`` if given, else the median of the last 64 positive stamp
-differences. A buffered frame sits at ``f_k = round((t_now - t_k) / period)`` frames behind
-the current one (made strictly increasing backwards), so a frame dropped under load leaves a
-gap in the line instead of shifting the older frames onto the wrong references.
-
-**Resets** (the buffer is emptied and the sequence starts again; the reason is returned with
-the frame and counted in :attr:`SequenceMatcher.resets`):
-
-- ``gap``: the stamp jumped more than ``max_gap_frames`` periods (the new frame starts the
-  new sequence);
-- ``time_backwards``: the stamp went backwards (a replayed bag, a clock jump);
-- ``poor_quality``: with a full buffer, the best candidate's quality stayed above
-  ``reset_quality`` for ``reset_frames`` consecutive frames (the robot left the route); the
-  frame's result is still returned and the buffer keeps only that frame;
-- ``external``: :meth:`SequenceMatcher.reset` was called (e.g. a new feature mask).
-
-**Warm-up.** While the buffer holds fewer than ``length`` frames (after start-up or a reset),
-the same scoring runs on the frames held: a shorter sequence, down to the contrast-
-normalised current frame alone. Such results are flagged ``warming_up``. If no line fits in
-the references (fewer references than the span), the longest run of newest frames that fits
-is used; ``frames_used`` says how many frames a result rests on.
-
-:func:`match_sequence` runs a whole query sequence offline through the same online code, so
-its results equal feeding :class:`SequenceMatcher` frame by frame.
+:class:`SequenceMatcher` scores the last ``length`` frames together, online and with
+bounded memory: contrast-normalised distances in a ring buffer, summed along straight lines
+ending at the current frame, then the single-frame quality ratio. :func:`match_sequence`
+runs a whole query sequence offline through the same code, so its results equal feeding
+:class:`SequenceMatcher` frame by frame. The algorithm (velocities, dropped frames, resets,
+warm-up) is in docs/method.md, section 6.
 """
 
 from __future__ import annotations

@@ -1,26 +1,10 @@
 """mapping_node: build the reference database on the robot while it drives the route.
 
-Subscribes ``image`` (``sensor_msgs/Image``, or ``CompressedImage`` on ``<image>/compressed``,
-as the recognition node) and a position source as the calibration node does
-(``position_source`` navsat / pose / pose_cov / odometry on ``position_topic``, each image
-given the position interpolated between its two bracketing samples at most
-``max_position_gap`` s apart, :mod:`fmap_vpr.ros.sync`; images in gaps or before the first
-sample are refused and counted), or ``none`` (no positions). Keyframes
-(:class:`fmap_vpr.mapping.KeyframeSelector`): one every ``keyframe_spacing`` m of travelled
-path; without positions one every ``keyframe_period`` s or every ``keyframe_every``-th
-frame. Each keyframe is described on a worker thread (never on the executor) with the
-extractor settings of the database (``backbone``, ``layer``, ``crop``, ``runtime``; an
-existing ``output_db``'s own when they are unset).
-
-``output_db`` is written atomically every ``save_period`` s, on ``~/save``
-(``std_srvs/Trigger``) and at shutdown (SIGINT / SIGTERM), so a SIGKILL loses at most one
-period and the file always loads. Started on an existing ``output_db`` the node continues
-its last session when ``session`` names it (or both are unnamed): frames no newer than the
-last stored keyframe are skipped, so replaying the teach bag after a crash completes the
-map. Another ``session`` appends a new teach run; its positions must be in the map's frame
-(fixes are converted into it, poses must carry its frame id). ``/diagnostics`` reports the
-keyframes, the distance mapped, the frames skipped and why, and the position gaps.
-``--managed`` (or :class:`ManagedMappingNode`) gives a lifecycle node.
+Images, paired with positions as the calibration node pairs them (or without positions),
+become keyframes by distance, time or count; a worker describes them, and ``output_db`` is
+written atomically every ``save_period`` s, on ``~/save`` and at shutdown, continuing or
+appending a session of an existing map. What it does: docs/teach_and_repeat.md; topics and
+parameters: docs/ros_nodes.md.
 """
 
 from __future__ import annotations

@@ -1,32 +1,9 @@
 """The ``place_match`` topic: candidate places as a ``sensor_msgs/PointCloud2``, and back.
 
-One point per candidate, best first. Fields (little endian, ``point_step`` 48):
-
-=====================  =======  ======  ===================================================
-field                  type     offset  meaning
-=====================  =======  ======  ===================================================
-``x``, ``y``, ``z``    float32  0/4/8   reference position in the frame of the header
-                                        (local metres: the database's positions frame);
-                                        without positions x = reference index, y = z = 0
-                                        in the ``route`` frame
-``reference_index``    uint32   12      row of the reference in the database
-``reference_stamp``    float64  16      when the reference frame was recorded (s)
-``reference_frame``    uint32   24      index of the reference frame in its source
-                                        (bag message / image number)
-``similarity``         float32  28      cosine similarity of query and reference
-``quality``            float32  32      log-ratio quality, smaller = more confident
-``mask_id``            uint32   36      first 8 hex digits of the feature mask's
-                                        fingerprint as a number (0 = all maps, no mask)
-``accepted``           uint8    40      1 when quality <= the node's threshold
-``session``            uint16   42      the reference's teach run: its place in the
-                                        database's ``session_names`` (0 for one run)
-=====================  =======  ======  ===================================================
-
-x, y, z are FLOAT32 so RViz2 and PCL display the cloud; positions are local (ENU at an
-origin, or UTM minus an offset, see :class:`fmap_vpr.positions.PositionFrame`), so float32
-keeps millimetres within 100 km. :func:`decode_place_match` reads any PointCloud2 with the
-required fields (``x``, ``reference_index``, ``similarity``, ``quality``, ``accepted``;
-also the layout of fmap_vpr 0.x, float64 x/y/z without stamps), whatever their layout.
+One point per candidate, best first, in the layout of ``_FIELDS`` (``point_step`` 48; x,
+y, z float32 so RViz2 and PCL display it). :func:`decode_place_match` reads any
+PointCloud2 with the :data:`REQUIRED_FIELDS`, whatever its layout and types. The fields and
+what they mean: docs/ros_nodes.md, "place_match".
 """
 
 from __future__ import annotations

@@ -394,8 +394,10 @@ class MappingLogic(NodeLogic):
             level = diag.ERROR
         elif (v['images_in'] and self.params['position_source'] != 'none'
               and not v['positions_in']):
-            level, message = diag.WARN, (f'no positions on {self._pos_sub.topic_name if self._pos_sub else self.params["position_topic"]}: '  # noqa: E501
-                                         f'nothing mapped ({v["rejected_positions"]} refused)')
+            topic = (self._pos_sub.topic_name if self._pos_sub is not None
+                     else self.params['position_topic'])
+            level, message = diag.WARN, (f'no positions on {topic}: nothing mapped '
+                                         f'({v["rejected_positions"]} refused)')
         elif v['dropped_keyframes'] or v['rejected_images']:
             level = diag.WARN
         return level, message, v

@@ -76,3 +76,25 @@ def test_every_parameter_is_in_the_parameter_tables(node):
               for name in re.findall(r'`([a-z_]+)`', cell)}
     missing = [s.name for s in getattr(node_parameters, node) if s.name not in listed]
     assert not missing, f'docs/ros_nodes.md has no row for {missing}'
+
+
+@pytest.mark.slow
+def test_the_python_api_of_the_usage_page_runs(gp):
+    """docs/usage.md's Python API example, on real Gardens Point frames, does what it says."""
+    import numpy as np
+
+    import fmap_vpr
+    from fmap_vpr.images import list_images, read_image
+    text = (REPO / 'docs/usage.md').read_text()
+    code = re.search(r'## Python API\n\n```python\n(.*?)```', text, re.S).group(1)
+    scope = {'reference_images': [read_image(p) for p in list_images(gp / 'day_right')],
+             'query_images': [read_image(p) for p in list_images(gp / 'night_right')[:61]]}
+    exec(compile(code, 'docs/usage.md', 'exec'), scope)  # the page's own code
+    ref, qry, kept = scope['ref'], scope['qry'], scope['kept']
+    assert ref.shape == (200, 672, 5) and qry.shape == (61, 672, 5)
+    assert 0 < len(kept) <= 672 and list(kept) == sorted(kept)
+    # the fast matcher against the plain function on the same masked descriptors
+    refs = fmap_vpr.flatten_descriptors(ref, kept)
+    best, quality = fmap_vpr.match(fmap_vpr.flatten_descriptors(qry[60], kept), refs, 10)
+    assert scope['best'] == best and np.isclose(scope['quality'], quality)
+    assert scope['accepted'] == (quality <= 0.1)

@@ -317,3 +317,27 @@ def test_node_without_positions_takes_every_nth_frame(context, teach_bag, tmp_pa
     db = ReferenceDatabase.load(out)
     assert db.indices.tolist() == [0, 5, 10, 15, 20] and db.positions is None
     assert status['skipped_every'] == N - 5 and status['positions_in'] == 0
+
+
+def test_configure_cleanup_cycles_leave_nothing_behind(context, tmp_path):
+    """Configure/cleanup cycles of a managed mapping node: the same publishers, timers,
+    services and threads each time."""
+    import threading
+    node = ManagedMappingNode(context=context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in {
+            'output_db': str(tmp_path / 'map.npz'), 'backbone': TEST_BACKBONE,
+            'layer': TEST_LAYER, 'position_source': 'none', 'num_threads': 1}.items()])
+
+    def handles():
+        return (len(list(node.publishers)), len(list(node.timers)), len(list(node.services)),
+                threading.active_count())
+    try:
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS
+        before = handles()
+        for _ in range(5):
+            assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+            assert node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS
+        assert handles() == before
+    finally:
+        node.destroy_node()

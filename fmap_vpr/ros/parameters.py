@@ -75,7 +75,7 @@ class ParameterSpec:
 
 
 def check_array(name: str, kind: str, value: Any,
-                length: Sequence[int] | None = None) -> list | None:
+                length: Sequence[int] | None = None) -> list[Any] | None:
     """Return array parameter ``value`` as a list of ``kind`` (``'float[]'``...); None if unset.
 
     Integers are accepted for ``float[]`` (YAML ``[1, 2]``); raises StartupError with the

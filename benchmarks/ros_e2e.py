@@ -530,6 +530,7 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
                           probe_steps: int = 1, torch_rates: Sequence[float] = (),
                           sequence_rates: Sequence[float] = (),
                           events_rates: Sequence[float] = (),
+                          single_rates: Sequence[float] = (),
                           startup: bool = True, stop_drop_fraction: float | None = None,
                           inputs: dict | None = None, log: Callable = print) -> dict:
     """Play the day_right bag into one ``recognition_node`` at each rate.
@@ -543,7 +544,8 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
     (warm). ``torch_rates`` then replays those rates into a node with ``runtime:=torch``
     (the before figures), ``sequence_rates`` into one with sequence matching
     (``sequence_length`` :data:`SEQUENCE_LENGTH`), ``events_rates`` into one with
-    ``executor:=events``.
+    ``executor:=events``, ``single_rates`` into one with the single-frame decision rule
+    (``sequence_length:=0``; the measured node runs the default rule, sequences).
     """
     out_dir = Path(out_dir).resolve()
     inputs = inputs or prepare_inputs(out_dir, log=log)
@@ -555,7 +557,7 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
     result: dict = {'settings': 'config/default.yaml (defaults: runtime auto, num_threads 0 '
                     '= all cores, all maps until a mask arrives)', 'inputs': inputs,
                     'rates': [], 'torch_rates': [], 'sequence_rates': [], 'events_rates': [],
-                    'seconds_per_rate': float(seconds)}
+                    'single_rates': [], 'seconds_per_rate': float(seconds)}
     nodes: list[NodeProcess] = []
     try:
         if startup:
@@ -606,7 +608,8 @@ def bench_recognition_e2e(out_dir: str | Path, rates: Sequence[float] = DEFAULT_
             result['rates'].append(row)
         variants = {'torch': (['runtime:=torch'], torch_rates),
                     'sequence': ([f'sequence_length:={SEQUENCE_LENGTH}'], sequence_rates),
-                    'events': (['executor:=events'], events_rates)}
+                    'events': (['executor:=events'], events_rates),
+                    'single': (['sequence_length:=0'], single_rates)}
         for variant, (params, variant_rates) in variants.items():
             if not variant_rates:
                 continue

@@ -24,6 +24,8 @@ Sections (``--only`` picks some):
   Its references are written under ``--scale-dir`` (default: the system's temporary folder,
   6.7 GB at 1M) and removed afterwards.
 - ``match-image``: the recognition node's ``~/match_image`` per frame, watched and unwatched.
+- ``default-rule``: the node's default decision rule (sequences of 10 frames) at 60 Hz beside
+  the single-frame rule (``sequence_length:=0``), one after the other in one run.
 
 Every timing is the median of repeated runs after warm-up, printed with min and max;
 figures whose ratio is a target are timed round-robin in one run. The targets are reported
@@ -89,7 +91,7 @@ from fmap_vpr.images import list_images  # noqa: E402
 from fmap_vpr.runtime import CACHE_DIR_ENV, resolve_runtime  # noqa: E402
 
 SECTIONS = ('calibration', 'matching', 'extraction', 'ros', 'ros-two-nodes',
-            'calibration-node', 'sequence', 'match-image', 'scale')
+            'calibration-node', 'sequence', 'match-image', 'scale', 'default-rule')
 #: Sequence matching's own share of a frame at 100k references, N = 10 (on top of matching).
 SEQUENCE_TARGET_MS = 5.0
 PAPER = {'match_1442_full_ms': 68.0, 'match_1442_filtered_ms': 43.9}
@@ -602,6 +604,37 @@ def run_ros(args: argparse.Namespace) -> dict:
                            RATE_HEADER, lines, targets) + f'\n  {note}'}
 
 
+def run_default_rule(args: argparse.Namespace) -> dict:
+    """Time the node's default decision rule (sequences) and the single-frame rule at 60 Hz.
+
+    Both nodes in one run, one after the other, on the same bag: the figures are compared
+    as a ratio. Neither node has a mask (all maps, the larger descriptor): the default
+    rule's work per frame is the same with one.
+    """
+    res = bench_recognition_e2e(Path(args.out) / 'ros', rates=(TARGET_HZ,),
+                                seconds=3.0 if args.quick else 10.0, domain_id=args.domain_id,
+                                probe_steps=0, startup=False, single_rates=(TARGET_HZ,),
+                                inputs=_inputs(args))
+    rule = {r['rate_hz']: r for r in res['rates']}.get(TARGET_HZ)
+    single = {r['rate_hz']: r for r in res['single_rates']}.get(TARGET_HZ)
+    targets = rate_targets(rule, f', default rule (sequence {SEQUENCE_LENGTH})')
+    if rule and single and single['cpu_ms_per_frame']:
+        ratio = rule['cpu_ms_per_frame'] / single['cpu_ms_per_frame']
+        targets.append(target(f'default rule / single-frame rule, CPU per frame at '
+                              f'{TARGET_HZ:g} Hz', 'report', f'x{ratio:.2f} '
+                              f'({rule["cpu_ms_per_frame"]:.1f} / '
+                              f'{single["cpu_ms_per_frame"]:.1f} ms)', 'info'))
+    lines = (_rate_lines(res['rates'], f'default rule (sequence {SEQUENCE_LENGTH})')
+             + _rate_lines(res['single_rates'], 'single-frame rule'))
+    note = (f'recognition_node with config/default.yaml (decision rule: sequences of '
+            f'{SEQUENCE_LENGTH} frames), then with sequence_length:=0, '
+            f'{res["seconds_per_rate"]:g} s each, the ros section\'s bag and DB; CPU ms per '
+            'answered frame')
+    return {**res, 'targets': targets,
+            'table': table(f'The default decision rule at {TARGET_HZ:g} Hz',
+                           ['rule'] + RATE_HEADER[1:], lines, targets) + f'\n  {note}'}
+
+
 def run_ros_two_nodes(args: argparse.Namespace) -> dict:
     """Two cameras, a recognition node each, at 30 Hz: default executor, then events."""
     runs = {executor: bench_two_nodes(Path(args.out) / 'ros', rate=TWO_NODES_HZ,
@@ -755,7 +788,7 @@ RUNNERS: dict[str, Callable[[argparse.Namespace], dict]] = {
     'calibration': run_calibration, 'matching': run_matching, 'extraction': run_extraction,
     'ros': run_ros, 'ros-two-nodes': run_ros_two_nodes,
     'calibration-node': run_calibration_node, 'sequence': run_sequence,
-    'match-image': run_match_image, 'scale': run_scale}
+    'match-image': run_match_image, 'scale': run_scale, 'default-rule': run_default_rule}
 
 
 # ------------------------------------------------------------------------------ before/after

@@ -353,15 +353,15 @@ class Matcher:
 
     def candidates(self, query_descriptor: ArrayLike, top_k: int = 5,
                    threshold: float | None = None,
-                   distinct: int | None = None) -> list[PlaceMatch]:
+                   distinct: int | Distinct | None = None) -> list[PlaceMatch]:
         """Return the ``top_k`` best references, best first, each with its own quality.
 
         A candidate's quality is its score's log ratio to the best score outside its own
         window; candidate 0 equals :meth:`match`. With ``threshold``, a candidate is
-        accepted when its quality is at most that. With ``distinct`` (references), the
-        candidates are distinct places: none lies within ``distinct`` rows of a better one
-        (:func:`distinct_top`). With an approximate index the candidates are the exact
-        ranking of its shortlist.
+        accepted when its quality is at most that. With ``distinct`` (references, or a
+        :class:`Distinct`), the candidates are distinct places: none lies within
+        ``distinct`` of a better one (:func:`distinct_top`). With an approximate index the
+        candidates are the exact ranking of its shortlist.
         """
         if self._index is not None:
             q64 = self._unit_query(query_descriptor)
@@ -373,7 +373,7 @@ class Matcher:
 
     def _candidates_from(self, q64: np.ndarray, sims: np.ndarray, top_k: int = 5,
                          threshold: float | None = None,
-                         distinct: int | None = None) -> list[PlaceMatch]:
+                         distinct: int | Distinct | None = None) -> list[PlaceMatch]:
         """:meth:`candidates` of a prepared query (unit float64) and its similarities."""
         s_min = self._exact(self._extreme(sims, q64, False), q64)
         best = self._extreme(sims, q64, True)
@@ -394,7 +394,7 @@ class Matcher:
 
     def _shortlist_candidates(self, q64: np.ndarray, ids: np.ndarray, top_k: int,
                               threshold: float | None,
-                              distinct: int | None = None) -> list[PlaceMatch]:
+                              distinct: int | Distinct | None = None) -> list[PlaceMatch]:
         """Candidates among the sorted references ``ids``, their similarities exact."""
         # einsum, not BLAS: a BLAS thread pool beside FAISS's waits on busy cores.
         sims = np.einsum('ij,j->i', self._rows.take(ids).astype(np.float64), q64)
@@ -503,39 +503,93 @@ def topk_rows(sims: np.ndarray, k: int) -> np.ndarray:
     return np.take_along_axis(part, order, axis=1)
 
 
-def distinct_top(scores: np.ndarray, k: int, radius: int, first: int | None = None
-                 ) -> np.ndarray:
-    """Return up to ``k`` indices of the highest ``scores``, no two within ``radius`` rows.
+@dataclass(frozen=True)
+class Distinct:
+    """How far apart distinct candidates lie (rows, and metres with positions).
 
-    Greedy suppression (non-maximum suppression along the route): the best index is taken
+    More than ``rows`` references, and with ``positions`` (N, 2 or 3; metres) more than
+    ``metres`` from every better candidate. Rows alone tell neighbouring frames of one
+    pass apart; metres also merge a place the reference route passed twice (a loop) or
+    stood at (a stop longer than the window).
+    """
+
+    rows: int
+    positions: np.ndarray | None = None
+    metres: float = 0.0
+
+    def __post_init__(self) -> None:
+        """Refuse a negative radius."""
+        if not (self.rows >= 0 and self.metres >= 0):
+            raise FmapVprError('distinct radii must be >= 0')
+
+    @property
+    def uses_positions(self) -> bool:
+        """Return True when candidates are also kept apart in metres."""
+        return self.positions is not None and self.metres > 0
+
+    def take(self, rows: ArrayLike) -> Distinct:
+        """Return the same radii over the references ``rows`` (a restricted search)."""
+        if not self.uses_positions:
+            return self
+        return replace(self, positions=np.asarray(self.positions)[np.asarray(rows)])
+
+
+def as_distinct(radius: int | Distinct) -> Distinct:
+    """Return ``radius`` (references, or a :class:`Distinct`) as a :class:`Distinct`."""
+    return radius if isinstance(radius, Distinct) else Distinct(max(0, int(radius)))
+
+
+def distinct_top(scores: np.ndarray, k: int, radius: int | Distinct, first: int | None = None
+                 ) -> np.ndarray:
+    """Return up to ``k`` indices of the highest ``scores``, no two within ``radius``.
+
+    ``radius``: references (rows), or a :class:`Distinct` (rows and metres). Greedy
+    suppression (non-maximum suppression along the route): the best index is taken
     (``first`` when given, e.g. an exactly compared best), then each next-best index that
-    lies more than ``radius`` rows from every one taken; ties go to the lower index. Only
-    the ``k (2 radius + 1)`` highest scores can be taken, so only those are sorted.
+    lies more than ``radius`` from every one taken; ties go to the lower index. With rows
+    alone only the ``k (2 radius + 1)`` highest scores can be taken, so only those are
+    sorted; with metres the pool doubles until ``k`` are found or every index was seen.
     """
     scores = np.asarray(scores)
     n = scores.shape[0]
-    k, radius = max(1, min(int(k), n)), max(0, int(radius))
-    pool = min(n, k * (2 * radius + 1) + (first is not None))
-    part = np.argpartition(-scores, pool - 1)[:pool] if pool < n else np.arange(n)
-    order = part[np.lexsort((part, -scores[part]))]
-    if first is not None:
-        order = np.concatenate([[int(first)], order[order != first]])
-    return order[greedy_distinct(order, k, radius)].astype(np.int64)
+    spec = as_distinct(radius)
+    k = max(1, min(int(k), n))
+    pool = min(n, k * (2 * spec.rows + 1) + (first is not None))
+    while True:
+        # the pool's lowest score with every index tied at it: ties go to the lower index
+        part = (np.flatnonzero(scores >= np.partition(scores, n - pool)[n - pool])
+                if pool < n else np.arange(n))
+        order = part[np.lexsort((part, -scores[part]))]
+        if first is not None:
+            order = np.concatenate([[int(first)], order[order != first]])
+        taken = order[greedy_distinct(order, k, spec)].astype(np.int64)
+        if taken.size == k or pool >= n:
+            return taken
+        pool = min(n, 2 * pool)
 
 
-def greedy_distinct(ranked: np.ndarray, k: int, radius: int) -> np.ndarray:
+def greedy_distinct(ranked: np.ndarray, k: int, radius: int | Distinct) -> np.ndarray:
     """Positions in ``ranked`` (reference indices, best first) of the distinct places taken.
 
-    Each index is taken when it lies more than ``radius`` rows from every one taken before,
-    up to ``k`` of them: the suppression of :func:`distinct_top` on a ranking made elsewhere
-    (an approximate index's shortlist).
+    Each index is taken when it lies more than ``radius`` (references, or a
+    :class:`Distinct`) from every one taken before, up to ``k`` of them: the suppression of
+    :func:`distinct_top` on a ranking made elsewhere (an approximate index's shortlist).
     """
+    spec = as_distinct(radius)
+    points = spec.positions if spec.uses_positions else None  # rows read as needed
+    limit = spec.metres ** 2
     taken: list[int] = []
     positions: list[int] = []
     for pos, i in enumerate(np.asarray(ranked, dtype=np.int64)):
-        if all(abs(int(i) - j) > radius for j in taken):
-            taken.append(int(i))
-            positions.append(pos)
-            if len(taken) == max(1, int(k)):
-                break
+        i = int(i)
+        if any(abs(i - j) <= spec.rows for j in taken):
+            continue
+        if points is not None:
+            here = np.asarray(points[i], dtype=np.float64)
+            if any(float(((here - points[j]) ** 2).sum()) <= limit for j in taken):
+                continue
+        taken.append(i)
+        positions.append(pos)
+        if len(taken) == max(1, int(k)):
+            break
     return np.asarray(positions, dtype=np.int64)

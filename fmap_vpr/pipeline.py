@@ -30,8 +30,9 @@ from fmap_vpr.index import (
     save_index,
 )
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.matching import Matcher, PlaceMatch
+from fmap_vpr.matching import Distinct, Matcher, PlaceMatch
 from fmap_vpr.pooling import flatten_descriptors
+from fmap_vpr.positions import metric_positions
 from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
 from fmap_vpr.triplets import draw_negatives
 
@@ -42,6 +43,10 @@ DEFAULT_THRESHOLD = 0.1
 #: References the sequence rule's best may move beyond the velocity range from one frame to
 #: the next and still count as the same place continued.
 CONTINUITY_SLACK = 2
+#: Candidates of a database with metric positions lie more than this many metres apart
+#: (and more than ``window`` references): a loop or a stop of the reference route is one
+#: place, not several hypotheses.
+DEFAULT_DISTINCT_M = 20.0
 
 
 def negative_candidates(db: ReferenceDatabase,
@@ -228,7 +233,8 @@ class PlaceRecognizer:
                  sequence: SequenceParams | None = None, index: str = 'auto',
                  index_dir: str | os.PathLike | None = None,
                  log: Callable[[str], None] | None = None,
-                 decision: DecisionSettings | None = None) -> None:
+                 decision: DecisionSettings | None = None,
+                 distinct_m: float = DEFAULT_DISTINCT_M) -> None:
         """Prepare the matcher for ``db`` with ``mask`` (None = all maps).
 
         ``store`` is the matcher's reference store (``float32`` or ``float16``); ``index``
@@ -236,6 +242,8 @@ class PlaceRecognizer:
         ``decision`` (:mod:`fmap_vpr.decisions`) :meth:`recognise_frame` accepts by its
         rule and thresholds (``threshold`` is then unused; the ``sequence`` rule needs
         ``sequence``); without it, by ``threshold`` on whatever the frame was matched with.
+        ``distinct_m``: candidates also lie more than this many metres apart when the
+        database has metric positions (0 = ``window`` references only; :attr:`distinct`).
         """
         if decision is not None and decision.rule == RULE_SEQUENCE and sequence is None:
             raise FmapVprError('the sequence decision rule needs sequence settings')
@@ -247,6 +255,9 @@ class PlaceRecognizer:
         self.window = int(window)
         self.top_k = int(top_k)
         self.threshold = float(threshold)
+        if not distinct_m >= 0:
+            raise FmapVprError(f'distinct_m must be >= 0, got {distinct_m}')
+        self.distinct_m = float(distinct_m)
         self.sequence_params = sequence
         self.mask: FeatureMask | None = None
         self._matcher: Matcher | None = None
@@ -270,6 +281,13 @@ class PlaceRecognizer:
         """Return ``(filter layer, maps)`` the query network must zero (None: plain)."""
         zeroed = self.db.metadata.get('zeroed')
         return None if not zeroed else (zeroed['layer'], list(zeroed['maps']))
+
+    @property
+    def distinct(self) -> Distinct:
+        """Return how far apart the candidates lie: ``window`` rows and ``distinct_m`` m."""
+        if self.distinct_m > 0 and metric_positions(self.db):
+            return Distinct(self.window, self.db.positions, self.distinct_m)
+        return Distinct(self.window)
 
     @property
     def matcher(self) -> Matcher:
@@ -333,8 +351,9 @@ class PlaceRecognizer:
                   threshold: float | None = None) -> list[PlaceMatch]:
         """Return the top-K candidate places of one frame on its own, best first.
 
-        The candidates are distinct places: none lies within ``window`` references of a
-        better one (neighbouring frames of one place are one hypothesis).
+        The candidates are distinct places: none lies within ``window`` references (or
+        ``distinct_m`` metres, :attr:`distinct`) of a better one (neighbouring frames of
+        one place are one hypothesis).
 
         Single-frame matching (also when a sequence matcher is configured: it is not fed).
         Candidates are annotated (:meth:`annotate`). ``rows`` (sorted reference indices,
@@ -346,12 +365,12 @@ class PlaceRecognizer:
         threshold = self.threshold if threshold is None else threshold
         if rows is None:
             return self.annotate(self._matcher.candidates(query, self.top_k, threshold,
-                                                          self.window))
+                                                          self.distinct))
         rows = np.asarray(rows, dtype=np.int64)
         stretches = np.cumsum(np.concatenate([[0], np.diff(rows) != 1]))
         segments = stretches * (len(self.db.session_names) + 1) + self.db.session_ids()[rows]
-        found = self._matcher.restricted(rows, segments).candidates(query, self.top_k,
-                                                                     threshold, self.window)
+        found = self._matcher.restricted(rows, segments).candidates(
+            query, self.top_k, threshold, self.distinct.take(rows))
         return self.annotate([replace(c, reference_index=int(rows[c.reference_index]))
                               for c in found])
 
@@ -371,7 +390,7 @@ class PlaceRecognizer:
         if self._sequence is None:
             return Recognition(self.recognise(pooled, rows))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
-                                      self.threshold, self.window, rows)
+                                      self.threshold, self.distinct, rows)
         return Recognition(self.annotate(result.candidates), result)
 
     def restart(self) -> None:
@@ -387,7 +406,7 @@ class PlaceRecognizer:
         if rule.rule != RULE_SEQUENCE:
             return Recognition(self.recognise(pooled, rows, rule.single_threshold))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
-                                      rule.sequence_threshold, self.window, rows)
+                                      rule.sequence_threshold, self.distinct, rows)
         previous, self._previous_best = self._previous_best, (result.best, stamp)
         if result.warming_up:  # a short sequence is not the one the threshold was chosen for
             return Recognition(self.recognise(pooled, rows, rule.single_threshold), result,

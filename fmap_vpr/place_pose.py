@@ -5,9 +5,9 @@ such as robot_localization weighs it by its covariance, so the covariance must s
 off the match may be:
 
 - ``sigma`` (m): the 1-sigma error of a correct match (references are metres apart);
-- the **spread** of the accepted candidates: if the top-K accepted candidates lie in two
-  clusters kilometres apart, the place is ambiguous and the covariance grows with the
-  candidates' second moment around the best one, ``mean((p_i - p_best)(p_i - p_best)^T)``;
+- the **spread** of the rivals: distinct places that look almost as alike as the best
+  (:mod:`fmap_vpr.ambiguity`); if one lies kilometres away, the place is ambiguous and the
+  covariance grows with their similarity-weighted second moment around the best one;
 - the **quality ratio** q of the best match (0 = unambiguous, 1 = no better than the
   rest): everything is scaled by ``(1 + q / threshold)^2``.
 
@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from fmap_vpr.ambiguity import DEFAULT_RIVAL_FACTOR, assess
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.matching import PlaceMatch
 
@@ -75,22 +76,16 @@ def track_headings(positions: ArrayLike, baseline_m: float = HEADING_BASELINE_M
     return np.arctan2(d[:, 1], d[:, 0])
 
 
-def candidate_spread(candidates: Sequence[PlaceMatch], best: PlaceMatch) -> np.ndarray:
-    """Return the 3x3 second moment of the accepted candidates' positions around ``best``."""
-    points = np.array([c.position for c in candidates if c.accepted and c.position is not None]
-                      or [best.position], dtype=np.float64)
-    d = points - np.asarray(best.position, dtype=np.float64)
-    return d.T @ d / len(points)
-
-
 def estimate_pose(candidates: Sequence[PlaceMatch], *, sigma: float, threshold: float,
                   heading: float | None = None, yaw_sigma: float = 0.3,
-                  camera_offset: Sequence[float] = (0.0, 0.0, 0.0)) -> PoseEstimate:
+                  camera_offset: Sequence[float] = (0.0, 0.0, 0.0),
+                  rival_factor: float = DEFAULT_RIVAL_FACTOR) -> PoseEstimate:
     """Return the pose of the best candidate (``candidates[0]``, which needs a position).
 
     ``heading`` is the reference's direction (rad, None = unknown); ``camera_offset`` =
     ``(x, y, yaw)`` of the camera in ``base_link``: the estimate is then ``base_link``'s pose
     (needs the heading unless the offset is a pure yaw of 0 and no translation).
+    ``rival_factor``: which candidates rival the best (:func:`fmap_vpr.ambiguity.rivals`).
     """
     if not candidates or candidates[0].position is None:
         raise FmapVprError('a pose needs a best candidate with a position')
@@ -99,7 +94,8 @@ def estimate_pose(candidates: Sequence[PlaceMatch], *, sigma: float, threshold: 
     best = candidates[0]
     scale = (1.0 + (best.quality / threshold if threshold > 0 else 0.0)) ** 2
     cov = np.zeros((6, 6))
-    cov[:3, :3] = (sigma ** 2 * np.eye(3) + candidate_spread(candidates, best)) * scale
+    cov[:3, :3] = (sigma ** 2 * np.eye(3)
+                   + assess(candidates, threshold, rival_factor).spread) * scale
     cov[3, 3] = cov[4, 4] = UNKNOWN_VARIANCE
     position = np.asarray(best.position, dtype=np.float64).copy()
     dx, dy, dyaw = (float(v) for v in camera_offset)

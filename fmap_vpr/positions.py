@@ -38,6 +38,15 @@ from fmap_vpr.geo import (
 ROUTE_FRAME = 'route'
 #: ROS frame id of the local metric frame our converters write.
 MAP_FRAME = 'map'
+
+
+def metric_positions(db: Any) -> bool:
+    """Return True when a database's positions are metres (not route indices).
+
+    ``db`` is a :class:`~fmap_vpr.database.ReferenceDatabase`; poses and distances in
+    metres make sense only then.
+    """
+    return bool(db.has_positions) and db.frame_id != ROUTE_FRAME
 #: Kinds of position frames (see the module docstring).
 FRAME_KINDS = ('route', 'enu', 'utm', 'metric')
 #: Default largest gap (s) between the two position samples an image stamp is interpolated

@@ -67,7 +67,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -76,8 +78,10 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.matching import (
     FLOOR,
     OBS_THRESHOLD,
+    Distinct,
     Matcher,
     PlaceMatch,
+    as_distinct,
     check_finite,
     distinct_top,
     normalise_distances,
@@ -145,6 +149,27 @@ class SequenceParams:
                 raise FmapVprError(f'{name} must be > 0, got {value}')
         if self.reset_frames is not None and self.reset_frames < 1:
             raise FmapVprError(f'reset_frames must be >= 1, got {self.reset_frames}')
+
+    @classmethod
+    def from_parameters(cls, values: Mapping[str, Any]) -> SequenceParams | None:
+        """Return the settings the recognition node's ``sequence_*`` parameters describe.
+
+        ``values`` maps parameter names to values (missing ones: the node's defaults,
+        these class defaults); None for ``sequence_length`` 0 (the single-frame rule).
+        0 means "unset" for the optional ones, as the node declares them.
+        """
+        d = cls()
+        length = int(values.get('sequence_length', d.length))
+        if length == 0:
+            return None
+        return cls(length=length, v_min=float(values.get('sequence_v_min', d.v_min)),
+                   v_max=float(values.get('sequence_v_max', d.v_max)),
+                   v_step=values.get('sequence_v_step') or None,
+                   contrast_window=int(values.get('contrast_window', d.contrast_window)),
+                   frame_period=values.get('sequence_frame_period') or None,
+                   max_gap_frames=values.get('sequence_max_gap_frames') or None,
+                   reset_quality=values.get('sequence_reset_quality') or None,
+                   reset_frames=values.get('sequence_reset_frames') or None)
 
     @property
     def gap_frames(self) -> float:
@@ -316,7 +341,7 @@ def line_scores(buffer: np.ndarray, rows: ArrayLike, patterns: np.ndarray) -> np
 def sequence_candidates(scores: np.ndarray, distances: np.ndarray, window: int,
                         obs_threshold: float = OBS_THRESHOLD, top_k: int = 5,
                         threshold: float | None = None,
-                        distinct: int | None = None) -> list[PlaceMatch]:
+                        distinct: int | Distinct | None = None) -> list[PlaceMatch]:
     """Return the ``top_k`` lowest-score references, best first, each with its quality.
 
     The finite scores are normalised as distances (``normalise_distances``), invalid
@@ -340,7 +365,9 @@ def sequence_candidates(scores: np.ndarray, distances: np.ndarray, window: int,
         o[index] = normalise_distances(valid, obs_threshold)
     k = max(1, min(int(top_k), valid.size))
     if distinct is not None:  # distinct places (see fmap_vpr.matching.distinct_top)
-        part = distinct_top(-valid, k, distinct)
+        spec = as_distinct(distinct)
+        part = distinct_top(-valid, k, spec.take(np.arange(first, scores.shape[0])
+                                                 if index is None else index))
         top = part + first if index is None else index[part]
     else:
         part = np.argpartition(valid, k - 1)[:k] if k < valid.size else np.arange(k)
@@ -462,7 +489,7 @@ class SequenceMatcher:
         self._clear(reason, keep_newest=False)
 
     def match(self, query_descriptor: ArrayLike, stamp: float, top_k: int = 5,
-              threshold: float | None = None, distinct: int | None = None,
+              threshold: float | None = None, distinct: int | Distinct | None = None,
               rows: ArrayLike | None = None) -> SequenceResult:
         """Match one flattened query descriptor through the wrapped ``Matcher``."""
         if self._matcher is None:
@@ -472,7 +499,7 @@ class SequenceMatcher:
         return self.update(distances, stamp, top_k, threshold, distinct, rows)
 
     def update(self, distances: ArrayLike, stamp: float, top_k: int = 5,
-               threshold: float | None = None, distinct: int | None = None,
+               threshold: float | None = None, distinct: int | Distinct | None = None,
                rows: ArrayLike | None = None) -> SequenceResult:
         """Add one frame's distances (N_refs,; lower = closer) taken at ``stamp``.
 

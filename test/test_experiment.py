@@ -66,9 +66,11 @@ def test_replay_experiment_agrees_with_offline(gp_bags, shared_datasets, tmp_pat
     assert report['mask_equals_offline']
     assert report['offline']['same_best_match_fraction'] == {'baseline': 1.0,
                                                              'filtered': 1.0}
-    # the filtered node's accept decisions (the mask's calibrated threshold) are the
-    # offline ones
+    # the decision node's accept decisions (the node's default rule: the config names
+    # none; the mask's calibrated thresholds) are the offline ones, frame by frame
+    assert report['decisions']['rule'] == 'sequence'
     assert report['decisions']['source'] == 'calibrated'
+    assert report['decisions']['ros']['frames'] == N - 20
     assert report['decisions']['same_decision_fraction'] == 1.0
     assert report['decisions']['ros'] == report['decisions']['offline']
     # what `fmap-vpr experiment` prints of them: the rule, its threshold and both precisions
@@ -127,6 +129,8 @@ def test_replay_experiment_with_node_processes_on_ros1_bags(gp_bags, tmp_path):
     for part in ('baseline', 'filtered'):
         assert report['offline']['same_best_match_fraction'][part] == 1.0
         assert report[part]['max_f1'] == pytest.approx(report['offline'][part]['max_f1'])
+    assert report['decisions']['rule'] == 'sequence'
+    assert report['decisions']['same_decision_fraction'] == 1.0
 
 
 def test_build_db_from_bag(gp_bags, tmp_path):

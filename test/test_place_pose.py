@@ -1,4 +1,4 @@
-"""place_pose: covariance from the candidates' spread and the quality; headings; offsets."""
+"""place_pose: covariance from the rivals' spread and the quality; headings; offsets."""
 
 import math
 
@@ -16,26 +16,31 @@ def _cands(points, qualities, accepted=None):
             for i, ((x, y), q, a) in enumerate(zip(points, qualities, accepted))]
 
 
-def test_two_far_clusters_are_less_certain_than_one_tight_cluster():
-    tight = _cands([(100, 50), (102, 50), (98, 51)], [0.02, 0.05, 0.06])
-    split = _cands([(100, 50), (102, 50), (2100, 50)], [0.02, 0.05, 0.06])
-    a = estimate_pose(tight, sigma=5.0, threshold=0.1)
+def test_a_far_rival_is_less_certain_than_near_rivals():
+    # distinct candidates after the best: quality = log O_i / log O_best (>= 1)
+    near = _cands([(100, 50), (142, 50), (98, 91)], [0.02, 5.0, 8.0])
+    split = _cands([(100, 50), (142, 50), (2100, 50)], [0.02, 5.0, 8.0])
+    a = estimate_pose(near, sigma=5.0, threshold=0.1)
     b = estimate_pose(split, sigma=5.0, threshold=0.1)
     scale = (1 + 0.02 / 0.1) ** 2
-    # hand-computed: second moment around the best (100, 50)
-    assert a.covariance[0, 0] == pytest.approx((25 + (0 + 4 + 4) / 3) * scale)
-    assert a.covariance[1, 1] == pytest.approx((25 + (0 + 0 + 1) / 3) * scale)
-    assert a.covariance[0, 1] == pytest.approx((0 + 0 - 2) / 3 * scale)
-    assert b.covariance[0, 0] == pytest.approx((25 + (0 + 4 + 2000 ** 2) / 3) * scale)
+    w1, w2 = 0.999 ** 5, 0.999 ** 8  # the rivals' normalised scores; the best's is 0.999
+    total = 0.999 + w1 + w2
+    # hand-computed: weighted second moment around the best (100, 50)
+    assert a.covariance[0, 0] == pytest.approx((25 + (w1 * 42 ** 2 + w2 * 4) / total) * scale)
+    assert a.covariance[1, 1] == pytest.approx((25 + w2 * 41 ** 2 / total) * scale)
+    assert a.covariance[0, 1] == pytest.approx(w2 * -2 * 41 / total * scale)
+    assert b.covariance[0, 0] == pytest.approx(
+        (25 + (w1 * 42 ** 2 + w2 * 2000 ** 2) / total) * scale)
     assert b.covariance[0, 0] > 1000 * a.covariance[0, 0]
     assert a.position == (100.0, 50.0, 0.0) and a.yaw is None
     assert a.covariance[5, 5] == UNKNOWN_VARIANCE
 
 
-def test_covariance_grows_with_the_quality_and_ignores_rejected_candidates():
-    confident = estimate_pose(_cands([(0, 0), (5000, 0)], [0.0, 0.5], [True, False]),
+def test_covariance_grows_with_the_quality_and_ignores_places_that_are_no_rivals():
+    # 5000 m away but with quality 50: 50 x 0.1 > the rival factor 2
+    confident = estimate_pose(_cands([(0, 0), (5000, 0)], [0.0, 50.0], [True, False]),
                               sigma=3.0, threshold=0.1)
-    assert confident.covariance[0, 0] == pytest.approx(9.0)  # the far one is not accepted
+    assert confident.covariance[0, 0] == pytest.approx(9.0)
     doubtful = estimate_pose(_cands([(0, 0)], [0.1]), sigma=3.0, threshold=0.1)
     assert doubtful.covariance[0, 0] == pytest.approx(9.0 * 4)  # (1 + q/tau)^2 = 4
 

@@ -73,9 +73,15 @@ def test_the_window_never_spans_two_sessions(databases, night_pooled):
     assert quality == pytest.approx(_naive(refs, refs[39], rows, both.session_ids(),
                                            WINDOW)[1], rel=1e-5)
     assert plain_quality < quality
-    cands = PlaceRecognizer(both, WINDOW).recognise(both.descriptors[39])
+    # distinct in rows only, the same place of the two runs is two candidates ...
+    cands = PlaceRecognizer(both, WINDOW, distinct_m=0).recognise(both.descriptors[39])
     assert [c.session for c in cands] == [int(c.reference_index >= len(db)) for c in cands]
     assert {c.session for c in cands} == {0, 1}
+    # ... in metres (the default for metric positions) one: no two candidates 20 m apart
+    cands = PlaceRecognizer(both, WINDOW).recognise(both.descriptors[39])
+    points = np.array([c.position for c in cands])
+    assert all(np.linalg.norm(a - b) > 20.0 for i, a in enumerate(points)
+               for b in points[i + 1:])
 
 
 def test_prior_gate_says_why_it_searches_globally():

@@ -3,9 +3,12 @@
 1. Build (or reuse) the reference database from the reference bag.
 2. Replay the query bag through the nodes (:mod:`fmap_vpr.ros.replay`): a calibration
    phase until the mask is published, then a recognition phase with a baseline and a
-   filtered recognition node.
+   filtered recognition node (single frames, scored by the standard metrics) and a
+   decision node (the config's recognition parameters as they are: with every default,
+   the node's default decision rule, the sequence rule).
 3. Score against the positions of the query bag, and compute the same figures offline
-   (descriptors of the same frames, the same calibration pairs) to show that they agree.
+   (descriptors of the same frames, the same calibration pairs) to show that they agree;
+   the decision node's accept decisions beside the same rule run offline.
 
 Nodes run in this process or as separate processes (``processes=True``).
 """
@@ -131,6 +134,7 @@ class ReplayRecord:
     filtered: dict
     calibration_s: float
     recognition_s: float
+    decision: dict = field(default_factory=dict)
 
 
 def run_replay(query_bag: str | Path, db_path: Path, cfg: ExperimentConfig, out_dir: Path,
@@ -147,10 +151,12 @@ def run_replay(query_bag: str | Path, db_path: Path, cfg: ExperimentConfig, out_
     # topic of the bag as recorded.
     calib_params = {**cfg.calibration, 'reference_db': str(db_path),
                     'mask_file': str(mask_path)}
-    # The offline side scores single frames: the nodes run the single-frame rule unless the
-    # config names a sequence length.
-    rec_params = {'sequence_length': 0, **cfg.recognition, 'reference_db': str(db_path),
-                  'mask_file': '', 'top_k': max(10, int(cfg.recognition.get('top_k', 10)))}
+    # The standard metrics score single frames: the baseline and filtered nodes run the
+    # single-frame rule; the decision node runs what the config says (the node's default
+    # rule unless it names one).
+    decision_params = {**cfg.recognition, 'reference_db': str(db_path), 'mask_file': ''}
+    rec_params = {**decision_params, 'sequence_length': 0,
+                  'top_k': max(10, int(cfg.recognition.get('top_k', 10)))}
     num_pairs = int(calib_params.get('num_pairs', 50))
     stride = int(calib_params.get('stride', 10))
     skip = int(calib_params.get('skip_frames', 0))
@@ -164,11 +170,12 @@ def run_replay(query_bag: str | Path, db_path: Path, cfg: ExperimentConfig, out_
         calibration_s = replay.calibrate(calib_params, cfg.calibration_rate,
                                          cfg.answer_timeout, mask_path, log)
         log(f'calibration: mask received after {calibration_s:.1f} s')
-        record = replay.recognise(rec_params, test_frames, cfg.answer_timeout)
+        record = replay.recognise(rec_params, test_frames, cfg.answer_timeout,
+                                  decision_params)
     log(f'recognition: {len(record.stamps)} test frames in {record.seconds:.1f} s '
         f'({record.republished} republished after 1 s without an answer)')
     return ReplayRecord(mask_path, record.stamps, record.baseline, record.filtered,
-                        calibration_s, record.seconds)
+                        calibration_s, record.seconds, record.decision)
 
 
 # --------------------------------------------------------------------------- scoring
@@ -183,14 +190,16 @@ def _figures_from_hypotheses(results: dict, stamps: list[int], gt_rows: np.ndarr
 def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentConfig,
                      pooled: np.ndarray, stamps: np.ndarray, hypotheses: dict,
                      test_stamps: list[int], gt_rows: np.ndarray, window: int) -> dict:
-    """Return the filtered node's accept decisions beside the same rule run offline.
+    """Return the decision node's accept decisions beside the same rule run offline.
 
-    Offline: :func:`fmap_vpr.decisions.run_decisions` with the node's mask (its acceptance
-    record) and rule; precision on ``gt_rows`` (hard ground truth of the test frames).
+    ``hypotheses``: what the decision node published per stamp (the config's recognition
+    parameters: the node's default rule unless they name one). Offline:
+    :func:`fmap_vpr.decisions.run_decisions` with the node's mask (its acceptance record)
+    and the same rule and sequence settings (:meth:`SequenceParams.from_parameters`);
+    precision on ``gt_rows`` (hard ground truth of the test frames).
     """
     rec = cfg.recognition
-    length = int(rec.get('sequence_length', 0))
-    sequence = SequenceParams(length=length) if length else None
+    sequence = SequenceParams.from_parameters(rec)
     settings = DecisionSettings.resolve(RULE_SEQUENCE if sequence else RULE_SINGLE,
                                         mask_acceptance(mask),
                                         float(rec.get('threshold', 0.0)) or None)
@@ -276,7 +285,7 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
                                                     for s in record.test_stamps])),
     }
     decisions = replay_decisions(db, mask, cfg, q_pooled[test_idx], q_stamps[test_idx],
-                                 record.filtered, record.test_stamps, rows, window)
+                                 record.decision, record.test_stamps, rows, window)
     report = {
         'reference_bag': str(reference_bag), 'reference_db': str(db_path),
         'query_bag': str(query_bag),

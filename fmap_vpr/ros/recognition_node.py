@@ -22,6 +22,7 @@ from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
 from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE
+from fmap_vpr.ambiguity import DEFAULT_RIVAL_FACTOR, assess
 from fmap_vpr.database import QuerySizeCheck, ReferenceDatabase
 from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
@@ -30,9 +31,15 @@ from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.index import KINDS, index_directory
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import STORES, PlaceMatch
-from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance, matching_database
+from fmap_vpr.pipeline import (
+    DEFAULT_DISTINCT_M,
+    PlaceRecognizer,
+    Recognition,
+    mask_acceptance,
+    matching_database,
+)
 from fmap_vpr.place_pose import estimate_pose, track_headings
-from fmap_vpr.positions import ROUTE_FRAME
+from fmap_vpr.positions import ROUTE_FRAME, metric_positions
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
@@ -77,11 +84,6 @@ WORKER_STOP_TIMEOUT_S = 10.0
 ALL_MAPS = 'all maps (no mask yet)'
 
 
-def metric_positions(db: ReferenceDatabase) -> bool:
-    """Return True when the DB's positions are metres (not route indices): poses make sense."""
-    return db.has_positions and db.frame_id != ROUTE_FRAME
-
-
 def extractor_key(db: ReferenceDatabase) -> tuple:
     """Return what tells query extractors apart: the layer and the zeroed maps."""
     zeroed = db.metadata.get('zeroed')
@@ -117,6 +119,14 @@ class RecognitionLogic(NodeLogic):
         d('position_sigma', 10.0, 'place_pose 1-sigma position error (m) of a correct match '
           '(grows with the candidates\' spread and the quality)', live=True, minimum=0.0,
           positive=True)
+        d('distinct_m', DEFAULT_DISTINCT_M, 'Candidates are distinct places: more than '
+          'window references and, when the database has metric positions, more than this '
+          'many metres apart (0 = window only)', minimum=0.0)
+        d('rival_factor', DEFAULT_RIVAL_FACTOR, 'A distinct candidate rivals the best '
+          '(the frame is ambiguous) when its quality x the threshold <= this; place_pose\'s '
+          'covariance covers the rivals', minimum=0.0)
+        d('ambiguous_pose', 'cover', 'place_pose of an accepted but ambiguous frame: cover '
+          '(covariance spans the rivals) or withhold', choices=('cover', 'withhold'))
         d('yaw_sigma', 0.3, 'place_pose 1-sigma yaw error (rad) where headings are known',
           minimum=0.0, positive=True)
         d('map_frame', MAP_FRAME_DEFAULT, 'Frame id of place_match, ~/candidates and '
@@ -155,18 +165,8 @@ class RecognitionLogic(NodeLogic):
         params.on_change(self._on_live_change)
 
     def _make_sequence_params(self) -> SequenceParams | None:
-        p = self.params
-        if p['sequence_length'] == 0:
-            return None
         try:
-            return SequenceParams(
-                length=p['sequence_length'], v_min=p['sequence_v_min'],
-                v_max=p['sequence_v_max'], v_step=p['sequence_v_step'] or None,
-                contrast_window=p['contrast_window'],
-                frame_period=p['sequence_frame_period'] or None,
-                max_gap_frames=p['sequence_max_gap_frames'] or None,
-                reset_quality=p['sequence_reset_quality'] or None,
-                reset_frames=p['sequence_reset_frames'] or None)
+            return SequenceParams.from_parameters(self.params.values)
         except FmapVprError as exc:
             raise StartupError(f'sequence parameters: {exc}') from None
 
@@ -190,7 +190,9 @@ class RecognitionLogic(NodeLogic):
         self._slots = RecognizerSlots()
         self._preparing = ''
         self._preparing_since = 0.0
-        self._counts = dict(waiting_for_mask=0, masks_received=0, masks_decode_rejected=0)
+        self._counts = dict(waiting_for_mask=0, masks_received=0, masks_decode_rejected=0,
+                            ambiguous_accepted=0, poses_withheld=0)
+        self._ambiguity: Any = None  # of the last accepted frame
         self._resets = dict.fromkeys(RESET_REASONS, 0)
         self._latency = diag.LatencyStats()
         self._rates = diag.RateWindow()
@@ -318,6 +320,7 @@ class RecognitionLogic(NodeLogic):
         """Return a recognizer for ``mask``; for FEML, describe the references if needed."""
         p = self.params
         kwargs: dict[str, Any] = dict(mask=mask, top_k=p['top_k'], threshold=p['threshold'],
+                                      distinct_m=p['distinct_m'],
                                       store=p['reference_store'],
                                       sequence=self._sequence_params, index=p['index'],
                                       log=self.get_logger().info,
@@ -489,18 +492,27 @@ class RecognitionLogic(NodeLogic):
             header, candidates, frame, None if mask is None else mask.fingerprint))
         self._candidates_pub.publish(candidates_pose_array(header, candidates, frame,
                                                            self._headings))
-        if metric and candidates[0].accepted:
-            self._pose_pub.publish(self._pose(header, candidates, recognizer))
-
-    def _pose(self, header: Header, candidates: list[PlaceMatch],
-              recognizer: PlaceRecognizer) -> PoseWithCovarianceStamped:
-        p = self.params
+        if not candidates[0].accepted:
+            return
         threshold = (recognizer.threshold if recognizer.decision is None
                      else recognizer.decision.threshold)
+        ambiguity = assess(candidates, threshold, self.params['rival_factor'])
+        withhold = ambiguity.ambiguous and self.params['ambiguous_pose'] == 'withhold'
+        with self._lock:
+            self._ambiguity = ambiguity
+            self._counts['ambiguous_accepted'] += ambiguity.ambiguous
+            self._counts['poses_withheld'] += metric and withhold
+        if metric and not withhold:
+            self._pose_pub.publish(self._pose(header, candidates, threshold))
+
+    def _pose(self, header: Header, candidates: list[PlaceMatch],
+              threshold: float) -> PoseWithCovarianceStamped:
+        p = self.params
         estimate = estimate_pose(
             candidates, sigma=p['position_sigma'], threshold=threshold,
             heading=heading_of(self._headings, candidates[0].reference_index),
-            yaw_sigma=p['yaw_sigma'], camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0))
+            yaw_sigma=p['yaw_sigma'], camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0),
+            rival_factor=p['rival_factor'])
         return pose_message(header, estimate, p['map_frame'])
 
     # ----------------------------------------------------------------- diagnostics
@@ -540,7 +552,9 @@ class RecognitionLogic(NodeLogic):
                         masks_received=self._counts['masks_received'],
                         masks_rejected=(masks['rejected'] + masks['failed']
                                         + self._counts['masks_decode_rejected']),
-                        masks_superseded=masks['dropped'])
+                        masks_superseded=masks['dropped'],
+                        ambiguous_accepted=self._counts['ambiguous_accepted'],
+                        poses_withheld=self._counts['poses_withheld'])
 
     def diagnostic_status(self) -> tuple[int, str, dict]:
         """Return (level, message, values) of the node's state now (also for tests)."""
@@ -551,6 +565,7 @@ class RecognitionLogic(NodeLogic):
         with self._lock:
             mean, p95 = self._latency.mean, self._latency.p95
             seq, age = self._last_sequence, self._last_stamp_age
+            ambiguity = self._ambiguity
         mask = self._mask_label()
         problem = self._frames.last_problem
         recent = (self._frames.last_problem_time is not None
@@ -571,6 +586,9 @@ class RecognitionLogic(NodeLogic):
         elif counts['frames_in'] and frames_window == 0 and self._rates.span_s >= 2.0:
             level, message = diag.WARN, 'no images in the last ' \
                 f'{self._rates.span_s:.0f} s'
+        if ambiguity is not None and ambiguity.ambiguous:
+            message += (f'; ambiguous: the last accepted place has {len(ambiguity.rivals)} '
+                        f'rival place(s) up to {ambiguity.distance_m:.0f} m away')
         preparing = self._preparing
         if preparing:
             preparing += f' ({time.monotonic() - self._preparing_since:.0f} s so far)'

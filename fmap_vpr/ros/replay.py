@@ -7,7 +7,10 @@
 2. :meth:`Replay.recognise`: two recognition nodes, ``/baseline`` (all maps, never sees a
    mask) and ``/filtered`` (started after the mask, so it gets it as a late joiner),
    receive the test frames in lock-step (a frame is published again until both answered,
-   so nothing is dropped) and their ``place_match`` outputs are recorded.
+   so nothing is dropped) and their ``place_match`` outputs are recorded. Optionally a
+   third, ``/decision`` (the node's default decision rule, which keeps a sequence of
+   frames), gets each frame once on a topic of its own, so that a frame published again
+   for the other two never enters its sequence twice.
 
 Images are published on the bag's own image topic; the nodes' ``image`` is remapped to it
 (for a CompressedImage topic ``<base>/compressed``, to ``<base>``, the image_transport
@@ -44,6 +47,10 @@ from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS, POSITION_QOS, SENSOR_QOS
 
 #: The mask topic the nodes are remapped onto.
 MASK_TOPIC = '/feature_mask'
+#: The decision node's own image topic (base name), and how long it may take to answer
+#: before its frame counts as lost and is published again.
+DECISION_IMAGE = '/decision/image'
+DECISION_RETRY_S = 5.0
 
 
 @dataclass
@@ -149,6 +156,7 @@ class RecognitionRecord:
     filtered: dict[int, list[PlaceMatch]]
     republished: int
     seconds: float
+    decision: dict[int, list[PlaceMatch]] = field(default_factory=dict)
 
 
 class Replay:
@@ -250,11 +258,28 @@ class Replay:
         return time.monotonic() - t0
 
     def recognise(self, params: Mapping[str, Any], test_frames: Sequence[tuple[int, bytes]],
-                  timeout: float) -> RecognitionRecord:
-        """Feed ``test_frames`` in lock-step to a baseline and a filtered recognition node."""
+                  timeout: float, decision_params: Mapping[str, Any] | None = None
+                  ) -> RecognitionRecord:
+        """Feed ``test_frames`` in lock-step to a baseline and a filtered recognition node.
+
+        With ``decision_params`` a third node, ``/decision`` (with the mask), gets every
+        frame once on its own image topic (again only if it has not answered within
+        :data:`DECISION_RETRY_S`: the frame was lost, not slow).
+        """
         t0 = time.monotonic()
         baseline = _Recorder(self.driver, '/baseline/place_match')
         filtered = _Recorder(self.driver, '/filtered/place_match')
+        decision = None
+        if decision_params is not None:
+            decision = _Recorder(self.driver, '/decision/place_match')
+            topic = DECISION_IMAGE + self.image_params.get('compressed_suffix', '')
+            decision_pub = self.driver.create_publisher(message_class(self.query.image_type),
+                                                        topic, SENSOR_QOS)
+            self.launcher.start('recognition_node', '/decision',
+                                {**decision_params, **self.image_params,
+                                 'wait_for_mask': True},
+                                [f'image:={DECISION_IMAGE}', f'feature_mask:={MASK_TOPIC}'])
+            self._wait_subscribers(decision_pub, 1, 'the decision node')
         self.launcher.start('recognition_node', '/baseline',
                             {**params, **self.image_params, 'wait_for_mask': False},
                             [f'image:={self.image_base}', 'feature_mask:=/baseline/no_mask'])
@@ -274,6 +299,18 @@ class Replay:
             else:
                 raise FmapVprError(f'no place_match for the frame stamped {stamp} ns within '
                                    f'{timeout:.0f} s')
+            if decision is not None:
+                for attempt in range(max(1, int(timeout / DECISION_RETRY_S))):
+                    republished += attempt > 0
+                    if attempt == 0 or stamp not in decision.results:
+                        decision_pub.publish(raw)
+                    if decision.wait_for(stamp, DECISION_RETRY_S):
+                        break
+                    self.launcher.check_alive()
+                else:
+                    raise FmapVprError(f'the decision node did not answer the frame stamped '
+                                       f'{stamp} ns within {timeout:.0f} s')
             stamps.append(stamp)
         return RecognitionRecord(stamps, baseline.results, filtered.results, republished,
-                                 time.monotonic() - t0)
+                                 time.monotonic() - t0,
+                                 {} if decision is None else decision.results)

@@ -4,21 +4,22 @@ The candidates of a frame are distinct places (:func:`fmap_vpr.matching.distinct
 best first. A candidate ``i`` after the best has the quality ratio ``q_i = log O_i / log
 O_best`` (:func:`fmap_vpr.matching.quality_at`: the best lies outside its window), so its
 min-max normalised score is ``O_i = O_best ** q_i`` with ``O_best = 1 - FLOOR``: 0.999 for a
-tie with the best, the floor 0.001 for a reference no better than the worst.
+tie with the best, the floor 0.001 for a place no better than the worst reference. The
+same holds for sequence candidates (their scores are normalised the same way), so the rule
+is scale free: one ``min_score`` serves single frames and sequences, every dataset.
 
-The accept decision bounds how close the nearest distinct place may come: the best is
-accepted when ``q_best = log O_best / log O_2 <= threshold``, i.e. when the best place
-outside its window has ``q_2 >= 1 / threshold``. A candidate **rivals** the best when it
-comes within ``factor`` times that bound: ``q_i * threshold <= factor``. With ``factor``
-1 an accepted frame has no rival (the acceptance already excluded it); with ``factor`` > 1
-a rival is a place the decision rule judged far enough, but not by much. The rule is scale
-free as the quality is: the same ``factor`` serves every calibrated threshold.
+A candidate **rivals** the best when ``O_i >= min_score``; a frame with rivals is
+**ambiguous**. An accepted frame can have rivals only when its acceptance threshold
+``t`` lets the nearest distinct place come above ``min_score`` (``O_2 <= O_best ** (1 /
+t)``): with the calibrated sequence thresholds (about 0.005 .. 0.015: ``O_2 <= 0.83 ..
+0.94``) rarely; with a loose fixed threshold (0.1: ``O_2 <= 0.99``) often, and those are
+the accepts that are wrong most often.
 
-A frame with rivals is **ambiguous**. Its pose covariance covers them: the similarity-
-weighted second moment of the best's and the rivals' positions around the best,
-``sum_i w_i (p_i - p_best)(p_i - p_best)^T / sum_i w_i`` with ``w_i = O_i``
-(:func:`rival_spread`). With one rival as similar as the best it lies at sqrt(2) sigma of
-the spread; with K - 1 rivals each lies within sqrt(K / O_min) sigma.
+The pose covariance of an ambiguous frame covers the rivals: the similarity-weighted
+second moment of the best's and the rivals' positions around the best, ``sum_i w_i (p_i
+- p_best)(p_i - p_best)^T / sum_i w_i`` with ``w_i = O_i`` (:func:`rival_spread`). With
+one rival as similar as the best it lies at sqrt(2) sigma of the spread; of K places, a
+rival of weight ``w`` lies within sqrt(K / w) sigma.
 """
 
 from __future__ import annotations
@@ -32,9 +33,9 @@ import numpy as np
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.matching import FLOOR, PlaceMatch
 
-#: A distinct candidate rivals the best when its quality x the threshold <= this (see the
-#: module docstring; chosen on the tuning protocols of docs/results.md).
-DEFAULT_RIVAL_FACTOR = 2.0
+#: A distinct candidate whose normalised score is at least this rivals the best (chosen on
+#: the tuning protocols of docs/results.md: see docs/ros_nodes.md, place_pose).
+DEFAULT_RIVAL_SCORE = 0.9
 #: The best candidate's normalised score.
 BEST_SCORE = 1.0 - FLOOR
 
@@ -44,17 +45,15 @@ def normalised_score(quality: float) -> float:
     return BEST_SCORE ** max(0.0, float(quality)) if math.isfinite(quality) else 0.0
 
 
-def rivals(candidates: Sequence[PlaceMatch], threshold: float,
-           factor: float = DEFAULT_RIVAL_FACTOR) -> list[PlaceMatch]:
-    """Return the candidates after the best that rival it (``quality * threshold <= factor``).
+def rivals(candidates: Sequence[PlaceMatch], min_score: float = DEFAULT_RIVAL_SCORE
+           ) -> list[PlaceMatch]:
+    """Return the candidates after the best whose normalised score is >= ``min_score``.
 
-    ``threshold``: the accept decision's (0: nothing is accepted, no rival).
+    ``min_score`` in (0, 1]; above 0.999 nothing rivals.
     """
-    if not (threshold >= 0 and factor >= 0):
-        raise FmapVprError('threshold and factor must be >= 0')
-    if threshold == 0:
-        return []
-    return [c for c in candidates[1:] if c.quality * threshold <= factor]
+    if not 0 < min_score <= 1:
+        raise FmapVprError(f'the rival score must be in (0, 1], got {min_score}')
+    return [c for c in candidates[1:] if normalised_score(c.quality) >= min_score]
 
 
 @dataclass(frozen=True)
@@ -76,19 +75,19 @@ class Ambiguity:
         return bool(self.rivals)
 
 
-def assess(candidates: Sequence[PlaceMatch], threshold: float,
-           factor: float = DEFAULT_RIVAL_FACTOR) -> Ambiguity:
+def assess(candidates: Sequence[PlaceMatch], min_score: float = DEFAULT_RIVAL_SCORE
+           ) -> Ambiguity:
     """Return the :class:`Ambiguity` of a frame's candidates (best first)."""
     if not candidates:
         raise FmapVprError('no candidates')
-    found = rivals(candidates, threshold, factor)
+    found = rivals(candidates, min_score)
     best = candidates[0]
     with_positions = [c for c in found if c.position is not None]
     if best.position is None or not with_positions:
         return Ambiguity(tuple(c.reference_index for c in found), np.zeros((3, 3)), 0.0)
-    spread = rival_spread(best, with_positions)
     d = np.asarray([c.position for c in with_positions]) - np.asarray(best.position)
-    return Ambiguity(tuple(c.reference_index for c in found), spread,
+    return Ambiguity(tuple(c.reference_index for c in found),
+                     rival_spread(best, with_positions),
                      float(np.linalg.norm(d, axis=1).max()))
 
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fmap_vpr.ambiguity import DEFAULT_RIVAL_FACTOR, assess
+from fmap_vpr.ambiguity import DEFAULT_RIVAL_SCORE, assess
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.matching import PlaceMatch
 
@@ -79,13 +79,13 @@ def track_headings(positions: ArrayLike, baseline_m: float = HEADING_BASELINE_M
 def estimate_pose(candidates: Sequence[PlaceMatch], *, sigma: float, threshold: float,
                   heading: float | None = None, yaw_sigma: float = 0.3,
                   camera_offset: Sequence[float] = (0.0, 0.0, 0.0),
-                  rival_factor: float = DEFAULT_RIVAL_FACTOR) -> PoseEstimate:
+                  rival_score: float = DEFAULT_RIVAL_SCORE) -> PoseEstimate:
     """Return the pose of the best candidate (``candidates[0]``, which needs a position).
 
     ``heading`` is the reference's direction (rad, None = unknown); ``camera_offset`` =
     ``(x, y, yaw)`` of the camera in ``base_link``: the estimate is then ``base_link``'s pose
     (needs the heading unless the offset is a pure yaw of 0 and no translation).
-    ``rival_factor``: which candidates rival the best (:func:`fmap_vpr.ambiguity.rivals`).
+    ``rival_score``: which candidates rival the best (:func:`fmap_vpr.ambiguity.rivals`).
     """
     if not candidates or candidates[0].position is None:
         raise FmapVprError('a pose needs a best candidate with a position')
@@ -95,7 +95,7 @@ def estimate_pose(candidates: Sequence[PlaceMatch], *, sigma: float, threshold: 
     scale = (1.0 + (best.quality / threshold if threshold > 0 else 0.0)) ** 2
     cov = np.zeros((6, 6))
     cov[:3, :3] = (sigma ** 2 * np.eye(3)
-                   + assess(candidates, threshold, rival_factor).spread) * scale
+                   + assess(candidates, rival_score).spread) * scale
     cov[3, 3] = cov[4, 4] = UNKNOWN_VARIANCE
     position = np.asarray(best.position, dtype=np.float64).copy()
     dx, dy, dyaw = (float(v) for v in camera_offset)

@@ -73,25 +73,28 @@ def _cand(i, q, pos, accepted=False):
 
 def test_rivals_and_their_spread_by_hand():
     best = _cand(10, 0.01, (0.0, 0.0, 0.0), True)
-    near = _cand(400, 50.0, (1000.0, 0.0, 0.0))     # 50 x 0.02 = 1 <= 2: a rival
-    far = _cand(900, 2000.0, (0.0, 500.0, 0.0))     # 40 > 2: not
+    near = _cand(400, 50.0, (1000.0, 0.0, 0.0))     # 0.999 ** 50 = 0.951 >= 0.9: a rival
+    far = _cand(900, 2000.0, (0.0, 500.0, 0.0))     # 0.135: not
     cands = [best, near, far]
-    assert [c.reference_index for c in rivals(cands, 0.02)] == [400]
-    assert rivals(cands, 0.02, factor=0.5) == []
-    assert rivals(cands, 0.0) == []  # nothing accepted: no rival either
-    amb = assess(cands, 0.02)
+    assert [c.reference_index for c in rivals(cands)] == [400]
+    assert rivals(cands, min_score=0.96) == []
+    assert [c.reference_index for c in rivals(cands, min_score=0.1)] == [400, 900]
+    with pytest.raises(FmapVprError):
+        rivals(cands, min_score=0.0)
+    amb = assess(cands)
     w = 0.999 ** 50
     assert amb.ambiguous and amb.rivals == (400,)
     assert amb.distance_m == pytest.approx(1000.0)
     assert amb.spread[0, 0] == pytest.approx(w * 1000.0 ** 2 / (0.999 + w))
     assert amb.spread[1, 1] == 0 and amb.spread[0, 1] == 0
-    assert not assess([best, far], 0.02).ambiguous
-    assert assess([best], 0.02).spread.tolist() == np.zeros((3, 3)).tolist()
+    assert not assess([best, far]).ambiguous
+    assert assess([best]).spread.tolist() == np.zeros((3, 3)).tolist()
 
 
 def test_the_covariance_covers_every_rival():
     sigma, threshold = 5.0, 0.02
     best = _cand(0, 0.005, (100.0, 50.0, 0.0), True)
+    # normalised scores 0.98, 0.94, 0.906 (rivals) and 0.05
     cands = [best, _cand(300, 20.0, (900.0, 50.0, 0.0)), _cand(700, 60.0, (100.0, -700.0, 0.0)),
              _cand(800, 99.0, (-400.0, 450.0, 0.0)), _cand(990, 3000.0, (5000.0, 0.0, 0.0))]
     est = estimate_pose(cands, sigma=sigma, threshold=threshold)
@@ -143,8 +146,8 @@ def test_real_ambiguous_night_frames_get_a_covariance_over_their_rivals(context,
     db = ReferenceDatabase.load(databases['map'])
     offline = PlaceRecognizer(db, window, top_k=5, threshold=threshold)
     want = {i: offline.recognise(night_pooled[i]) for i in frames}
-    # rivals, literally: distinct candidates with quality x threshold <= 2
-    rival_rows = {i: [c.reference_index for c in want[i][1:] if c.quality * threshold <= 2]
+    # rivals, literally: distinct candidates with a normalised score 0.999 ** q >= 0.9
+    rival_rows = {i: [c.reference_index for c in want[i][1:] if 0.999 ** c.quality >= 0.9]
                   for i in frames}
     ambiguous = {i for i in frames if want[i][0].accepted and rival_rows[i]}
     assert {6, 7, 8} <= ambiguous  # the measured case (it would not test anything otherwise)

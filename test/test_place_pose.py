@@ -37,8 +37,8 @@ def test_a_far_rival_is_less_certain_than_near_rivals():
 
 
 def test_covariance_grows_with_the_quality_and_ignores_places_that_are_no_rivals():
-    # 5000 m away but with quality 50: 50 x 0.1 > the rival factor 2
-    confident = estimate_pose(_cands([(0, 0), (5000, 0)], [0.0, 50.0], [True, False]),
+    # 5000 m away but with quality 200: normalised score 0.999 ** 200 = 0.82 < 0.9
+    confident = estimate_pose(_cands([(0, 0), (5000, 0)], [0.0, 200.0], [True, False]),
                               sigma=3.0, threshold=0.1)
     assert confident.covariance[0, 0] == pytest.approx(9.0)
     doubtful = estimate_pose(_cands([(0, 0)], [0.1]), sigma=3.0, threshold=0.1)

@@ -86,7 +86,9 @@ def test_live_parameters_change_matching_and_bad_values_are_refused(context, dat
         spin_until(ex, lambda: pub.get_subscription_count() > 0, what='discovery')
         got = decode_place_match(_publish_and_get(ex, pub, matches, night[12], 1.0))
         _same(got, PlaceRecognizer(db, 5, top_k=5, threshold=0.0).recognise(night_pooled[12]))
-        assert len(got) == 5
+        # distinct places of 80 m of references 2.06 m apart: more than distinct_m (20 m,
+        # 10 rows) apart, so at most 4
+        assert len(got) == 4
         # ros2 param set: through the service, like the CLI
         assert service.wait_for_service(timeout_sec=10)
         request = SetParameters.Request(parameters=[

@@ -22,7 +22,7 @@ from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
 from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE
-from fmap_vpr.ambiguity import DEFAULT_RIVAL_FACTOR, assess
+from fmap_vpr.ambiguity import DEFAULT_RIVAL_SCORE, assess
 from fmap_vpr.database import QuerySizeCheck, ReferenceDatabase
 from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
@@ -122,9 +122,10 @@ class RecognitionLogic(NodeLogic):
         d('distinct_m', DEFAULT_DISTINCT_M, 'Candidates are distinct places: more than '
           'window references and, when the database has metric positions, more than this '
           'many metres apart (0 = window only)', minimum=0.0)
-        d('rival_factor', DEFAULT_RIVAL_FACTOR, 'A distinct candidate rivals the best '
-          '(the frame is ambiguous) when its quality x the threshold <= this; place_pose\'s '
-          'covariance covers the rivals', minimum=0.0)
+        d('rival_score', DEFAULT_RIVAL_SCORE, 'A distinct candidate rivals the best (the '
+          'frame is ambiguous) when its normalised score (0.999 ** quality) is >= this; '
+          'place_pose\'s covariance covers the rivals', minimum=0.0, maximum=1.0,
+          positive=True)
         d('ambiguous_pose', 'cover', 'place_pose of an accepted but ambiguous frame: cover '
           '(covariance spans the rivals) or withhold', choices=('cover', 'withhold'))
         d('yaw_sigma', 0.3, 'place_pose 1-sigma yaw error (rad) where headings are known',
@@ -496,7 +497,7 @@ class RecognitionLogic(NodeLogic):
             return
         threshold = (recognizer.threshold if recognizer.decision is None
                      else recognizer.decision.threshold)
-        ambiguity = assess(candidates, threshold, self.params['rival_factor'])
+        ambiguity = assess(candidates, self.params['rival_score'])
         withhold = ambiguity.ambiguous and self.params['ambiguous_pose'] == 'withhold'
         with self._lock:
             self._ambiguity = ambiguity
@@ -512,7 +513,7 @@ class RecognitionLogic(NodeLogic):
             candidates, sigma=p['position_sigma'], threshold=threshold,
             heading=heading_of(self._headings, candidates[0].reference_index),
             yaw_sigma=p['yaw_sigma'], camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0),
-            rival_factor=p['rival_factor'])
+            rival_score=p['rival_score'])
         return pose_message(header, estimate, p['map_frame'])
 
     # ----------------------------------------------------------------- diagnostics

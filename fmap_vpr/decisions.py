@@ -5,11 +5,13 @@ the user fixes one):
 
 - ``sequence`` (default): the frame joins the sequence matcher
   (:class:`~fmap_vpr.sequence.SequenceMatcher`); once the sequence is full, its best place
-  is accepted when its sequence quality <= the sequence threshold. While the sequence
-  warms up (the first ``length - 1`` frames after start-up, a reset, a stamp gap or the
-  clock going backwards) the frame falls back to single-frame matching with the
-  single-frame threshold (relocalisation right after a reset; under strong appearance
-  change that threshold accepts almost nothing, by design). A robot that stops, or drives
+  is accepted when its sequence quality <= the sequence threshold and its best continues
+  the previous frame's. While the sequence warms up (the first ``length - 1`` frames after
+  start-up, a reset, a stamp gap or the clock going backwards) the partial sequence decides
+  the same way once it holds :data:`~fmap_vpr.pipeline.WARM_UP_SEQUENCE_FRAMES` frames;
+  the frames before fall back to single-frame matching with the single-frame threshold
+  (relocalisation right after a reset; under strong appearance change that threshold
+  accepts almost nothing, by design). A robot that stops, or drives
   the route backwards, leaves the velocity range of the lines: the sequence quality
   degrades and frames are rejected, not falsely accepted, until it drives forward again.
 - ``single``: every frame on its own, accepted when its quality <= the single threshold.

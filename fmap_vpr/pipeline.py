@@ -43,6 +43,10 @@ DEFAULT_THRESHOLD = 0.1
 #: References the sequence rule's best may move beyond the velocity range from one frame to
 #: the next and still count as the same place continued.
 CONTINUITY_SLACK = 2
+#: While a sequence warms up, frames are decided on the partial sequence (at the sequence
+#: threshold, with the continuity check) once it holds this many frames; before, on their
+#: own at the single-frame threshold. Chosen on the tuning protocols of docs/results.md.
+WARM_UP_SEQUENCE_FRAMES = 3
 #: Candidates of a database with metric positions lie more than this many metres apart
 #: (and more than ``window`` references): a loop or a stop of the reference route is one
 #: place, not several hypotheses.
@@ -408,7 +412,7 @@ class PlaceRecognizer:
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
                                       rule.sequence_threshold, self.distinct, rows)
         previous, self._previous_best = self._previous_best, (result.best, stamp)
-        if result.warming_up:  # a short sequence is not the one the threshold was chosen for
+        if result.warming_up and result.frames_used < WARM_UP_SEQUENCE_FRAMES:
             return Recognition(self.recognise(pooled, rows, rule.single_threshold), result,
                                'single')
         candidates = result.candidates

@@ -135,6 +135,7 @@ def test_decision_settings_resolve():
 
 def test_sequence_rule_falls_back_to_single_frames_while_warming_up(calibrated,
                                                                      night_pooled):
+    from fmap_vpr.sequence import SequenceMatcher
     db, mask, _ = calibrated
     params = SequenceParams(length=5)
     settings = DecisionSettings('sequence', 0.05, 0.05, 'fixed')
@@ -142,14 +143,24 @@ def test_sequence_rule_falls_back_to_single_frames_while_warming_up(calibrated,
                                  decision=settings)
     single = PlaceRecognizer(db, 5, mask=mask, top_k=3, threshold=0.05)
     run = run_decisions(recognizer, night_pooled[15:30], np.arange(15, 30.0))
-    assert run.basis == ['single'] * 4 + ['sequence'] * 11
-    for i in range(4):  # warm-up frames are exactly the single-frame decision
+    # the first 2 frames on their own, from the third on the (partial) sequence
+    assert run.basis == ['single'] * 2 + ['sequence'] * 13
+    for i in range(2):  # those frames are exactly the single-frame decision
         want = single.recognise(night_pooled[15 + i])[0]
         assert (run.best[i], run.accepted[i]) == (want.reference_index, want.accepted)
-    # running: accepted = quality within the threshold and the best continues the
-    # previous frame's (advance -2..4 references per frame for velocities 0.8..1.2)
-    for i in range(5, 15):
-        advance = run.best[i] - run.best[i - 1]
+    # the partial sequences are the sequence matcher's own, fed the same frames
+    online = SequenceMatcher.from_matcher(single.matcher, params)
+    sequence_best = []
+    for i in range(5):
+        res = online.match(single.describe_query(night_pooled[15 + i]), 15.0 + i, 3, 0.05, 5)
+        assert res.warming_up == (i < 4)
+        sequence_best.append(res.best)
+        if i >= 2:
+            assert (run.best[i], run.quality[i]) == pytest.approx((res.best, res.quality))
+    # accepted = quality within the threshold and the best continues the previous frame's
+    # sequence best (advance -2..4 references per frame for velocities 0.8..1.2)
+    for i in range(2, 15):
+        advance = run.best[i] - (sequence_best[1] if i == 2 else run.best[i - 1])
         assert run.accepted[i] == (run.quality[i] <= 0.05 and -2 <= advance <= 4)
     assert not run.accepted[run.quality > 0.05].any()
     # a second run starts fresh (warm-up again), so it repeats the first exactly

@@ -100,4 +100,5 @@ def rival_spread(best: PlaceMatch, found: Sequence[PlaceMatch]) -> np.ndarray:
     p0 = np.asarray(best.position, dtype=np.float64)
     d = np.asarray([c.position for c in found], dtype=np.float64).reshape(-1, 3) - p0
     w = np.array([normalised_score(c.quality) for c in found])
-    return (d * w[:, None]).T @ d / (BEST_SCORE + w.sum())
+    spread: np.ndarray = (d * w[:, None]).T @ d / (BEST_SCORE + w.sum())
+    return spread

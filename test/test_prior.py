@@ -117,8 +117,10 @@ def test_node_searches_near_the_prior_and_globally_without_one(kind, context, da
 
     from fmap_vpr.ros.images import rgb_to_image
     db = ReferenceDatabase.load(databases['map'])
+    # single frames: the same image three times gives the same global candidates (the
+    # sequence rule would decide the third on a partial sequence)
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        databases['map'], prior_type=kind))
+        databases['map'], prior_type=kind, sequence_length=0))
     client, image_pub, _, matches = recognition_client(context)
     msg_type = Odometry if kind == 'odometry' else PoseWithCovarianceStamped
     prior_pub = client.create_publisher(msg_type, '/prior', QoSProfile(depth=10))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -57,7 +58,7 @@ AUTO_LAYERS = ('conv1', 'conv2', 'conv3', 'conv4', 'conv5')
 SOFT_FACTOR = 4
 
 
-def add_parsers(sub: argparse._SubParsersAction) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``evaluate`` and ``calibrate``."""
     p = sub.add_parser('evaluate', help='calibrate and evaluate on two image folders')
     p.add_argument('--reference', required=True, help='reference image folder')
@@ -252,9 +253,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
                   soft_gt=proto.soft, allow_overlap=args.allow_overlap)
     mask = None
     if args.feml:
+        assert layers is not None  # --feml chose them
         return _run_feml(args, extractor, layers, ref, query, proto, calib_idx, test_idx,
                          sequence)
     if args.auto:
+        assert layers is not None  # --auto chose them
         frames, refs, _ = select_calibration_pairs(calib_idx, proto.calibration_references,
                                                    proto.tolerance)
         pairs = CalibrationPairs({k: v[frames] for k, v in query.items()}, refs,
@@ -286,6 +289,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.plot:
         curves = {'baseline': result.baseline.curve, 'filtered': result.filtered.curve}
         if sequence is not None:
+            # evaluate_descriptors scores both sequences when it is given settings
+            assert result.baseline_sequence is not None and result.filtered_sequence is not None
             curves[f'baseline, sequence {sequence.length}'] = result.baseline_sequence.curve
             curves[f'filtered, sequence {sequence.length}'] = result.filtered_sequence.curve
         title = (f'{report["backbone"]} {report["layer"]}: '
@@ -294,13 +299,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f'plot: {args.plot}')
         runs = [('baseline', result.baseline), ('filtered', result.filtered)]
         if sequence is not None:
+            assert result.baseline_sequence is not None and result.filtered_sequence is not None
             runs = [(f'{k}, sequence {sequence.length}', v) for k, v in
                     (('baseline', result.baseline_sequence),
                      ('filtered', result.filtered_sequence))]
         q_paths, r_paths = list_images(args.query), list_images(args.reference)
         test = result.test_indices
         written = write_match_figures(
-            {k: (r.similarity, r.best, r.quality) for k, r in runs},
+            {k: (r.similarity, r.best, r.quality) for k, r in runs if r.similarity is not None},
             proto.gt.matrix[test], args.threshold, args.plot,
             lambda row: read_image(q_paths[test[row]]), lambda j: read_image(r_paths[j]),
             test, title)
@@ -368,7 +374,7 @@ def _soft(soft: float | None, hard: float) -> float:
     return soft
 
 
-def report_rows(report: dict) -> list[tuple[str, dict]]:
+def report_rows(report: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     """Return the (label, figures) rows of a report: single frame, then sequence if any."""
     rows = [(name, report[name]) for name in ('baseline', 'filtered')]
     seq = report.get('sequence')
@@ -378,7 +384,7 @@ def report_rows(report: dict) -> list[tuple[str, dict]]:
     return rows
 
 
-def format_report(report: dict) -> str:
+def format_report(report: dict[str, Any]) -> str:
     """Format an evaluation report as a small table."""
     rows = report_rows(report)
     lines = [f'{report["backbone"]} {report["layer"]}: {report["maps_kept"]}/'
@@ -416,7 +422,7 @@ def format_report(report: dict) -> str:
     return '\n'.join(lines)
 
 
-def format_decisions(report: dict) -> str:
+def format_decisions(report: dict[str, Any]) -> str:
     """Format the report's decisions (precision of what the node would accept)."""
     if not report.get('decisions'):
         return ''

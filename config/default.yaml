@@ -31,6 +31,9 @@
     reference_store: float32  # float32 | float16 (half the memory)
     threshold: 0.0          # 0 = the threshold the calibration chose (mask); else accept when quality <= it
     position_sigma: 10.0    # place_pose sigma (m) of a correct match (grows with ambiguity)
+    distinct_m: 20.0        # candidates lie more than this apart (m; metric DBs) and > window refs
+    rival_score: 0.9        # a candidate scoring >= this (0.999 ** quality) rivals the best: ambiguous
+    ambiguous_pose: cover   # cover (place_pose's covariance spans the rivals) | withhold
     map_frame: vpr_map      # frame of place_match/place_pose (publish map -> vpr_map)
     sequence_length: 10     # decide on 10-frame sequences (single frames while warming up); 0 = single-frame rule
     redescribe_references: true  # Filter Early, Match Late masks: describe refs again

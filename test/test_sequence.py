@@ -1,6 +1,7 @@
 """Sequence matching: brute-force references, hand-computed cases, the online life cycle."""
 
 import math
+import os
 import statistics
 from fractions import Fraction
 
@@ -523,3 +524,20 @@ def test_recognizer_feeds_a_sequence_matcher_like_a_node():
     recognizer.set_mask(FeatureMask('mobilenet_v2', 'features.7', 8, np.arange(4)))
     sm.reset()
     assert sm.buffered == 0 and sm.resets['external'] == 1
+
+
+def test_sequence_params_from_the_nodes_parameters():
+    """What the recognition node and `fmap-vpr experiment` build from the same parameters."""
+    from fmap_vpr.ros.experiment import ExperimentConfig
+    cfg = ExperimentConfig.from_yaml(os.path.join(os.path.dirname(__file__), '..', 'config',
+                                                  'gardens_point.yaml'))
+    assert 'sequence_length' not in cfg.recognition  # so the node's default rule
+    assert SequenceParams.from_parameters(cfg.recognition) == SequenceParams()
+    assert SequenceParams.from_parameters({'sequence_length': 0}) is None
+    got = SequenceParams.from_parameters({
+        'sequence_length': 5, 'sequence_v_min': 0.5, 'sequence_v_max': 1.5,
+        'sequence_v_step': 0.0, 'contrast_window': 0, 'sequence_frame_period': 0.2,
+        'sequence_max_gap_frames': 0.0, 'sequence_reset_quality': 0.3,
+        'sequence_reset_frames': 0})
+    assert got == SequenceParams(length=5, v_min=0.5, v_max=1.5, contrast_window=0,
+                                 frame_period=0.2, reset_quality=0.3)

@@ -22,7 +22,7 @@ from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
 from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE
-from fmap_vpr.ambiguity import DEFAULT_RIVAL_SCORE, assess
+from fmap_vpr.ambiguity import DEFAULT_RIVAL_SCORE, Ambiguity, assess
 from fmap_vpr.database import QuerySizeCheck, ReferenceDatabase
 from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
@@ -193,7 +193,7 @@ class RecognitionLogic(NodeLogic):
         self._preparing_since = 0.0
         self._counts = dict(waiting_for_mask=0, masks_received=0, masks_decode_rejected=0,
                             ambiguous_accepted=0, poses_withheld=0)
-        self._ambiguity: Any = None  # of the last accepted frame
+        self._ambiguity: Ambiguity | None = None  # of the last accepted frame
         self._resets = dict.fromkeys(RESET_REASONS, 0)
         self._latency = diag.LatencyStats()
         self._rates = diag.RateWindow()

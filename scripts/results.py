@@ -357,8 +357,9 @@ def decisions_lines(dec: dict) -> list[str]:
              'The recognition node accepts a frame\'s best place when its quality is at '
              'most a threshold; a navigation stack relocalises on it. Before: the single-'
              'frame rule at the fixed threshold 0.1. Now (every default, no threshold '
-             'given): the sequence rule (10 frames, single-frame fallback while it warms '
-             'up) at the threshold the calibration chose for precision 0.99 from its own '
+             'given): the sequence rule (10 frames; while it warms up, the first two '
+             'frames on their own, the next ones on the partial sequence) at the threshold '
+             'the calibration chose for precision 0.99 from its own '
              'pairs and impostors (`fmap_vpr.acceptance`; no test frame). Each figure comes '
              'from `evaluate --json`\'s `decisions` (the node\'s own `recognise_frame`, '
              'frame by frame); precision on the hard ground truth; FA/1000 = false '
@@ -369,7 +370,14 @@ def decisions_lines(dec: dict) -> list[str]:
              'the previous frame\'s) was added after a first run of this table, and checked '
              'for harm on the tuning sets only; without it the default\'s precision was '
              '0.979 (GP day_right->night_right), 0.990 (Nordland summer->winter) and 0.965 '
-             '(Nordland winter->summer).', '',
+             '(Nordland winter->summer). The warm-up on partial sequences was chosen on '
+             'Gardens Point day_left <-> day_right (accepted 0.673 -> 0.687 and 0.647 -> '
+             '0.680, no false accept; `fmap_vpr.pipeline.WARM_UP_SEQUENCE_FRAMES`). The '
+             'per-frame decisions of GP day_right->night_right were looked at to locate its '
+             'two false accepts (frames 192 and 193 matched to references 150 and 151: a '
+             'sequence that continues along a wrong stretch at the route\'s end); nothing '
+             'was changed for them: the tuning sets have no false accept to choose a fix on.',
+             '',
              '| pairing | rule | threshold (source) | precision | accepted | FA/1000 |',
              '|---|---|---|---|---|---|']
     for name, d in dec.items():

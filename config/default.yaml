@@ -35,6 +35,9 @@
     rival_score: 0.9        # a candidate scoring >= this (0.999 ** quality) rivals the best: ambiguous
     ambiguous_pose: cover   # cover (place_pose's covariance spans the rivals) | withhold
     map_frame: vpr_map      # frame of place_match/place_pose (publish map -> vpr_map)
+    relocalize_max_age: 2.0  # s: ~/relocalize sends the accepted estimate while this fresh
+    # camera_offset: [x, y, yaw]            # this camera in base_link; moves place_pose only
+    # reference_camera_offset: [x, y, yaw]  # where it differs from the reference robot's
     sequence_length: 10     # decide on 10-frame sequences (single frames while warming up); 0 = single-frame rule
     redescribe_references: true  # Filter Early, Match Late masks: describe refs again
 

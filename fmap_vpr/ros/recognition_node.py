@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseArray
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
@@ -30,7 +30,7 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.index import KINDS, index_directory
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.matching import STORES, PlaceMatch
+from fmap_vpr.matching import STORES
 from fmap_vpr.pipeline import (
     DEFAULT_DISTINCT_M,
     PlaceRecognizer,
@@ -38,16 +38,16 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
     matching_database,
 )
-from fmap_vpr.place_pose import estimate_pose, track_headings
 from fmap_vpr.positions import ROUTE_FRAME, metric_positions
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
 from fmap_vpr.ros.mask_msg import msg_to_mask
 from fmap_vpr.ros.match_image import MatchImagePublisher
+from fmap_vpr.ros.nav_outputs import NavOutputs, declare_nav_parameters
 from fmap_vpr.ros.parameters import NodeParameters, declare_input_parameters
 from fmap_vpr.ros.place_match import encode_place_match
-from fmap_vpr.ros.place_messages import candidates_pose_array, heading_of, pose_message
+from fmap_vpr.ros.place_messages import candidates_pose_array
 from fmap_vpr.ros.prior import PriorInput, declare_prior_parameters
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
 from fmap_vpr.ros.recognizers import (
@@ -133,8 +133,10 @@ class RecognitionLogic(NodeLogic):
         d('map_frame', MAP_FRAME_DEFAULT, 'Frame id of place_match, ~/candidates and '
           'place_pose when the database has positions (a frame of its own, not the robot\'s '
           'map: publish a static transform map -> map_frame)')
-        d('camera_offset', 'float[]', '[x, y, yaw] of the camera in base_link: place_pose is '
-          'then base_link\'s pose; unset = the camera\'s', length=(3,))
+        d('camera_offset', 'float[]', '[x, y, yaw] of the camera in base_link; it moves '
+          'place_pose only where it differs from the reference robot\'s camera '
+          '(reference_camera_offset); unset = the same rig', length=(3,))
+        declare_nav_parameters(params)
         d('diagnostics_period', 1.0, 'Seconds between /diagnostics messages', minimum=0.01)
         defaults = SequenceParams()
         d('sequence_length', defaults.length, 'Frames matched as one sequence (SeqSLAM-'
@@ -185,9 +187,6 @@ class RecognitionLogic(NodeLogic):
         self._extractors: BoundedCache[tuple, FeatureExtractor] = BoundedCache(MAX_EXTRACTORS)
         self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
         self._feml_dbs: BoundedCache[str, ReferenceDatabase] = BoundedCache(MAX_FEML_DATABASES)
-        positions = self.db.positions
-        self._headings = (track_headings(positions) if positions is not None
-                          and metric_positions(self.db) else None)
         self._slots = RecognizerSlots()
         self._preparing = ''
         self._preparing_since = 0.0
@@ -201,6 +200,7 @@ class RecognitionLogic(NodeLogic):
         self._last_stamp_age = float('nan')
         self._last_sequence: Any = None
         self._prior = PriorInput(self, self.db, p.values)
+        self._nav = NavOutputs(self, self.db, p)  # checks the geometry parameters
         self._masks = NewestItemWorker(self._prepare_mask, 'fmap_vpr_mask',
                                        self._mask_problem)
         self._frames = NewestItemWorker(self._process_frame, 'fmap_vpr_recognition',
@@ -212,7 +212,7 @@ class RecognitionLogic(NodeLogic):
             raise
         self._match_pub = self._publisher(PointCloud2, 'place_match', OUTPUT_QOS)
         self._candidates_pub = self._publisher(PoseArray, '~/candidates', OUTPUT_QOS)
-        self._pose_pub = self._publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS)
+        self._nav.open(self._publisher)
         self._match_image = MatchImagePublisher(self, self.db, self._publisher)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
@@ -252,7 +252,8 @@ class RecognitionLogic(NodeLogic):
         self._stop_workers()
         self.destroy_timer(self._diag_timer)
         self._match_image.stop()
-        for pub in (self._match_pub, self._candidates_pub, self._pose_pub,
+        self._nav.destroy()
+        for pub in (self._match_pub, self._candidates_pub, *self._nav.publishers,
                     self._match_image.publisher):
             self._destroy_publisher(pub)
         self.destroy_publisher(self._diag_pub)
@@ -492,7 +493,7 @@ class RecognitionLogic(NodeLogic):
         self._match_pub.publish(encode_place_match(
             header, candidates, frame, None if mask is None else mask.fingerprint))
         self._candidates_pub.publish(candidates_pose_array(header, candidates, frame,
-                                                           self._headings))
+                                                           self._nav.yaws))
         if not candidates[0].accepted:
             return
         threshold = (recognizer.threshold if recognizer.decision is None
@@ -502,19 +503,10 @@ class RecognitionLogic(NodeLogic):
         with self._lock:
             self._ambiguity = ambiguity
             self._counts['ambiguous_accepted'] += ambiguity.ambiguous
-            self._counts['poses_withheld'] += metric and withhold
-        if metric and not withhold:
-            self._pose_pub.publish(self._pose(header, candidates, threshold))
-
-    def _pose(self, header: Header, candidates: list[PlaceMatch],
-              threshold: float) -> PoseWithCovarianceStamped:
-        p = self.params
-        estimate = estimate_pose(
-            candidates, sigma=p['position_sigma'], threshold=threshold,
-            heading=heading_of(self._headings, candidates[0].reference_index),
-            yaw_sigma=p['yaw_sigma'], camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0),
-            rival_score=p['rival_score'])
-        return pose_message(header, estimate, p['map_frame'])
+            self._counts['poses_withheld'] += self._nav.metric and withhold
+        if not withhold:
+            self._nav.publish(header, candidates, threshold, self.params['position_sigma'],
+                              self.params['yaw_sigma'], self.params['rival_score'])
 
     # ----------------------------------------------------------------- diagnostics
     def _mask_label(self) -> str:

@@ -117,7 +117,7 @@ class RecognitionLogic(NodeLogic):
           'the calibration chose for its target precision (recorded in the mask; no mask '
           'with one: nothing is accepted)', live=True, minimum=0.0)
         d('position_sigma', 10.0, 'place_pose 1-sigma position error (m) of a correct match '
-          '(grows with the candidates\' spread and the quality)', live=True, minimum=0.0,
+          '(grows with the rivals\' spread and the quality)', live=True, minimum=0.0,
           positive=True)
         d('distinct_m', DEFAULT_DISTINCT_M, 'Candidates are distinct places: more than '
           'window references and, when the database has metric positions, more than this '

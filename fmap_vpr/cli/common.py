@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from fmap_vpr.backbones import DEFAULT_BACKBONE
 from fmap_vpr.calibration import STOP_RULES, VOTE_RULES
@@ -107,6 +106,8 @@ def make_extractor(args: argparse.Namespace, layer: str | None = None,
     ``zeroed`` = ``(filter layer, maps)`` zeroes those maps (Filter Early, Match Late).
     """
     if args.threads:
+        import torch  # on demand: play, record and --help start without it
+
         torch.set_num_threads(args.threads)
     return FeatureExtractor(args.backbone, layer or args.layer, weights=args.weights,
                             crop=args.crop, batch_size=args.batch_size,

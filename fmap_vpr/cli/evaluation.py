@@ -46,7 +46,6 @@ from fmap_vpr.methods import (
     calibrate_paper,
 )
 from fmap_vpr.pipeline import DEFAULT_THRESHOLD
-from fmap_vpr.plots import plot_pr_curves, write_match_figures
 from fmap_vpr.positions import load_positions_csv, load_positions_with_frame
 from fmap_vpr.rerank import LOCAL_MODES, RERANK_K, RERANK_WEIGHT, rerank_shortlists
 from fmap_vpr.sequence import SequenceParams, parse_velocities
@@ -318,6 +317,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
             curves[f'filtered, sequence {sequence.length}'] = result.filtered_sequence.curve
         title = (f'{report["backbone"]} {report["layer"]}: '
                  f'{report["maps_kept"]}/{report["maps_total"]} maps kept')
+        from fmap_vpr.plots import plot_pr_curves, write_match_figures  # matplotlib: 0.5 s
+
         plot_pr_curves(curves, args.plot, title)
         print(f'plot: {args.plot}')
         runs = [('baseline', result.baseline), ('filtered', result.filtered)]

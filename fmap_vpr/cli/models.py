@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from fmap_vpr.backbones import convert_caffe, layers_table, list_backbones
+from fmap_vpr.backbones import layers_table, list_backbones
 from fmap_vpr.errors import FmapVprError
 
 
@@ -45,6 +45,8 @@ def run_convert_caffe(args: argparse.Namespace) -> int:
             mean_bgr = [float(v) for v in args.mean_bgr.split(',')]
         except ValueError:
             raise FmapVprError('--mean-bgr must be B,G,R numbers, e.g. 104,117,123') from None
+    from fmap_vpr.backbones import convert_caffe  # imports torch
+
     out = convert_caffe(args.prototxt, args.caffemodel, args.out, mean_file=args.mean_file,
                         mean_bgr=mean_bgr)
     print(f'wrote {out}')

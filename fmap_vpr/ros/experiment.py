@@ -42,7 +42,6 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
     negative_candidates,
 )
-from fmap_vpr.plots import plot_pr_curves, write_match_figures
 from fmap_vpr.ros.replay import QueryBag, Replay
 from fmap_vpr.sequence import SequenceParams
 
@@ -306,6 +305,8 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     }
     write_text_atomic(out_dir / 'experiment.json', json.dumps(report, indent=1))
     if plot:
+        from fmap_vpr.plots import plot_pr_curves, write_match_figures  # matplotlib: 0.5 s
+
         title = f'{db.backbone} {db.layer}: {mask.kept.size}/{db.num_maps} maps'
         plot_pr_curves({'baseline': off_base.curve, 'filtered': off_filt.curve},
                        out_dir / 'experiment_pr.png', title)

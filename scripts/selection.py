@@ -19,6 +19,12 @@ The protocol (written into docs/results.md by ``--write``):
   file on the corridor), R@1 of the exact frame, and the paper's max F1 (tolerance 2 / 10
   frames / the file), all filtered. The default is the best mean score over the selection
   data.
+- **Second check, leave one pairing out**: over the four shared pairings (Gardens Point
+  day_left and day_right -> night_right, the corridor, Nordland), each in turn is left
+  out; the candidate with the best mean score over the other three (Nordland's selection
+  section when Nordland is among them, so its reported section never chooses) is scored
+  on the one left out (Nordland: the reported section 1500:2500). It tells how far a
+  choice made without a pairing carries over to it.
 
 Descriptors are cached under ``--cache`` (default /tmp/fmap_vpr_selection; never in the
 repository) per backbone, folder, layer and pooling, and reused.
@@ -51,6 +57,7 @@ from fmap_vpr.evaluation import score_queries, select_calibration_pairs
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import read_image
+from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pipeline import calibrate_against_database
 from fmap_vpr.pooling import Pooling, pool_tensor
 from fmap_vpr.sequence import SequenceParams
@@ -103,10 +110,12 @@ DEFAULT_DESCRIBE_ONE_MS = 7.14
 SEQ10 = SequenceParams(length=10, contrast_window=0)
 
 
-def needed_rows(folder: str, count: int) -> np.ndarray:
-    """Rows of ``folder`` some data set uses (the others are not described)."""
+def needed_rows(folder: str, count: int, roles: tuple[str, ...] | None = None) -> np.ndarray:
+    """Rows of ``folder`` some data set (of ``roles``) uses (the others are not described)."""
     rows = np.zeros(count, dtype=bool)
     for d in DATASETS:
+        if roles is not None and d.role not in roles:
+            continue
         if folder == d.reference:
             rows[:] = True
         if folder == d.query:
@@ -204,18 +213,8 @@ def evaluate(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict,
     With ``sequence`` the test frames are also matched as one sequence (``*_seq``).
     """
     paper, hard, soft = ground_truths(d, len(qry), len(ref))
-    idx = np.arange(len(qry))
-    calib, test = idx[d.calibration], idx[d.test]
-    if d.ground_truth:
-        found = find_true_references('ground_truth', ground_truth=paper.matrix,
-                                     query_indices=calib)
-    else:
-        found = find_true_references('index', query_frames=calib, num_references=len(ref))
-    frames, refs, _ = select_calibration_pairs(calib, found, d.tolerance)
-    db = ReferenceDatabase(ref, meta)
-    mask = calibrate_against_database(qry[frames], refs, db, delta=SCALE_FREE_DELTA,
-                                      delta_mode='relative',
-                                      exclusion=max(d.window, d.tolerance or 0))
+    test = np.arange(len(qry))[d.test]
+    mask = calibrated_mask(d, ref, qry, meta)
     row = {'maps_kept': int(mask.kept.size), 'maps_total': int(ref.shape[1])}
     for label, kept in (('baseline', None), ('filtered', mask.kept)):
         run = score_queries(ref, qry[test], paper.matrix[test], kept, d.window,
@@ -227,6 +226,22 @@ def evaluate(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict,
                                 standard_rows=hard.matrix[test])
             row[f'{label}_seq'] = _figures(seq.figures)
     return row
+
+
+def calibrated_mask(d: DataSet, ref: np.ndarray, qry: np.ndarray, meta: dict) -> FeatureMask:
+    """The scale-free calibration on the data set's calibration frames."""
+    idx = np.arange(len(qry))
+    calib = idx[d.calibration]
+    paper = ground_truths(d, len(qry), len(ref))[0]
+    if d.ground_truth:
+        found = find_true_references('ground_truth', ground_truth=paper.matrix,
+                                     query_indices=calib)
+    else:
+        found = find_true_references('index', query_frames=calib, num_references=len(ref))
+    frames, refs, _ = select_calibration_pairs(calib, found, d.tolerance)
+    return calibrate_against_database(qry[frames], refs, ReferenceDatabase(ref, meta),
+                                      delta=SCALE_FREE_DELTA, delta_mode='relative',
+                                      exclusion=max(d.window, d.tolerance or 0))
 
 
 def _figures(f: dict) -> dict:
@@ -316,6 +331,59 @@ def choose(rows: list[dict], costs: dict) -> dict:
     return max(ok, key=lambda r: r['selection'])
 
 
+#: (pairing, its data set when it is left out, its data set when it helps to choose)
+PAIRINGS = (
+    ('gardens_point day_left->night_right',) * 3,
+    ('corridor ref->query',) * 3,
+    ('gardens_point day_right->night_right',) * 3,
+    ('nordland_tiny', 'nordland_tiny summer->winter',
+     'nordland_tiny summer->winter, selection section'),
+)
+
+
+def leave_one_out(rows: list[dict], costs: dict) -> list[dict]:
+    """Each shared pairing left out in turn: the choice on the others, scored on it."""
+    ok = [r for r in rows if estimated_ms(costs[_cost_key(r)]) < COST_LIMIT_MS]
+    protocol = choose(rows, costs)
+    baseline = next(r for r in rows if (r['backbone'], r['layer'], r['pooling']) == BASELINE)
+    folds = []
+    for name, out_set, _ in PAIRINGS:
+        others = [choosing for n, _, choosing in PAIRINGS if n != name]
+        pick = max(ok, key=lambda r: float(np.mean([r['data'][d]['score'] for d in others])))
+        on_left_out = sorted((r['data'][out_set]['score'] for r in ok), reverse=True)
+        folds.append({'left_out': name, 'data': out_set, 'chosen': _name(pick),
+                      'score': pick['data'][out_set]['score'],
+                      'rank': on_left_out.index(pick['data'][out_set]['score']) + 1,
+                      'candidates': len(ok),
+                      'protocol_score': protocol['data'][out_set]['score'],
+                      'baseline_score': baseline['data'][out_set]['score']})
+    return folds
+
+
+def leave_one_out_lines(folds: list[dict], chosen: dict) -> list[str]:
+    """The second check's table for docs/results.md."""
+    lines = ['### Second check: leave one pairing out', '',
+             'Each shared pairing left out in turn; the candidate chosen on the other three '
+             '(same score, same cost limit) is scored on it (rank among the candidates on '
+             f'that pairing). The protocol\'s choice is {_name(chosen)}.', '',
+             '| left out (scored on) | chosen on the other three | its score (rank) | '
+             'protocol\'s choice | earlier default |', '|---' * 5 + '|']
+    for f in folds:
+        lines.append(f'| {f["data"]} | {f["chosen"]} | {_f(f["score"])} ({f["rank"]}/'
+                     f'{f["candidates"]}) | {_f(f["protocol_score"])} | '
+                     f'{_f(f["baseline_score"])} |')
+    same = sum(f['chosen'] == _name(chosen) for f in folds)
+    mean = float(np.mean([f['score'] for f in folds]))
+    base = float(np.mean([f['baseline_score'] for f in folds]))
+    below = [f'{f["data"]} ({_f(f["score"])} < {_f(f["baseline_score"])})' for f in folds
+             if f['score'] < f['baseline_score']]
+    lines += ['', f'{same} of {len(folds)} folds pick the protocol\'s choice; mean score on '
+              f'the pairing left out {_f(mean)} (earlier default {_f(base)}). Folds whose '
+              'choice scores below the earlier default on the pairing left out: '
+              + ('; '.join(below) if below else 'none') + '.', '']
+    return lines
+
+
 def _cost_key(row: dict) -> str:
     # describe_one is timed per backbone and layer with the dearest pooling (GeM pyramid)
     return f'{row["backbone"]} {row["layer"]}'
@@ -399,6 +467,7 @@ def report_lines(data: dict) -> list[str]:
               'about 15.3 ms) and `_blocks.15._act0` (2.44x, about 17.4 ms).']
     lines += ['', f'**Chosen on the selection data: {_name(chosen)}** (selection score '
               f'{_f(chosen["selection"])}).', '']
+    lines += leave_one_out_lines(leave_one_out(rows, costs), chosen)
     lines += ['### Before and after on every shared pairing', '',
               f'Before: {BASELINE[0]} `{BASELINE[1]}` {BASELINE[2]}; after: {_name(chosen)}. '
               'Each cell: all maps / filtered (scale-free rule). Paper family: max F1 and R@1 '
@@ -439,8 +508,12 @@ def report_lines(data: dict) -> list[str]:
               f'exact frame >= 0.85 (reached: {_f(gp["filtered"]["recall_at_1_exact"])}); '
               'HDC-DELF in VPR_Tutorial\'s README: AUC 0.74, R@1 0.85. With 10-frame '
               f'sequences: AUC {_f(gp["filtered_seq"]["auc_multi"])}, R@1 '
-              f'{_f(gp["filtered_seq"]["recall_at_1_exact"])}.', '', END]
-    return lines
+              f'{_f(gp["filtered_seq"]["recall_at_1_exact"])}.', '']
+    if data.get('rerank'):
+        from rerank import section_lines
+
+        lines += section_lines(data['rerank'])
+    return lines + [END]
 
 
 def write_section(path: Path, lines: list[str]) -> None:
@@ -455,6 +528,15 @@ def write_section(path: Path, lines: list[str]) -> None:
         at = text.index(marker)
         text = text[:at + 1] + block + '\n' + text[at:]
     path.write_text(text)
+
+
+def rerank_runs(folder: Path) -> dict | None:
+    """The runs of scripts/rerank.py (``run_*.json``) and its cost (``cost.json``), if any."""
+    runs = [json.loads(p.read_text()) for p in sorted(folder.glob('run_*.json'))]
+    if not runs:
+        return None
+    cost = folder / 'cost.json'
+    return {'runs': runs, 'costs': json.loads(cost.read_text()) if cost.is_file() else {}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -494,6 +576,7 @@ def main(argv: list[str] | None = None) -> int:
             data['before_after'] = before_after(chosen, Path(args.cache))
         data['chosen'] = chosen
         path.write_text(json.dumps(data, indent=1))
+        data['rerank'] = rerank_runs(Path(args.cache) / 'rerank')
         write_section(Path(args.write), report_lines(data))
         print(f'chosen on the selection data: {_name(data["chosen"])} '
               f'({data["chosen"]["selection"]:.3f}); wrote {args.write}')

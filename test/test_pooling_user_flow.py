@@ -82,7 +82,8 @@ def test_recognition_node_pools_queries_as_the_database(built, context):
         Parameter('reference_db', value=str(built / 'db.npz')),
         Parameter('mask_file', value=str(built / 'mask.yaml')),
         Parameter('pooling', value=POOLING), Parameter('window', value=5),
-        Parameter('top_k', value=3)])
+        # the single-frame rule, so each answer is the offline single-frame match of its frame
+        Parameter('top_k', value=3), Parameter('sequence_length', value=0)])
     offline = PlaceRecognizer(db, 5, mask=mask, top_k=3)
     ext = FeatureExtractor(TEST_BACKBONE, TEST_LAYER, pooling=POOLING)
     night = [read_image(p) for p in sorted((built / 'query').iterdir())[12:16]]

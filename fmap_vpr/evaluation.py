@@ -9,7 +9,7 @@ scored with both metric families, baseline and filtered.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -22,7 +22,7 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.index import resolve_kind
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.matching import Matcher, topk_rows
+from fmap_vpr.matching import Matcher, normalise_distances, quality_at, topk_rows
 from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
 from fmap_vpr.metrics import PRCurve, pr_curve, standard_figures, summarise
 from fmap_vpr.pipeline import (
@@ -33,7 +33,12 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
 )
 from fmap_vpr.pooling import flatten_descriptors
-from fmap_vpr.sequence import SequenceParams, SequenceRun, match_sequence
+from fmap_vpr.sequence import (
+    SequenceParams,
+    SequenceRun,
+    match_sequence,
+    match_sequence_descriptors,
+)
 from fmap_vpr.triplets import TrueReferences
 
 #: Figures of a run that go into the report.
@@ -106,8 +111,9 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     (the window stays within one, as in the node).
 
     ``index`` is the matcher's search (:class:`~fmap_vpr.matching.Matcher`): with an
-    approximate one the best references and qualities are the index's (single frames); the
-    standard metrics and the top-k still come from the exact similarity matrix.
+    approximate one the best references and qualities are the index's (single frames, or
+    the sparse sequence matching of :mod:`fmap_vpr.sequence_index`); the standard metrics
+    and the top-k still come from the exact similarity matrix (sequence scores).
     """
     values = np.shape(ref_pooled)[-1]  # V of the pooling (5: the paper's)
     matcher = Matcher(flatten_descriptors(ref_pooled, kept, values), window, segments=segments,
@@ -127,12 +133,20 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
         topk = topk_rows(sims, 10)
         similarity = sims.T
     else:
+        if matcher.index is not None:  # the node's sparse sequence matching
+            indexed = match_sequence_descriptors(matcher, queries, stamps, sequence)
+            match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
         _, sims = matcher.batch_similarities(queries)
         distances = 1.0 - sims.astype(np.float64)
         run = match_sequence(distances, stamps, window, sequence, matcher.obs_threshold)
-        match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
+        if matcher.index is None:
+            match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
         best, quality, topk = run.best, run.quality, run.topk(10)
         similarity = run.similarity_matrix()
+        if matcher.index is not None:
+            best, quality = indexed.best, indexed.quality
+            run = replace(run, best=best, quality=quality, warming_up=indexed.warming_up,
+                          resets=indexed.resets, frames_used=indexed.frames_used)
     gt_rows = np.asarray(gt_rows, dtype=bool)
     correct = gt_rows[np.arange(best.size), best]
     curve = pr_curve(quality, correct, gt_rows.any(axis=1))
@@ -141,6 +155,33 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     hard = gt_rows if standard_rows is None else np.asarray(standard_rows, dtype=bool)
     figures['standard'] = standard_figures(similarity, hard.T, soft)
     return RunScores(best, quality, topk, figures, curve, match_ms, run, similarity)
+
+
+def score_similarities(similarities: ArrayLike, gt_rows: ArrayLike, window: int,
+                       soft_rows: ArrayLike | None = None,
+                       standard_rows: ArrayLike | None = None) -> RunScores:
+    """:func:`score_queries` of a given (M, N) similarity matrix (e.g. re-ranked).
+
+    Best = the highest similarity of each row, quality = the paper's ratio of the row's
+    normalised scores (:func:`~fmap_vpr.matching.normalise_distances` of 1 - S); figures
+    as :func:`score_queries`.
+    """
+    sims = np.asarray(similarities, dtype=np.float64)
+    gt_rows = np.asarray(gt_rows, dtype=bool)
+    if sims.shape != gt_rows.shape:
+        raise FmapVprError(f'similarities {sims.shape} and ground truth {gt_rows.shape} '
+                           'must have the same shape')
+    best = np.argmax(sims, axis=1)
+    quality = np.array([quality_at(normalise_distances(1.0 - row), int(b), window)
+                        for row, b in zip(sims, best, strict=True)])
+    correct = gt_rows[np.arange(best.size), best]
+    curve = pr_curve(quality, correct, gt_rows.any(axis=1))
+    topk = topk_rows(sims, 10)
+    figures = summarise(quality, best, gt_rows, topk)
+    soft = None if soft_rows is None else np.asarray(soft_rows, dtype=bool).T
+    hard = gt_rows if standard_rows is None else np.asarray(standard_rows, dtype=bool)
+    figures['standard'] = standard_figures(sims.T, hard.T, soft)
+    return RunScores(best, quality, topk, figures, curve, 0.0, None, sims.T)
 
 
 def sequence_report(params: SequenceParams, base: RunScores, filt: RunScores) -> dict[str, Any]:

@@ -4,15 +4,17 @@
 bounded memory: contrast-normalised distances in a ring buffer, summed along straight lines
 ending at the current frame, then the single-frame quality ratio. :func:`match_sequence`
 runs a whole query sequence offline through the same code, so its results equal feeding
-:class:`SequenceMatcher` frame by frame. The algorithm (velocities, dropped frames, resets,
-warm-up) is in docs/method.md, section 6.
+:class:`SequenceMatcher` frame by frame; :func:`match_sequence_descriptors` does so from
+descriptors through a ``Matcher``, whose approximate index (large maps) gives the sparse
+matcher of :mod:`fmap_vpr.sequence_index`. The algorithm (velocities, dropped frames,
+resets, warm-up) is in docs/method.md, section 6.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -23,8 +25,10 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.matching import (
     FLOOR,
     OBS_THRESHOLD,
+    Distinct,
     Matcher,
     PlaceMatch,
+    as_distinct,
     check_finite,
     distinct_top,
     normalise_distances,
@@ -92,6 +96,27 @@ class SequenceParams:
                 raise FmapVprError(f'{name} must be > 0, got {value}')
         if self.reset_frames is not None and self.reset_frames < 1:
             raise FmapVprError(f'reset_frames must be >= 1, got {self.reset_frames}')
+
+    @classmethod
+    def from_parameters(cls, values: Mapping[str, Any]) -> SequenceParams | None:
+        """Return the settings the recognition node's ``sequence_*`` parameters describe.
+
+        ``values`` maps parameter names to values (missing ones: the node's defaults,
+        these class defaults); None for ``sequence_length`` 0 (the single-frame rule).
+        0 means "unset" for the optional ones, as the node declares them.
+        """
+        d = cls()
+        length = int(values.get('sequence_length', d.length))
+        if length == 0:
+            return None
+        return cls(length=length, v_min=float(values.get('sequence_v_min', d.v_min)),
+                   v_max=float(values.get('sequence_v_max', d.v_max)),
+                   v_step=values.get('sequence_v_step') or None,
+                   contrast_window=int(values.get('contrast_window', d.contrast_window)),
+                   frame_period=values.get('sequence_frame_period') or None,
+                   max_gap_frames=values.get('sequence_max_gap_frames') or None,
+                   reset_quality=values.get('sequence_reset_quality') or None,
+                   reset_frames=values.get('sequence_reset_frames') or None)
 
     @property
     def gap_frames(self) -> float:
@@ -264,7 +289,7 @@ def line_scores(buffer: np.ndarray, rows: Sequence[int] | np.ndarray,
 def sequence_candidates(scores: np.ndarray, distances: np.ndarray, window: int,
                         obs_threshold: float = OBS_THRESHOLD, top_k: int = 5,
                         threshold: float | None = None,
-                        distinct: int | None = None) -> list[PlaceMatch]:
+                        distinct: int | Distinct | None = None) -> list[PlaceMatch]:
     """Return the ``top_k`` lowest-score references, best first, each with its quality.
 
     The finite scores are normalised as distances (``normalise_distances``), invalid
@@ -288,7 +313,9 @@ def sequence_candidates(scores: np.ndarray, distances: np.ndarray, window: int,
         o[index] = normalise_distances(valid, obs_threshold)
     k = max(1, min(int(top_k), valid.size))
     if distinct is not None:  # distinct places (see fmap_vpr.matching.distinct_top)
-        part = distinct_top(-valid, k, distinct)
+        spec = as_distinct(distinct)
+        part = distinct_top(-valid, k, spec.take(np.arange(first, scores.shape[0])
+                                                 if index is None else index))
         top = part + first if index is None else index[part]
     else:
         part = np.argpartition(valid, k - 1)[:k] if k < valid.size else np.arange(k)
@@ -367,7 +394,7 @@ class SequenceMatcher:
         self._contrast = (LocalContrast(self.num_references, self.params.contrast_window)
                           if self.params.contrast_window else None)
         length = self.params.length
-        self._buffer = np.zeros((length, self.num_references), dtype=BUFFER_DTYPE)
+        self._buffer = self._new_buffer()
         self._stamps = np.zeros(length)
         self._head = 0  # slot the next frame goes to
         self._count = 0  # frames buffered
@@ -377,10 +404,22 @@ class SequenceMatcher:
         self._patterns: dict[tuple[int, ...], np.ndarray] = {}
         self.resets = dict.fromkeys(RESET_REASONS, 0)
 
+    def _new_buffer(self) -> np.ndarray:
+        """Return the frame buffer (``length x N_refs``; subclasses keep other state)."""
+        return np.zeros((self.params.length, self.num_references), dtype=BUFFER_DTYPE)
+
     @classmethod
     def from_matcher(cls, matcher: Matcher, params: SequenceParams | None = None
                      ) -> SequenceMatcher:
-        """Wrap a prepared single-frame ``Matcher`` (same references, window, threshold)."""
+        """Wrap a prepared single-frame ``Matcher`` (same references, window, threshold).
+
+        A matcher with an approximate index gets the sparse sequence matcher of
+        :mod:`fmap_vpr.sequence_index` (the same API; it never scans every reference).
+        """
+        if matcher.index is not None and cls is SequenceMatcher:
+            from fmap_vpr.sequence_index import IndexedSequenceMatcher
+
+            return IndexedSequenceMatcher(matcher, params)
         return cls(len(matcher), matcher.window, params, matcher.obs_threshold, matcher)
 
     @property
@@ -410,7 +449,7 @@ class SequenceMatcher:
         self._clear(reason, keep_newest=False)
 
     def match(self, query_descriptor: ArrayLike, stamp: float, top_k: int = 5,
-              threshold: float | None = None, distinct: int | None = None,
+              threshold: float | None = None, distinct: int | Distinct | None = None,
               rows: ArrayLike | None = None) -> SequenceResult:
         """Match one flattened query descriptor through the wrapped ``Matcher``."""
         if self._matcher is None:
@@ -420,7 +459,7 @@ class SequenceMatcher:
         return self.update(distances, stamp, top_k, threshold, distinct, rows)
 
     def update(self, distances: ArrayLike, stamp: float, top_k: int = 5,
-               threshold: float | None = None, distinct: int | None = None,
+               threshold: float | None = None, distinct: int | Distinct | None = None,
                rows: ArrayLike | None = None) -> SequenceResult:
         """Add one frame's distances (N_refs,; lower = closer) taken at ``stamp``.
 
@@ -578,17 +617,42 @@ def match_sequence(distances: ArrayLike, stamps: ArrayLike | None, window: int,
     d = np.asarray(distances, dtype=np.float64)
     if d.ndim != 2 or d.shape[0] < 1:
         raise FmapVprError(f'distances must be (M >= 1, N_refs), got {d.shape}')
-    m = d.shape[0]
+    online = SequenceMatcher(d.shape[1], window, params, obs_threshold)
+    return _run_sequence(lambda i, stamp: online.update(d[i], stamp, top_k=1), d.shape,
+                         stamps)
+
+
+def match_sequence_descriptors(matcher: Matcher, queries: ArrayLike,
+                               stamps: ArrayLike | None = None,
+                               params: SequenceParams | None = None) -> SequenceRun:
+    """Match a query sequence of descriptors (M, D) through ``matcher``, as a node would.
+
+    The online matcher of :meth:`SequenceMatcher.from_matcher`: with an approximate index
+    the sparse one of :mod:`fmap_vpr.sequence_index` (its ``scores`` are +inf where no end
+    was scored), else the exhaustive one (the same results as :func:`match_sequence` of
+    the distances).
+    """
+    q = np.asarray(queries)
+    if q.ndim != 2 or q.shape[0] < 1:
+        raise FmapVprError(f'queries must be (M >= 1, D), got {q.shape}')
+    online = SequenceMatcher.from_matcher(matcher, params)
+    return _run_sequence(lambda i, stamp: online.match(q[i], stamp, top_k=1),
+                         (q.shape[0], len(matcher)), stamps)
+
+
+def _run_sequence(step: Callable[[int, float], SequenceResult], shape: tuple[int, int],
+                  stamps: ArrayLike | None) -> SequenceRun:
+    """Run ``step(i, stamp)`` over the M frames of ``shape`` (M, N_refs); collect a run."""
+    m = shape[0]
     stamps = np.arange(m, dtype=np.float64) if stamps is None else np.asarray(stamps, float)
     if stamps.shape != (m,):
         raise FmapVprError(f'{stamps.shape[0]} stamps for {m} frames')
-    online = SequenceMatcher(d.shape[1], window, params, obs_threshold)
-    scores = np.empty(d.shape, dtype=BUFFER_DTYPE)
+    scores = np.empty(shape, dtype=BUFFER_DTYPE)
     best, used = np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64)
     quality, warming = np.empty(m), np.empty(m, dtype=bool)
     resets = np.full(m, '', dtype=object)
     for i in range(m):
-        res = online.update(d[i], stamps[i], top_k=1)
+        res = step(i, stamps[i])
         scores[i], best[i], quality[i] = res.scores, res.best, res.quality
         used[i], warming[i], resets[i] = res.frames_used, res.warming_up, res.reset or ''
     return SequenceRun(scores, best, quality, used, warming, resets)

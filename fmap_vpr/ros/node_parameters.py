@@ -12,11 +12,13 @@ from dataclasses import replace
 from typing import Any
 
 from fmap_vpr.acceptance import TARGET_PRECISION
+from fmap_vpr.ambiguity import DEFAULT_RIVAL_SCORE
 from fmap_vpr.backbones import DEFAULT_BACKBONE
 from fmap_vpr.calibration import DELTA_MODES
 from fmap_vpr.index import KINDS
 from fmap_vpr.matching import STORES
 from fmap_vpr.methods import METHODS
+from fmap_vpr.pipeline import DEFAULT_DISTINCT_M
 from fmap_vpr.position_messages import POSITION_SOURCES
 from fmap_vpr.positions import MAX_POSITION_GAP_S
 from fmap_vpr.ros.images import IMAGE_TYPES
@@ -137,15 +139,30 @@ RECOGNITION = (
       'the calibration chose for its target precision (recorded in the mask; no mask '
       'with one: nothing is accepted)', live=True, minimum=0.0),
     P('position_sigma', 10.0, 'place_pose 1-sigma position error (m) of a correct match '
-      '(grows with the candidates\' spread and the quality)', live=True, minimum=0.0,
+      '(grows with the rivals\' spread and the quality)', live=True, minimum=0.0,
       positive=True),
+    P('distinct_m', DEFAULT_DISTINCT_M, 'Candidates are distinct places: more than '
+      'window references and, when the database has metric positions, more than this '
+      'many metres apart (0 = window only)', minimum=0.0),
+    P('rival_score', DEFAULT_RIVAL_SCORE, 'A distinct candidate rivals the best (the '
+      'frame is ambiguous) when its normalised score (0.999 ** quality) is >= this; '
+      'place_pose\'s covariance covers the rivals', minimum=0.0, maximum=1.0,
+      positive=True),
+    P('ambiguous_pose', 'cover', 'place_pose of an accepted but ambiguous frame: cover '
+      '(covariance spans the rivals) or withhold', choices=('cover', 'withhold')),
     P('yaw_sigma', 0.3, 'place_pose 1-sigma yaw error (rad) where headings are known',
       minimum=0.0, positive=True),
     P('map_frame', MAP_FRAME_DEFAULT, 'Frame id of place_match, ~/candidates and '
       'place_pose when the database has positions (a frame of its own, not the robot\'s '
       'map: publish a static transform map -> map_frame)'),
-    P('camera_offset', 'float[]', '[x, y, yaw] of the camera in base_link: place_pose is '
-      'then base_link\'s pose; unset = the camera\'s', length=(3,)),
+    P('camera_offset', 'float[]', '[x, y, yaw] of the camera in base_link; it moves '
+      'place_pose only where it differs from the reference robot\'s camera '
+      '(reference_camera_offset); unset = the same rig', length=(3,)),
+    P('reference_camera_offset', 'float[]', '[x, y, yaw] of the reference robot\'s camera in '
+      'its base_link; unset = what the database records, else the same as camera_offset '
+      '(one rig: the offsets cancel)', length=(3,)),
+    P('relocalize_max_age', 2.0, '~/relocalize publishes the newest accepted estimate only '
+      'if it is at most this many seconds old', minimum=0.001),
     DIAGNOSTICS_PERIOD,
     P('sequence_length', _SEQUENCE.length, 'Frames matched as one sequence (SeqSLAM-'
       'style; the decision rule: accept on the sequence, single frames while it warms '
@@ -242,6 +259,12 @@ MAPPING = (
     _POSITION['position_topic'],
     _as(_POSITION['navsat_origin'], '[lat, lon(, alt)]: fixes in ENU at this origin; unset = '
         'output_db\'s frame, else ENU at the first fix (as build-db --bag)'),
+    P('antenna_offset', 'float[]', 'navsat: [x, y, z] of the GNSS antenna in base_link '
+      '(m), recorded in the map: place_pose is then base_link\'s pose; unset = the '
+      'antenna\'s', length=(3,)),
+    P('camera_offset', 'float[]', '[x, y, yaw] of this robot\'s camera in base_link, '
+      'recorded in the map (a query robot whose camera sits elsewhere is corrected by the '
+      'difference); unset = not recorded', length=(3,)),
     _as(_POSITION['require_pose_frame'], 'Poses must all carry one frame_id (the map\'s); '
         'false = use them as they are, with one warning'),
     _POSITION['max_position_gap'],

@@ -17,11 +17,12 @@ from pathlib import Path
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseArray
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, UInt8MultiArray
 
 from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE
+from fmap_vpr.ambiguity import Ambiguity, assess
 from fmap_vpr.database import QuerySizeCheck, ReferenceDatabase
 from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
@@ -29,19 +30,18 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.index import index_directory
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.matching import PlaceMatch
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance, matching_database
-from fmap_vpr.place_pose import estimate_pose, track_headings
-from fmap_vpr.positions import ROUTE_FRAME
+from fmap_vpr.positions import ROUTE_FRAME, metric_positions
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
 from fmap_vpr.ros.mask_msg import msg_to_mask
 from fmap_vpr.ros.match_image import MatchImagePublisher
+from fmap_vpr.ros.nav_outputs import NavOutputs
 from fmap_vpr.ros.node_parameters import RECOGNITION
 from fmap_vpr.ros.parameters import NodeParameters
 from fmap_vpr.ros.place_match import encode_place_match
-from fmap_vpr.ros.place_messages import candidates_pose_array, heading_of, pose_message
+from fmap_vpr.ros.place_messages import candidates_pose_array
 from fmap_vpr.ros.prior import PriorInput
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
 from fmap_vpr.ros.recognition_status import (
@@ -79,11 +79,6 @@ WORKER_STOP_TIMEOUT_S = 10.0
 ALL_MAPS = 'all maps (no mask yet)'
 
 
-def metric_positions(db: ReferenceDatabase) -> bool:
-    """Return True when the DB's positions are metres (not route indices): poses make sense."""
-    return db.has_positions and db.frame_id != ROUTE_FRAME
-
-
 def extractor_key(db: ReferenceDatabase) -> tuple:
     """Return what tells query extractors apart: the layer and the zeroed maps."""
     zeroed = db.metadata.get('zeroed')
@@ -104,18 +99,8 @@ class RecognitionLogic(NodeLogic):
         params.on_change(self._on_live_change)
 
     def _make_sequence_params(self) -> SequenceParams | None:
-        p = self.params
-        if p['sequence_length'] == 0:
-            return None
         try:
-            return SequenceParams(
-                length=p['sequence_length'], v_min=p['sequence_v_min'],
-                v_max=p['sequence_v_max'], v_step=p['sequence_v_step'] or None,
-                contrast_window=p['contrast_window'],
-                frame_period=p['sequence_frame_period'] or None,
-                max_gap_frames=p['sequence_max_gap_frames'] or None,
-                reset_quality=p['sequence_reset_quality'] or None,
-                reset_frames=p['sequence_reset_frames'] or None)
+            return SequenceParams.from_parameters(self.params.values)
         except FmapVprError as exc:
             raise StartupError(f'sequence parameters: {exc}') from None
 
@@ -133,13 +118,12 @@ class RecognitionLogic(NodeLogic):
         self._extractors: BoundedCache[tuple, FeatureExtractor] = BoundedCache(MAX_EXTRACTORS)
         self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
         self._feml_dbs: BoundedCache[str, ReferenceDatabase] = BoundedCache(MAX_FEML_DATABASES)
-        positions = self.db.positions
-        self._headings = (track_headings(positions) if positions is not None
-                          and metric_positions(self.db) else None)
         self._slots = RecognizerSlots()
         self._preparing = ''
         self._preparing_since = 0.0
-        self._counts = dict(waiting_for_mask=0, masks_received=0, masks_decode_rejected=0)
+        self._counts = dict(waiting_for_mask=0, masks_received=0, masks_decode_rejected=0,
+                            ambiguous_accepted=0, poses_withheld=0)
+        self._ambiguity: Ambiguity | None = None  # of the last accepted frame
         self._resets = dict.fromkeys(RESET_REASONS, 0)
         self._latency = diag.LatencyStats()
         self._rates = diag.RateWindow()
@@ -147,6 +131,7 @@ class RecognitionLogic(NodeLogic):
         self._last_stamp_age = float('nan')
         self._last_sequence: Any = None
         self._prior = PriorInput(self, self.db, p.values)
+        self._nav = NavOutputs(self, self.db, p)  # checks the geometry parameters
         self._masks = NewestItemWorker(self._prepare_mask, 'fmap_vpr_mask',
                                        self._mask_problem)
         self._frames = NewestItemWorker(self._process_frame, 'fmap_vpr_recognition',
@@ -158,7 +143,7 @@ class RecognitionLogic(NodeLogic):
             raise
         self._match_pub = self._publisher(PointCloud2, 'place_match', OUTPUT_QOS)
         self._candidates_pub = self._publisher(PoseArray, '~/candidates', OUTPUT_QOS)
-        self._pose_pub = self._publisher(PoseWithCovarianceStamped, 'place_pose', OUTPUT_QOS)
+        self._nav.open(self._publisher)
         self._match_image = MatchImagePublisher(self, self.db, self._publisher)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
@@ -198,7 +183,8 @@ class RecognitionLogic(NodeLogic):
         self._stop_workers()
         self.destroy_timer(self._diag_timer)
         self._match_image.stop()
-        for pub in (self._match_pub, self._candidates_pub, self._pose_pub,
+        self._nav.destroy()
+        for pub in (self._match_pub, self._candidates_pub, *self._nav.publishers,
                     self._match_image.publisher):
             self._destroy_publisher(pub)
         self.destroy_publisher(self._diag_pub)
@@ -267,6 +253,7 @@ class RecognitionLogic(NodeLogic):
         """Return a recognizer for ``mask``; for FEML, describe the references if needed."""
         p = self.params
         kwargs: dict[str, Any] = dict(mask=mask, top_k=p['top_k'], threshold=p['threshold'],
+                                      distinct_m=p['distinct_m'],
                                       store=p['reference_store'],
                                       sequence=self._sequence_params, index=p['index'],
                                       log=self.get_logger().info,
@@ -437,20 +424,20 @@ class RecognitionLogic(NodeLogic):
         self._match_pub.publish(encode_place_match(
             header, candidates, frame, None if mask is None else mask.fingerprint))
         self._candidates_pub.publish(candidates_pose_array(header, candidates, frame,
-                                                           self._headings))
-        if metric and candidates[0].accepted:
-            self._pose_pub.publish(self._pose(header, candidates, recognizer))
-
-    def _pose(self, header: Header, candidates: list[PlaceMatch],
-              recognizer: PlaceRecognizer) -> PoseWithCovarianceStamped:
-        p = self.params
+                                                           self._nav.yaws))
+        if not candidates[0].accepted:
+            return
         threshold = (recognizer.threshold if recognizer.decision is None
                      else recognizer.decision.threshold)
-        estimate = estimate_pose(
-            candidates, sigma=p['position_sigma'], threshold=threshold,
-            heading=heading_of(self._headings, candidates[0].reference_index),
-            yaw_sigma=p['yaw_sigma'], camera_offset=p['camera_offset'] or (0.0, 0.0, 0.0))
-        return pose_message(header, estimate, p['map_frame'])
+        ambiguity = assess(candidates, self.params['rival_score'])
+        withhold = ambiguity.ambiguous and self.params['ambiguous_pose'] == 'withhold'
+        with self._lock:
+            self._ambiguity = ambiguity
+            self._counts['ambiguous_accepted'] += ambiguity.ambiguous
+            self._counts['poses_withheld'] += self._nav.metric and withhold
+        if not withhold:
+            self._nav.publish(header, candidates, threshold, self.params['position_sigma'],
+                              self.params['yaw_sigma'], self.params['rival_score'])
 
     # ----------------------------------------------------------------- diagnostics
     def _mask_label(self) -> str:
@@ -483,7 +470,9 @@ class RecognitionLogic(NodeLogic):
                         masks_received=self._counts['masks_received'],
                         masks_rejected=(masks['rejected'] + masks['failed']
                                         + self._counts['masks_decode_rejected']),
-                        masks_superseded=masks['dropped'])
+                        masks_superseded=masks['dropped'],
+                        ambiguous_accepted=self._counts['ambiguous_accepted'],
+                        poses_withheld=self._counts['poses_withheld'])
 
     def diagnostic_status(self) -> tuple[int, str, dict]:
         """Return (level, message, values) of the node's state now (also for tests)."""
@@ -504,7 +493,8 @@ class RecognitionLogic(NodeLogic):
                                 and time.monotonic() - problem_time < diag.RATE_WINDOW_S),
                 preparing=preparing, size_values=self._sizes.values(),
                 prior_values=self._prior.status(), sequence=self._sequence_params,
-                last_sequence=self._last_sequence, resets=dict(self._resets))
+                last_sequence=self._last_sequence, resets=dict(self._resets),
+                ambiguity=self._ambiguity)
         return recognition_status(snapshot)
 
     def _publish_diagnostics(self) -> None:

@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from fmap_vpr.ambiguity import Ambiguity
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.recognizers import PreparedRecognizer
@@ -42,6 +43,8 @@ class RecognitionSnapshot:
     sequence: SequenceParams | None
     last_sequence: Any
     resets: Mapping[str, int]
+    #: The ambiguity of the last accepted frame (None before one).
+    ambiguity: Ambiguity | None = None
 
 
 def mask_label(active: PreparedRecognizer | None) -> str:
@@ -73,6 +76,9 @@ def recognition_status(s: RecognitionSnapshot) -> tuple[int, str, dict[str, Any]
         level, message = diag.WARN, f'rejecting frames: {problem}'
     elif counts['frames_in'] and frames_window == 0 and s.rate_span_s >= 2.0:
         level, message = diag.WARN, f'no images in the last {s.rate_span_s:.0f} s'
+    if s.ambiguity is not None and s.ambiguity.ambiguous:
+        message += (f'; ambiguous: the last accepted place has {len(s.ambiguity.rivals)} '
+                    f'rival place(s) up to {s.ambiguity.distance_m:.0f} m away')
     if s.preparing:
         message += f'; preparing {s.preparing}'
     values = dict(counts, input_rate_hz=s.rates.get('frames_in', float('nan')),

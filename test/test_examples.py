@@ -102,7 +102,8 @@ def test_nav_consumer_receives_matches_and_poses_from_two_cameras(demo, tmp_path
         found = [(round((float(m[0]) - 1e9) * 10), int(m[2])) for m in matches]
         near = sum(abs(best - frame) <= 2 for frame, best in found)
         assert near >= len(found) // 2, found
-        assert f'received {len(matches)} place_match and {len(matches)} place_pose' in out
+        assert (f'received {len(matches)} place_match and {len(accepted_matches)} place_pose'
+                in out)
     # ~/relocalize sent the newest accepted estimate on initialpose: one of the poses
     out = consumers[0].output
     assert 'relocalize: success True: published on /cam1/initialpose' in out, out

@@ -201,8 +201,9 @@ def test_overload_processes_newest_and_counts_add_up(context, databases, night):
 
 
 def test_bad_inputs_are_logged_and_node_keeps_running(context, databases, night):
+    # the single-frame rule: each answer is then the offline match of that very frame
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(databases['route'])))
+        reference_db=str(databases['route']), sequence_length=0))
     client, image_pub, mask_pub, matches = recognition_client(context, 10)
     bad_images = [
         Image(height=2, width=2, encoding='32FC1', step=8, data=bytes(16)),

@@ -288,7 +288,9 @@ def test_camera_formats_from_another_process_match_as_rgb8(gp, tmp_path, context
     frames = gardens_point_images(gp / 'night_right', range(0, 30, 5))
     p = NodeProcess('recognition_node', ['--params-file', str(CONFIG / 'default.yaml'),
                                          '-p', f'reference_db:={db_path}',
-                                         '-p', 'bit_depth:=12'], cwd=tmp_path)
+                                         '-p', 'bit_depth:=12',
+                                         # every 5th frame is no drive: single frames
+                                         '-p', 'sequence_length:=0'], cwd=tmp_path)
     best: dict[str, list[int]] = {}
     try:
         p.wait_for_line('ready:')

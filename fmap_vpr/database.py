@@ -27,6 +27,7 @@ import numpy as np
 
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.fileio import atomic_path
+from fmap_vpr.index import FileRows, is_file_backed
 from fmap_vpr.pooling import Pooling
 from fmap_vpr.positions import ROUTE_FRAME, PositionFrame
 
@@ -35,6 +36,8 @@ from fmap_vpr.positions import ROUTE_FRAME, PositionFrame
 FORMAT_VERSION = 1
 #: Array name prefix of the additional layers in the .npz file.
 OTHER_LAYER_PREFIX = 'descriptors@'
+#: How :meth:`ReferenceDatabase.save` may store the descriptors.
+DESCRIPTOR_DTYPES = ('float32', 'float16')
 
 
 @dataclass
@@ -59,14 +62,18 @@ class ReferenceDatabase:
     sessions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        """Check shapes and fill defaults."""
-        self.descriptors = np.ascontiguousarray(self.descriptors, dtype=np.float32)
+        """Check shapes and fill defaults.
+
+        Memory-mapped descriptors (:meth:`load` with ``mmap``) are kept as they are, float32
+        or float16, and their values were checked by :meth:`load`.
+        """
+        self.descriptors = _descriptor_array(self.descriptors)
         values = Pooling.parse(self.metadata.get('pooling')).values
         if self.descriptors.ndim != 3 or self.descriptors.shape[2] != values:
             raise FmapVprError(
                 f'descriptors must be (N, C, {values}) ({self.pooling} pooling), got '
                 f'{self.descriptors.shape}')
-        if not np.isfinite(self.descriptors).all():
+        if not is_file_backed(self.descriptors) and not np.isfinite(self.descriptors).all():
             rows = np.flatnonzero(~np.isfinite(self.descriptors).all(axis=(1, 2)))
             raise FmapVprError(f'{rows.size} reference descriptors hold NaN/inf values '
                                f'(first: row {rows[0]}): a broken network, weights or image')
@@ -86,11 +93,11 @@ class ReferenceDatabase:
                 raise FmapVprError(f'{rows.size} reference positions are NaN/inf (first: row '
                                    f'{rows[0]}): give every reference a position, or none')
         for layer, values in list(self.other_layers.items()):
-            values = np.ascontiguousarray(values, dtype=np.float32)
+            values = _descriptor_array(values)
             if values.ndim != 3 or values.shape[0] != n or values.shape[2] != self.values:
                 raise FmapVprError(f'layer {layer}: descriptors must be ({n}, C, '
                                    f'{self.values}), got {values.shape}')
-            if not np.isfinite(values).all():
+            if not is_file_backed(values) and not np.isfinite(values).all():
                 raise FmapVprError(f'layer {layer}: reference descriptors hold NaN/inf values')
             self.other_layers[layer] = values
         if self.stamps.shape != (n,) or self.indices.shape != (n,):
@@ -236,12 +243,25 @@ class ReferenceDatabase:
         """Return True when every reference has a known position."""
         return self.positions is not None and bool(np.isfinite(self.positions).all())
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the database atomically to ``path`` (.npz)."""
+    @property
+    def memory_mapped(self) -> bool:
+        """Return True when the descriptors are read from the file as needed (``mmap``)."""
+        return is_file_backed(self.descriptors)
+
+    def save(self, path: str | os.PathLike, descriptor_dtype: str = 'float32') -> Path:
+        """Write the database atomically to ``path`` (.npz, uncompressed).
+
+        ``descriptor_dtype`` ``float16`` halves the file (a million places of 672 x 5 values:
+        6.7 GB instead of 13.4): the values are rounded to about 3 decimal digits, and the
+        database loads as float32 again (or memory-mapped as float16, :meth:`load`).
+        """
         path = Path(path)
+        if descriptor_dtype not in DESCRIPTOR_DTYPES:
+            raise FmapVprError(f'descriptor_dtype must be one of {", ".join(DESCRIPTOR_DTYPES)}'
+                               f', got {descriptor_dtype!r}')
         _ = self.fingerprint  # computed into the metadata before it is written
         arrays = {
-            'descriptors': self.descriptors,
+            'descriptors': _stored(self.descriptors, descriptor_dtype, 'descriptors'),
             'stamps': self.stamps,
             'indices': self.indices,
             'metadata': np.array(json.dumps({
@@ -254,28 +274,40 @@ class ReferenceDatabase:
         if (self.sessions != '').any():
             arrays['sessions'] = self.sessions
         for layer, values in self.other_layers.items():
-            arrays[f'{OTHER_LAYER_PREFIX}{layer}'] = values
+            arrays[f'{OTHER_LAYER_PREFIX}{layer}'] = _stored(values, descriptor_dtype, layer)
         with atomic_path(path, suffix='.npz') as tmp, open(tmp, 'wb') as f:
             np.savez(f, **arrays)
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, backbone: str | None = None, layer: str | None = None
-             ) -> ReferenceDatabase:
-        """Read a database; if ``backbone``/``layer`` are given, check they match."""
+    def load(cls, path: str | os.PathLike, backbone: str | None = None, layer: str | None = None,
+             mmap: bool = False) -> ReferenceDatabase:
+        """Read a database; if ``backbone``/``layer`` are given, check they match.
+
+        With ``mmap`` the descriptors (of every layer) are read-only memory maps of the file
+        (float32, or float16 as saved): a map larger than the memory loads, and only the rows
+        used are read (:attr:`memory_mapped`). Their values are checked once, block by block.
+        A compressed file (not written by :meth:`save`) is read whole.
+        """
         path = Path(path)
         if not path.is_file():
             raise FmapVprError(f'reference database {path} does not exist')
         try:
             with np.load(path, allow_pickle=False) as z:
+                def array(name: str) -> np.ndarray:
+                    mapped = _npz_memmap(path, name) if mmap else None
+                    return z[name] if mapped is None else mapped
+
                 meta = json.loads(str(z['metadata']))
-                others = {name[len(OTHER_LAYER_PREFIX):]: z[name] for name in z.files
+                others = {name[len(OTHER_LAYER_PREFIX):]: array(name) for name in z.files
                           if name.startswith(OTHER_LAYER_PREFIX)}
                 pooling = {k: meta[k] for k in ('pooling',) if k in meta}  # V of the arrays
-                db = cls(z['descriptors'], pooling, z['stamps'], z['indices'],
+                db = cls(array('descriptors'), pooling, z['stamps'], z['indices'],
                          z['positions'] if 'positions' in z.files else None,
                          other_layers=others,
                          sessions=z['sessions'] if 'sessions' in z.files else None)
+            for name, values in [('descriptors', db.descriptors), *others.items()]:
+                _check_mapped(values, name)
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
             raise FmapVprError(f'{path} is not a reference database: {exc}') from None
         frame_id = meta.pop('frame_id', ROUTE_FRAME)
@@ -333,6 +365,63 @@ class ReferenceDatabase:
             raise DatabaseMismatchError(
                 'the reference database was built with ' + '; '.join(problems)
                 + ': rebuild it with `fmap-vpr build-db` (or load the matching weights)')
+
+
+def _descriptor_array(values: np.ndarray) -> np.ndarray:
+    """Return ``values`` as float32 in memory; a memory-mapped float32/16 array as it is."""
+    if is_file_backed(values) and values.dtype in (np.float32, np.float16):
+        return values
+    return np.ascontiguousarray(values, dtype=np.float32)
+
+
+def _stored(values: np.ndarray, dtype: str, what: str) -> np.ndarray:
+    """Return ``values`` in ``dtype`` for saving; refuse values float16 cannot hold."""
+    if values.dtype == dtype:
+        return values
+    if dtype == 'float16':
+        big = float(np.abs(values).max(initial=0.0))
+        if big > float(np.finfo(np.float16).max):
+            raise FmapVprError(f'{what}: values up to {big:g} do not fit float16; save as '
+                               'float32')
+    return values.astype(dtype)
+
+
+def _npz_memmap(path: Path, name: str) -> np.memmap | None:
+    """Return the stored (uncompressed) member ``name`` of an .npz file memory-mapped.
+
+    None when it is compressed or not a plain C-order float array (then it is read whole).
+    """
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo(f'{name}.npy')
+    if info.compress_type != zipfile.ZIP_STORED:
+        return None
+    with open(path, 'rb') as f:
+        f.seek(info.header_offset)
+        local = f.read(30)  # the local header: its name and extra field lengths at 26..30
+        if local[:4] != b'PK\x03\x04':
+            raise ValueError(f'member {name}: no zip local header')
+        f.seek(info.header_offset + 30 + int.from_bytes(local[26:28], 'little')
+               + int.from_bytes(local[28:30], 'little'))
+        version = np.lib.format.read_magic(f)
+        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                else np.lib.format.read_array_header_2_0)
+        shape, fortran, dtype = read(f)
+        offset = f.tell()
+    if fortran or dtype not in (np.float32, np.float16) or 0 in shape:
+        return None
+    return np.memmap(path, dtype=dtype, mode='r', offset=offset, shape=shape)
+
+
+def _check_mapped(values: np.ndarray, what: str) -> None:
+    """Check a memory-mapped array's values, block by block (read, not mapped in)."""
+    if not is_file_backed(values):
+        return
+    for start, block in FileRows.of_memmap(values).blocks():
+        if not np.isfinite(block).all():
+            rows = start + np.flatnonzero(~np.isfinite(block).all(axis=1))
+            raise FmapVprError(f'{what}: {rows.size} reference descriptors hold NaN/inf '
+                               f'values (first: row {rows[0]}): a broken network, weights '
+                               'or image')
 
 
 @dataclass

@@ -30,6 +30,7 @@ import contextlib
 import hashlib
 import json
 import math
+import mmap
 import os
 import shutil
 import tempfile
@@ -165,9 +166,27 @@ class FileRows:
             raise FmapVprError(f'{self.path}: rows must be a 2-D C-order array, got {shape}')
         if limit is not None:
             shape = (min(int(limit), shape[0]), shape[1])
-        self.shape, self.dtype, self.offset = tuple(shape), np.dtype(dtype), offset
+        self._open(tuple(shape), np.dtype(dtype), offset)
+
+    def _open(self, shape: tuple, dtype: np.dtype, offset: int) -> None:
+        self.shape, self.dtype, self.offset = shape, dtype, int(offset)
         self.row_bytes = self.shape[1] * self.dtype.itemsize
         self._fd = os.open(self.path, os.O_RDONLY)
+
+    @classmethod
+    def of_memmap(cls, array: np.memmap) -> FileRows:
+        """Return the rows of a memory-mapped C-order array (N, ...) as (N, prod(...)).
+
+        Read with ``pread`` too, so a pass over all of them (a mask's index build, a
+        validation) does not map every page of the file into the process.
+        """
+        if not is_file_backed(array):
+            raise FmapVprError('FileRows.of_memmap needs a memory-mapped C-order array')
+        rows = object.__new__(cls)
+        rows.path = Path(array.filename)
+        rows._open((int(array.shape[0]), int(np.prod(array.shape[1:]))), array.dtype,
+                   array.offset)
+        return rows
 
     def __del__(self) -> None:
         """Close the file."""
@@ -220,34 +239,91 @@ class FileRows:
             yield start, self.take(np.arange(start, min(start + size, len(self))))
 
 
-def unit_rows(references: np.ndarray, store: str = 'float32',
+def is_file_backed(array: object) -> bool:
+    """Return True for an array memory-mapped from a file (its own map, C order)."""
+    return (isinstance(array, np.memmap) and isinstance(array.base, mmap.mmap)
+            and bool(array.filename) and array.flags.c_contiguous)
+
+
+class MaskedRows:
+    """The flattened descriptors of maps ``kept`` (N, K V), made block by block.
+
+    ``descriptors`` (N, C, V) in memory or memory-mapped (read with ``pread`` then, see
+    :meth:`FileRows.of_memmap`): a mask's references for an index build without a masked
+    copy of the whole map in memory.
+    """
+
+    def __init__(self, descriptors: np.ndarray, kept: np.ndarray | None = None) -> None:
+        """Wrap ``descriptors`` (N, C, V); ``kept``: map indices (None: all)."""
+        n, c, v = descriptors.shape
+        self._maps = (c, v)
+        self._source: ArrayRows | FileRows = (
+            FileRows.of_memmap(descriptors) if is_file_backed(descriptors)
+            else ArrayRows(descriptors.reshape(n, c * v)))
+        self.kept = None if kept is None else np.asarray(kept, dtype=np.int64)
+        self.shape = (n, v * (c if self.kept is None else self.kept.size))
+        self.ndim = 2
+
+    def __len__(self) -> int:
+        """Return N."""
+        return int(self.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """Return K V."""
+        return int(self.shape[1])
+
+    def _flat(self, rows: np.ndarray) -> np.ndarray:
+        rows = rows.reshape(rows.shape[0], *self._maps)
+        if self.kept is not None:
+            rows = rows[:, self.kept]
+        return np.ascontiguousarray(rows.reshape(rows.shape[0], -1), dtype=np.float32)
+
+    def take(self, ids: np.ndarray) -> np.ndarray:
+        """Return the flattened float32 rows ``ids``."""
+        return self._flat(self._source.take(np.asarray(ids, dtype=np.int64)))
+
+    def blocks(self, size: int = _BLOCK) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(start, flattened float32 rows)`` blocks in order."""
+        for start, block in self._source.blocks(size):
+            yield start, self._flat(block)
+
+
+def unit_rows(references: np.ndarray | MaskedRows, store: str = 'float32',
               path: str | os.PathLike | None = None) -> ArrayRows | FileRows:
     """Return the unit-norm rows of ``references`` (N, D), in memory or written to ``path``.
 
     Normalised block by block (norms accumulated in float64), so ``references`` may be a
-    memory-mapped array larger than the memory. With ``path`` the rows go to a ``.npy`` file
-    (written in place; callers write into a temporary directory).
+    memory-mapped array or :class:`MaskedRows` larger than the memory. With ``path`` the
+    rows go to a ``.npy`` file (written in place; callers write into a temporary
+    directory), block by block with ``write``: a file written through a memory map would
+    count in the process's resident memory.
     """
     refs = references
     if refs.ndim != 2 or refs.shape[0] < 1:
         raise FmapVprError(f'reference descriptors must be (N, D) with N >= 1, got {refs.shape}')
     n, d = refs.shape
-    out = (np.empty((n, d), dtype=store) if path is None else
-           np.lib.format.open_memmap(path, mode='w+', dtype=store, shape=(n, d)))
-    for start in range(0, n, _BLOCK):
-        block = np.asarray(refs[start:start + _BLOCK], dtype=np.float32)
-        if not np.isfinite(block).all():
-            raise FmapVprError('the reference descriptors hold NaN/inf values (a broken '
-                               'network, weights or input): refusing to match them')
-        norms = np.sqrt(np.einsum('ij,ij->i', block, block, dtype=np.float64))
-        out[start:start + _BLOCK] = block * (1.0 / np.maximum(norms, _EPS)).astype(
-            np.float32)[:, None]
-    if path is None:
-        return ArrayRows(out)
-    if isinstance(out, np.memmap):
-        out.flush()
-    del out
-    return FileRows(path)
+    blocks = (refs.blocks() if isinstance(refs, MaskedRows) else
+              ((start, refs[start:start + _BLOCK]) for start in range(0, n, _BLOCK)))
+    out = np.empty((n, d), dtype=store) if path is None else None
+    with contextlib.ExitStack() as stack:
+        if path is not None:
+            f = stack.enter_context(open(path, 'wb'))
+            np.lib.format.write_array_header_2_0(f, {'descr': np.lib.format.dtype_to_descr(
+                np.dtype(store)), 'fortran_order': False, 'shape': (n, d)})
+        for start, raw in blocks:
+            block = np.asarray(raw, dtype=np.float32)
+            if not np.isfinite(block).all():
+                raise FmapVprError('the reference descriptors hold NaN/inf values (a broken '
+                                   'network, weights or input): refusing to match them')
+            norms = np.sqrt(np.einsum('ij,ij->i', block, block, dtype=np.float64))
+            unit = (block * (1.0 / np.maximum(norms, _EPS)).astype(np.float32)[:, None]
+                    ).astype(store)
+            if out is not None:
+                out[start:start + unit.shape[0]] = unit
+            else:
+                f.write(unit.tobytes())
+    return ArrayRows(out) if out is not None else FileRows(path)
 
 
 # ------------------------------------------------------------------------------ index
@@ -397,7 +473,7 @@ def index_key(database_fingerprint: str, mask_fingerprint: str | None, layer: st
     return key
 
 
-def save_index(folder: str | os.PathLike, key: str, rows: np.ndarray,
+def save_index(folder: str | os.PathLike, key: str, rows: np.ndarray | MaskedRows,
                index: ApproximateIndex | None = None, extra: dict | None = None,
                build: Callable[[FileRows], ApproximateIndex] | None = None
                ) -> tuple[FileRows, ApproximateIndex]:

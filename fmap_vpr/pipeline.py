@@ -24,6 +24,7 @@ from fmap_vpr.index import (
     APPROXIMATE,
     ApproximateIndex,
     IndexParams,
+    MaskedRows,
     index_key,
     load_index,
     resolve_kind,
@@ -184,15 +185,16 @@ def build_matcher(db: ReferenceDatabase, kept: ArrayLike | None, window: int,
     if loaded is None:
         if log is not None:
             log(f'building the {kind} index of {len(db)} references in {index_dir}')
-        flat = flatten_descriptors(db.descriptors, kept, db.values)
+        # Block by block: a memory-mapped database's masked references are never all in memory.
+        masked = MaskedRows(db.descriptors, kept)
         try:
-            loaded = save_index(index_dir, key, flat, build=lambda rows: ApproximateIndex.build(
-                rows, kind, params, log))
+            loaded = save_index(index_dir, key, masked,
+                                build=lambda rows: ApproximateIndex.build(rows, kind, params, log))
         except OSError as exc:  # e.g. a read-only folder: this run builds it in memory
             if log is not None:
                 log(f'cannot store the index in {index_dir} ({exc}): building it in memory')
-            return Matcher(flat, window, store=store, segments=segments, index=kind,
-                           index_params=params)
+            return Matcher(flatten_descriptors(db.descriptors, kept, db.values), window,
+                           store=store, segments=segments, index=kind, index_params=params)
     elif log is not None:
         log(f'{kind} index of {len(db)} references loaded from {Path(index_dir) / key}')
     rows, built = loaded
@@ -286,10 +288,14 @@ class PlaceRecognizer:
         view = matching_database(self.source_db, mask)
         kept = (np.arange(view.num_maps) if mask is None or mask.extraction_layer
                 else mask.kept)
+        sessions = view.session_ids()
         matcher = build_matcher(view, kept, self.window, self.store, self.index,
                                 self.index_dir, None if mask is None else mask.fingerprint,
-                                segments=view.session_ids(), log=self._log)
+                                segments=sessions, log=self._log)
         self.db, self.mask, self._matcher = view, mask, matcher
+        # Per frame only a few rows are annotated: not a pass over a large map's references.
+        self._sessions = sessions
+        self._positions = view.positions if view.has_positions else None
         self._previous_best: tuple[int, float] | None = None
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(matcher, self.sequence_params)
@@ -319,9 +325,7 @@ class PlaceRecognizer:
 
         Positions only when the DB has them; stamps and frame indices always.
         """
-        db = self.db
-        positions = db.positions if db.has_positions else None
-        sessions = db.session_ids()
+        db, positions, sessions = self.db, self._positions, self._sessions
         return [replace(c, reference_stamp=float(db.stamps[c.reference_index]),
                         reference_frame=int(db.indices[c.reference_index]),
                         session=int(sessions[c.reference_index]),
@@ -349,7 +353,7 @@ class PlaceRecognizer:
                                                           self.window))
         rows = np.asarray(rows, dtype=np.int64)
         stretches = np.cumsum(np.concatenate([[0], np.diff(rows) != 1]))
-        segments = stretches * (len(self.db.session_names) + 1) + self.db.session_ids()[rows]
+        segments = stretches * (int(self._sessions[-1]) + 2) + self._sessions[rows]
         found = self._matcher.restricted(rows, segments).candidates(query, self.top_k,
                                                                      threshold, self.window)
         return self.annotate([replace(c, reference_index=int(rows[c.reference_index]))

@@ -25,6 +25,7 @@ def test_node_matches_with_a_stored_index(context, databases, night, night_poole
     db = ReferenceDatabase.load(databases['route'])
     folder = tmp_path / 'indexes'
     node = _node(context, databases['route'], folder)
+    assert node.db.memory_mapped  # the node reads the rows it needs from the file
     stored = folder / index_key(db.fingerprint, None, db.layer, 'ivf', db.metadata)
     assert (stored / 'meta.json').is_file()
     # The map is small: every list is searched and the shortlist holds every reference, so

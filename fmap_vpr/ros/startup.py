@@ -39,7 +39,8 @@ def load_reference_database(path: str, backbone: str = '', layer: str = '',
         raise StartupError('parameter reference_db is not set (path of a reference '
                            'database built with "fmap-vpr build-db")')
     try:
-        db = ReferenceDatabase.load(path)
+        # Memory-mapped: a node holds the rows a frame reads, not a large map's descriptors.
+        db = ReferenceDatabase.load(path, mmap=True)
         if backbone:
             db.check(backbone)
         if layer:

@@ -130,7 +130,7 @@ def test_recognizer_over_a_mapped_database_matches_as_in_memory(tmp_path, monkey
             for q in queries:
                 a, b = want.recognise(q), got.recognise(q)
                 # The best and its quality; the other candidates are near ties here (each
-                # place repeats 15 times), so only their similarities are compared (a float16 product).
+                # place repeats 15 times): only their similarities (a float16 product).
                 assert a[0].reference_index == b[0].reference_index
                 assert a[0].quality == pytest.approx(b[0].quality, rel=1e-6)
                 sims = want.similarities(q)

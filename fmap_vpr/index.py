@@ -174,16 +174,16 @@ class FileRows:
         self._fd = os.open(self.path, os.O_RDONLY)
 
     @classmethod
-    def of_memmap(cls, array: np.memmap) -> FileRows:
+    def of_memmap(cls, array: np.ndarray) -> FileRows:
         """Return the rows of a memory-mapped C-order array (N, ...) as (N, prod(...)).
 
         Read with ``pread`` too, so a pass over all of them (a mask's index build, a
         validation) does not map every page of the file into the process.
         """
-        if not is_file_backed(array):
+        if not isinstance(array, np.memmap) or not is_file_backed(array):
             raise FmapVprError('FileRows.of_memmap needs a memory-mapped C-order array')
         rows = object.__new__(cls)
-        rows.path = Path(array.filename)
+        rows.path = Path(str(array.filename))
         rows._open((int(array.shape[0]), int(np.prod(array.shape[1:]))), array.dtype,
                    array.offset)
         return rows
@@ -323,7 +323,10 @@ def unit_rows(references: np.ndarray | MaskedRows, store: str = 'float32',
                 out[start:start + unit.shape[0]] = unit
             else:
                 f.write(unit.tobytes())
-    return ArrayRows(out) if out is not None else FileRows(path)
+    if path is not None:
+        return FileRows(path)
+    assert out is not None
+    return ArrayRows(out)
 
 
 # ------------------------------------------------------------------------------ index

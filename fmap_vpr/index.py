@@ -57,6 +57,11 @@ _BLOCK = 16384
 _EPS = 1e-12
 #: Format of a stored index (``meta.json``).
 INDEX_FORMAT = 1
+#: :meth:`FileRows.take` of at most this many rows copies them from a memory map.
+_MAPPED_TAKE = 4096
+#: Bytes of rows a memory map of :class:`FileRows` serves before its pages are released.
+RELEASE_BYTES = 64 * 2**20
+
 
 
 def resolve_kind(kind: str, num_references: int, dim: int) -> str:
@@ -73,11 +78,14 @@ class IndexParams:
     """Settings of an approximate index (defaults measured in ``make bench``, section scale).
 
     ``lists`` 0 means about ``sqrt(N)`` lists, at most one per 39 training rows (FAISS's
-    minimum for a stable k-means); ``probes`` 0 means a third of the lists (at least 32).
+    minimum for a stable k-means); ``probes`` 0 means a fifth of the lists (at least 32).
     Queries of another season lie far from their references' lists (Nordland winter against
     summer plus blends, 100k references: the exact best is in the 8 nearest of 256 lists for
     59% of the queries, in the 64 nearest for 99%), so a large share of the lists is
-    searched: the projected 8-bit codes are small enough for that. ``far_probes`` is the
+    searched: the projected 8-bit codes are small enough for that. The misses of the
+    projection are what ``shortlist`` covers (300k references: the exact best is in the
+    top 64 of the projected search for 98% of the queries, in the top 128 for all).
+    ``far_probes`` is the
     search of the least similar references (their similarity only normalises the scores).
     ``shortlist`` is raised to ``2 window + 32`` by
     the matcher, so that a reference outside the best's window is always re-ranked.
@@ -86,7 +94,7 @@ class IndexParams:
     projection_dim: int = 128
     lists: int = 0
     probes: int = 0
-    shortlist: int = 64
+    shortlist: int = 128
     far: int = 16
     far_probes: int = 8
     train_size: int = 40000
@@ -108,7 +116,7 @@ class IndexParams:
 
     def probes_for(self, lists: int) -> int:
         """Return the number of lists a query searches."""
-        return int(max(1, min(lists, self.probes or max(math.ceil(lists / 3), 32))))
+        return int(max(1, min(lists, self.probes or max(math.ceil(lists / 5), 32))))
 
 
 # ------------------------------------------------------------------------------ rows
@@ -146,8 +154,8 @@ class ArrayRows:
 class FileRows:
     """Unit references in a ``.npy`` file, read row by row with ``pread``.
 
-    Not memory-mapped: a re-rank reads a few hundred rows, which the operating system caches,
-    and they never count in the process's resident memory.
+    A re-rank reads a few hundred rows (:meth:`take`), which the operating system caches;
+    they never accumulate in the process's resident memory.
     """
 
     def __init__(self, path: str | os.PathLike, limit: int | None = None) -> None:
@@ -172,6 +180,8 @@ class FileRows:
         self.shape, self.dtype, self.offset = shape, dtype, int(offset)
         self.row_bytes = self.shape[1] * self.dtype.itemsize
         self._fd = os.open(self.path, os.O_RDONLY)
+        self._map: np.memmap | None = None
+        self._touched = 0
 
     @classmethod
     def of_memmap(cls, array: np.ndarray) -> FileRows:
@@ -213,7 +223,29 @@ class FileRows:
         return len(self) * self.row_bytes
 
     def take(self, ids: np.ndarray) -> np.ndarray:
-        """Return rows ``ids``; runs of consecutive rows are read in one call."""
+        """Return rows ``ids`` (any order).
+
+        A few rows (a re-rank's) are copied out of a memory map of the file: one page
+        fault per page instead of one system call per row. The pages touched are released
+        from the process (``MADV_DONTNEED``; the file cache keeps them) every
+        :data:`RELEASE_BYTES`, so they never accumulate in its resident memory. Many rows
+        are read with ``pread`` (:meth:`read`).
+        """
+        ids = np.asarray(ids, dtype=np.int64)
+        if ids.size > _MAPPED_TAKE or not hasattr(mmap, 'MADV_DONTNEED'):
+            return self.read(ids)
+        if self._map is None:
+            self._map = np.memmap(self.path, dtype=self.dtype, mode='r', offset=self.offset,
+                                  shape=self.shape)
+        out = self._map[ids]
+        self._touched += ids.size * self.row_bytes
+        if self._touched > RELEASE_BYTES:
+            self._touched = 0
+            self._map.base.madvise(mmap.MADV_DONTNEED)
+        return out
+
+    def read(self, ids: np.ndarray) -> np.ndarray:
+        """Return rows ``ids`` read with ``pread``; consecutive rows in one call."""
         ids = np.asarray(ids, dtype=np.int64)
         out = np.empty((ids.size, self.dim), dtype=self.dtype)
         if ids.size == 0:
@@ -236,7 +268,7 @@ class FileRows:
     def blocks(self, size: int = _BLOCK) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(start, rows)`` blocks in order."""
         for start in range(0, len(self), size):
-            yield start, self.take(np.arange(start, min(start + size, len(self))))
+            yield start, self.read(np.arange(start, min(start + size, len(self))))
 
 
 def is_file_backed(array: object) -> bool:

@@ -241,7 +241,9 @@ class FileRows:
         self._touched += ids.size * self.row_bytes
         if self._touched > RELEASE_BYTES:
             self._touched = 0
-            self._map.base.madvise(mmap.MADV_DONTNEED)
+            mapping = self._map.base
+            if isinstance(mapping, mmap.mmap):
+                mapping.madvise(mmap.MADV_DONTNEED)
         return out
 
     def read(self, ids: np.ndarray) -> np.ndarray:

@@ -78,7 +78,7 @@ class IndexParams:
     """Settings of an approximate index (defaults measured in ``make bench``, section scale).
 
     ``lists`` 0 means about ``sqrt(N)`` lists, at most one per 39 training rows (FAISS's
-    minimum for a stable k-means); ``probes`` 0 means a fifth of the lists (at least 32).
+    minimum for a stable k-means); ``probes`` 0 means a third of the lists (at least 32).
     Queries of another season lie far from their references' lists (Nordland winter against
     summer plus blends, 100k references: the exact best is in the 8 nearest of 256 lists for
     59% of the queries, in the 64 nearest for 99%), so a large share of the lists is
@@ -116,7 +116,7 @@ class IndexParams:
 
     def probes_for(self, lists: int) -> int:
         """Return the number of lists a query searches."""
-        return int(max(1, min(lists, self.probes or max(math.ceil(lists / 5), 32))))
+        return int(max(1, min(lists, self.probes or max(math.ceil(lists / 3), 32))))
 
 
 # ------------------------------------------------------------------------------ rows
@@ -237,6 +237,9 @@ class FileRows:
         if self._map is None:
             self._map = np.memmap(self.path, dtype=self.dtype, mode='r', offset=self.offset,
                                   shape=self.shape)
+            if isinstance(self._map.base, mmap.mmap) and hasattr(mmap, 'MADV_RANDOM'):
+                # No read-around: a fault of a row not in the file cache reads its pages only.
+                self._map.base.madvise(mmap.MADV_RANDOM)
         out = self._map[ids]
         self._touched += ids.size * self.row_bytes
         if self._touched > RELEASE_BYTES:

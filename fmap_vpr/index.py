@@ -57,10 +57,6 @@ _BLOCK = 16384
 _EPS = 1e-12
 #: Format of a stored index (``meta.json``).
 INDEX_FORMAT = 1
-#: :meth:`FileRows.take` of at most this many rows copies them from a memory map.
-_MAPPED_TAKE = 4096
-#: Bytes of rows a memory map of :class:`FileRows` serves before its pages are released.
-RELEASE_BYTES = 64 * 2**20
 
 
 
@@ -180,8 +176,6 @@ class FileRows:
         self.shape, self.dtype, self.offset = shape, dtype, int(offset)
         self.row_bytes = self.shape[1] * self.dtype.itemsize
         self._fd = os.open(self.path, os.O_RDONLY)
-        self._map: np.memmap | None = None
-        self._touched = 0
 
     @classmethod
     def of_memmap(cls, array: np.ndarray) -> FileRows:
@@ -223,31 +217,13 @@ class FileRows:
         return len(self) * self.row_bytes
 
     def take(self, ids: np.ndarray) -> np.ndarray:
-        """Return rows ``ids`` (any order).
+        """Return rows ``ids`` (any order), read with ``pread`` (:meth:`read`).
 
-        A few rows (a re-rank's) are copied out of a memory map of the file: one page
-        fault per page instead of one system call per row. The pages touched are released
-        from the process (``MADV_DONTNEED``; the file cache keeps them) every
-        :data:`RELEASE_BYTES`, so they never accumulate in its resident memory. Many rows
-        are read with ``pread`` (:meth:`read`).
+        Not copied out of a memory map: the kernel maps the cached pages around each fault
+        too (fault-around), so a re-rank's rows grew a node's resident memory by gigabytes
+        between releases of the map (a million references, 30 Hz).
         """
-        ids = np.asarray(ids, dtype=np.int64)
-        if ids.size > _MAPPED_TAKE or not hasattr(mmap, 'MADV_DONTNEED'):
-            return self.read(ids)
-        if self._map is None:
-            self._map = np.memmap(self.path, dtype=self.dtype, mode='r', offset=self.offset,
-                                  shape=self.shape)
-            if isinstance(self._map.base, mmap.mmap) and hasattr(mmap, 'MADV_RANDOM'):
-                # No read-around: a fault of a row not in the file cache reads its pages only.
-                self._map.base.madvise(mmap.MADV_RANDOM)
-        out = self._map[ids]
-        self._touched += ids.size * self.row_bytes
-        if self._touched > RELEASE_BYTES:
-            self._touched = 0
-            mapping = self._map.base
-            if isinstance(mapping, mmap.mmap):
-                mapping.madvise(mmap.MADV_DONTNEED)
-        return out
+        return self.read(ids)
 
     def read(self, ids: np.ndarray) -> np.ndarray:
         """Return rows ``ids`` read with ``pread``; consecutive rows in one call."""

@@ -137,16 +137,3 @@ def test_recognizer_over_a_mapped_database_matches_as_in_memory(tmp_path, monkey
                 for c in b:
                     assert c.similarity == pytest.approx(sims[c.reference_index], abs=2e-3)
 
-
-def test_file_rows_release_their_pages_and_still_read_right(tmp_path, monkeypatch):
-    rows = np.random.default_rng(2).random((3000, 40)).astype(np.float16)
-    np.save(tmp_path / 'rows.npy', rows)
-    file_rows = FileRows(tmp_path / 'rows.npy')
-    monkeypatch.setattr('fmap_vpr.index.RELEASE_BYTES', 10 * 80)  # every 10 rows
-    rng = np.random.default_rng(3)
-    for _ in range(20):
-        ids = rng.choice(3000, 37)
-        np.testing.assert_array_equal(file_rows.take(ids), rows[ids])  # mapped
-        assert file_rows._touched <= 10 * 80 + ids.size * 80
-    many = rng.choice(3000, 5000)  # read with pread
-    np.testing.assert_array_equal(file_rows.take(many), rows[many])

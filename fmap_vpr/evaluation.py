@@ -9,7 +9,8 @@ scored with both metric families, baseline and filtered.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -21,7 +22,7 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.index import resolve_kind
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.matching import Matcher, topk_rows
+from fmap_vpr.matching import Matcher, normalise_distances, quality_at, topk_rows
 from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
 from fmap_vpr.metrics import PRCurve, pr_curve, standard_figures, summarise
 from fmap_vpr.pipeline import (
@@ -32,7 +33,12 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
 )
 from fmap_vpr.pooling import flatten_descriptors
-from fmap_vpr.sequence import SequenceParams, SequenceRun, match_sequence
+from fmap_vpr.sequence import (
+    SequenceParams,
+    SequenceRun,
+    match_sequence,
+    match_sequence_descriptors,
+)
 from fmap_vpr.triplets import TrueReferences
 
 #: Figures of a run that go into the report.
@@ -61,7 +67,7 @@ class RunScores:
     best: np.ndarray
     quality: np.ndarray
     topk: np.ndarray
-    figures: dict
+    figures: dict[str, Any]
     curve: PRCurve
     match_ms: float
     sequence: SequenceRun | None = None
@@ -73,12 +79,12 @@ class RunScores:
 class EvaluationResult:
     """Everything ``evaluate_descriptors`` measured (``*_sequence`` with ``sequence``)."""
 
-    report: dict
+    report: dict[str, Any]
     mask: FeatureMask
     baseline: RunScores
     filtered: RunScores
     test_indices: np.ndarray
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
     baseline_sequence: RunScores | None = None
     filtered_sequence: RunScores | None = None
 
@@ -105,8 +111,9 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     (the window stays within one, as in the node).
 
     ``index`` is the matcher's search (:class:`~fmap_vpr.matching.Matcher`): with an
-    approximate one the best references and qualities are the index's (single frames); the
-    standard metrics and the top-k still come from the exact similarity matrix.
+    approximate one the best references and qualities are the index's (single frames, or
+    the sparse sequence matching of :mod:`fmap_vpr.sequence_index`); the standard metrics
+    and the top-k still come from the exact similarity matrix (sequence scores).
     """
     values = np.shape(ref_pooled)[-1]  # V of the pooling (5: the paper's)
     matcher = Matcher(flatten_descriptors(ref_pooled, kept, values), window, segments=segments,
@@ -126,12 +133,20 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
         topk = topk_rows(sims, 10)
         similarity = sims.T
     else:
+        if matcher.index is not None:  # the node's sparse sequence matching
+            indexed = match_sequence_descriptors(matcher, queries, stamps, sequence)
+            match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
         _, sims = matcher.batch_similarities(queries)
         distances = 1.0 - sims.astype(np.float64)
         run = match_sequence(distances, stamps, window, sequence, matcher.obs_threshold)
-        match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
+        if matcher.index is None:
+            match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
         best, quality, topk = run.best, run.quality, run.topk(10)
         similarity = run.similarity_matrix()
+        if matcher.index is not None:
+            best, quality = indexed.best, indexed.quality
+            run = replace(run, best=best, quality=quality, warming_up=indexed.warming_up,
+                          resets=indexed.resets, frames_used=indexed.frames_used)
     gt_rows = np.asarray(gt_rows, dtype=bool)
     correct = gt_rows[np.arange(best.size), best]
     curve = pr_curve(quality, correct, gt_rows.any(axis=1))
@@ -142,8 +157,37 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     return RunScores(best, quality, topk, figures, curve, match_ms, run, similarity)
 
 
-def sequence_report(params: SequenceParams, base: RunScores, filt: RunScores) -> dict:
+def score_similarities(similarities: ArrayLike, gt_rows: ArrayLike, window: int,
+                       soft_rows: ArrayLike | None = None,
+                       standard_rows: ArrayLike | None = None) -> RunScores:
+    """:func:`score_queries` of a given (M, N) similarity matrix (e.g. re-ranked).
+
+    Best = the highest similarity of each row, quality = the paper's ratio of the row's
+    normalised scores (:func:`~fmap_vpr.matching.normalise_distances` of 1 - S); figures
+    as :func:`score_queries`.
+    """
+    sims = np.asarray(similarities, dtype=np.float64)
+    gt_rows = np.asarray(gt_rows, dtype=bool)
+    if sims.shape != gt_rows.shape:
+        raise FmapVprError(f'similarities {sims.shape} and ground truth {gt_rows.shape} '
+                           'must have the same shape')
+    best = np.argmax(sims, axis=1)
+    quality = np.array([quality_at(normalise_distances(1.0 - row), int(b), window)
+                        for row, b in zip(sims, best, strict=True)])
+    correct = gt_rows[np.arange(best.size), best]
+    curve = pr_curve(quality, correct, gt_rows.any(axis=1))
+    topk = topk_rows(sims, 10)
+    figures = summarise(quality, best, gt_rows, topk)
+    soft = None if soft_rows is None else np.asarray(soft_rows, dtype=bool).T
+    hard = gt_rows if standard_rows is None else np.asarray(standard_rows, dtype=bool)
+    figures['standard'] = standard_figures(sims.T, hard.T, soft)
+    return RunScores(best, quality, topk, figures, curve, 0.0, None, sims.T)
+
+
+def sequence_report(params: SequenceParams, base: RunScores, filt: RunScores) -> dict[str, Any]:
     """Return the report block of sequence matching: settings, figures, warm-up, resets."""
+    if base.sequence is None or filt.sequence is None:
+        raise FmapVprError('a sequence report needs the sequence runs of both configurations')
     return {
         'params': params.as_dict(),
         'baseline': {k: base.figures[k] for k in REPORT_KEYS},
@@ -157,7 +201,8 @@ def sequence_report(params: SequenceParams, base: RunScores, filt: RunScores) ->
 
 
 def select_calibration_pairs(calibration_indices: ArrayLike, found: TrueReferences,
-                             tolerance: float | None) -> tuple[np.ndarray, np.ndarray, dict]:
+                             tolerance: float | None
+                             ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Keep the calibration frames whose true reference is within ``tolerance``.
 
     A frame without a true reference, or whose nearest reference is farther than the
@@ -274,7 +319,7 @@ DECISION_RULES = (('sequence, calibrated', RULE_SEQUENCE, True),
 def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.ndarray,
                      test_indices: np.ndarray, gt_matrix: np.ndarray, window: int,
                      fixed_threshold: float | None = None,
-                     sequence: SequenceParams | None = None) -> list[dict]:
+                     sequence: SequenceParams | None = None) -> list[dict[str, Any]]:
     """Return the report's ``decisions``: each rule run as the recognition node runs it.
 
     Every entry feeds the test queries in order (stamps = query frame numbers) through
@@ -294,6 +339,7 @@ def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.
         runs.append((f'sequence, fixed {t:g}',
                      DecisionSettings.resolve(RULE_SEQUENCE, None, t), False))
     queries = query_pooled[test_indices]
+    assert db.indices is not None  # filled when the database is made
     entries = []
     for name, settings, default in runs:
         recognizer = PlaceRecognizer(db, window, mask=mask, top_k=1, sequence=sequence,
@@ -333,8 +379,8 @@ def add_sequence_scores(result: EvaluationResult, base_db: ReferenceDatabase,
 
 
 def _report(db: ReferenceDatabase, mask: FeatureMask, base: RunScores, filt: RunScores,
-            test_indices: np.ndarray, calibration_indices: np.ndarray, pairs: dict,
-            calib_ms: float) -> dict:
+            test_indices: np.ndarray, calibration_indices: np.ndarray, pairs: dict[str, Any],
+            calib_ms: float) -> dict[str, Any]:
     """Return the JSON report of an evaluation (both runs, the mask, the timing)."""
     return {
         'backbone': db.backbone,
@@ -359,7 +405,7 @@ def evaluate_feml(plain_db: ReferenceDatabase, plain_queries: ArrayLike,
                   zeroed_db: ReferenceDatabase, zeroed_queries: ArrayLike, gt: GroundTruth,
                   calibration_indices: ArrayLike, test_indices: ArrayLike, mask: FeatureMask,
                   *, window: int, soft_gt: GroundTruth | None = None,
-                  pairs: dict | None = None,
+                  pairs: dict[str, Any] | None = None,
                   sequence: SequenceParams | None = None) -> EvaluationResult:
     """Score Filter Early, Match Late: the extraction layer without and with zeroed maps.
 

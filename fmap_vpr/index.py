@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.fileio import fsync_path, replace_directory
@@ -139,7 +140,8 @@ class ArrayRows:
 
     def take(self, ids: np.ndarray) -> np.ndarray:
         """Return rows ``ids`` (sorted or not) in the stored dtype."""
-        return self.units[ids]
+        rows: np.ndarray = self.units[ids]
+        return rows
 
     def blocks(self, size: int = _BLOCK) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(start, rows)`` blocks in order."""
@@ -154,7 +156,7 @@ class FileRows:
     they never accumulate in the process's resident memory.
     """
 
-    def __init__(self, path: str | os.PathLike, limit: int | None = None) -> None:
+    def __init__(self, path: str | os.PathLike[str], limit: int | None = None) -> None:
         """Open ``path`` (a 2-D C-order .npy file); ``limit``: only its first rows."""
         self.path = Path(path)
         try:
@@ -170,11 +172,11 @@ class FileRows:
             raise FmapVprError(f'{self.path}: rows must be a 2-D C-order array, got {shape}')
         if limit is not None:
             shape = (min(int(limit), shape[0]), shape[1])
-        self._open(tuple(shape), np.dtype(dtype), offset)
+        self._open((int(shape[0]), int(shape[1])), np.dtype(dtype), offset)
 
-    def _open(self, shape: tuple, dtype: np.dtype, offset: int) -> None:
+    def _open(self, shape: tuple[int, int], dtype: np.dtype[Any], offset: int) -> None:
         self.shape, self.dtype, self.offset = shape, dtype, int(offset)
-        self.row_bytes = self.shape[1] * self.dtype.itemsize
+        self.row_bytes = int(self.shape[1] * self.dtype.itemsize)
         self._fd = os.open(self.path, os.O_RDONLY)
 
     @classmethod
@@ -266,7 +268,7 @@ class MaskedRows:
     copy of the whole map in memory.
     """
 
-    def __init__(self, descriptors: np.ndarray, kept: np.ndarray | None = None) -> None:
+    def __init__(self, descriptors: np.ndarray, kept: ArrayLike | None = None) -> None:
         """Wrap ``descriptors`` (N, C, V); ``kept``: map indices (None: all)."""
         n, c, v = descriptors.shape
         self._maps = (c, v)
@@ -303,7 +305,7 @@ class MaskedRows:
 
 
 def unit_rows(references: np.ndarray | MaskedRows, store: str = 'float32',
-              path: str | os.PathLike | None = None) -> ArrayRows | FileRows:
+              path: str | os.PathLike[str] | None = None) -> ArrayRows | FileRows:
     """Return the unit-norm rows of ``references`` (N, D), in memory or written to ``path``.
 
     Normalised block by block (norms accumulated in float64), so ``references`` may be a
@@ -343,7 +345,7 @@ def unit_rows(references: np.ndarray | MaskedRows, store: str = 'float32',
 
 
 # ------------------------------------------------------------------------------ index
-def _faiss():  # noqa: ANN202 - the module, imported on first use (about 0.3 s)
+def _faiss() -> Any:  # the module, imported on first use (about 0.3 s)
     try:
         import faiss
     except ImportError as exc:  # pragma: no cover - faiss-cpu is a pinned dependency
@@ -445,7 +447,8 @@ class ApproximateIndex:
     def search(self, units: np.ndarray, k: int) -> np.ndarray:
         """Return (M, k) reference ids most similar to unit queries (M, D); -1 = none."""
         k = max(1, min(int(k), self.num_references))
-        return self.index.search(self._project(units), k)[1]
+        ids: np.ndarray = self.index.search(self._project(units), k)[1]
+        return ids
 
     def shortlists(self, units: np.ndarray, near: int, far: int) -> list[np.ndarray]:
         """Per query: sorted unique ids of the ``near`` most and ``far`` least similar."""
@@ -460,7 +463,7 @@ class ApproximateIndex:
             out.append(np.unique(both[both >= 0]))
         return out
 
-    def meta(self) -> dict:
+    def meta(self) -> dict[str, Any]:
         """Return what :func:`save_index` records about the index."""
         return {'kind': self.kind, 'params': asdict(self.params),
                 'num_references': self.num_references, 'dim': self.dim,
@@ -468,13 +471,13 @@ class ApproximateIndex:
 
 
 # ------------------------------------------------------------------------------ storage
-def index_directory(database_path: str | os.PathLike) -> Path:
+def index_directory(database_path: str | os.PathLike[str]) -> Path:
     """Return the folder of the indexes kept beside a database file (``DB.index``)."""
     return Path(f'{database_path}.index')
 
 
 def index_key(database_fingerprint: str, mask_fingerprint: str | None, layer: str,
-              kind: str, metadata: dict | None = None) -> str:
+              kind: str, metadata: dict[str, Any] | None = None) -> str:
     """Return the name of a stored index: database, mask (``all``), layer and kind.
 
     ``metadata`` (the database's: network, weights, pooling) adds 8 hex digits of its hash:
@@ -489,8 +492,8 @@ def index_key(database_fingerprint: str, mask_fingerprint: str | None, layer: st
     return key
 
 
-def save_index(folder: str | os.PathLike, key: str, rows: np.ndarray | MaskedRows,
-               index: ApproximateIndex | None = None, extra: dict | None = None,
+def save_index(folder: str | os.PathLike[str], key: str, rows: np.ndarray | MaskedRows,
+               index: ApproximateIndex | None = None, extra: dict[str, Any] | None = None,
                build: Callable[[FileRows], ApproximateIndex] | None = None
                ) -> tuple[FileRows, ApproximateIndex]:
     """Write unit ``rows`` and the index as ``folder/key/`` atomically; return them loaded.
@@ -528,7 +531,7 @@ def save_index(folder: str | os.PathLike, key: str, rows: np.ndarray | MaskedRow
     return loaded
 
 
-def load_index(folder: str | os.PathLike, key: str, mmap: bool = True
+def load_index(folder: str | os.PathLike[str], key: str, mmap: bool = True
                ) -> tuple[FileRows, ApproximateIndex] | None:
     """Return the rows and index stored as ``folder/key`` (None when there is none).
 

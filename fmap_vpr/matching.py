@@ -69,7 +69,7 @@ def normalise_distances(d: np.ndarray, obs_threshold: float = OBS_THRESHOLD) -> 
     lo, hi = d.min(), d.max()
     if hi - lo <= 0:
         return np.full(d.shape, FLOOR)
-    o = (hi - d) / (hi - lo) - FLOOR
+    o: np.ndarray = (hi - d) / (hi - lo) - FLOOR
     o[o < obs_threshold] = FLOOR
     return o
 
@@ -94,7 +94,7 @@ def check_finite(values: np.ndarray, what: str) -> np.ndarray:
     return values
 
 
-def cosine_distances(query: np.ndarray, references: np.ndarray) -> np.ndarray:
+def cosine_distances(query: ArrayLike, references: ArrayLike) -> np.ndarray:
     """Return 1 - cosine similarity between one query (D,) and references (N, D)."""
     q = check_finite(np.asarray(query, dtype=np.float64), 'the query descriptor')
     r = check_finite(np.asarray(references, dtype=np.float64), 'the reference descriptors')
@@ -103,7 +103,8 @@ def cosine_distances(query: np.ndarray, references: np.ndarray) -> np.ndarray:
                            '(N >= 1, D)')
     sims = r @ q / (np.maximum(np.linalg.norm(r, axis=1), _EPS)
                     * max(np.linalg.norm(q), _EPS))
-    return 1.0 - sims
+    distances: np.ndarray = 1.0 - sims
+    return distances
 
 
 def match(query_descriptor: ArrayLike, reference_descriptors: ArrayLike, window: int,
@@ -219,6 +220,11 @@ class Matcher:
         """Return the approximate index (None for the exact scan)."""
         return self._index
 
+    @property
+    def rows(self) -> ArrayRows | FileRows:
+        """Return the stored unit references (in memory or read from their file)."""
+        return self._rows
+
     def restricted(self, rows: ArrayLike, segments: ArrayLike | None = None) -> Matcher:
         """Return a matcher over the references ``rows`` only (sorted indices), sharing dtype.
 
@@ -263,10 +269,11 @@ class Matcher:
             return self._refs @ q if q.ndim == 1 else q @ self._refs.T
         import torch
 
-        q = torch.from_numpy(np.ascontiguousarray(units, dtype=np.float16))
+        t = torch.from_numpy(np.ascontiguousarray(units, dtype=np.float16))
         with torch.inference_mode():
-            sims = self._torch_refs @ q if q.ndim == 1 else q @ self._torch_refs.T
-        return sims.float().numpy()
+            sims = self._torch_refs @ t if t.ndim == 1 else t @ self._torch_refs.T
+        out = sims.float().numpy()
+        return out
 
     def __len__(self) -> int:
         """Return the number of references."""
@@ -289,7 +296,7 @@ class Matcher:
         return normalise_distances(1.0 - self.similarities(query_descriptor),
                                    self.obs_threshold)
 
-    def _unit_query(self, query_descriptor: ArrayLike) -> np.ndarray:
+    def unit_query(self, query_descriptor: ArrayLike) -> np.ndarray:
         """Return the query as a unit float64 vector (checked)."""
         q = np.asarray(query_descriptor, dtype=np.float64).ravel()
         if q.shape[0] != self.dim:
@@ -298,7 +305,7 @@ class Matcher:
         return q / max(float(np.linalg.norm(q)), _EPS)
 
     def _prepare(self, query_descriptor: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-        q64 = self._unit_query(query_descriptor)
+        q64 = self.unit_query(query_descriptor)
         return q64, self._similarities(q64)
 
     def _exact(self, index: int, q64: np.ndarray) -> float:
@@ -364,7 +371,7 @@ class Matcher:
         ranking of its shortlist.
         """
         if self._index is not None:
-            q64 = self._unit_query(query_descriptor)
+            q64 = self.unit_query(query_descriptor)
             p = self._index.params
             ids = self._index.shortlists(q64[None], p.shortlist, p.far)[0]
             return self._shortlist_candidates(q64, ids, top_k, threshold, distinct)
@@ -439,7 +446,9 @@ class Matcher:
         if queries.ndim != 2 or queries.shape[1] != self.dim:
             raise FmapVprError(f'queries must be (M, {self.dim}), got {queries.shape}')
         check_finite(queries, 'the query descriptors')
-        return queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True), _EPS)
+        units: np.ndarray = queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True),
+                                                 _EPS)
+        return units
 
     def batch_similarities(self, query_descriptors: ArrayLike
                             ) -> tuple[np.ndarray, np.ndarray]:
@@ -520,7 +529,8 @@ def distinct_top(scores: np.ndarray, k: int, radius: int, first: int | None = No
     order = part[np.lexsort((part, -scores[part]))]
     if first is not None:
         order = np.concatenate([[int(first)], order[order != first]])
-    return order[greedy_distinct(order, k, radius)].astype(np.int64)
+    distinct: np.ndarray = order[greedy_distinct(order, k, radius)].astype(np.int64)
+    return distinct
 
 
 def greedy_distinct(ranked: np.ndarray, k: int, radius: int) -> np.ndarray:

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import functools
 import time
+from typing import Any
 
 import numpy as np
 
@@ -17,9 +18,10 @@ from fmap_vpr.describe import database_from_images
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.positions import MAX_POSITION_GAP_S
+from fmap_vpr.rig import declare_offsets
 
 
-def add_parsers(sub: argparse._SubParsersAction) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``build-db``."""
     p = sub.add_parser('build-db', help='build a reference database')
     p.add_argument('--images', default=None, help='reference image folder')
@@ -53,6 +55,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 def add_ray_args(p: argparse.ArgumentParser) -> None:
     """Add ``--ray`` and ``--ray-workers`` (describe on a Ray cluster)."""
+    p.add_argument('--antenna-offset', type=float, nargs=3, default=None,
+                   metavar=('X', 'Y', 'Z'),
+                   help='GNSS positions: the antenna in base_link (m); place_pose is then '
+                        'base_link\'s pose, not the antenna\'s')
+    p.add_argument('--camera-offset', type=float, nargs=3, default=None,
+                   metavar=('X', 'Y', 'YAW'),
+                   help='the reference camera in base_link (m, m, rad), recorded so that a '
+                        'query robot whose camera sits elsewhere gets its base_link pose')
     p.add_argument('--ray', default=None, metavar='local|ADDRESS',
                    help='describe on Ray: local = a local cluster for this run, else the '
                         'address of a running one (HOST:6379); the database is the same as '
@@ -63,7 +73,7 @@ def add_ray_args(p: argparse.ArgumentParser) -> None:
 
 
 def cluster_extractor(args: argparse.Namespace, zeroed: tuple[str, list[int]] | None = None,
-                      layer: str | None = None) -> contextlib.AbstractContextManager:
+                      layer: str | None = None) -> contextlib.AbstractContextManager[Any]:
     """Return a context giving the extractor of ``args``: plain, or on Ray with ``--ray``."""
     if not getattr(args, 'ray', None):
         return contextlib.nullcontext(make_extractor(args, layer, zeroed))
@@ -114,6 +124,7 @@ def run_build_db(args: argparse.Namespace) -> int:
                               and existing.has_positions else None)
         seconds = time.perf_counter() - t0
     described = len(db)
+    db.rig = declare_offsets(db.rig, args.antenna_offset, args.camera_offset)
     if existing is not None:
         db = append_session(existing, db, args.session)
     elif args.session:
@@ -123,8 +134,11 @@ def run_build_db(args: argparse.Namespace) -> int:
     print(f'wrote {args.out}: {len(db)} references x {db.num_maps} maps '
           f'({db.backbone} {", ".join(db.layers)}, positions: {where}, fingerprint '
           f'{db.fingerprint})')
+    if db.rig is not None:
+        print(f'rig: {db.rig.describe()}' + (', yaws recorded' if db.yaws is not None
+                                             else ', yaw = track heading'))
     if existing is not None:
-        print('sessions: ' + ', '.join(f'{name} {int((db.sessions == name).sum())}'
+        print('sessions: ' + ', '.join(f'{name} {int(np.sum(db.sessions == name))}'
                                         for name in db.session_names))
     on_ray = f', on Ray {args.ray}' if getattr(args, 'ray', None) else ''
     print(f'described {described} images in {seconds:.2f} s: {described / seconds:.1f} '

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from fmap_vpr.backbones import convert_caffe, layers_table, list_backbones
+from fmap_vpr.backbones import layers_table, list_backbones
 from fmap_vpr.errors import FmapVprError
 
 
-def add_parsers(sub: argparse._SubParsersAction) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``layers`` and ``convert-caffe``."""
     p = sub.add_parser('layers', help='list backbones and tap-able layers')
     p.add_argument('--backbone', default=None)
@@ -45,6 +45,8 @@ def run_convert_caffe(args: argparse.Namespace) -> int:
             mean_bgr = [float(v) for v in args.mean_bgr.split(',')]
         except ValueError:
             raise FmapVprError('--mean-bgr must be B,G,R numbers, e.g. 104,117,123') from None
+    from fmap_vpr.backbones import convert_caffe  # imports torch
+
     out = convert_caffe(args.prototxt, args.caffemodel, args.out, mean_file=args.mean_file,
                         mean_bgr=mean_bgr)
     print(f'wrote {out}')

@@ -48,7 +48,8 @@ def message_class(msgtype: str) -> type:
     if len(parts) != 3:
         raise BagError(f'malformed message type {msgtype!r}')
     try:
-        return getattr(importlib.import_module(f'{parts[0]}.{parts[1]}'), parts[2])
+        cls: type = getattr(importlib.import_module(f'{parts[0]}.{parts[1]}'), parts[2])
+        return cls
     except (ImportError, AttributeError):
         raise BagError(f'unknown message type {msgtype!r}: no installed ROS 2 Python package '
                        f'provides it') from None
@@ -132,7 +133,7 @@ class BagPlayer:
         self.error: BaseException | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._iter: Iterator[tuple[Connection, int, bytes]] | None = None
+        self._iter: Iterator[tuple[str, int, bytes]] | None = None
         with open_bag(self.bag_path) as reader:
             if reader.message_count == 0:
                 raise BagError(f'bag {self.bag_path} has no messages')

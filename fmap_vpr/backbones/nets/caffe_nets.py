@@ -48,7 +48,8 @@ class CaffeBackbone(Backbone):
         """Activations of canonical ``layer``; the network stops there."""
         if layer not in self.taps:
             raise FmapVprError(f'{self.spec.name} has no layer {layer!r}')
-        return self.net(x, stop=self.taps[layer])
+        out: torch.Tensor = self.net(x, stop=self.taps[layer])
+        return out
 
     def forward_layers(self, x: torch.Tensor, layers: Sequence[str]) -> dict[str, torch.Tensor]:
         """Activations of several canonical ``layers`` in one pass (up to the deepest)."""
@@ -57,13 +58,19 @@ class CaffeBackbone(Backbone):
             raise FmapVprError(f'{self.spec.name} has no layer {unknown[0]!r}')
         order = list(self.spec.layers)
         deepest = max(layers, key=order.index)
-        caught: dict[str, torch.Tensor] = {self.taps[layer]: None for layer in layers}
+        caught: dict[str, torch.Tensor | None] = {self.taps[layer]: None for layer in layers}
         self.net(x, stop=self.taps[deepest], collect=caught)
-        return {layer: caught[self.taps[layer]] for layer in layers}
+        out: dict[str, torch.Tensor] = {}
+        for layer in layers:
+            value = caught[self.taps[layer]]
+            assert value is not None  # every layer up to the deepest ran
+            out[layer] = value
+        return out
 
     def logits(self, x: torch.Tensor) -> torch.Tensor:
         """Output of the last layer (probabilities if the prototxt ends in Softmax)."""
-        return self.net(x)
+        out: torch.Tensor = self.net(x)
+        return out
 
 
 def random_network(name: str) -> CaffeBackbone:

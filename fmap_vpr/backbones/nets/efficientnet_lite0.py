@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -55,7 +56,7 @@ class MBConvBlock(nn.Module):
     def run_to(self, x: torch.Tensor, parts: list[str] | None = None) -> torch.Tensor:
         """Forward, stopping at ``_act0`` or ``_act1`` when ``parts`` names one."""
         stop = parts[0] if parts else None
-        h = x
+        h: torch.Tensor = x
         if self.expand:
             h = self._act0(self._bn0(self._expand_conv(h)))
             if stop == '_act0':
@@ -102,7 +103,8 @@ class EfficientNetLite(Backbone):
             last = int(parts[1])
         for i in range(last + 1):
             if i == last and parts and parts[0] == '_blocks':
-                return self._blocks[i].run_to(x, parts[2:] or None)
+                block = cast(MBConvBlock, self._blocks[i])  # a ModuleList item is a Module
+                return block.run_to(x, parts[2:] or None)
             x = self._blocks[i](x)
         x = self._head_act(self._bn1(self._conv_head(x)))
         if parts and parts[0] != '_head_act':
@@ -113,7 +115,8 @@ class EfficientNetLite(Backbone):
         """ImageNet logits."""
         x = self.run_to(x)
         x = F.adaptive_avg_pool2d(x, 1).flatten(1)
-        return self._fc(self._dropout(x))
+        logits: torch.Tensor = self._fc(self._dropout(x))
+        return logits
 
 
 class EfficientNetLite0(EfficientNetLite):

@@ -1,75 +1,20 @@
 """Sequence matching (SeqSLAM-style) on top of single-frame distances.
 
-Single frames are ambiguous under strong appearance change; a robot's frames come in order.
-Following SeqSLAM (Milford & Wyeth, ICRA 2012) and its online form, every frame's distance
-vector to the references is
-
-1. **contrast-normalised** along the references: ``z[j] = (d[j] - mean) / std`` over the
-   references ``j - R//2 .. j + R//2`` (clipped at the ends, sample std ``ddof=1``), computed
-   in O(N_refs) with cumulative sums; a flat window (std 0, or below the rounding error
-   of the cumulative sums: variance <= 16 eps x the vector's sum of squares / (count - 1))
-   gives ``z = 0``. ``contrast_window=0`` turns it off (the raw distances are summed):
-   the normalisation sharpens isolated minima but flattens a true match that is a broad
-   valley (densely sampled routes, where neighbouring references look alike);
-2. centred (its mean over the references removed) and kept in a **ring buffer** of the last
-   ``length`` frames (``length x N_refs`` values, no growth);
-3. scored along **straight lines ending at the current frame**: for end reference ``j`` and
-   velocity ``v`` (references per frame) the score is ``sum_k z_k[j - round(v * f_k)] /
-   length`` over the buffered frames, where ``f_k`` is frame ``k``'s offset (in frames)
-   behind the current one. A line that would start before reference 0 is **invalid** (score
-   ``+inf``), never clipped. The score of ``j`` is the minimum over the velocities (lower =
-   better). Within a frame the centring and the division change neither the ranking nor the
-   quality; across frames they make scores comparable (the standard metrics threshold S
-   over all queries): a frame not yet buffered counts as its typical value 0, so a short
-   warm-up sequence never looks surer than a full one;
-4. turned into candidates with **the single-frame quality ratio**: the finite scores are
-   min-max normalised like distances (:func:`fmap_vpr.matching.normalise_distances`, best =
-   0.999, below ``obs_threshold`` -> 0.001), invalid ends get the floor 0.001, and each
-   candidate's quality is :func:`fmap_vpr.matching.quality_at` (log ratio to the best score
-   outside its window; smaller = more confident). Min-max normalisation makes the ratio
-   independent of the sign and scale of the summed z-scores.
-
-**Velocities.** By default the distinct integer total advances over the buffered span ``F``
-(the oldest frame's offset): ``m = ceil(v_min F) .. floor(v_max F)``, ``v = m / F`` (for
-``length`` 10 and 0.8..1.2: 8/9, 1, 10/9), as OpenSeqSLAM does. With ``v_step`` the grid
-``v_min, v_min + v_step, .. <= v_max`` is used instead; offset patterns that round to the same
-references are scored once. If no integer advance lies in the range the one nearest to its
-middle is used. Offsets round half up.
-
-**Dropped frames.** Each frame comes with its stamp (seconds, or frame numbers). The frame
-period is ``frame_period`` if given, else the median of the last 64 positive stamp
-differences. A buffered frame sits at ``f_k = round((t_now - t_k) / period)`` frames behind
-the current one (made strictly increasing backwards), so a frame dropped under load leaves a
-gap in the line instead of shifting the older frames onto the wrong references.
-
-**Resets** (the buffer is emptied and the sequence starts again; the reason is returned with
-the frame and counted in :attr:`SequenceMatcher.resets`):
-
-- ``gap``: the stamp jumped more than ``max_gap_frames`` periods (the new frame starts the
-  new sequence);
-- ``time_backwards``: the stamp went backwards (a replayed bag, a clock jump);
-- ``poor_quality``: with a full buffer, the best candidate's quality stayed above
-  ``reset_quality`` for ``reset_frames`` consecutive frames (the robot left the route); the
-  frame's result is still returned and the buffer keeps only that frame;
-- ``external``: :meth:`SequenceMatcher.reset` was called (e.g. a new feature mask).
-
-**Warm-up.** While the buffer holds fewer than ``length`` frames (after start-up or a reset),
-the same scoring runs on the frames held: a shorter sequence, down to the contrast-
-normalised current frame alone. Such results are flagged ``warming_up``. If no line fits in
-the references (fewer references than the span), the longest run of newest frames that fits
-is used; ``frames_used`` says how many frames a result rests on.
-
-:func:`match_sequence` runs a whole query sequence offline through the same online code, so
-its results equal feeding :class:`SequenceMatcher` frame by frame;
-:func:`match_sequence_descriptors` does so from descriptors through a ``Matcher``, whose
-approximate index (large maps) gives the sparse matcher of :mod:`fmap_vpr.sequence_index`.
+:class:`SequenceMatcher` scores the last ``length`` frames together, online and with
+bounded memory: contrast-normalised distances in a ring buffer, summed along straight lines
+ending at the current frame, then the single-frame quality ratio. :func:`match_sequence`
+runs a whole query sequence offline through the same code, so its results equal feeding
+:class:`SequenceMatcher` frame by frame; :func:`match_sequence_descriptors` does so from
+descriptors through a ``Matcher``, whose approximate index (large maps) gives the sparse
+matcher of :mod:`fmap_vpr.sequence_index`. The algorithm (velocities, dropped frames,
+resets, warm-up) is in docs/method.md, section 6.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -80,8 +25,10 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.matching import (
     FLOOR,
     OBS_THRESHOLD,
+    Distinct,
     Matcher,
     PlaceMatch,
+    as_distinct,
     check_finite,
     distinct_top,
     normalise_distances,
@@ -149,6 +96,27 @@ class SequenceParams:
                 raise FmapVprError(f'{name} must be > 0, got {value}')
         if self.reset_frames is not None and self.reset_frames < 1:
             raise FmapVprError(f'reset_frames must be >= 1, got {self.reset_frames}')
+
+    @classmethod
+    def from_parameters(cls, values: Mapping[str, Any]) -> SequenceParams | None:
+        """Return the settings the recognition node's ``sequence_*`` parameters describe.
+
+        ``values`` maps parameter names to values (missing ones: the node's defaults,
+        these class defaults); None for ``sequence_length`` 0 (the single-frame rule).
+        0 means "unset" for the optional ones, as the node declares them.
+        """
+        d = cls()
+        length = int(values.get('sequence_length', d.length))
+        if length == 0:
+            return None
+        return cls(length=length, v_min=float(values.get('sequence_v_min', d.v_min)),
+                   v_max=float(values.get('sequence_v_max', d.v_max)),
+                   v_step=values.get('sequence_v_step') or None,
+                   contrast_window=int(values.get('contrast_window', d.contrast_window)),
+                   frame_period=values.get('sequence_frame_period') or None,
+                   max_gap_frames=values.get('sequence_max_gap_frames') or None,
+                   reset_quality=values.get('sequence_reset_quality') or None,
+                   reset_frames=values.get('sequence_reset_frames') or None)
 
     @property
     def gap_frames(self) -> float:
@@ -321,7 +289,7 @@ def line_scores(buffer: np.ndarray, rows: Sequence[int] | np.ndarray,
 def sequence_candidates(scores: np.ndarray, distances: np.ndarray, window: int,
                         obs_threshold: float = OBS_THRESHOLD, top_k: int = 5,
                         threshold: float | None = None,
-                        distinct: int | None = None) -> list[PlaceMatch]:
+                        distinct: int | Distinct | None = None) -> list[PlaceMatch]:
     """Return the ``top_k`` lowest-score references, best first, each with its quality.
 
     The finite scores are normalised as distances (``normalise_distances``), invalid
@@ -345,7 +313,9 @@ def sequence_candidates(scores: np.ndarray, distances: np.ndarray, window: int,
         o[index] = normalise_distances(valid, obs_threshold)
     k = max(1, min(int(top_k), valid.size))
     if distinct is not None:  # distinct places (see fmap_vpr.matching.distinct_top)
-        part = distinct_top(-valid, k, distinct)
+        spec = as_distinct(distinct)
+        part = distinct_top(-valid, k, spec.take(np.arange(first, scores.shape[0])
+                                                 if index is None else index))
         top = part + first if index is None else index[part]
     else:
         part = np.argpartition(valid, k - 1)[:k] if k < valid.size else np.arange(k)
@@ -479,7 +449,7 @@ class SequenceMatcher:
         self._clear(reason, keep_newest=False)
 
     def match(self, query_descriptor: ArrayLike, stamp: float, top_k: int = 5,
-              threshold: float | None = None, distinct: int | None = None,
+              threshold: float | None = None, distinct: int | Distinct | None = None,
               rows: ArrayLike | None = None) -> SequenceResult:
         """Match one flattened query descriptor through the wrapped ``Matcher``."""
         if self._matcher is None:
@@ -489,7 +459,7 @@ class SequenceMatcher:
         return self.update(distances, stamp, top_k, threshold, distinct, rows)
 
     def update(self, distances: ArrayLike, stamp: float, top_k: int = 5,
-               threshold: float | None = None, distinct: int | None = None,
+               threshold: float | None = None, distinct: int | Distinct | None = None,
                rows: ArrayLike | None = None) -> SequenceResult:
         """Add one frame's distances (N_refs,; lower = closer) taken at ``stamp``.
 

@@ -47,7 +47,14 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from fmap_vpr.errors import FmapVprError
-from fmap_vpr.matching import FLOOR, Matcher, PlaceMatch, greedy_distinct, normalise_distances
+from fmap_vpr.matching import (
+    FLOOR,
+    Distinct,
+    Matcher,
+    PlaceMatch,
+    greedy_distinct,
+    normalise_distances,
+)
 from fmap_vpr.sequence import (
     BUFFER_DTYPE,
     RESET_POOR_QUALITY,
@@ -82,7 +89,7 @@ def as_float32(rows: np.ndarray) -> np.ndarray:
 
 def sparse_candidates(ends: np.ndarray, scores: np.ndarray, similarities: np.ndarray,
                       window: int, obs_threshold: float, top_k: int = 5,
-                      threshold: float | None = None, distinct: int | None = None,
+                      threshold: float | None = None, distinct: int | Distinct | None = None,
                       bulk: tuple[float, float] | None = None) -> list[PlaceMatch]:
     """:func:`~fmap_vpr.sequence.sequence_candidates` over the scored ``ends`` only.
 
@@ -166,14 +173,14 @@ class IndexedSequenceMatcher(SequenceMatcher):
         return int(self._queries.nbytes + known + sum(a.nbytes for a in self._anchors))
 
     def update(self, distances: ArrayLike, stamp: float, top_k: int = 5,
-               threshold: float | None = None, distinct: int | None = None,
+               threshold: float | None = None, distinct: int | Distinct | None = None,
                rows: ArrayLike | None = None) -> SequenceResult:
         """Refuse full distance vectors: this matcher takes descriptors (:meth:`match`)."""
         raise FmapVprError('an indexed sequence matcher matches descriptors (match()); use '
                            'SequenceMatcher for full distance vectors')
 
     def match(self, query_descriptor: ArrayLike, stamp: float, top_k: int = 5,
-              threshold: float | None = None, distinct: int | None = None,
+              threshold: float | None = None, distinct: int | Distinct | None = None,
               rows: ArrayLike | None = None) -> SequenceResult:
         """Add one flattened query descriptor taken at ``stamp``; return its candidates.
 

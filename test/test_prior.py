@@ -73,9 +73,15 @@ def test_the_window_never_spans_two_sessions(databases, night_pooled):
     assert quality == pytest.approx(_naive(refs, refs[39], rows, both.session_ids(),
                                            WINDOW)[1], rel=1e-5)
     assert plain_quality < quality
-    cands = PlaceRecognizer(both, WINDOW).recognise(both.descriptors[39])
+    # distinct in rows only, the same place of the two runs is two candidates ...
+    cands = PlaceRecognizer(both, WINDOW, distinct_m=0).recognise(both.descriptors[39])
     assert [c.session for c in cands] == [int(c.reference_index >= len(db)) for c in cands]
     assert {c.session for c in cands} == {0, 1}
+    # ... in metres (the default for metric positions) one: no two candidates 20 m apart
+    cands = PlaceRecognizer(both, WINDOW).recognise(both.descriptors[39])
+    points = np.array([c.position for c in cands])
+    assert all(np.linalg.norm(a - b) > 20.0 for i, a in enumerate(points)
+               for b in points[i + 1:])
 
 
 def test_prior_gate_says_why_it_searches_globally():
@@ -111,8 +117,10 @@ def test_node_searches_near_the_prior_and_globally_without_one(kind, context, da
 
     from fmap_vpr.ros.images import rgb_to_image
     db = ReferenceDatabase.load(databases['map'])
+    # single frames: the same image three times gives the same global candidates (the
+    # sequence rule would decide the third on a partial sequence)
     node = RecognitionNode(context=context, parameter_overrides=_params(
-        databases['map'], prior_type=kind))
+        databases['map'], prior_type=kind, sequence_length=0))
     client, image_pub, _, matches = recognition_client(context)
     msg_type = Odometry if kind == 'odometry' else PoseWithCovarianceStamped
     prior_pub = client.create_publisher(msg_type, '/prior', QoSProfile(depth=10))

@@ -1,27 +1,11 @@
 """Approximate search for large reference maps: a FAISS index over the masked references.
 
-The exact scan of :class:`fmap_vpr.matching.Matcher` reads every stored reference per
-query, so its cost grows with the map (about 0.48 ms per 1000 references of the default
-3360-value descriptor in float16 here). Above :data:`AUTO_EXACT_MAX_VALUES` stored values the
-matcher's ``index='auto'`` uses an approximate index instead:
-
-1. the unit references are projected onto the ``projection_dim`` leading eigenvectors of
-   their second-moment matrix (uncentred PCA: inner products, not distances to a mean, are
-   what the projection keeps);
-2. a FAISS inverted file (``IVF``, inner-product metric) over the projected rows, stored as
-   8-bit scalars (``ivf``: 128 bytes per reference), searched in ``probes`` of its lists;
-3. the ``shortlist`` best of that search, and the ``far`` least similar (the search of the
-   negated query: the lowest similarity normalises the scores), are re-ranked exactly from
-   the stored rows, so the best place, its similarity and the quality ratio (best vs the best
-   outside the window) are the method's whenever the exact best is in the shortlist.
-
-The rows of the re-rank live in memory (:class:`ArrayRows`) or, for large maps, in a
-``.npy`` file read with ``pread`` (:class:`FileRows`): only the few rows a query needs are
-read, and the operating system's file cache (not the process) holds the rest.
-
-:func:`save_index` / :func:`load_index` keep an index beside its reference database,
-under a key made of the database's and the mask's fingerprints, so a node does not build it
-again at start-up unless the mask changed.
+Above :data:`AUTO_EXACT_MAX_VALUES` stored values, ``Matcher(index='auto')`` searches an
+uncentred-PCA projection of the references in a FAISS inverted file (8-bit codes) and
+re-ranks its shortlist exactly from the stored rows, in memory (:class:`ArrayRows`) or read
+with ``pread`` from a ``.npy`` file (:class:`FileRows`). :func:`save_index` /
+:func:`load_index` keep an index beside its database under the database's and the mask's
+fingerprints. How it works and what it costs: docs/large_maps.md.
 """
 
 from __future__ import annotations
@@ -30,6 +14,7 @@ import contextlib
 import hashlib
 import json
 import math
+import mmap
 import os
 import shutil
 import tempfile
@@ -40,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.fileio import fsync_path, replace_directory
@@ -56,6 +42,7 @@ _BLOCK = 16384
 _EPS = 1e-12
 #: Format of a stored index (``meta.json``).
 INDEX_FORMAT = 1
+
 
 
 def resolve_kind(kind: str, num_references: int, dim: int) -> str:
@@ -76,7 +63,10 @@ class IndexParams:
     Queries of another season lie far from their references' lists (Nordland winter against
     summer plus blends, 100k references: the exact best is in the 8 nearest of 256 lists for
     59% of the queries, in the 64 nearest for 99%), so a large share of the lists is
-    searched: the projected 8-bit codes are small enough for that. ``far_probes`` is the
+    searched: the projected 8-bit codes are small enough for that. The misses of the
+    projection are what ``shortlist`` covers (300k references: the exact best is in the
+    top 64 of the projected search for 98% of the queries, in the top 128 for all).
+    ``far_probes`` is the
     search of the least similar references (their similarity only normalises the scores).
     ``shortlist`` is raised to ``2 window + 32`` by
     the matcher, so that a reference outside the best's window is always re-ranked.
@@ -85,7 +75,7 @@ class IndexParams:
     projection_dim: int = 128
     lists: int = 0
     probes: int = 0
-    shortlist: int = 64
+    shortlist: int = 128
     far: int = 16
     far_probes: int = 8
     train_size: int = 40000
@@ -146,8 +136,8 @@ class ArrayRows:
 class FileRows:
     """Unit references in a ``.npy`` file, read row by row with ``pread``.
 
-    Not memory-mapped: a re-rank reads a few hundred rows, which the operating system caches,
-    and they never count in the process's resident memory.
+    A re-rank reads a few hundred rows (:meth:`take`), which the operating system caches;
+    they never accumulate in the process's resident memory.
     """
 
     def __init__(self, path: str | os.PathLike[str], limit: int | None = None) -> None:
@@ -166,9 +156,27 @@ class FileRows:
             raise FmapVprError(f'{self.path}: rows must be a 2-D C-order array, got {shape}')
         if limit is not None:
             shape = (min(int(limit), shape[0]), shape[1])
-        self.shape, self.dtype, self.offset = tuple(shape), np.dtype(dtype), offset
-        self.row_bytes = self.shape[1] * self.dtype.itemsize
+        self._open((int(shape[0]), int(shape[1])), np.dtype(dtype), offset)
+
+    def _open(self, shape: tuple[int, int], dtype: np.dtype[Any], offset: int) -> None:
+        self.shape, self.dtype, self.offset = shape, dtype, int(offset)
+        self.row_bytes = int(self.shape[1] * self.dtype.itemsize)
         self._fd = os.open(self.path, os.O_RDONLY)
+
+    @classmethod
+    def of_memmap(cls, array: np.ndarray) -> FileRows:
+        """Return the rows of a memory-mapped C-order array (N, ...) as (N, prod(...)).
+
+        Read with ``pread`` too, so a pass over all of them (a mask's index build, a
+        validation) does not map every page of the file into the process.
+        """
+        if not isinstance(array, np.memmap) or not is_file_backed(array):
+            raise FmapVprError('FileRows.of_memmap needs a memory-mapped C-order array')
+        rows = object.__new__(cls)
+        rows.path = Path(str(array.filename))
+        rows._open((int(array.shape[0]), int(np.prod(array.shape[1:]))), array.dtype,
+                   array.offset)
+        return rows
 
     def __del__(self) -> None:
         """Close the file."""
@@ -195,7 +203,16 @@ class FileRows:
         return len(self) * self.row_bytes
 
     def take(self, ids: np.ndarray) -> np.ndarray:
-        """Return rows ``ids``; runs of consecutive rows are read in one call."""
+        """Return rows ``ids`` (any order), read with ``pread`` (:meth:`read`).
+
+        Not copied out of a memory map: the kernel maps the cached pages around each fault
+        too (fault-around), so a re-rank's rows grew a node's resident memory by gigabytes
+        between releases of the map (a million references, 30 Hz).
+        """
+        return self.read(ids)
+
+    def read(self, ids: np.ndarray) -> np.ndarray:
+        """Return rows ``ids`` read with ``pread``; consecutive rows in one call."""
         ids = np.asarray(ids, dtype=np.int64)
         out = np.empty((ids.size, self.dim), dtype=self.dtype)
         if ids.size == 0:
@@ -218,37 +235,97 @@ class FileRows:
     def blocks(self, size: int = _BLOCK) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(start, rows)`` blocks in order."""
         for start in range(0, len(self), size):
-            yield start, self.take(np.arange(start, min(start + size, len(self))))
+            yield start, self.read(np.arange(start, min(start + size, len(self))))
 
 
-def unit_rows(references: np.ndarray, store: str = 'float32',
+def is_file_backed(array: object) -> bool:
+    """Return True for an array memory-mapped from a file (its own map, C order)."""
+    return (isinstance(array, np.memmap) and isinstance(array.base, mmap.mmap)
+            and bool(array.filename) and array.flags.c_contiguous)
+
+
+class MaskedRows:
+    """The flattened descriptors of maps ``kept`` (N, K V), made block by block.
+
+    ``descriptors`` (N, C, V) in memory or memory-mapped (read with ``pread`` then, see
+    :meth:`FileRows.of_memmap`): a mask's references for an index build without a masked
+    copy of the whole map in memory.
+    """
+
+    def __init__(self, descriptors: np.ndarray, kept: ArrayLike | None = None) -> None:
+        """Wrap ``descriptors`` (N, C, V); ``kept``: map indices (None: all)."""
+        n, c, v = descriptors.shape
+        self._maps = (c, v)
+        self._source: ArrayRows | FileRows = (
+            FileRows.of_memmap(descriptors) if is_file_backed(descriptors)
+            else ArrayRows(descriptors.reshape(n, c * v)))
+        self.kept = None if kept is None else np.asarray(kept, dtype=np.int64)
+        self.shape = (n, v * (c if self.kept is None else self.kept.size))
+        self.ndim = 2
+
+    def __len__(self) -> int:
+        """Return N."""
+        return int(self.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """Return K V."""
+        return int(self.shape[1])
+
+    def _flat(self, rows: np.ndarray) -> np.ndarray:
+        rows = rows.reshape(rows.shape[0], *self._maps)
+        if self.kept is not None:
+            rows = rows[:, self.kept]
+        return np.ascontiguousarray(rows.reshape(rows.shape[0], -1), dtype=np.float32)
+
+    def take(self, ids: np.ndarray) -> np.ndarray:
+        """Return the flattened float32 rows ``ids``."""
+        return self._flat(self._source.take(np.asarray(ids, dtype=np.int64)))
+
+    def blocks(self, size: int = _BLOCK) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(start, flattened float32 rows)`` blocks in order."""
+        for start, block in self._source.blocks(size):
+            yield start, self._flat(block)
+
+
+def unit_rows(references: np.ndarray | MaskedRows, store: str = 'float32',
               path: str | os.PathLike[str] | None = None) -> ArrayRows | FileRows:
     """Return the unit-norm rows of ``references`` (N, D), in memory or written to ``path``.
 
     Normalised block by block (norms accumulated in float64), so ``references`` may be a
-    memory-mapped array larger than the memory. With ``path`` the rows go to a ``.npy`` file
-    (written in place; callers write into a temporary directory).
+    memory-mapped array or :class:`MaskedRows` larger than the memory. With ``path`` the
+    rows go to a ``.npy`` file (written in place; callers write into a temporary
+    directory), block by block with ``write``: a file written through a memory map would
+    count in the process's resident memory.
     """
     refs = references
     if refs.ndim != 2 or refs.shape[0] < 1:
         raise FmapVprError(f'reference descriptors must be (N, D) with N >= 1, got {refs.shape}')
     n, d = refs.shape
-    out = (np.empty((n, d), dtype=store) if path is None else
-           np.lib.format.open_memmap(path, mode='w+', dtype=store, shape=(n, d)))
-    for start in range(0, n, _BLOCK):
-        block = np.asarray(refs[start:start + _BLOCK], dtype=np.float32)
-        if not np.isfinite(block).all():
-            raise FmapVprError('the reference descriptors hold NaN/inf values (a broken '
-                               'network, weights or input): refusing to match them')
-        norms = np.sqrt(np.einsum('ij,ij->i', block, block, dtype=np.float64))
-        out[start:start + _BLOCK] = block * (1.0 / np.maximum(norms, _EPS)).astype(
-            np.float32)[:, None]
-    if path is None:
-        return ArrayRows(out)
-    if isinstance(out, np.memmap):
-        out.flush()
-    del out
-    return FileRows(path)
+    blocks = (refs.blocks() if isinstance(refs, MaskedRows) else
+              ((start, refs[start:start + _BLOCK]) for start in range(0, n, _BLOCK)))
+    out = np.empty((n, d), dtype=store) if path is None else None
+    with contextlib.ExitStack() as stack:
+        if path is not None:
+            f = stack.enter_context(open(path, 'wb'))
+            np.lib.format.write_array_header_2_0(f, {'descr': np.lib.format.dtype_to_descr(
+                np.dtype(store)), 'fortran_order': False, 'shape': (n, d)})
+        for start, raw in blocks:
+            block = np.asarray(raw, dtype=np.float32)
+            if not np.isfinite(block).all():
+                raise FmapVprError('the reference descriptors hold NaN/inf values (a broken '
+                                   'network, weights or input): refusing to match them')
+            norms = np.sqrt(np.einsum('ij,ij->i', block, block, dtype=np.float64))
+            unit = (block * (1.0 / np.maximum(norms, _EPS)).astype(np.float32)[:, None]
+                    ).astype(store)
+            if out is not None:
+                out[start:start + unit.shape[0]] = unit
+            else:
+                f.write(unit.tobytes())
+    if path is not None:
+        return FileRows(path)
+    assert out is not None
+    return ArrayRows(out)
 
 
 # ------------------------------------------------------------------------------ index
@@ -399,7 +476,7 @@ def index_key(database_fingerprint: str, mask_fingerprint: str | None, layer: st
     return key
 
 
-def save_index(folder: str | os.PathLike[str], key: str, rows: np.ndarray,
+def save_index(folder: str | os.PathLike[str], key: str, rows: np.ndarray | MaskedRows,
                index: ApproximateIndex | None = None, extra: dict[str, Any] | None = None,
                build: Callable[[FileRows], ApproximateIndex] | None = None
                ) -> tuple[FileRows, ApproximateIndex]:

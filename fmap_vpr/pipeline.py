@@ -25,14 +25,16 @@ from fmap_vpr.index import (
     APPROXIMATE,
     ApproximateIndex,
     IndexParams,
+    MaskedRows,
     index_key,
     load_index,
     resolve_kind,
     save_index,
 )
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.matching import Matcher, PlaceMatch
+from fmap_vpr.matching import Distinct, Matcher, PlaceMatch
 from fmap_vpr.pooling import flatten_descriptors
+from fmap_vpr.positions import metric_positions
 from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
 from fmap_vpr.triplets import draw_negatives
 
@@ -43,6 +45,14 @@ DEFAULT_THRESHOLD = 0.1
 #: References the sequence rule's best may move beyond the velocity range from one frame to
 #: the next and still count as the same place continued.
 CONTINUITY_SLACK = 2
+#: While a sequence warms up, frames are decided on the partial sequence (at the sequence
+#: threshold, with the continuity check) once it holds this many frames; before, on their
+#: own at the single-frame threshold. Chosen on the tuning protocols of docs/results.md.
+WARM_UP_SEQUENCE_FRAMES = 3
+#: Candidates of a database with metric positions lie more than this many metres apart
+#: (and more than ``window`` references): a loop or a stop of the reference route is one
+#: place, not several hypotheses.
+DEFAULT_DISTINCT_M = 20.0
 
 
 def negative_candidates(db: ReferenceDatabase,
@@ -186,15 +196,16 @@ def build_matcher(db: ReferenceDatabase, kept: ArrayLike | None, window: int,
     if loaded is None:
         if log is not None:
             log(f'building the {kind} index of {len(db)} references in {index_dir}')
-        flat = flatten_descriptors(db.descriptors, kept, db.values)
+        # Block by block: a memory-mapped database's masked references are never all in memory.
+        masked = MaskedRows(db.descriptors, kept)
         try:
-            loaded = save_index(index_dir, key, flat, build=lambda rows: ApproximateIndex.build(
-                rows, kind, params, log))
+            loaded = save_index(index_dir, key, masked,
+                                build=lambda rows: ApproximateIndex.build(rows, kind, params, log))
         except OSError as exc:  # e.g. a read-only folder: this run builds it in memory
             if log is not None:
                 log(f'cannot store the index in {index_dir} ({exc}): building it in memory')
-            return Matcher(flat, window, store=store, segments=segments, index=kind,
-                           index_params=params)
+            return Matcher(flatten_descriptors(db.descriptors, kept, db.values), window,
+                           store=store, segments=segments, index=kind, index_params=params)
     elif log is not None:
         log(f'{kind} index of {len(db)} references loaded from {Path(index_dir) / key}')
     rows, built = loaded
@@ -230,7 +241,8 @@ class PlaceRecognizer:
                  sequence: SequenceParams | None = None, index: str = 'auto',
                  index_dir: str | os.PathLike[str] | None = None,
                  log: Callable[[str], None] | None = None,
-                 decision: DecisionSettings | None = None) -> None:
+                 decision: DecisionSettings | None = None,
+                 distinct_m: float = DEFAULT_DISTINCT_M) -> None:
         """Prepare the matcher for ``db`` with ``mask`` (None = all maps).
 
         ``store`` is the matcher's reference store (``float32`` or ``float16``); ``index``
@@ -238,6 +250,8 @@ class PlaceRecognizer:
         ``decision`` (:mod:`fmap_vpr.decisions`) :meth:`recognise_frame` accepts by its
         rule and thresholds (``threshold`` is then unused; the ``sequence`` rule needs
         ``sequence``); without it, by ``threshold`` on whatever the frame was matched with.
+        ``distinct_m``: candidates also lie more than this many metres apart when the
+        database has metric positions (0 = ``window`` references only; :attr:`distinct`).
         """
         if decision is not None and decision.rule == RULE_SEQUENCE and sequence is None:
             raise FmapVprError('the sequence decision rule needs sequence settings')
@@ -249,6 +263,9 @@ class PlaceRecognizer:
         self.window = int(window)
         self.top_k = int(top_k)
         self.threshold = float(threshold)
+        if not distinct_m >= 0:
+            raise FmapVprError(f'distinct_m must be >= 0, got {distinct_m}')
+        self.distinct_m = float(distinct_m)
         self.sequence_params = sequence
         self.mask: FeatureMask | None = None
         self._matcher: Matcher  # set_mask sets it
@@ -274,6 +291,13 @@ class PlaceRecognizer:
         return None if not zeroed else (zeroed['layer'], list(zeroed['maps']))
 
     @property
+    def distinct(self) -> Distinct:
+        """Return how far apart the candidates lie: ``window`` rows and ``distinct_m`` m."""
+        if self.distinct_m > 0 and metric_positions(self.db):
+            return Distinct(self.window, self.db.positions, self.distinct_m)
+        return Distinct(self.window)
+
+    @property
     def matcher(self) -> Matcher:
         """Return the matcher in use (its ``index_kind`` says how it searches)."""
         return self._matcher
@@ -288,10 +312,14 @@ class PlaceRecognizer:
         view = matching_database(self.source_db, mask)
         kept = (np.arange(view.num_maps) if mask is None or mask.extraction_layer
                 else mask.kept)
+        sessions = view.session_ids()
         matcher = build_matcher(view, kept, self.window, self.store, self.index,
                                 self.index_dir, None if mask is None else mask.fingerprint,
-                                segments=view.session_ids(), log=self._log)
+                                segments=sessions, log=self._log)
         self.db, self.mask, self._matcher = view, mask, matcher
+        # Per frame only a few rows are annotated: not a pass over a large map's references.
+        self._sessions = sessions
+        self._positions = view.positions if view.has_positions else None
         self._previous_best: tuple[int, float] | None = None
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(matcher, self.sequence_params)
@@ -321,9 +349,7 @@ class PlaceRecognizer:
 
         Positions only when the DB has them; stamps and frame indices always.
         """
-        db = self.db
-        positions = db.positions if db.has_positions else None
-        sessions = db.session_ids()
+        db, positions, sessions = self.db, self._positions, self._sessions
         assert db.stamps is not None and db.indices is not None  # filled when it is made
         return [replace(c, reference_stamp=float(db.stamps[c.reference_index]),
                         reference_frame=int(db.indices[c.reference_index]),
@@ -337,8 +363,9 @@ class PlaceRecognizer:
                   threshold: float | None = None) -> list[PlaceMatch]:
         """Return the top-K candidate places of one frame on its own, best first.
 
-        The candidates are distinct places: none lies within ``window`` references of a
-        better one (neighbouring frames of one place are one hypothesis).
+        The candidates are distinct places: none lies within ``window`` references (or
+        ``distinct_m`` metres, :attr:`distinct`) of a better one (neighbouring frames of
+        one place are one hypothesis).
 
         Single-frame matching (also when a sequence matcher is configured: it is not fed).
         Candidates are annotated (:meth:`annotate`). ``rows`` (sorted reference indices,
@@ -350,12 +377,12 @@ class PlaceRecognizer:
         threshold = self.threshold if threshold is None else threshold
         if rows is None:
             return self.annotate(self._matcher.candidates(query, self.top_k, threshold,
-                                                          self.window))
+                                                          self.distinct))
         rows = np.asarray(rows, dtype=np.int64)
         stretches = np.cumsum(np.concatenate([[0], np.diff(rows) != 1]))
-        segments = stretches * (len(self.db.session_names) + 1) + self.db.session_ids()[rows]
-        found = self._matcher.restricted(rows, segments).candidates(query, self.top_k,
-                                                                     threshold, self.window)
+        segments = stretches * (int(self._sessions[-1]) + 2) + self._sessions[rows]
+        found = self._matcher.restricted(rows, segments).candidates(
+            query, self.top_k, threshold, self.distinct.take(rows))
         return self.annotate([replace(c, reference_index=int(rows[c.reference_index]))
                               for c in found])
 
@@ -375,7 +402,7 @@ class PlaceRecognizer:
         if self._sequence is None:
             return Recognition(self.recognise(pooled, rows))
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
-                                      self.threshold, self.window, rows)
+                                      self.threshold, self.distinct, rows)
         return Recognition(self.annotate(result.candidates), result)
 
     def restart(self) -> None:
@@ -393,9 +420,9 @@ class PlaceRecognizer:
             return Recognition(self.recognise(pooled, rows, rule.single_threshold))
         assert self._sequence is not None  # the sequence rule has sequence settings
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
-                                      rule.sequence_threshold, self.window, rows)
+                                      rule.sequence_threshold, self.distinct, rows)
         previous, self._previous_best = self._previous_best, (result.best, stamp)
-        if result.warming_up:  # a short sequence is not the one the threshold was chosen for
+        if result.warming_up and result.frames_used < WARM_UP_SEQUENCE_FRAMES:
             return Recognition(self.recognise(pooled, rows, rule.single_threshold), result,
                                'single')
         candidates = result.candidates

@@ -21,34 +21,19 @@ from sensor_msgs.msg import NavSatFix, NavSatStatus
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from fmap_vpr.ambiguity import DEFAULT_RIVAL_SCORE
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.matching import PlaceMatch
 from fmap_vpr.place_pose import AcceptedEstimate, PoseEstimate, estimate_pose, reference_yaws
-from fmap_vpr.positions import ROUTE_FRAME
+from fmap_vpr.positions import metric_positions
 from fmap_vpr.rig import resolve_geometry
-from fmap_vpr.ros.parameters import NodeParameters
 from fmap_vpr.ros.place_messages import heading_of, pose_message
 from fmap_vpr.ros.qos import OUTPUT_QOS
 
 #: ``initialpose`` as AMCL subscribes it (system default: reliable, volatile): a late
 #: subscriber must not get an old pose.
 INITIALPOSE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-
-
-def declare_nav_parameters(params: NodeParameters) -> None:
-    """Declare the parameters of the navigation outputs (beside ``camera_offset``)."""
-    d = params.declare
-    d('reference_camera_offset', 'float[]', '[x, y, yaw] of the reference robot\'s camera in '
-      'its base_link; unset = what the database records, else the same as camera_offset '
-      '(one rig: the offsets cancel)', length=(3,))
-    d('relocalize_max_age', 2.0, '~/relocalize publishes the newest accepted estimate only '
-      'if it is at most this many seconds old', minimum=0.001)
-
-
-def metric_positions(db: ReferenceDatabase) -> bool:
-    """Return True when the DB's positions are metres (not route indices): poses make sense."""
-    return db.has_positions and db.frame_id != ROUTE_FRAME
 
 
 def check_frame_id(name: str, frame: str) -> str:
@@ -127,14 +112,19 @@ class NavOutputs:
         return list(self._publishers)
 
     def publish(self, header: Header, candidates: list[PlaceMatch], threshold: float,
-                sigma: float, yaw_sigma: float) -> PoseWithCovarianceStamped | None:
-        """Publish the pose (and fix) of an accepted best candidate; return it (else None)."""
+                sigma: float, yaw_sigma: float, rival_score: float = DEFAULT_RIVAL_SCORE
+                ) -> PoseWithCovarianceStamped | None:
+        """Publish the pose (and fix) of an accepted best candidate; return it (else None).
+
+        The covariance spans the best's rivals (``rival_score``, :mod:`fmap_vpr.ambiguity`).
+        """
         if not self.metric or not candidates or not candidates[0].accepted:
             return None
         best = candidates[0]
         estimate = estimate_pose(candidates, sigma=sigma, threshold=threshold,
                                  heading=heading_of(self.yaws, best.reference_index),
-                                 yaw_sigma=yaw_sigma, geometry=self.geometry)
+                                 yaw_sigma=yaw_sigma, geometry=self.geometry,
+                                 rival_score=rival_score)
         msg = pose_message(header, estimate, self.map_frame)
         self._pose_pub.publish(msg)
         if self._fix_pub is not None:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import TYPE_CHECKING, Any
@@ -41,6 +42,8 @@ RETRIES = 3
 IN_FLIGHT = 2
 #: Task arguments of at least this many bytes (arrays) are put in the object store once.
 SHARE_BYTES = 1 << 20
+#: Seconds to wait for CPUs that stopped workers still hold (Ray frees them asynchronously).
+FREE_CPU_WAIT_S = 30.0
 
 
 def _ray() -> Any:  # the module, imported only for a cluster run
@@ -66,6 +69,22 @@ def connect(address: str, workers: int | None = None) -> bool:
     else:
         ray.init(address=address, logging_level='warning', log_to_driver=False)
     return True
+
+
+def _free_cpus(needed: float) -> float:
+    """Return the cluster's free CPUs, waiting up to FREE_CPU_WAIT_S for ``needed`` of them.
+
+    The workers of a run that just ended (``ray.kill``) release their CPUs a moment later;
+    a cluster with fewer CPUs in all than ``needed`` is answered at once.
+    """
+    ray = _ray()
+    deadline = time.monotonic() + FREE_CPU_WAIT_S
+    free = float(ray.available_resources().get('CPU', 0.0))
+    total = float(ray.cluster_resources().get('CPU', 0.0))
+    while free < needed <= total and time.monotonic() < deadline:
+        time.sleep(0.1)
+        free = float(ray.available_resources().get('CPU', 0.0))
+    return free
 
 
 @contextlib.contextmanager
@@ -176,7 +195,7 @@ class RayDescriber:
         ray = _ray()
         self._started = connect(address, workers)
         self._extractor = factory()
-        free = ray.available_resources().get('CPU', 0.0)
+        free = _free_cpus(workers * cpus_per_worker if workers else 0.0)
         count = workers or max(1, int(free // cpus_per_worker))
         if count * cpus_per_worker > free:  # the workers would wait for CPUs for ever
             self.workers = []

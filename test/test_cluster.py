@@ -21,6 +21,8 @@ from fmap_vpr.images import list_images, read_image
 from node_testing import TEST_BACKBONE, TEST_LAYER
 
 ray = pytest.importorskip('ray')
+# each module run starts a local Ray cluster (about 20 s): not in the fast tier
+pytestmark = pytest.mark.slow
 IMAGES = 40
 
 
@@ -99,3 +101,30 @@ def test_build_db_on_ray_writes_the_plain_database(gp, tmp_path, cluster, descri
     (folder / 'zzz_broken.jpg').write_bytes(b'not an image')
     assert cli_main([*common, '--out', str(tmp_path / 'broken.npz'), '--ray', 'local']) == 1
     assert not (tmp_path / 'broken.npz').exists()
+
+
+
+def test_free_cpus_waits_for_the_cpus_stopped_workers_release(monkeypatch):
+    """Killed workers free their CPUs a moment later: the count is read again until the
+    CPUs asked for are free; a cluster that has fewer in all is answered at once."""
+    from fmap_vpr import cluster
+
+    class FakeRay:
+        def __init__(self, free, total):
+            self.free, self.total, self.calls = list(free), total, 0
+
+        def available_resources(self):
+            self.calls += 1
+            return {'CPU': self.free.pop(0) if len(self.free) > 1 else self.free[0]}
+
+        def cluster_resources(self):
+            return {'CPU': self.total}
+
+    fake = FakeRay([0.0, 1.0, 1.0, 2.0], total=2.0)
+    monkeypatch.setattr(cluster, '_ray', lambda: fake)
+    assert cluster._free_cpus(2.0) == 2.0 and fake.calls == 4
+    fake = FakeRay([1.0], total=2.0)
+    monkeypatch.setattr(cluster, '_ray', lambda: fake)
+    assert cluster._free_cpus(3.0) == 1.0 and fake.calls == 1  # can never fit: no wait
+    monkeypatch.setattr(cluster, 'FREE_CPU_WAIT_S', 0.3)
+    assert cluster._free_cpus(2.0) == 1.0 and fake.calls > 1  # gives up after the wait

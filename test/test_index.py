@@ -31,6 +31,9 @@ from fmap_vpr.pooling import flatten_descriptors
 
 from node_testing import nordland_map
 
+# the real Nordland map is described once per module (about 9 s): not in the fast tier
+pytestmark = pytest.mark.slow
+
 REAL = 400
 REFERENCES = 4000
 WINDOW = 10

@@ -20,7 +20,7 @@ import hashlib
 import json
 import os
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,9 @@ FORMAT_VERSION = 1
 OTHER_LAYER_PREFIX = 'descriptors@'
 #: How :meth:`ReferenceDatabase.save` may store the descriptors.
 DESCRIPTOR_DTYPES = ('float32', 'float16')
+#: Array name of the local descriptors (re-ranking) in the .npz file; their layer and shape
+#: are the metadata's ``local`` entry.
+LOCAL_ARRAY = 'local_descriptors'
 
 
 @dataclass
@@ -52,7 +55,9 @@ class ReferenceDatabase:
     teach run of each reference ('' for a database of one unnamed run); the rows of one
     session are contiguous (:func:`append_session`). ``yaws`` are the references' recorded
     yaws in the frame (rad, NaN = unknown; None = none recorded) and ``rig`` what the
-    positions are of (None: a database written before it was recorded).
+    positions are of (None: a database written before it was recorded). ``local``: the
+    references' local descriptors (N, H, W, C) float16 of the layer ``metadata['local']``
+    names, for re-ranking (:mod:`fmap_vpr.rerank`; None: not stored).
     """
 
     descriptors: np.ndarray
@@ -66,6 +71,7 @@ class ReferenceDatabase:
     sessions: np.ndarray | None = None
     yaws: np.ndarray | None = None
     rig: ReferenceRig | None = None
+    local: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         """Check shapes and fill defaults.
@@ -111,6 +117,7 @@ class ReferenceDatabase:
             if not is_file_backed(values) and not np.isfinite(values).all():
                 raise FmapVprError(f'layer {layer}: reference descriptors hold NaN/inf values')
             self.other_layers[layer] = values
+        self._check_local(n)
         if self.stamps.shape != (n,) or self.indices.shape != (n,):
             raise FmapVprError('stamps and indices must have one entry per reference')
         self.sessions = (np.full(n, '', dtype='<U1') if self.sessions is None
@@ -118,6 +125,52 @@ class ReferenceDatabase:
         if self.sessions.shape != (n,):
             raise FmapVprError(f'sessions must have one entry per reference ({n}), got '
                                f'{self.sessions.shape}')
+
+    def _check_local(self, n: int) -> None:
+        """Check the local descriptors against the shape and layer the metadata records."""
+        record = self.metadata.get('local')
+        if self.local is None:  # e.g. a view re-described without them: nothing recorded
+            self.metadata.pop('local', None)
+            return
+        if not record or not record.get('layer'):
+            raise FmapVprError('local descriptors need their layer: metadata["local"] = '
+                               '{"layer": ..., "shape": [H, W, C]}')
+        self.local = np.ascontiguousarray(self.local, dtype=np.float16)
+        shape = tuple(int(v) for v in record.get('shape') or self.local.shape[1:])
+        if self.local.ndim != 4 or self.local.shape != (n, *shape):
+            raise FmapVprError(f'local descriptors of {record["layer"]} must be ({n}, '
+                               f'{", ".join(map(str, shape))}) (N, H, W, C), got '
+                               f'{self.local.shape}')
+        if not np.isfinite(self.local).all():
+            raise FmapVprError(f'local descriptors of {record["layer"]} hold NaN/inf values')
+        self.metadata['local'] = {'layer': str(record['layer']), 'shape': list(shape),
+                                  'dtype': 'float16'}
+
+    @property
+    def local_layer(self) -> str:
+        """Return the layer of the stored local descriptors ('' when none are stored)."""
+        return '' if self.local is None else str(self.metadata['local']['layer'])
+
+    def with_local(self, local: np.ndarray, layer: str) -> ReferenceDatabase:
+        """Return this database with local descriptors (N, H, W, C) of ``layer`` added."""
+        local = np.asarray(local)
+        meta = dict(self.metadata, fingerprint=self.fingerprint,
+                    local={'layer': layer, 'shape': list(local.shape[1:])})
+        return replace(self, metadata=meta, local=local)
+
+    def check_local(self, layer: str | None) -> None:
+        """Raise :class:`DatabaseMismatchError` unless local descriptors of ``layer`` are stored.
+
+        ``layer`` is the canonical layer the query extractor gives as its second output.
+        """
+        if self.local is None:
+            raise DatabaseMismatchError(
+                'the reference database stores no local descriptors for re-ranking: rebuild '
+                'it with `fmap-vpr build-db --local LAYER` (or switch re-ranking off)')
+        if layer is not None and layer != self.local_layer:
+            raise DatabaseMismatchError(
+                f'the reference database stores local descriptors of {self.local_layer}, the '
+                f'extractor gives {layer}: use the same local layer or rebuild the database')
 
     def __len__(self) -> int:
         """Return the number of references."""
@@ -187,7 +240,7 @@ class ReferenceDatabase:
                     num_maps=int(self.other_layers[layer].shape[1]))
         return ReferenceDatabase(self.other_layers[layer], meta, self.stamps, self.indices,
                                  self.positions, self.position_frame, dict(self.extra), others,
-                                 self.sessions, self.yaws, self.rig)
+                                 self.sessions, self.yaws, self.rig, self.local)
 
     @property
     def fingerprint(self) -> str:
@@ -294,6 +347,8 @@ class ReferenceDatabase:
             arrays['sessions'] = self.sessions
         for layer, values in self.other_layers.items():
             arrays[f'{OTHER_LAYER_PREFIX}{layer}'] = _stored(values, descriptor_dtype, layer)
+        if self.local is not None:  # unit vectors: float16 always holds them
+            arrays[LOCAL_ARRAY] = np.asarray(self.local, dtype=np.float16)
         with atomic_path(path, suffix='.npz') as tmp, open(tmp, 'wb') as f:
             # numpy's stub matches **arrays against allow_pickle too (no key is that)
             np.savez(f, **arrays)  # type: ignore[arg-type]
@@ -321,12 +376,15 @@ class ReferenceDatabase:
                 meta = json.loads(str(z['metadata']))
                 others = {name[len(OTHER_LAYER_PREFIX):]: array(name) for name in z.files
                           if name.startswith(OTHER_LAYER_PREFIX)}
-                pooling = {k: meta[k] for k in ('pooling',) if k in meta}  # V of the arrays
-                db = cls(array('descriptors'), pooling, z['stamps'], z['indices'],
+                # what checks the arrays: V of the descriptors, layer and shape of the local ones
+                checked = {k: meta[k] for k in ('pooling', 'local') if k in meta}
+                # read whole (re-ranking is for maps that fit the memory, docs/large_maps.md)
+                local = z[LOCAL_ARRAY] if LOCAL_ARRAY in z.files else None
+                db = cls(array('descriptors'), checked, z['stamps'], z['indices'],
                          z['positions'] if 'positions' in z.files else None,
                          other_layers=others,
                          sessions=z['sessions'] if 'sessions' in z.files else None,
-                         yaws=z['yaws'] if 'yaws' in z.files else None)
+                         yaws=z['yaws'] if 'yaws' in z.files else None, local=local)
             for name, values in [('descriptors', db.descriptors), *others.items()]:
                 _check_mapped(values, name)
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
@@ -343,6 +401,8 @@ class ReferenceDatabase:
         else:  # written before frames were recorded: what the old code assumed
             db.position_frame = PositionFrame.legacy(
                 frame_id, meta.get('origin') or db.extra.get('origin'))
+        if db.local is not None:
+            meta['local'] = db.metadata['local']  # as checked
         db.metadata = meta
         db.rig = ReferenceRig.from_dict(rig) if isinstance(rig, dict) else None
         db.check(backbone, layer)
@@ -489,6 +549,10 @@ def append_session(db: ReferenceDatabase, new: ReferenceDatabase,
         raise DatabaseMismatchError(f'the database holds session {session!r} already '
                                     f'(sessions: {", ".join(map(repr, db.session_names))})')
     db.check_extractor(new.metadata)
+    if db.local_layer != new.local_layer:
+        raise DatabaseMismatchError(f'the database stores local descriptors of '
+                                    f'{db.local_layer or "no layer"}, the new session of '
+                                    f'{new.local_layer or "no layer"}')
     if set(db.layers) != set(new.layers):
         raise DatabaseMismatchError(f'the database holds layers {", ".join(db.layers)}, the '
                                     f'new session {", ".join(new.layers)}')
@@ -523,7 +587,9 @@ def append_session(db: ReferenceDatabase, new: ReferenceDatabase,
         None if db.positions is None else np.concatenate([db.positions, new.positions]),
         db.position_frame, dict(db.extra), others,
         np.concatenate([sessions.astype(str), np.full(len(new), session)]),
-        concatenate_yaws(db, new), db.rig or new.rig)
+        concatenate_yaws(db, new), db.rig or new.rig,
+        None if db.local is None or new.local is None
+        else np.concatenate([db.local, new.local]))
 
 
 def concatenate_yaws(first: ReferenceDatabase, second: ReferenceDatabase) -> np.ndarray | None:

@@ -116,12 +116,13 @@ class DecisionRun:
                 'frames': int(acc.size)}
 
 
-def run_decisions(recognizer: PlaceRecognizer, pooled: ArrayLike, stamps: ArrayLike
-                  ) -> DecisionRun:
+def run_decisions(recognizer: PlaceRecognizer, pooled: ArrayLike, stamps: ArrayLike,
+                  local: ArrayLike | None = None) -> DecisionRun:
     """Feed queries (M, C, 5) taken at ``stamps`` (M,) through ``recognizer`` in order.
 
     ``recognizer`` is a :class:`~fmap_vpr.pipeline.PlaceRecognizer` with ``decision``
     settings; its sequence state is reset first, so the run starts as a fresh node.
+    ``local`` (M, H, W, C): the frames' local descriptors, for a recogniser that re-ranks.
     """
     pooled = np.asarray(pooled)
     stamps = np.asarray(stamps, dtype=np.float64)
@@ -133,7 +134,8 @@ def run_decisions(recognizer: PlaceRecognizer, pooled: ArrayLike, stamps: ArrayL
     accepted = np.zeros(m, dtype=bool)
     basis = []
     for i in range(m):
-        result = recognizer.recognise_frame(pooled[i], float(stamps[i]))
+        result = recognizer.recognise_frame(pooled[i], float(stamps[i]),
+                                            local=None if local is None else local[i])
         top = result.candidates[0]
         best[i], quality[i], accepted[i] = top.reference_index, top.quality, top.accepted
         basis.append(result.basis)

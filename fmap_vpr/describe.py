@@ -70,6 +70,30 @@ def describe_stream_layers(extractor: Describer, images: Iterable[np.ndarray],
     return {layer: np.concatenate([p[layer] for p in parts]) for layer in parts[0]}
 
 
+def describe_stream_local(extractor: Describer, images: Iterable[np.ndarray],
+                          total: int | None = None, desc: str = 'describe',
+                          progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Like :func:`describe_stream`, with the local descriptors (N, H, W, C) float16 too.
+
+    One pass of the network per batch: the extractor's graph gives both
+    (:meth:`fmap_vpr.extractor.FeatureExtractor.describe_with_local`).
+    """
+    parts = _describe_batches(extractor, None, images, total, desc, progress, local=True)
+    return (np.concatenate([p[0] for p in parts]).astype(np.float32, copy=False),
+            np.concatenate([p[1] for p in parts]))
+
+
+def local_layer_of(extractor: Describer) -> str:
+    """Return the extractor's local layer ('' when it gives no local descriptors)."""
+    return str(getattr(extractor, 'local_layer', '') or '')
+
+
+def with_local_descriptors(db: ReferenceDatabase, extractor: Describer,
+                           local: np.ndarray | None) -> ReferenceDatabase:
+    """Return ``db`` with ``local`` descriptors of the extractor's local layer (None: as is)."""
+    return db if local is None else db.with_local(local, local_layer_of(extractor))
+
+
 def _batches(images: Iterable[np.ndarray], batch_size: int) -> Iterator[list[np.ndarray]]:
     batch: list[np.ndarray] = []
     for image in images:
@@ -83,16 +107,21 @@ def _batches(images: Iterable[np.ndarray], batch_size: int) -> Iterator[list[np.
 
 def _describe_batches(extractor: Describer, layers: list[str] | None,
                       images: Iterable[np.ndarray], total: int | None, desc: str,
-                      progress: bool) -> Any:
+                      progress: bool, local: bool = False) -> Any:
     """Describe ``images`` in batches of the extractor's size, in order.
 
     An extractor with ``map_batches`` (a cluster) describes them in parallel; the batches
-    are the same either way, so are the descriptors.
+    are the same either way, so are the descriptors. ``local``: (pooled, local) per batch.
     """
     out: list[Any] = []
     batches = _batches(images, extractor.batch_size)
     mapper = getattr(extractor, 'map_batches', None)
-    if mapper is not None:
+    if local:
+        if mapper is not None or layers:
+            raise FmapVprError('local descriptors are described by one local extractor, for '
+                               'one layer (not on Ray, not with --layers)')
+        results = map(extractor.describe_with_local, batches)  # type: ignore[attr-defined]
+    elif mapper is not None:
         results = mapper(batches, layers)
     elif layers is None:
         results = map(extractor.describe, batches)
@@ -101,11 +130,12 @@ def _describe_batches(extractor: Describer, layers: list[str] | None,
     with tqdm(total=total, desc=desc, unit='img', disable=not progress, leave=False) as bar:
         for result in results:
             out.append(result)
-            some = result if layers is None else next(iter(result.values()))
+            some = (result[0] if local else result if layers is None
+                    else next(iter(result.values())))
             bar.update(len(some))
     if not out:
         raise FmapVprError(f'{desc}: no images to describe')
-    if isinstance(out[0], dict):
+    if isinstance(out[0], (dict, tuple)):
         return out
     return np.concatenate(out).astype(np.float32, copy=False)
 
@@ -147,10 +177,16 @@ def database_from_images(extractor: Describer, folder: str | Path,
     the first row: :func:`fmap_vpr.positions.load_positions_with_frame`); with ``layers`` (the
     extractor's layer first) the database holds all of them. The folder, its file names and
     the positions file are recorded as the database's ``source`` (its fingerprint, and what
-    a re-description reads).
+    a re-description reads). An extractor with a local layer adds the references' local
+    descriptors (re-ranking, :mod:`fmap_vpr.rerank`).
     """
     paths = list_images(folder)
-    if layers:
+    local = None
+    if local_layer_of(extractor):
+        pooled, local = describe_stream_local(extractor, (read_image(p) for p in paths),
+                                              len(paths), f'describe {folder}', progress)
+        others = {}
+    elif layers:
         others = describe_stream_layers(extractor, (read_image(p) for p in paths), layers,
                                         len(paths), f'describe {folder}', progress)
         pooled = others.pop(extractor.layer)
@@ -170,9 +206,10 @@ def database_from_images(extractor: Describer, folder: str | Path,
               'positions_path': (str(Path(positions_csv).resolve()) if positions_csv
                                  else None)}
     rig = rig_of_source('csv') if positions is not None else None
-    return ReferenceDatabase(pooled, source_metadata(extractor, source, width, height),
-                             positions=positions, position_frame=frame, other_layers=others,
-                             rig=rig)
+    db = ReferenceDatabase(pooled, source_metadata(extractor, source, width, height),
+                           positions=positions, position_frame=frame, other_layers=others,
+                           rig=rig)
+    return with_local_descriptors(db, extractor, local)
 
 
 def source_metadata(extractor: Describer, source: dict[str, Any], width: int,

@@ -14,17 +14,21 @@ class DescriptorNet(nn.Module):
     """uint8 (N, H, W, 3) RGB -> normalised input -> backbone to ``layer`` -> (N, C, V).
 
     ``pooling`` (:class:`~fmap_vpr.pooling.Pooling` or its name; default the paper's 5
-    regions, V = 5, whose quadrants ``overlap`` chooses).
+    regions, V = 5, whose quadrants ``overlap`` chooses). With ``local_layer`` (canonical) a
+    second output: that layer's local descriptors (N, H, W, C), each position's C values of
+    unit norm (:func:`fmap_vpr.rerank.unit_positions`), from the same pass.
     """
 
     mean: torch.Tensor
     std: torch.Tensor
 
     def __init__(self, model: Backbone, layer: str, normalisation: Normalisation,
-                 overlap: bool = True, pooling: str | Pooling | None = None) -> None:
+                 overlap: bool = True, pooling: str | Pooling | None = None,
+                 local_layer: str | None = None) -> None:
         super().__init__()
         self.model = model
         self.layer = layer
+        self.local_layer = local_layer or None
         self.overlap = overlap
         self.pooling = Pooling.parse(pooling)
         self.normalisation = normalisation
@@ -42,7 +46,12 @@ class DescriptorNet(nn.Module):
             x = x.flip(1)
         return (x * self.scale - self.mean) / self.std
 
-    def forward(self, batch: torch.Tensor) -> torch.Tensor:
-        """Pooled descriptors (N, C, V) of a uint8 (N, H, W, 3) RGB batch."""
-        return pool_tensor(self.model.forward_to(self.normalise(batch), self.layer),
-                           self.pooling, self.overlap)
+    def forward(self, batch: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """Pooled descriptors (N, C, V) of a uint8 (N, H, W, 3) RGB batch (and local ones)."""
+        x = self.normalise(batch)
+        if self.local_layer is None:
+            return pool_tensor(self.model.forward_to(x, self.layer), self.pooling, self.overlap)
+        acts = self.model.forward_layers(x, [self.layer, self.local_layer])
+        local = acts[self.local_layer].permute(0, 2, 3, 1)
+        unit = local / local.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return pool_tensor(acts[self.layer], self.pooling, self.overlap), unit

@@ -33,6 +33,7 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
 )
 from fmap_vpr.pooling import flatten_descriptors
+from fmap_vpr.rerank import RerankingMatcher, RerankSettings
 from fmap_vpr.sequence import (
     SequenceParams,
     SequenceRun,
@@ -87,6 +88,21 @@ class EvaluationResult:
     extra: dict[str, Any] = field(default_factory=dict)
     baseline_sequence: RunScores | None = None
     filtered_sequence: RunScores | None = None
+    reranked: RunScores | None = None
+    reranked_sequence: RunScores | None = None
+
+
+@dataclass(frozen=True)
+class Reranking:
+    """Re-ranking in an evaluation: the settings, the references' and queries' local ones.
+
+    ``reference`` (N, H, W, C) and ``query`` (M, H, W, C) local descriptors, as
+    :func:`score_queries` takes them (the queries it matches, in their order).
+    """
+
+    settings: RerankSettings
+    reference: np.ndarray
+    query: np.ndarray
 
 
 def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: ArrayLike,
@@ -94,7 +110,8 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
                   soft_rows: ArrayLike | None = None, sequence: SequenceParams | None = None,
                   stamps: ArrayLike | None = None,
                   standard_rows: ArrayLike | None = None,
-                  segments: ArrayLike | None = None, index: str = 'exact') -> RunScores:
+                  segments: ArrayLike | None = None, index: str = 'exact',
+                  rerank: Reranking | None = None) -> RunScores:
     """Match every query with maps ``kept`` and return the matches and the figures.
 
     ``gt_rows`` (M, N) is the hard ground truth of the queries, ``soft_rows`` the soft one
@@ -116,11 +133,18 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     approximate one the best references and qualities are the index's (single frames, or
     the sparse sequence matching of :mod:`fmap_vpr.sequence_index`); the standard metrics
     and the top-k still come from the exact similarity matrix (sequence scores).
+
+    With ``rerank`` every similarity is the re-ranked one of
+    :class:`~fmap_vpr.rerank.RerankingMatcher` (what a recogniser that re-ranks matches
+    with), for single frames and sequences alike (exact search only).
     """
     values = np.shape(ref_pooled)[-1]  # V of the pooling (5: the paper's)
-    matcher = Matcher(flatten_descriptors(ref_pooled, kept, values), window, segments=segments,
-                      index=index)
+    matcher: Matcher | RerankingMatcher = Matcher(flatten_descriptors(ref_pooled, kept, values),
+                                                  window, segments=segments, index=index)
     queries = flatten_descriptors(query_pooled, kept, values)
+    if rerank is not None:
+        matcher = RerankingMatcher(matcher, rerank.reference, rerank.settings, segments)
+        queries = RerankingMatcher.reference_rows(queries, rerank.query)
     run = None
     t0 = time.perf_counter()
     if sequence is None:
@@ -135,7 +159,7 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
         topk = topk_rows(sims, 10)
         similarity = sims.T
     else:
-        if matcher.index is not None:  # the node's sparse sequence matching
+        if isinstance(matcher, Matcher) and matcher.index is not None:  # the node's sparse one
             indexed = match_sequence_descriptors(matcher, queries, stamps, sequence)
             match_ms = (time.perf_counter() - t0) * 1e3 / max(1, len(queries))
         _, sims = matcher.batch_similarities(queries)
@@ -237,7 +261,9 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
                          sequence: SequenceParams | None = None,
                          index: str = 'exact',
                          target_precision: float | None = None,
-                         fixed_threshold: float | None = None) -> EvaluationResult:
+                         fixed_threshold: float | None = None,
+                         rerank: RerankSettings | None = None,
+                         query_local: ArrayLike | None = None) -> EvaluationResult:
     """Calibrate on ``calibration_indices`` queries, evaluate baseline vs filtered on the rest.
 
     ``query_pooled`` (Q, C, V); ``gt`` has shape (Q, len(db)); ``calibration_references``
@@ -254,6 +280,10 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
     ``target_precision`` the calibration also chooses the acceptance thresholds
     (:mod:`fmap_vpr.acceptance`, recorded in the mask) and the report gets ``decisions``
     (:func:`decision_entries`); ``fixed_threshold`` adds entries at that fixed threshold.
+    With ``rerank`` (``db`` stores the local descriptors, ``query_local`` (Q, H, W, C) are
+    the queries') the filtered match is also scored re-ranked (``report['reranked']``, and
+    ``report['sequence']['reranked']``), and the acceptance thresholds and the decisions
+    are those of a recogniser that re-ranks (what a node with ``rerank`` does).
     """
     query_pooled = np.asarray(query_pooled, dtype=np.float32)
     calibration_indices = np.asarray(calibration_indices, dtype=np.int64)
@@ -295,6 +325,22 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
     report = _report(db, mask, base, filt, test_indices, calibration_indices, pairs, calib_ms)
     report['index'] = resolve_kind(index, len(db), mask.kept.size * db.values)
     result = EvaluationResult(report, mask, base, filt, test_indices)
+    local = None
+    if rerank is not None:
+        db.check_local(rerank.layer)
+        assert db.local is not None  # just checked
+        local = np.asarray(query_local)
+        if local.shape[1:] != db.local.shape[1:] or len(local) != len(query_pooled):
+            raise FmapVprError(f'query local descriptors {local.shape} for {len(query_pooled)} '
+                               f'queries and references {db.local.shape}')
+        t0 = time.perf_counter()
+        result.reranked = score_queries(db.descriptors, query_pooled[test_indices], rows,
+                                        mask.kept, window, soft,
+                                        rerank=Reranking(rerank, db.local, local[test_indices]))
+        report['reranked'] = dict(
+            {k: result.reranked.figures[k] for k in REPORT_KEYS}, **rerank.as_dict(),
+            ms_per_query=(time.perf_counter() - t0) * 1e3 / max(1, test_indices.size),
+            bytes_per_place=int(db.local[0].nbytes))
     if target_precision is not None and not mask.extraction_layer:
         tolerance = ground_truth_reach(gt.matrix[calibration_indices],
                                        calibration_references)
@@ -302,14 +348,23 @@ def evaluate_descriptors(db: ReferenceDatabase, query_pooled: ArrayLike, gt: Gro
             mask, db, query_pooled[calibration_indices], calibration_references,
             window=window, tolerance=tolerance,
             exclusion=max(window, exclusion or 0, tolerance),
-            target_precision=target_precision)
-        report['acceptance'] = acceptance.to_dict()
+            target_precision=target_precision, rerank=rerank,
+            query_local=None if local is None else local[calibration_indices])
+        report['acceptance'] = mask.params['acceptance']
         report['acceptance_summary'] = acceptance.summary()
         report['decisions'] = decision_entries(db, mask, query_pooled, test_indices,
-                                               gt.matrix, window, fixed_threshold)
+                                               gt.matrix, window, fixed_threshold,
+                                               rerank=rerank, query_local=local)
     if sequence is not None:
         add_sequence_scores(result, db, query_pooled, db, query_pooled, mask.kept, rows,
                             window, soft, sequence)
+        if rerank is not None:
+            assert db.local is not None and local is not None  # checked above
+            result.reranked_sequence = score_queries(
+                db.descriptors, query_pooled[test_indices], rows, mask.kept, window, soft,
+                sequence, test_indices, rerank=Reranking(rerank, db.local, local[test_indices]))
+            report['sequence']['reranked'] = {k: result.reranked_sequence.figures[k]
+                                              for k in REPORT_KEYS}
     return result
 
 
@@ -321,13 +376,16 @@ DECISION_RULES = (('sequence, calibrated', RULE_SEQUENCE, True),
 def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.ndarray,
                      test_indices: np.ndarray, gt_matrix: np.ndarray, window: int,
                      fixed_threshold: float | None = None,
-                     sequence: SequenceParams | None = None) -> list[dict[str, Any]]:
+                     sequence: SequenceParams | None = None,
+                     rerank: RerankSettings | None = None,
+                     query_local: np.ndarray | None = None) -> list[dict[str, Any]]:
     """Return the report's ``decisions``: each rule run as the recognition node runs it.
 
     Every entry feeds the test queries in order (stamps = query frame numbers) through
     :meth:`fmap_vpr.pipeline.PlaceRecognizer.recognise_frame` with the node's decision
     settings; precision is judged on the hard ground truth. ``default: true`` marks what
-    the nodes do with default parameters.
+    the nodes do with default parameters. With ``rerank`` the recogniser re-ranks
+    (``query_local`` (Q, H, W, C): the queries' local descriptors).
     """
     sequence = SequenceParams() if sequence is None else sequence
     acceptance = mask_acceptance(mask)
@@ -345,8 +403,9 @@ def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.
     entries = []
     for name, settings, default in runs:
         recognizer = PlaceRecognizer(db, window, mask=mask, top_k=1, sequence=sequence,
-                                     decision=settings)
-        run = run_decisions(recognizer, queries, test_indices.astype(np.float64))
+                                     decision=settings, rerank=rerank)
+        run = run_decisions(recognizer, queries, test_indices.astype(np.float64),
+                            None if query_local is None else query_local[test_indices])
         right = gt_matrix[test_indices, run.best]
         entries.append({'name': name, 'default': default, 'rule': settings.rule,
                         'threshold': settings.threshold,

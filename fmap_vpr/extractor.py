@@ -123,7 +123,8 @@ class FeatureExtractor:
                  overlap: bool = True, model: Backbone | None = None,
                  runtime: str = 'auto', num_threads: int | None = None,
                  zeroed: tuple[str, Sequence[int]] | None = None,
-                 pooling: str | Pooling | None = None) -> None:
+                 pooling: str | Pooling | None = None,
+                 local_layer: str | None = None) -> None:
         """Load ``backbone`` with its weights (or use ``model``, e.g. random weights).
 
         ``crop`` is (top_px, bottom_px); ``overlap`` selects the reference's overlapping
@@ -131,13 +132,17 @@ class FeatureExtractor:
         the paper's, ``pool5``); ``num_threads`` the CPU threads of the runtime (default: torch's
         setting; all cores for a cached OpenVINO model while torch is not loaded).
         ``zeroed = (filter_layer, maps)`` zeroes those maps of an earlier layer inside the
-        network (Filter Early, Match Late). Raises FmapVprError / WeightsError on unusable
-        settings.
+        network (Filter Early, Match Late). ``local_layer`` (name or alias) makes the graph
+        give that layer's local descriptors as a second output of the same pass
+        (:meth:`describe_with_local`, for re-ranking). Raises FmapVprError / WeightsError on
+        unusable settings.
         """
         self.spec = get_spec(backbone)
         self.backbone = backbone
         self.layer = self.spec.resolve_layer(layer)
         self.num_maps = self.spec.layers[self.layer]
+        #: The layer of the graph's second output, the local descriptors ('' for none).
+        self.local_layer = self.spec.resolve_layer(local_layer) if local_layer else ''
         self.input_size = self.spec.input_size
         try:
             top, bottom = (int(v) for v in crop)
@@ -187,7 +192,7 @@ class FeatureExtractor:
         path = locate_weights(self.backbone, self._weights)
         key = compiled_model_key(self.backbone, self.layer, self.overlap, self.input_size,
                                  sha256_prefix(path, 64), self.normalisation,
-                                 pooling=self.pooling.name)
+                                 pooling=self.pooling.name, local_layer=self.local_layer)
         compiled = OpenVINORuntime.from_cache(key, self.input_size, _threads(num_threads))
         if compiled is not None:
             self.weights_path = path
@@ -208,7 +213,7 @@ class FeatureExtractor:
             from fmap_vpr.descriptor_net import DescriptorNet
 
             self._net = DescriptorNet(self.model, self.layer, self.normalisation, self.overlap,
-                                      self.pooling)
+                                      self.pooling, self.local_layer)
             self._net.to(self.device)
         return self._net
 
@@ -319,11 +324,43 @@ class FeatureExtractor:
         """Pooled descriptors, float32 array (N, C, V)."""
         start = time.perf_counter()
         pooled = np.concatenate([self.runtime(batch) for batch in self._batches(images)])
-        if not np.isfinite(pooled).all():
-            raise FmapVprError(f'{self.backbone}/{self.layer} gave NaN/inf activations: '
-                               'broken weights (or a model that overflows) for these images')
+        self._check_finite(pooled, self.layer)
         self.last_ms_per_image = 1000.0 * (time.perf_counter() - start) / len(pooled)
         return pooled
+
+    def _check_finite(self, values: np.ndarray, layer: str) -> None:
+        if not np.isfinite(values).all():
+            raise FmapVprError(f'{self.backbone}/{layer} gave NaN/inf activations: '
+                               'broken weights (or a model that overflows) for these images')
+
+    def describe_with_local(self, images: np.ndarray | Iterable[np.ndarray]
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """Pooled descriptors (N, C, V) float32 and local ones (N, H, W, C) float16, one pass.
+
+        The local descriptors are the graph's second output (``local_layer``): unit vectors
+        per position, stored as float16 as a database keeps them.
+        """
+        if not self.local_layer:
+            raise FmapVprError('this extractor has no local layer: make it with local_layer=')
+        start = time.perf_counter()
+        parts = [self.runtime.run(batch) for batch in self._batches(images)]
+        pooled = np.concatenate([p[0] for p in parts])
+        local = np.concatenate([p[1] for p in parts])
+        self._check_finite(pooled, self.layer)
+        self._check_finite(local, self.local_layer)
+        self.last_ms_per_image = 1000.0 * (time.perf_counter() - start) / len(pooled)
+        return pooled, local.astype(np.float16)
+
+    def describe_one_with_local(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pooled (C, V) and local (H, W, C) descriptors of one image (one pass)."""
+        pooled, local = self.describe_with_local([image])
+        return pooled[0], local[0]
+
+    def describe_frame(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Pooled (C, V) descriptor of one image and its local ones (None without a layer)."""
+        if self.local_layer:
+            return self.describe_one_with_local(image)
+        return self.describe_one(image), None
 
     def describe_layers(self, images: np.ndarray | Iterable[np.ndarray],
                         layers: Sequence[str]) -> dict[str, np.ndarray]:

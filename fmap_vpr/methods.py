@@ -19,6 +19,7 @@ from fmap_vpr.errors import FmapVprError
 from fmap_vpr.feml import calibrate_early
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pipeline import attach_acceptance, calibrate_against_database
+from fmap_vpr.rerank import RerankSettings
 
 #: Calibration methods: the paper's, self-tuning, Filter Early, Match Late.
 METHODS = ('paper', 'auto', 'feml')
@@ -30,13 +31,15 @@ class CalibrationPairs:
 
     ``queries`` maps a layer to the pairs' pooled descriptors (T, C, 5); ``true_indices``
     (T,) are the true DB rows; ``truth`` (T, N), for method auto, the rows that count as
-    correct for each pair (None: only the true one); ``stamps`` the query stamps (s).
+    correct for each pair (None: only the true one); ``stamps`` the query stamps (s);
+    ``local`` (T, H, W, C) the pairs' local descriptors (acceptance on re-ranked scores).
     """
 
     queries: Mapping[str, np.ndarray]
     true_indices: np.ndarray
     truth: np.ndarray | None = None
     stamps: Sequence[float] | None = None
+    local: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         """Check that every layer holds one descriptor per true reference."""
@@ -45,6 +48,9 @@ class CalibrationPairs:
             if len(q) != self.true_indices.size:
                 raise FmapVprError(f'layer {layer}: {len(q)} calibration descriptors for '
                                    f'{self.true_indices.size} true references')
+        if self.local is not None and len(self.local) != self.true_indices.size:
+            raise FmapVprError(f'{len(self.local)} local descriptors for '
+                               f'{self.true_indices.size} pairs')
         if self.stamps is not None and len(self.stamps) != self.true_indices.size:
             raise FmapVprError(f'{len(self.stamps)} stamps for {self.true_indices.size} pairs')
 
@@ -71,7 +77,9 @@ class MethodSettings:
     thresholds' qualities). ``target_precision``: :func:`calibrate` also chooses the
     acceptance thresholds for it (:mod:`fmap_vpr.acceptance`; None: none). ``stop_rule``,
     ``vote_rule``, ``vote_fraction`` and ``num_negatives`` are the paper's (auto chooses the
-    stop rule; feml has its own vote and negatives).
+    stop rule; feml has its own vote and negatives). ``rerank``: the acceptance thresholds
+    are chosen on the re-ranked qualities a recogniser with these settings computes (the
+    pairs then carry their local descriptors).
     """
 
     method: str = 'paper'
@@ -88,6 +96,7 @@ class MethodSettings:
     window: int = 20
     layers: Sequence[str] = field(default_factory=tuple)
     target_precision: float | None = None
+    rerank: RerankSettings | None = None
 
     def __post_init__(self) -> None:
         """Refuse an unknown method."""
@@ -182,6 +191,7 @@ def add_acceptance(result: MethodResult, pairs: CalibrationPairs, db: ReferenceD
     acceptance = attach_acceptance(
         mask, db, pairs.queries[mask.layer], pairs.true_indices, window=settings.window,
         tolerance=ground_truth_reach(pairs.truth_for(len(db)), pairs.true_indices),
-        exclusion=settings.exclusion, target_precision=settings.target_precision)
+        exclusion=settings.exclusion, target_precision=settings.target_precision,
+        rerank=settings.rerank, query_local=pairs.local)
     why = f'{result.why}; ' if result.why else ''
     return replace(result, why=why + acceptance.summary())

@@ -35,6 +35,7 @@ from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Distinct, Matcher, PlaceMatch
 from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.positions import metric_positions
+from fmap_vpr.rerank import RerankingMatcher, RerankSettings, check_acceptance_scores
 from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
 from fmap_vpr.triplets import draw_negatives
 
@@ -242,7 +243,8 @@ class PlaceRecognizer:
                  index_dir: str | os.PathLike[str] | None = None,
                  log: Callable[[str], None] | None = None,
                  decision: DecisionSettings | None = None,
-                 distinct_m: float = DEFAULT_DISTINCT_M) -> None:
+                 distinct_m: float = DEFAULT_DISTINCT_M,
+                 rerank: RerankSettings | None = None) -> None:
         """Prepare the matcher for ``db`` with ``mask`` (None = all maps).
 
         ``store`` is the matcher's reference store (``float32`` or ``float16``); ``index``
@@ -252,6 +254,12 @@ class PlaceRecognizer:
         ``sequence``); without it, by ``threshold`` on whatever the frame was matched with.
         ``distinct_m``: candidates also lie more than this many metres apart when the
         database has metric positions (0 = ``window`` references only; :attr:`distinct`).
+        ``rerank``: re-rank every frame's similarities with the database's local
+        descriptors (:class:`~fmap_vpr.rerank.RerankingMatcher`; the queries then come with
+        theirs, ``local=``): single frames, sequences and decisions all see the re-ranked
+        similarities. Refused (:class:`DatabaseMismatchError`) when the database stores no
+        local descriptors of ``rerank.layer``, with an approximate index, and for masks whose
+        acceptance thresholds were calibrated on other scores.
         """
         if decision is not None and decision.rule == RULE_SEQUENCE and sequence is None:
             raise FmapVprError('the sequence decision rule needs sequence settings')
@@ -267,8 +275,11 @@ class PlaceRecognizer:
             raise FmapVprError(f'distinct_m must be >= 0, got {distinct_m}')
         self.distinct_m = float(distinct_m)
         self.sequence_params = sequence
+        self.rerank = rerank
+        if rerank is not None:
+            db.check_local(rerank.layer)
         self.mask: FeatureMask | None = None
-        self._matcher: Matcher  # set_mask sets it
+        self._matcher: Matcher | RerankingMatcher  # set_mask sets it
         self._sequence: SequenceMatcher | None = None
         self.set_mask(mask)
 
@@ -298,7 +309,7 @@ class PlaceRecognizer:
         return Distinct(self.window)
 
     @property
-    def matcher(self) -> Matcher:
+    def matcher(self) -> Matcher | RerankingMatcher:
         """Return the matcher in use (its ``index_kind`` says how it searches)."""
         return self._matcher
 
@@ -313,36 +324,59 @@ class PlaceRecognizer:
         kept = (np.arange(view.num_maps) if mask is None or mask.extraction_layer
                 else mask.kept)
         sessions = view.session_ids()
-        matcher = build_matcher(view, kept, self.window, self.store, self.index,
-                                self.index_dir, None if mask is None else mask.fingerprint,
-                                segments=sessions, log=self._log)
+        matcher: Matcher | RerankingMatcher = build_matcher(
+            view, kept, self.window, self.store, self.index, self.index_dir,
+            None if mask is None else mask.fingerprint, segments=sessions, log=self._log)
+        problem = check_acceptance_scores(mask, self.rerank)
+        if problem:
+            raise DatabaseMismatchError(problem)
+        if self.rerank is not None:
+            if mask is not None and mask.extraction_layer:
+                raise DatabaseMismatchError('re-ranking works with plain masks, not Filter '
+                                            'Early, Match Late ones')
+            assert view.local is not None  # checked when the recogniser was made
+            matcher = RerankingMatcher(matcher, view.local, self.rerank, sessions)
         self.db, self.mask, self._matcher = view, mask, matcher
         # Per frame only a few rows are annotated: not a pass over a large map's references.
         self._sessions = sessions
         self._positions = view.positions if view.has_positions else None
         self._previous_best: tuple[int, float] | None = None
         if self.sequence_params is not None:
-            self._sequence = SequenceMatcher.from_matcher(matcher, self.sequence_params)
+            self._sequence = SequenceMatcher.from_matcher(cast(Matcher, matcher),
+                                                        self.sequence_params)
 
-    def describe_query(self, pooled: ArrayLike) -> np.ndarray:
-        """Flatten one (C, V) pooled query with the current mask."""
+    def describe_query(self, pooled: ArrayLike, local: ArrayLike | None = None) -> np.ndarray:
+        """Flatten one (C, V) pooled query with the current mask.
+
+        Re-ranking: with its local descriptors (H, W, C) after it, one row
+        (:meth:`fmap_vpr.rerank.RerankingMatcher.query_row`).
+        """
         pooled = np.asarray(pooled)
         if pooled.shape != self.db.descriptors.shape[1:]:
             raise FmapVprError(f'query descriptor {pooled.shape} does not fit the DB '
                                f'({self.db.num_maps}, {self.db.values}) of layer '
                                f'{self.db.layer}')
-        return flatten_descriptors(pooled, self.kept, self.db.values)
+        flat = flatten_descriptors(pooled, self.kept, self.db.values)
+        if self.rerank is None:
+            return flat
+        assert self.db.local is not None  # checked when the recogniser was made
+        if local is None or np.shape(local) != self.db.local.shape[1:]:
+            raise FmapVprError(f're-ranking needs the query\'s local descriptors '
+                               f'{self.db.local.shape[1:]} of {self.db.local_layer}, got '
+                               f'{None if local is None else np.shape(local)}')
+        return RerankingMatcher.query_row(flat, local)
 
-    def match(self, pooled: ArrayLike) -> tuple[int, float]:
+    def match(self, pooled: ArrayLike, local: ArrayLike | None = None) -> tuple[int, float]:
         """Return ``(best_index, quality)`` for one pooled query (C, V), single frame."""
-        return self._matcher.match(self.describe_query(pooled))
+        return self._matcher.match(self.describe_query(pooled, local))
 
-    def similarities(self, pooled: ArrayLike) -> np.ndarray:
+    def similarities(self, pooled: ArrayLike, local: ArrayLike | None = None) -> np.ndarray:
         """Return the cosine similarities (N,) of one pooled query (C, V) to every reference.
 
-        With the current mask: what sequence matching takes per frame (as ``1 - s``).
+        With the current mask (and re-ranked when re-ranking): what sequence matching takes
+        per frame (as ``1 - s``).
         """
-        return self._matcher.similarities(self.describe_query(pooled))
+        return self._matcher.similarities(self.describe_query(pooled, local))
 
     def annotate(self, candidates: list[PlaceMatch]) -> list[PlaceMatch]:
         """Return ``candidates`` with their references' stamps, frames and positions.
@@ -360,7 +394,8 @@ class PlaceRecognizer:
                 for c in candidates]
 
     def recognise(self, pooled: ArrayLike, rows: ArrayLike | None = None,
-                  threshold: float | None = None) -> list[PlaceMatch]:
+                  threshold: float | None = None,
+                  local: ArrayLike | None = None) -> list[PlaceMatch]:
         """Return the top-K candidate places of one frame on its own, best first.
 
         The candidates are distinct places: none lies within ``window`` references (or
@@ -371,9 +406,9 @@ class PlaceRecognizer:
         Candidates are annotated (:meth:`annotate`). ``rows`` (sorted reference indices,
         e.g. those near a position prior) restricts the search to them; the window then
         stays within each unbroken stretch of them. ``threshold``: instead of
-        :attr:`threshold`.
+        :attr:`threshold`. ``local``: the query's local descriptors (re-ranking).
         """
-        query = self.describe_query(pooled)
+        query = self.describe_query(pooled, local)
         threshold = self.threshold if threshold is None else threshold
         if rows is None:
             return self.annotate(self._matcher.candidates(query, self.top_k, threshold,
@@ -387,7 +422,8 @@ class PlaceRecognizer:
                               for c in found])
 
     def recognise_frame(self, pooled: ArrayLike, stamp: float,
-                        rows: ArrayLike | None = None) -> Recognition:
+                        rows: ArrayLike | None = None,
+                        local: ArrayLike | None = None) -> Recognition:
         """Match the next frame of the stream, taken at ``stamp`` (seconds).
 
         Single-frame matching without sequence settings (restricted to ``rows`` if given,
@@ -395,13 +431,13 @@ class PlaceRecognizer:
         candidates come from sequence matching (ends restricted to ``rows`` if given; every
         reference stays in the sequence). With ``decision`` settings the rule decides
         (:mod:`fmap_vpr.decisions`; ``rows`` restricts its single-frame and sequence
-        decisions alike).
+        decisions alike). ``local``: the frame's local descriptors (re-ranking).
         """
         if self.decision is not None:
-            return self._decide(pooled, stamp, rows)
+            return self._decide(pooled, stamp, rows, local)
         if self._sequence is None:
-            return Recognition(self.recognise(pooled, rows))
-        result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
+            return Recognition(self.recognise(pooled, rows, local=local))
+        result = self._sequence.match(self.describe_query(pooled, local), stamp, self.top_k,
                                       self.threshold, self.distinct, rows)
         return Recognition(self.annotate(result.candidates), result)
 
@@ -409,22 +445,23 @@ class PlaceRecognizer:
         """Start the sequence again (a fresh stream); nothing to do for single frames."""
         self._previous_best = None
         if self.sequence_params is not None:
-            self._sequence = SequenceMatcher.from_matcher(self._matcher, self.sequence_params)
+            self._sequence = SequenceMatcher.from_matcher(cast(Matcher, self._matcher),
+                                                        self.sequence_params)
 
     def _decide(self, pooled: ArrayLike, stamp: float,
-                rows: ArrayLike | None = None) -> Recognition:
+                rows: ArrayLike | None = None, local: ArrayLike | None = None) -> Recognition:
         """One frame under the decision rule (see :mod:`fmap_vpr.decisions`)."""
         rule = self.decision
         assert rule is not None  # recognise_frame decides only with decision settings
         if rule.rule != RULE_SEQUENCE:
-            return Recognition(self.recognise(pooled, rows, rule.single_threshold))
+            return Recognition(self.recognise(pooled, rows, rule.single_threshold, local))
         assert self._sequence is not None  # the sequence rule has sequence settings
-        result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
+        result = self._sequence.match(self.describe_query(pooled, local), stamp, self.top_k,
                                       rule.sequence_threshold, self.distinct, rows)
         previous, self._previous_best = self._previous_best, (result.best, stamp)
         if result.warming_up and result.frames_used < WARM_UP_SEQUENCE_FRAMES:
-            return Recognition(self.recognise(pooled, rows, rule.single_threshold), result,
-                               'single')
+            return Recognition(self.recognise(pooled, rows, rule.single_threshold, local),
+                               result, 'single')
         candidates = result.candidates
         if candidates[0].accepted and not self._continues(previous, result.best, stamp):
             candidates = [replace(c, accepted=False) for c in candidates]
@@ -451,24 +488,41 @@ class PlaceRecognizer:
 def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: ArrayLike,
                       true_indices: ArrayLike, *, window: int, tolerance: int,
                       exclusion: int | None = None, target_precision: float = 0.99,
-                      sequence: SequenceParams | None = SequenceParams()) -> Acceptance:
+                      sequence: SequenceParams | None = SequenceParams(),
+                      rerank: RerankSettings | None = None,
+                      query_local: ArrayLike | None = None) -> Acceptance:
     """Choose the acceptance thresholds of ``mask`` and record them in its params.
 
     ``query_pooled`` (T, C, 5) are the calibration frames, ``true_indices`` (T,) their true
     DB rows; ``tolerance`` (rows): a match this close to the true row is right;
     ``exclusion``: an impostor's removed neighbourhood (default the window). See
-    :mod:`fmap_vpr.acceptance`. Returns the choice (also ``mask.params['acceptance']``).
+    :mod:`fmap_vpr.acceptance`. With ``rerank`` the qualities are those of the re-ranked
+    similarities (:class:`~fmap_vpr.rerank.RerankingMatcher`, what a recogniser with the
+    same settings thresholds): ``query_local`` (T, H, W, C) are the frames' local
+    descriptors, the database's come from ``db``; the record names the settings.
+    Returns the choice (also ``mask.params['acceptance']``).
     """
     view = matching_database(db, mask)
     kept = np.arange(view.num_maps) if mask.extraction_layer else mask.kept
     references = flatten_descriptors(view.descriptors, kept)
-    matcher = Matcher(references, window)
+    matcher: Matcher | RerankingMatcher = Matcher(references, window)
     queries = flatten_descriptors(np.asarray(query_pooled, dtype=np.float32), kept)
-    acceptance = choose_acceptance(matcher, references, queries, true_indices,
+    if rerank is not None:
+        view.check_local(rerank.layer)
+        assert view.local is not None  # just checked
+        if query_local is None or len(query_local) != len(queries):
+            raise FmapVprError('re-ranked acceptance needs the local descriptors of every '
+                               'calibration frame')
+        matcher = RerankingMatcher(cast(Matcher, matcher), view.local, rerank)
+        references = RerankingMatcher.reference_rows(references, view.local)
+        queries = RerankingMatcher.reference_rows(queries, query_local)
+    acceptance = choose_acceptance(cast(Matcher, matcher), references, queries, true_indices,
                                    tolerance=tolerance,
                                    exclusion=window if exclusion is None else exclusion,
                                    target_precision=target_precision, sequence=sequence)
     mask.params['acceptance'] = acceptance.to_dict()
+    if rerank is not None:
+        mask.params['acceptance']['rerank'] = rerank.as_dict()
     return acceptance
 
 

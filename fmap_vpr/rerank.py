@@ -13,11 +13,26 @@ similarity of the shortlisted references.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from fmap_vpr.errors import FmapVprError
+from fmap_vpr.matching import (
+    OBS_THRESHOLD,
+    Distinct,
+    Matcher,
+    PlaceMatch,
+    distinct_top,
+    ratio_quality,
+    segment_bounds,
+    topk_rows,
+)
+
+if TYPE_CHECKING:
+    from fmap_vpr.database import ReferenceDatabase
 
 #: Local scores :func:`local_scores` computes.
 LOCAL_MODES = ('mnn', 'spatial')
@@ -25,6 +40,8 @@ LOCAL_MODES = ('mnn', 'spatial')
 #: docs/results.md).
 RERANK_K = 10
 RERANK_WEIGHT = 0.5
+#: The local layer chosen for the default network (efficientnet_lite0: 14 x 14 x 112).
+DEFAULT_LOCAL_LAYER = '_blocks.9'
 #: Displacement (in positions of the layer) within which a mutual pair agrees with the median.
 SPATIAL_TOLERANCE = 1
 
@@ -152,8 +169,6 @@ def rerank_shortlists(similarities: ArrayLike, query_local: ArrayLike,
     similarities (M, N) (:func:`rerank_similarities`) and the shortlists (M, k), best first
     by the global match.
     """
-    from fmap_vpr.matching import topk_rows
-
     s = np.asarray(similarities)
     ql, rl = np.asarray(query_local), np.asarray(reference_local)
     if ql.shape[0] != s.shape[0] or rl.shape[0] != s.shape[1]:
@@ -162,3 +177,243 @@ def rerank_shortlists(similarities: ArrayLike, query_local: ArrayLike,
     short = topk_rows(s, max(1, min(int(k), s.shape[1])))
     local = np.stack([local_scores(ql[i], rl[short[i]], mode) for i in range(s.shape[0])])
     return rerank_similarities(s, short, local, weight), short
+
+
+# ------------------------------------------------------------------ re-ranking in the product
+@dataclass(frozen=True)
+class RerankSettings:
+    """How the product re-ranks: the local ``layer``, shortlist ``k``, ``weight``, ``mode``.
+
+    The defaults are those chosen on the selection data (docs/results.md, "Re-ranking").
+    """
+
+    layer: str
+    k: int = RERANK_K
+    weight: float = RERANK_WEIGHT
+    mode: str = 'spatial'
+
+    def __post_init__(self) -> None:
+        """Refuse settings that cannot re-rank."""
+        if not self.layer:
+            raise FmapVprError('re-ranking needs a local layer')
+        if int(self.k) < 1:
+            raise FmapVprError(f'the re-ranking shortlist must hold >= 1 reference, got {self.k}')
+        if not (np.isfinite(self.weight) and self.weight >= 0):
+            raise FmapVprError(f'the re-ranking weight must be finite and >= 0, got '
+                               f'{self.weight}')
+        if self.mode not in LOCAL_MODES:
+            raise FmapVprError(f'local score must be one of {LOCAL_MODES}, got {self.mode!r}')
+
+    def as_dict(self) -> dict[str, Any]:
+        """Return the settings as plain values (recorded with an acceptance choice)."""
+        return {'layer': self.layer, 'k': int(self.k), 'weight': float(self.weight),
+                'mode': self.mode}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> RerankSettings | None:
+        """Return the settings of :meth:`as_dict` (None for None: no re-ranking)."""
+        return None if not data else cls(str(data['layer']), int(data['k']),
+                                         float(data['weight']), str(data['mode']))
+
+
+def similarity_candidates(similarities: ArrayLike, window: int, top_k: int = 5,
+                          threshold: float | None = None, distinct: int | Distinct | None = None,
+                          bounds: tuple[np.ndarray, np.ndarray] | None = None,
+                          obs_threshold: float = OBS_THRESHOLD) -> list[PlaceMatch]:
+    """Return the ``top_k`` candidates of one query's similarities (N,), with qualities.
+
+    What :meth:`fmap_vpr.matching.Matcher.candidates` does, on similarities given as they
+    are (float64; e.g. re-ranked ones, which no stored row reproduces): the quality of a
+    candidate is :func:`~fmap_vpr.matching.ratio_quality` of its similarity, the best
+    outside its ``window`` (clipped to its run of ``bounds``,
+    :func:`~fmap_vpr.matching.segment_bounds`), and the lowest and highest of all. Ties
+    go to the lower index.
+    """
+    s = np.asarray(similarities, dtype=np.float64).ravel()
+    n = s.shape[0]
+    best = int(np.argmax(s))
+    s_min, s_max = float(s.min()), float(s[best])
+    if distinct is not None:
+        top = distinct_top(s, top_k, distinct, first=best)
+    else:
+        top = topk_rows(s[None], max(1, min(int(top_k), n)))[0]
+    out = []
+    for i in (int(v) for v in top):
+        first, end = (0, n) if bounds is None else (int(bounds[0][i]), int(bounds[1][i]))
+        lo, hi = max(first, i - window), min(end, i + window + 1)
+        rest = [part.max() for part in (s[:lo], s[hi:]) if part.size]
+        quality = ratio_quality(float(s[i]), float(max(rest)) if rest else None, s_min, s_max,
+                                obs_threshold)
+        out.append(PlaceMatch(i, float(s[i]), quality,
+                              threshold is not None and quality <= threshold))
+    return out
+
+
+class RerankingMatcher:
+    """A :class:`~fmap_vpr.matching.Matcher` whose similarities are re-ranked locally.
+
+    Each query is one row: its flattened (masked) global descriptor, then its local
+    descriptors (H, W, C) flattened (:meth:`query_row`); the database's rows are the same
+    (:meth:`reference_rows`), so everything that takes a matcher and descriptor rows
+    (single-frame candidates, sequence matching, the acceptance calibration of
+    :mod:`fmap_vpr.acceptance`) sees the re-ranked similarities the node thresholds:
+    the global similarities, with ``settings.weight`` x the local score added to the
+    ``settings.k`` most similar references (:func:`rerank_shortlists`).
+    Exact search only: an approximate index never scans all references.
+    """
+
+    def __init__(self, matcher: Matcher, reference_local: ArrayLike, settings: RerankSettings,
+                 segments: ArrayLike | None = None) -> None:
+        """Wrap ``matcher`` (exact) and the references' local descriptors (N, H, W, C)."""
+        if matcher.index is not None:
+            raise FmapVprError(f're-ranking needs the exact search, not a {matcher.index_kind} '
+                               'index (large maps: docs/large_maps.md)')
+        local = np.asarray(reference_local)
+        if local.ndim != 4 or local.shape[0] != len(matcher):
+            raise FmapVprError(f'local descriptors {local.shape} for {len(matcher)} references: '
+                               'expected (N, H, W, C)')
+        self.inner, self.local, self.settings = matcher, local, settings
+        self.local_shape: tuple[int, int, int] = tuple(local.shape[1:])  # type: ignore[assignment]
+        self.window, self.obs_threshold = matcher.window, matcher.obs_threshold
+        self._segments = None if segments is None else np.asarray(segments)
+        self._bounds = segment_bounds(segments, len(matcher))
+        self.index = None
+        self.index_kind = 'exact'
+
+    def __len__(self) -> int:
+        """Return the number of references."""
+        return len(self.inner)
+
+    @property
+    def dim(self) -> int:
+        """Return the row length: global values, then local ones."""
+        return self.inner.dim + int(np.prod(self.local_shape))
+
+    @staticmethod
+    def query_row(flat: ArrayLike, local: ArrayLike) -> np.ndarray:
+        """Return one query's row: flattened global descriptor (D,), local (H, W, C).
+
+        The local descriptors are rounded to float16 first, as the database stores them,
+        so a query described now and one read back from a file re-rank alike.
+        """
+        loc = np.asarray(local, dtype=np.float16).astype(np.float32).ravel()
+        return np.concatenate([np.asarray(flat, dtype=np.float32).ravel(), loc])
+
+    @staticmethod
+    def reference_rows(flat: ArrayLike, local: ArrayLike) -> np.ndarray:
+        """Return rows (N, D + H*W*C) of flattened descriptors (N, D) and local (N, H, W, C)."""
+        f = np.asarray(flat, dtype=np.float32)
+        loc = np.asarray(local, dtype=np.float16).astype(np.float32)
+        return np.concatenate([f.reshape(f.shape[0], -1), loc.reshape(loc.shape[0], -1)],
+                              axis=1)
+
+    def _split(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = self.inner.dim
+        if rows.shape[-1] != self.dim:
+            raise FmapVprError(f'a re-ranked query row has {self.dim} values ({d} global, '
+                               f'local {self.local_shape}), got {rows.shape[-1]}')
+        return rows[..., :d], rows[..., d:].reshape(*rows.shape[:-1], *self.local_shape)
+
+    def batch_similarities(self, query_rows: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """Return the query rows (M, dim) and their re-ranked similarities (M, N) float64."""
+        rows = np.asarray(query_rows, dtype=np.float32)
+        if rows.ndim != 2:
+            raise FmapVprError(f'query rows must be (M, {self.dim}), got {rows.shape}')
+        flat, local = self._split(rows)
+        # one query at a time: the float32 products of a batch differ in their last bits
+        # from one query's, and a node matches one frame at a time
+        sims = np.stack([self.inner.similarities(f) for f in flat]) if len(flat) else \
+            np.empty((0, len(self)), dtype=np.float32)
+        s = self.settings
+        reranked, _ = rerank_shortlists(sims, local, self.local, s.k, s.weight, s.mode)
+        return rows, reranked
+
+    def similarities(self, query_row: ArrayLike) -> np.ndarray:
+        """Return the re-ranked similarities (N,) of one query row."""
+        return self.batch_similarities(np.asarray(query_row)[None])[1][0]
+
+    def candidates(self, query_row: ArrayLike, top_k: int = 5, threshold: float | None = None,
+                   distinct: int | Distinct | None = None) -> list[PlaceMatch]:
+        """Return the ``top_k`` candidates of one query row (:func:`similarity_candidates`)."""
+        return similarity_candidates(self.similarities(query_row), self.window, top_k,
+                                     threshold, distinct, self._bounds, self.obs_threshold)
+
+    def match(self, query_row: ArrayLike) -> tuple[int, float]:
+        """Return ``(best_index, quality)`` of one query row."""
+        top = self.candidates(query_row, 1)[0]
+        return top.reference_index, top.quality
+
+    def match_similarities(self, rows: np.ndarray, sims: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """Best indices and qualities (M,) of re-ranked similarities (M, N)."""
+        tops = [similarity_candidates(s, self.window, 1, bounds=self._bounds,
+                                      obs_threshold=self.obs_threshold)[0] for s in sims]
+        return (np.array([t.reference_index for t in tops], dtype=np.int64),
+                np.array([t.quality for t in tops], dtype=np.float64))
+
+    def match_batch(self, query_rows: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """Best indices and qualities (M,) of query rows (M, dim)."""
+        return self.match_similarities(*self.batch_similarities(query_rows))
+
+    def similarity_matrix(self, query_rows: ArrayLike) -> np.ndarray:
+        """Return S (N references x M queries) of re-ranked similarities."""
+        return self.batch_similarities(query_rows)[1].T
+
+    def restricted(self, rows: ArrayLike, segments: ArrayLike | None = None
+                   ) -> RerankingMatcher:
+        """Return the re-ranking matcher over the references ``rows`` only (sorted)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        return RerankingMatcher(self.inner.restricted(rows, segments), self.local[rows],
+                                self.settings, segments)
+
+
+def check_acceptance_scores(mask: Any, rerank: RerankSettings | None) -> str:
+    """Return why ``mask``'s acceptance thresholds do not fit ``rerank`` ('' when they do).
+
+    The thresholds a calibration chose hold for the qualities it computed: re-ranked with
+    the settings its record names (``params['acceptance']['rerank']``), or plain. A mask
+    without an acceptance record (or None) fits either.
+    """
+    record = None if mask is None else mask.params.get('acceptance')
+    if not record:
+        return ''
+    have = RerankSettings.from_dict(record.get('rerank'))
+    if have == rerank:
+        return ''
+    def what(s: RerankSettings | None) -> str:
+        return ('plain similarities' if s is None else
+                f'similarities re-ranked with {s.layer} (k {s.k}, weight {s.weight:g}, {s.mode})')
+    return (f'mask {mask.label}: its acceptance thresholds were calibrated on {what(have)}, '
+            f'this recogniser matches with {what(rerank)}: calibrate with the same rerank '
+            'setting (or set it as the calibration did)')
+
+
+#: Values of the nodes' ``rerank`` parameter: ``auto`` re-ranks when the database stores
+#: local descriptors (else plain matching, said once in the log), ``always`` needs them (a
+#: clear start-up error otherwise), ``never`` does not re-rank. (Not on/off: YAML reads
+#: those as booleans.)
+RERANK_MODES = ('auto', 'always', 'never')
+#: The nodes' default (``rerank`` parameter).
+DEFAULT_RERANK_MODE = 'never'
+
+
+def resolve_rerank(mode: str, db: ReferenceDatabase) -> tuple[RerankSettings | None, str]:
+    """Return the re-ranking ``mode`` gives with ``db`` and a line saying what was chosen.
+
+    Raises :class:`~fmap_vpr.errors.DatabaseMismatchError` for ``always`` when ``db`` stores
+    no local descriptors. The settings are the chosen defaults at the database's layer.
+    """
+    if mode not in RERANK_MODES:
+        raise FmapVprError(f'rerank must be one of {", ".join(RERANK_MODES)}, got {mode!r}')
+    if mode == 'never':
+        return None, 're-ranking: never (rerank never)'
+    if db.local is None:
+        if mode == 'always':
+            db.check_local(None)  # raises, saying how to build a database that re-ranks
+        return None, ('re-ranking: the reference database stores no local descriptors, '
+                      'matching without (build it with `fmap-vpr build-db --local '
+                      f'{DEFAULT_LOCAL_LAYER}` to re-rank)')
+    settings = RerankSettings(db.local_layer)
+    return settings, (f're-ranking the {settings.k} best of every frame with the local '
+                      f'descriptors of {settings.layer} (weight {settings.weight:g}, '
+                      f'{settings.mode})')

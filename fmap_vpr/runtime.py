@@ -85,6 +85,9 @@ class Runtime(Protocol):
     def __call__(self, batch: np.ndarray) -> np.ndarray:
         """Return pooled descriptors (N, C, V) float32 of a uint8 (N, H, W, 3) batch."""
 
+    def run(self, batch: np.ndarray) -> list[np.ndarray]:
+        """Return every output of the graph: pooled, then local descriptors when it has them."""
+
 
 class TorchRuntime:
     """Torch eager: the reference implementation (CPU or GPU)."""
@@ -97,12 +100,17 @@ class TorchRuntime:
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
         """Return pooled descriptors (N, C, V) float32 of a uint8 (N, H, W, 3) batch."""
+        return self.run(batch)[0]
+
+    def run(self, batch: np.ndarray) -> list[np.ndarray]:
+        """Return every output of the graph: pooled, then local descriptors when it has them."""
         import torch
 
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(batch)).to(self.device)
-            pooled: np.ndarray = self.net(x).float().cpu().numpy()
-            return pooled
+            out = self.net(x)
+            parts = out if isinstance(out, tuple) else (out,)
+            return [p.float().cpu().numpy() for p in parts]
 
 
 @contextlib.contextmanager
@@ -148,6 +156,13 @@ class OpenVINORuntime:
         self._core = ov.Core()
         self._model = self._converted(ov, self._core, net, input_size, key)
         self._what = f'{key["backbone"]}/{key["layer"]}'
+        #: Outputs of the graph: 2 with the local descriptors (``key['local_layer']``).
+        self.outputs = len(self._model.outputs)
+        want = 2 if key.get('local_layer') else 1
+        if self.outputs != want:
+            raise FmapVprError(f'the OpenVINO graph of {self._what} has {self.outputs} '
+                               f'outputs, its key asks for {want} (local layer '
+                               f'{key.get("local_layer")}): clear {self.cache}')
         self._config = {hints.performance_mode: hints.PerformanceMode.LATENCY,
                         hints.inference_precision: ov.Type.f32,
                         props.num_streams: 1,
@@ -216,6 +231,10 @@ class OpenVINORuntime:
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
         """Return pooled descriptors (N, C, V) float32 of a uint8 (N, H, W, 3) batch."""
+        return self.run(batch)[0]
+
+    def run(self, batch: np.ndarray) -> list[np.ndarray]:
+        """Return every output of the graph: pooled, then local descriptors when it has them."""
         request = self.request
         if len(batch) != 1:
             if self._batch_request is None:
@@ -223,7 +242,7 @@ class OpenVINORuntime:
                 self._batch_request = self.compiled_batches.create_infer_request()
             request = self._batch_request
         result = request.infer({0: np.ascontiguousarray(batch)}, share_inputs=True)
-        return np.array(result[0], dtype=np.float32)
+        return [np.array(result[i], dtype=np.float32) for i in range(self.outputs)]
 
 
 class _NotCached(Exception):
@@ -247,18 +266,21 @@ def _distribution_version(name: str) -> str | None:
 def compiled_model_key(backbone: str, layer: str, overlap: bool, input_size: tuple[int, int],
                        weights: str, normalisation: Normalisation,
                        zeroed: list[float] | None = None,
-                       pooling: str = 'pool5') -> dict[str, Any]:
+                       pooling: str = 'pool5', local_layer: str | None = None
+                       ) -> dict[str, Any]:
     """Return what identifies a converted model: network, weights, graph, versions.
 
     ``weights`` is :func:`model_fingerprint`; ``zeroed`` the keep-vector of Filter Early,
     Match Late (None: nothing zeroed); ``pooling`` the pooling's name
     (:attr:`fmap_vpr.pooling.Pooling.name`). The normalisation enters as the graph holds it
-    (float32 mean and std). Versions are the installed distributions', read without
-    importing them.
+    (float32 mean and std). ``local_layer``: the graph's second output, that layer's local
+    descriptors (recorded only when given, so a one-output graph keeps its key). Versions
+    are the installed distributions', read without importing them.
     """
     mean_f32 = [float(v) for v in np.asarray(normalisation.mean, np.float32).ravel()]
     std_f32 = [float(v) for v in np.asarray(normalisation.std, np.float32).ravel()]
-    return {'backbone': backbone, 'layer': layer, 'overlap': bool(overlap),
+    local = {'local_layer': str(local_layer)} if local_layer else {}
+    return {'backbone': backbone, 'layer': layer, 'overlap': bool(overlap), **local,
             'pooling': str(pooling), 'input_size': list(input_size), 'weights': weights,
             'zeroed': zeroed,
             'normalisation': [normalisation.channel_order == 'BGR', float(normalisation.scale),
@@ -287,5 +309,5 @@ def make_runtime(name: str, net: DescriptorNet, device: str | torch.device,
     zeroed = keep.flatten().tolist() if keep is not None else None
     key = compiled_model_key(net.model.spec.name, net.layer, net.overlap, input_size,
                              model_fingerprint(net.model), net.normalisation, zeroed,
-                             net.pooling.name)
+                             net.pooling.name, net.local_layer)
     return OpenVINORuntime(net, input_size, key, threads)

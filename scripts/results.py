@@ -62,6 +62,7 @@ from fmap_vpr.methods import (  # noqa: E402
     calibrate_auto,
     calibrate_feml,
 )
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, RerankSettings  # noqa: E402
 from fmap_vpr.sequence import SequenceParams  # noqa: E402
 from fmap_vpr.triplets import TrueReferences, find_true_references  # noqa: E402
 
@@ -374,27 +375,67 @@ UNTUNED = {
 DECISIONS_START = '## Decisions: what a navigation stack can act on'
 
 
-def decisions(cache: Path, log=print) -> dict:
-    """The report's ``decisions`` per pairing, as ``evaluate --json`` writes them."""
+def cached_local(backbone: str, folder: str, layer: str, cache: Path,
+                 log=print) -> np.ndarray:
+    """Local descriptors (N, H, W, C) float16 of every image of ``folder``, cached.
+
+    Rows of the cached file that are still zero (another script described only the rows
+    it needed) are described now (torch; the OpenVINO graph's second output agrees).
+    """
+    path = cache / 'local' / backbone / f'{folder.replace("/", "_")}@{layer}.npy'
+    files = folder_images(folder)
+    full = np.load(path) if path.is_file() else None
+    todo = (np.arange(len(files)) if full is None
+            else np.flatnonzero(~np.abs(full[:, 0, 0, :].astype(np.float32)).any(axis=1)))
+    if todo.size:
+        extractor = FeatureExtractor(backbone, runtime='torch', batch_size=16)
+        t0 = time.time()
+        values = np.concatenate([extractor.local_descriptors(
+            [read_image(files[i]) for i in todo[b:b + 64]], layer)
+            for b in range(0, todo.size, 64)])
+        if full is None:
+            full = np.zeros((len(files), *values.shape[1:]), dtype=np.float16)
+        full[todo] = values
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, full)
+        log(f'  local {backbone} {layer}: {todo.size} images of {folder} in '
+            f'{time.time() - t0:.0f} s')
+    return full
+
+
+def decisions(cache: Path, log=print, rerank: bool = False) -> dict:
+    """The report's ``decisions`` per pairing, as ``evaluate --json`` writes them.
+
+    ``rerank``: as ``evaluate --rerank`` (the default network's local layer): the
+    acceptance thresholds and the decisions of a recognition node that re-ranks.
+    """
     backbone = DEFAULT_BACKBONE
     layer = get_spec(backbone).default_layer
     meta = FeatureExtractor(backbone, layer).metadata()
+    settings = RerankSettings(DEFAULT_LOCAL_LAYER) if rerank else None
     out = {}
     for name, p in {**PAIRINGS, **UNTUNED}.items():
         ref = cached_descriptors(backbone, p.reference, [layer], cache, log=log)[layer]
         qry = cached_descriptors(backbone, p.query, [layer], cache, log=log)[layer]
         gt, soft, tolerance, calib, test, found = pairing_inputs(p, len(qry), len(ref))
         db = ReferenceDatabase(ref, {**meta, 'layer': layer, 'num_maps': int(ref.shape[1])})
+        query_local = None
+        if settings is not None:
+            db = db.with_local(cached_local(backbone, p.reference, settings.layer, cache, log),
+                               settings.layer)
+            query_local = cached_local(backbone, p.query, settings.layer, cache, log)
         t0 = time.time()
         res = evaluate_descriptors(db, qry, gt, calib, test, found, window=p.window,
                                    pair_tolerance=tolerance, soft_gt=soft,
                                    exclusion=max(p.window, p.tolerance or 0),
-                                   target_precision=0.99)
+                                   target_precision=0.99, rerank=settings,
+                                   query_local=query_local)
         entries = [{k: v for k, v in e.items() if k != 'per_query'}
                    for e in res.report['decisions']]
         out[name] = {'untuned': name in UNTUNED, 'acceptance': res.report['acceptance'],
                      'entries': entries, 'seconds': time.time() - t0,
-                     'recall_at_1': res.report['filtered']['recall_at_1']}
+                     'recall_at_1': res.report['filtered']['recall_at_1'],
+                     'rerank': None if settings is None else settings.as_dict()}
         log(f'decisions {name}: ' + '; '.join(
             f'{e["name"]} precision {_nan0(e["precision"]):.3f} accepted '
             f'{e["accepted_fraction"]:.2f}' for e in entries))
@@ -944,7 +985,12 @@ def main(argv: list[str] | None = None) -> int:
                         help='--only sweep: the first K layers of each backbone')
     parser.add_argument('--backbones', nargs='+', default=list(BACKBONES),
                         choices=BACKBONES, help='--only sweep: these backbones')
-    parser.add_argument('--json', default=None, help='--only sweep: write the rows here')
+    parser.add_argument('--json', default=None,
+                        help='--only sweep: write the rows here; --only decisions: the '
+                             'decisions per pairing')
+    parser.add_argument('--rerank', action='store_true',
+                        help='--only decisions: as a recognition node that re-ranks with '
+                             f'the local descriptors of {DEFAULT_LOCAL_LAYER}')
     args = parser.parse_args(argv)
     if not SHARED.is_dir():
         print(f'{SHARED} not found', file=sys.stderr)
@@ -954,7 +1000,10 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     cache = Path(args.cache)
     if args.only == 'decisions':
-        replace_section(Path(args.out) / 'results.md', decisions_lines(decisions(cache)))
+        dec = decisions(cache, rerank=args.rerank)
+        if args.json:
+            Path(args.json).write_text(json.dumps(dec, indent=1), encoding='utf-8')
+        replace_section(Path(args.out) / 'results.md', decisions_lines(dec))
         print(f'rewrote the decisions section of {args.out}/results.md in '
               f'{time.time() - t0:.0f} s')
         return 0

@@ -1,13 +1,20 @@
 import numpy as np
 import pytest
 
-from fmap_vpr.errors import FmapVprError
+from fmap_vpr.database import ReferenceDatabase, append_session
+from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.evaluation import score_queries, score_similarities
+from fmap_vpr.mask import FeatureMask
+from fmap_vpr.matching import Matcher
+from fmap_vpr.pipeline import PlaceRecognizer
 from fmap_vpr.rerank import (
+    RerankingMatcher,
+    RerankSettings,
     local_scores,
     mutual_nn_count,
     rerank_shortlists,
     rerank_similarities,
+    resolve_rerank,
     spatial_score,
     unit_positions,
     whitening,
@@ -162,3 +169,142 @@ def test_rerank_shortlists_equals_a_loop_over_queries():
     np.testing.assert_allclose(got, expected)
     with pytest.raises(FmapVprError, match='local descriptors'):
         rerank_shortlists(sims, queries[:1], refs)
+
+
+# ----------------------------------------------------------- re-ranking in the product
+def naive_quality(s: np.ndarray, best: int, window: int) -> float:
+    """method.md section 3 on given similarities, written out (no fmap_vpr.matching)."""
+    d = [1.0 - float(x) for x in s]
+    hi, lo = max(d), min(d)
+    o = [(hi - x) / (hi - lo) - 0.001 for x in d]
+    o = [x if x >= 0.1 else 0.001 for x in o]
+    outside = [o[k] for k in range(len(o)) if abs(k - best) > window] or [0.001]
+    return float(np.log(o[best]) / np.log(max(outside)))
+
+
+@pytest.fixture
+def small_map():
+    """30 references: global (30, 8, 5) and local (30, 3, 4, 6) descriptors, 4 queries."""
+    rng = np.random.default_rng(11)
+    ref = rng.random((30, 8, 5)).astype(np.float32)
+    ref_local = np.stack([random_local(rng, 6, 3, 4) for _ in range(30)]).astype(np.float16)
+    rows = [4, 11, 17, 25]
+    qry = (ref[rows] + 0.5 * rng.random((4, 8, 5))).astype(np.float32)
+    noisy = ref_local[rows].astype(np.float32) + 0.6 * rng.normal(size=(4, 3, 4, 6))
+    q_local = (noisy / np.linalg.norm(noisy, axis=-1, keepdims=True)).astype(np.float16)
+    return ref, ref_local, qry, q_local
+
+
+def test_reranking_matcher_equals_a_naive_loop(small_map):
+    ref, ref_local, qry, q_local = small_map
+    settings = RerankSettings('layer', k=5, weight=0.5, mode='spatial')
+    matcher = RerankingMatcher(Matcher(ref.reshape(30, -1), 2), ref_local, settings)
+    r = ref.reshape(30, -1).astype(np.float64)
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    for m in range(4):
+        q = qry[m].ravel().astype(np.float64)
+        s = r @ (q / np.linalg.norm(q))
+        expected = s.copy()
+        for j in np.argsort(-s, kind='stable')[:5]:
+            expected[j] += 0.5 * naive_spatial(q_local[m].astype(np.float32),
+                                               ref_local[j].astype(np.float32), 1) / 12
+        row = RerankingMatcher.query_row(qry[m].ravel(), q_local[m])
+        got = matcher.similarities(row)
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+        best = int(np.argmax(expected))
+        top = matcher.candidates(row, 1)[0]
+        assert top.reference_index == best
+        assert top.quality == pytest.approx(naive_quality(expected, best, 2), rel=1e-4)
+        assert matcher.match(row) == (top.reference_index, top.quality)
+    rows = RerankingMatcher.reference_rows(qry.reshape(4, -1), q_local)
+    best, quality = matcher.match_batch(rows)
+    assert [matcher.match(x) for x in rows] == list(zip(best.tolist(), quality.tolist()))
+
+
+def test_reranking_with_weight_zero_gives_the_matchers_candidates(small_map):
+    ref, ref_local, qry, q_local = small_map
+    plain = Matcher(ref.reshape(30, -1), 2)
+    zero = RerankingMatcher(plain, ref_local, RerankSettings('layer', weight=0.0))
+    for m in range(4):
+        want = plain.candidates(qry[m].ravel(), 4, 0.5, distinct=3)
+        got = zero.candidates(RerankingMatcher.query_row(qry[m].ravel(), q_local[m]), 4, 0.5,
+                              distinct=3)
+        assert [c.reference_index for c in got] == [c.reference_index for c in want]
+        for g, w in zip(got, want):
+            assert g.quality == pytest.approx(w.quality, rel=1e-4)
+            assert g.accepted == w.accepted
+    with pytest.raises(FmapVprError, match='exact search'):
+        RerankingMatcher(Matcher(ref.reshape(30, -1), 2, index='ivf'), ref_local,
+                         RerankSettings('layer'))
+
+
+def test_a_database_stores_and_checks_its_local_descriptors(small_map, tmp_path):
+    ref, ref_local, _, _ = small_map
+    plain = ReferenceDatabase(ref, {'backbone': 'b', 'layer': 'l'})
+    plain.save(tmp_path / 'old.npz')
+    old = ReferenceDatabase.load(tmp_path / 'old.npz')  # as every database written before
+    assert old.local is None and old.local_layer == '' and 'local' not in old.metadata
+    db = plain.with_local(ref_local, 'l2')
+    assert db.fingerprint == plain.fingerprint  # the same references
+    db.save(tmp_path / 'db.npz')
+    back = ReferenceDatabase.load(tmp_path / 'db.npz')
+    assert back.local.dtype == np.float16 and back.local_layer == 'l2'
+    np.testing.assert_array_equal(back.local, ref_local)
+    assert back.metadata['local'] == {'layer': 'l2', 'shape': [3, 4, 6], 'dtype': 'float16'}
+    assert back.for_layer('l').local is back.local
+    back.check_local('l2')
+    with pytest.raises(DatabaseMismatchError, match='l2.*extractor gives l9'):
+        back.check_local('l9')
+    with pytest.raises(DatabaseMismatchError, match='build-db --local'):
+        old.check_local('l2')
+    with pytest.raises(FmapVprError, match=r'\(30, 3, 4, 6\)'):
+        ReferenceDatabase(ref, dict(back.metadata), local=ref_local[:, :2])
+    with pytest.raises(DatabaseMismatchError, match='local descriptors'):
+        append_session(back, old, 'second')
+    both = append_session(back, db, 'second')
+    assert both.local.shape == (60, 3, 4, 6)
+
+
+def test_a_recogniser_that_reranks_needs_local_descriptors_and_fitting_masks(small_map):
+    ref, ref_local, qry, q_local = small_map
+    plain = ReferenceDatabase(ref, {'backbone': 'b', 'layer': 'l'})
+    settings = RerankSettings('l2')
+    with pytest.raises(DatabaseMismatchError, match='no local descriptors'):
+        PlaceRecognizer(plain, 2, rerank=settings)
+    db = plain.with_local(ref_local, 'l2')
+    with pytest.raises(DatabaseMismatchError, match='extractor gives l3'):
+        PlaceRecognizer(db, 2, rerank=RerankSettings('l3'))
+    rec = PlaceRecognizer(db, 2, rerank=settings)
+    with pytest.raises(FmapVprError, match='local descriptors'):
+        rec.recognise(qry[0])
+    matcher = RerankingMatcher(Matcher(ref.reshape(30, -1), 2), ref_local, settings)
+    row = RerankingMatcher.query_row(qry[1].ravel(), q_local[1])
+    assert [(c.reference_index, c.quality) for c in rec.recognise(qry[1], local=q_local[1])] \
+        == [(c.reference_index, c.quality) for c in matcher.candidates(row, 5, 0.1, 2)]
+    # thresholds calibrated on plain similarities do not serve re-ranked ones, nor back
+    mask = FeatureMask('b', 'l', 8, np.arange(8), np.zeros(8, dtype=int),
+                       {'acceptance': {'single': {}}})
+    with pytest.raises(DatabaseMismatchError, match='plain similarities'):
+        rec.set_mask(mask)
+    mask.params['acceptance']['rerank'] = settings.as_dict()
+    rec.set_mask(mask)
+    with pytest.raises(DatabaseMismatchError, match='re-ranked with l2'):
+        PlaceRecognizer(db, 2, mask=mask)
+
+
+def test_resolve_rerank_modes(small_map):
+    ref, ref_local, _, _ = small_map
+    plain = ReferenceDatabase(ref, {'backbone': 'b', 'layer': 'l'})
+    db = plain.with_local(ref_local, 'l2')
+    assert resolve_rerank('never', db)[0] is None
+    settings, said = resolve_rerank('auto', plain)
+    assert settings is None and 'build-db --local' in said
+    assert resolve_rerank('auto', db)[0] == resolve_rerank('always', db)[0] == RerankSettings('l2')
+    with pytest.raises(DatabaseMismatchError, match='no local descriptors'):
+        resolve_rerank('always', plain)
+    with pytest.raises(FmapVprError, match='rerank must be one of'):
+        resolve_rerank('on', db)
+    assert RerankSettings.from_dict(RerankSettings('l2', 3, 1.5, 'mnn').as_dict()) == \
+        RerankSettings('l2', 3, 1.5, 'mnn')
+    with pytest.raises(FmapVprError, match='weight'):
+        RerankSettings('l2', weight=-1.0)

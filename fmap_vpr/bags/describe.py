@@ -16,7 +16,10 @@ from fmap_vpr.describe import (
     database_from_images,
     describe_stream,
     describe_stream_layers,
+    describe_stream_local,
+    local_layer_of,
     source_metadata,
+    with_local_descriptors,
 )
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.position_messages import source_of_type
@@ -74,7 +77,11 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
 
     total, desc = max(counts) if counts else None, f'describe {bag}'
     try:
-        if layers:
+        local = None
+        if local_layer_of(extractor):
+            by_layer = {}
+            pooled, local = describe_stream_local(extractor, images(), total, desc, progress)
+        elif layers:
             by_layer = describe_stream_layers(extractor, images(), layers, total, desc,
                                               progress)
             pooled = by_layer.pop(extractor.layer)
@@ -103,11 +110,12 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
         'position_topic': position_topic, 'max_position_gap': max_position_gap}
     if into is not None:
         source['into'] = into.to_dict()
-    return ReferenceDatabase(pooled, source_metadata(extractor, source, *size),
-                             np.asarray(stamps), np.asarray(indices), pos, position_frame=frame,
-                             extra=extra, other_layers=by_layer,
-                             yaws=yaw if rig is not None and np.isfinite(yaw).any() else None,
-                             rig=rig)
+    db = ReferenceDatabase(pooled, source_metadata(extractor, source, *size),
+                           np.asarray(stamps), np.asarray(indices), pos, position_frame=frame,
+                           extra=extra, other_layers=by_layer,
+                           yaws=yaw if rig is not None and np.isfinite(yaw).any() else None,
+                           rig=rig)
+    return with_local_descriptors(db, extractor, local)
 
 
 def redescribe_database(db: ReferenceDatabase, extractor: Describer,

@@ -112,7 +112,8 @@ def make_extractor(args: argparse.Namespace, layer: str | None = None,
     return FeatureExtractor(args.backbone, layer or args.layer, weights=args.weights,
                             crop=args.crop, batch_size=args.batch_size,
                             overlap=not args.non_overlapping, runtime=args.runtime,
-                            num_threads=args.threads, zeroed=zeroed, pooling=args.pooling)
+                            num_threads=args.threads, zeroed=zeroed, pooling=args.pooling,
+                            local_layer=getattr(args, 'local', None) or None)
 
 
 def describe_folder(extractor: FeatureExtractor, folder: str | Path,

@@ -18,6 +18,7 @@ from fmap_vpr.describe import database_from_images
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.positions import MAX_POSITION_GAP_S
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER
 from fmap_vpr.rig import declare_offsets
 
 
@@ -49,6 +50,11 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p.add_argument('--feml-mask', default=None, metavar='MASK',
                    help='Filter Early, Match Late: describe with the maps this mask removes '
                         'zeroed, at its extraction layer (overrides --backbone/--layer)')
+    p.add_argument('--local', default=None, metavar='LAYER',
+                   help='also store the references\' local descriptors of LAYER (name or '
+                        f'alias; {DEFAULT_LOCAL_LAYER} for the default network), float16, '
+                        'for re-ranking (about 43 KB per place; docs/results.md, '
+                        '"Re-ranking")')
     add_ray_args(p)
     p.set_defaults(func=run_build_db)
 
@@ -103,6 +109,9 @@ def run_build_db(args: argparse.Namespace) -> int:
         args.layer = args.layers[0]
         spec = get_spec(args.backbone)
         layers = list(dict.fromkeys(spec.resolve_layer(layer) for layer in args.layers))
+    if args.local and (args.layers or args.feml_mask or getattr(args, 'ray', None)):
+        raise FmapVprError('--local is for a database of one plain layer, described here '
+                           '(not with --layers, --feml-mask or --ray)')
     existing = None
     if args.append:
         if args.bag is None or layers or zeroed:
@@ -111,6 +120,7 @@ def run_build_db(args: argparse.Namespace) -> int:
         existing = ReferenceDatabase.load(args.out)
         args.backbone, args.layer = existing.backbone, existing.layer
         args.crop = tuple(existing.metadata.get('crop', (0, 0)))
+        args.local = existing.local_layer or None  # every session stores what the first does
     with cluster_extractor(args, zeroed) as extractor:
         t0 = time.perf_counter()
         if args.images is not None:
@@ -134,6 +144,9 @@ def run_build_db(args: argparse.Namespace) -> int:
     print(f'wrote {args.out}: {len(db)} references x {db.num_maps} maps '
           f'({db.backbone} {", ".join(db.layers)}, positions: {where}, fingerprint '
           f'{db.fingerprint})')
+    if db.local is not None:
+        print(f'local descriptors: {db.local_layer} {"x".join(map(str, db.local.shape[1:]))} '
+              f'float16, {db.local[0].nbytes / 1000:.1f} KB per place')
     if db.rig is not None:
         print(f'rig: {db.rig.describe()}' + (', yaws recorded' if db.yaws is not None
                                              else ', yaw = track heading'))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,12 +23,9 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.describe import describe_paths, describe_stream_layers
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.evaluation import (
-    REPORT_KEYS,
-    EvaluationResult,
     evaluate_descriptors,
     evaluate_feml,
     parse_slice,
-    score_similarities,
     select_calibration_pairs,
 )
 from fmap_vpr.extractor import FeatureExtractor
@@ -47,7 +43,13 @@ from fmap_vpr.methods import (
 )
 from fmap_vpr.pipeline import DEFAULT_THRESHOLD
 from fmap_vpr.positions import load_positions_csv, load_positions_with_frame
-from fmap_vpr.rerank import LOCAL_MODES, RERANK_K, RERANK_WEIGHT, rerank_shortlists
+from fmap_vpr.rerank import (
+    DEFAULT_LOCAL_LAYER,
+    LOCAL_MODES,
+    RERANK_K,
+    RERANK_WEIGHT,
+    RerankSettings,
+)
 from fmap_vpr.sequence import SequenceParams, parse_velocities
 from fmap_vpr.triplets import (
     TrueReferences,
@@ -149,9 +151,12 @@ def add_sequence_args(p: argparse.ArgumentParser) -> None:
 def add_rerank_args(p: argparse.ArgumentParser) -> None:
     """Re-ranking of the filtered single-frame shortlist with local features."""
     p.add_argument('--rerank', default=None, metavar='LAYER',
-                   help='also re-rank each query\'s shortlist of the filtered match with the '
+                   help='re-rank each query\'s shortlist of the filtered match with the '
                         'local descriptors (every position) of this layer of the same '
-                        'network, e.g. _blocks.9 (docs/results.md: "Re-ranking")')
+                        f'network, e.g. {DEFAULT_LOCAL_LAYER}, as a recognition node with '
+                        '`rerank` does: the report\'s `reranked` figures (and sequences), '
+                        'and its acceptance thresholds and decisions (docs/results.md: '
+                        '"Re-ranking"); off = plain matching')
     p.add_argument('--rerank-k', type=int, default=RERANK_K, help='shortlist length')
     p.add_argument('--rerank-weight', type=float, default=RERANK_WEIGHT,
                    help='weight of the local score added to the global similarity')
@@ -288,16 +293,21 @@ def run_evaluate(args: argparse.Namespace) -> int:
         choice = calibrate_auto(pairs, db, settings)
         print(choice.why)
         mask, db = choice.mask, db.for_layer(choice.mask.params['auto']['chosen_layer'])
+    rerank, query_local = None, None
+    if args.rerank and args.rerank != 'off':
+        rerank = RerankSettings(extractor.spec.resolve_layer(args.rerank), args.rerank_k,
+                                args.rerank_weight, args.rerank_score)
+        local = _local_descriptors(args, extractor, rerank.layer)
+        db, query_local = db.with_local(local['reference'], rerank.layer), local['query']
     result = evaluate_descriptors(db, query[db.layer], proto.gt, calib_idx, test_idx,
                                   proto.calibration_references, mask=mask,
                                   sequence=sequence, index=args.index, **kwargs,
                                   target_precision=args.target_precision or None,
                                   fixed_threshold=args.threshold,
+                                  rerank=rerank, query_local=query_local,
                                   **calibration_kwargs(args))
     report = result.report
     report['timing_ms']['extract_per_image'] = extractor.last_ms_per_image
-    if args.rerank:
-        report['reranked'] = _rerank(args, extractor, result, proto, test_idx)
     report['reference'] = str(args.reference)
     report['query'] = str(args.query)
     report['kept'] = [int(i) for i in result.mask.kept]
@@ -338,31 +348,20 @@ def run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _rerank(args: argparse.Namespace, extractor: FeatureExtractor, result: EvaluationResult,
-            proto: Protocol, test_idx: np.ndarray) -> dict[str, Any]:
-    """Figures of the filtered single-frame match re-ranked with local descriptors."""
+def _local_descriptors(args: argparse.Namespace, extractor: FeatureExtractor,
+                       layer: str) -> dict[str, np.ndarray]:
+    """Local descriptors (N, H, W, C) float16 of ``layer``: the references' and queries'.
+
+    The torch network's (the OpenVINO graph's second output agrees to float16 rounding,
+    test_runtime.py).
+    """
     local = {}
     for name, folder in (('reference', args.reference), ('query', args.query)):
         paths = list_images(folder)
-        if name == 'query':
-            paths = [paths[i] for i in test_idx]
         local[name] = np.concatenate([extractor.local_descriptors(
-            [read_image(p) for p in paths[b:b + 64]], args.rerank)
+            [read_image(p) for p in paths[b:b + 64]], layer)
             for b in range(0, len(paths), 64)])
-    if result.filtered.similarity is None:
-        raise FmapVprError('the filtered run kept no similarity matrix to re-rank')
-    t0 = time.perf_counter()
-    sims, _ = rerank_shortlists(result.filtered.similarity.T, local['query'],
-                                local['reference'], args.rerank_k, args.rerank_weight,
-                                args.rerank_score)
-    ms = (time.perf_counter() - t0) * 1e3 / max(1, test_idx.size)
-    run = score_similarities(sims, proto.gt.matrix[test_idx], args.window,
-                             proto.soft.matrix[test_idx])
-    out = {key: run.figures[key] for key in REPORT_KEYS if key in run.figures}
-    out.update(layer=extractor.spec.resolve_layer(args.rerank), k=args.rerank_k,
-               weight=args.rerank_weight, score=args.rerank_score, ms_per_query=ms,
-               bytes_per_place=int(local['reference'][0].nbytes))
-    return out
+    return local
 
 
 def _feml_layers(args: argparse.Namespace) -> list[str]:

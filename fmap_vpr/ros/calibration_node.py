@@ -86,8 +86,8 @@ class CalibrationLogic(NodeLogic):
         self._depth = BitDepth(p['bit_depth'])
         loaded = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
-            p['num_threads'], p['runtime'], p['pooling'])
-        self.db, self.extractor = loaded.db, loaded.extractor
+            p['num_threads'], p['runtime'], p['pooling'], p['rerank'])
+        self.db, self.extractor, self._rerank = loaded.db, loaded.extractor, loaded.rerank
         self.settings = self._method_settings()
         try:
             by_index = true_reference_by_index(p['true_reference'],
@@ -179,7 +179,8 @@ class CalibrationLogic(NodeLogic):
                               exclusion=p['exclusion'], exclusion_m=p['exclusion_m'] or None,
                               num_negatives=p['num_negatives'], negative_candidates=negatives,
                               window=p['window'], layers=tuple(layers),
-                              target_precision=p['target_precision'] or None)
+                              target_precision=p['target_precision'] or None,
+                              rerank=self._rerank)
 
     def _method_layers(self) -> list[str]:
         """Return the layers the calibration frames are described at; StartupError if absent."""
@@ -364,8 +365,10 @@ class CalibrationLogic(NodeLogic):
             return None
         try:
             rgb = image_message_to_rgb(pair.image, self._depth)
+            local = None
             if self._layers == [self.extractor.layer]:
-                pooled = {self.extractor.layer: self.extractor.describe_one(rgb)}
+                one, local = self.extractor.describe_frame(rgb)
+                pooled = {self.extractor.layer: one}
             else:
                 pooled = {k: v[0] for k, v in
                           self.extractor.describe_layers([rgb], self._layers).items()}
@@ -379,7 +382,7 @@ class CalibrationLogic(NodeLogic):
             if not self.collection.collecting(generation):
                 return None
             pairs = self.collection.add_pair(generation, pooled, true_index, pair.position,
-                                             pair.stamp, time.monotonic())
+                                             pair.stamp, time.monotonic(), local)
             n = len(self.collection.pooled)
         self.get_logger().info(f'calibration pair {n}/{self.params["num_pairs"]}: '
                                f'stamp {pair.stamp:.3f} -> reference {true_index} '

@@ -142,6 +142,7 @@ class CalibrationCollection:
     frame_count: int = 0            # images seen in this collection
     selected: int = 0               # frames picked by skip/stride in this collection
     pooled: list[dict[str, np.ndarray]] = field(default_factory=list)
+    local: list[np.ndarray] = field(default_factory=list)
     true_indices: list[int] = field(default_factory=list)
     positions: list[np.ndarray] = field(default_factory=list)
     stamps: list[float] = field(default_factory=list)
@@ -166,6 +167,7 @@ class CalibrationCollection:
         self.frame_count = self.selected = 0
         self.last_image_stamp = None
         self.pooled, self.true_indices, self.positions, self.stamps = [], [], [], []
+        self.local = []
         self.sync.reset()
         self.last_progress = now
 
@@ -235,8 +237,11 @@ class CalibrationCollection:
         self.last_error = error
 
     def add_pair(self, generation: int, pooled: dict[str, np.ndarray], true_index: int,
-                 position: np.ndarray, stamp: float, now: float) -> CalibrationPairs | None:
+                 position: np.ndarray, stamp: float, now: float,
+                 local: np.ndarray | None = None) -> CalibrationPairs | None:
         """Add a described pair; return every pair once there are ``num_pairs``.
+
+        ``local``: the frame's local descriptors (re-ranking; every pair or none).
 
         A pair of an older collection, or one arriving while not collecting, is ignored.
         The state is then ``calibrating``.
@@ -244,6 +249,8 @@ class CalibrationCollection:
         if not self.collecting(generation):
             return None
         self.pooled.append(pooled)
+        if local is not None:
+            self.local.append(local)
         self.true_indices.append(int(true_index))
         self.positions.append(np.asarray(position, dtype=np.float64))
         self.stamps.append(float(stamp))
@@ -256,7 +263,8 @@ class CalibrationCollection:
             {k: np.stack([x[k] for x in self.pooled]) for k in self.pooled[0]}, true,
             truth=self.references.truth(true, np.stack(self.positions),
                                         self.settings.pair_tolerance),
-            stamps=list(self.stamps))
+            stamps=list(self.stamps),
+            local=np.stack(self.local) if self.local else None)
 
     def calibrated(self, generation: int) -> bool:
         """Record a calibration of ``generation``; False if that collection was abandoned."""

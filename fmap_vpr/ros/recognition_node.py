@@ -79,10 +79,11 @@ WORKER_STOP_TIMEOUT_S = 10.0
 ALL_MAPS = 'all maps (no mask yet)'
 
 
-def extractor_key(db: ReferenceDatabase) -> tuple:
-    """Return what tells query extractors apart: the layer and the zeroed maps."""
+def extractor_key(db: ReferenceDatabase, local_layer: str = '') -> tuple:
+    """Return what tells query extractors apart: the layer, the zeroed maps, the local layer."""
     zeroed = db.metadata.get('zeroed')
-    return db.layer, None if not zeroed else (zeroed['layer'], tuple(zeroed['maps']))
+    return (db.layer, None if not zeroed else (zeroed['layer'], tuple(zeroed['maps'])),
+            local_layer)
 
 
 class RecognitionLogic(NodeLogic):
@@ -110,13 +111,15 @@ class RecognitionLogic(NodeLogic):
         p = self.params
         loaded = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
-            p['num_threads'], p['runtime'], p['pooling'])
+            p['num_threads'], p['runtime'], p['pooling'], p['rerank'])
         self.db, self.extractor, self._threads = loaded.db, loaded.extractor, loaded.threads
+        self._rerank = loaded.rerank
         self._lock = threading.Lock()
         self._depth = BitDepth(p['bit_depth'])
         self._sizes = QuerySizeCheck(self.db)
         self._extractors: BoundedCache[tuple, FeatureExtractor] = BoundedCache(MAX_EXTRACTORS)
-        self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
+        self._extractors.get(extractor_key(self.db, self.extractor.local_layer),
+                             lambda: loaded.extractor)
         self._feml_dbs: BoundedCache[str, ReferenceDatabase] = BoundedCache(MAX_FEML_DATABASES)
         self._slots = RecognizerSlots()
         self._preparing = ''
@@ -259,7 +262,7 @@ class RecognitionLogic(NodeLogic):
                                       log=self.get_logger().info,
                                       index_dir=(p['index_dir']
                                                  or index_directory(p['reference_db'])),
-                                      decision=self._decision(mask))
+                                      decision=self._decision(mask), rerank=self._rerank)
         try:
             return PlaceRecognizer(self.db, p['window'], **kwargs)
         except DatabaseMismatchError:
@@ -315,8 +318,9 @@ class RecognitionLogic(NodeLogic):
     def _extractor_for(self, db: ReferenceDatabase) -> FeatureExtractor:
         """Return (building once) the extractor that describes queries as ``db`` does."""
         p = self.params
-        return self._extractors.get(extractor_key(db), lambda: make_query_extractor(
-            db, p['weights'], p['runtime'], self._threads))
+        local = self._rerank.layer if self._rerank else ''
+        return self._extractors.get(extractor_key(db, local), lambda: make_query_extractor(
+            db, p['weights'], p['runtime'], self._threads, local_layer=local))
 
     def _submit(self, request: MaskRequest) -> None:
         self._slots.request(request)
@@ -399,8 +403,8 @@ class RecognitionLogic(NodeLogic):
         rgb = image_message_to_rgb(msg, self._depth)
         if self._sizes.update(rgb.shape[1], rgb.shape[0]):  # once per new size
             self.get_logger().warning(self._sizes.warning)
-        pooled = active.extractor.describe_one(rgb)
-        result = recognizer.recognise_frame(pooled, stamp, self._prior.rows(stamp))
+        pooled, local = active.extractor.describe_frame(rgb)
+        result = recognizer.recognise_frame(pooled, stamp, self._prior.rows(stamp), local)
         if self._frames.stopping:
             return False
         self._publish(msg.header, recognizer, result)

@@ -23,6 +23,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.pooling import Pooling
+from fmap_vpr.rerank import RerankSettings, resolve_rerank
 from fmap_vpr.ros.dds import apply_shm_profile
 from fmap_vpr.threads import limit_threads, thread_budget
 
@@ -71,14 +72,14 @@ def database_crop(db: ReferenceDatabase) -> tuple[int, int]:
 
 def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str = 'auto',
                          num_threads: int = 1, *, batch_size: int = 1,
-                         check: bool = True) -> FeatureExtractor:
+                         check: bool = True, local_layer: str = '') -> FeatureExtractor:
     """Build (and warm up) the extractor that describes queries as ``db`` was described.
 
     Backbone, layer, crop, pooling (and its overlap) and zeroed maps (Filter Early, Match
     Late) are the DB's (for a multi-layer DB: the layer of this view); raises FmapVprError if
     the result would describe otherwise (weights, map count). ``check=False`` (describing
     the references again for a new mask, in batches) neither checks against ``db`` nor warms
-    up.
+    up. ``local_layer``: the graph also gives that layer's local descriptors (re-ranking).
     """
     zeroed = db.metadata.get('zeroed')
     crop = database_crop(db)
@@ -87,7 +88,8 @@ def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str 
                                  batch_size=batch_size, runtime=runtime,
                                  num_threads=num_threads, pooling=db.pooling,
                                  zeroed=None if not zeroed else (zeroed['layer'],
-                                                                 list(zeroed['maps'])))
+                                                                 list(zeroed['maps'])),
+                                 local_layer=local_layer or None)
     if not check:
         return extractor
     db.check_extractor(extractor.metadata())
@@ -100,27 +102,38 @@ def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str 
 
 @dataclass(frozen=True)
 class LoadedDatabase:
-    """What a node starts from: the reference DB, its query extractor, the CPU threads."""
+    """What a node starts from: the reference DB, its query extractor, the CPU threads.
+
+    ``rerank``: the re-ranking the node's ``rerank`` parameter chose with this DB (None:
+    plain matching); the extractor then gives the local descriptors too.
+    """
 
     db: ReferenceDatabase
     extractor: FeatureExtractor
     threads: int
+    rerank: RerankSettings | None = None
 
 
 def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str,
                                 weights: str, crop: Sequence[int] | None,
-                                num_threads: int = 0, runtime: str = 'auto', pooling: str = ''
-                                ) -> LoadedDatabase:
+                                num_threads: int = 0, runtime: str = 'auto', pooling: str = '',
+                                rerank: str = 'never') -> LoadedDatabase:
     """Load the reference DB and the extractor it was built with; raise StartupError.
 
     See :func:`load_reference_database` and :func:`make_query_extractor`; limits torch and
     BLAS to the node's threads (:func:`fmap_vpr.threads.thread_budget`: 0 = all cores;
     :func:`fmap_vpr.threads.limit_threads`: the BLAS at 1) and logs what was loaded.
+    ``rerank`` is the node's parameter (:func:`fmap_vpr.rerank.resolve_rerank`).
     """
     db = load_reference_database(path, backbone, layer, crop, pooling)
     threads = limit_threads(thread_budget(num_threads))
     try:
-        extractor = make_query_extractor(db, weights, runtime, threads)
+        settings, said = resolve_rerank(rerank, db)
+    except FmapVprError as exc:
+        raise StartupError(f'parameter rerank {rerank}: {exc}') from None
+    try:
+        extractor = make_query_extractor(db, weights, runtime, threads,
+                                         local_layer=settings.layer if settings else '')
     except FmapVprError as exc:
         raise StartupError(str(exc)) from None
     node.get_logger().info(
@@ -132,7 +145,8 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
         f'positions '
         f'{"in frame " + repr(db.frame_id) if db.has_positions else "none (route indices)"}, '
         f'fingerprint {db.fingerprint}')
-    return LoadedDatabase(db, extractor, threads)
+    node.get_logger().info(said)
+    return LoadedDatabase(db, extractor, threads, settings)
 
 
 def load_torch_after_start(node: Node, threads: int) -> None:

@@ -1,0 +1,167 @@
+"""Re-ranking as the product runs it: build-db --local, the network's second output, the
+acceptance calibration, and a recognition node that re-ranks against the offline run.
+
+Real Gardens Point frames and the default network (efficientnet_lite0, local layer
+_blocks.9); each expectation is computed independently (torch beside OpenVINO, the
+recogniser's own qualities beside the calibration's, evaluate beside the node).
+"""
+
+import os
+
+import numpy as np
+import pytest
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import PointCloud2
+
+from fmap_vpr.cli import main
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.errors import StartupError
+from fmap_vpr.evaluation import evaluate_descriptors
+from fmap_vpr.extractor import FeatureExtractor
+from fmap_vpr.groundtruth import GroundTruth
+from fmap_vpr.images import list_images, read_image
+from fmap_vpr.mask import FeatureMask
+from fmap_vpr.pipeline import PlaceRecognizer
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, RerankSettings
+from fmap_vpr.ros.images import rgb_to_image
+from fmap_vpr.ros.place_match import decode_place_match
+from fmap_vpr.ros.recognition_node import RecognitionNode
+
+from node_testing import Collector, executor_with, header, spin_until, wait_for
+
+# Real networks, real frames, an in-process node: not in the fast tier.
+pytestmark = pytest.mark.slow
+
+REFERENCES, QUERIES, CALIBRATION = 40, 40, 20
+
+
+@pytest.fixture(scope='module')
+def gp_rerank(shared_datasets, tmp_path_factory):
+    """40 day_right references (a DB built with --local), 40 night_right queries."""
+    root = tmp_path_factory.mktemp('rerank')
+    (root / 'ref').mkdir()
+    gp = shared_datasets / 'gardens_point'
+    for i in range(REFERENCES):
+        os.symlink(gp / 'day_right' / f'Image{i:03d}.jpg', root / 'ref' / f'Image{i:03d}.jpg')
+    assert main(['build-db', '--images', str(root / 'ref'), '--out', str(root / 'db.npz'),
+                 '--local', DEFAULT_LOCAL_LAYER, '--quiet']) == 0
+    night = [read_image(p) for p in list_images(gp / 'night_right')[:QUERIES]]
+    extractor = FeatureExtractor(local_layer=DEFAULT_LOCAL_LAYER)
+    pooled, local = extractor.describe_with_local(night)
+    return root, ReferenceDatabase.load(root / 'db.npz'), night, pooled, local
+
+
+def test_build_db_stores_the_networks_second_output(gp_rerank):
+    root, db, _, _, _ = gp_rerank
+    assert db.local_layer == DEFAULT_LOCAL_LAYER and db.local.shape == (REFERENCES, 14, 14, 112)
+    frames = [read_image(p) for p in list_images(root / 'ref')]
+    ov = FeatureExtractor(local_layer=DEFAULT_LOCAL_LAYER, runtime='openvino', num_threads=1)
+    torch_ = FeatureExtractor(local_layer=DEFAULT_LOCAL_LAYER, runtime='torch')
+    plain = FeatureExtractor(runtime='openvino', num_threads=1)
+    pooled, local = ov.describe_with_local(frames)
+    np.testing.assert_array_equal(local, db.local)  # what build-db stored
+    # the first output is the one-output graph's; the two runtimes agree on both
+    np.testing.assert_allclose(pooled, plain.describe(frames), rtol=1e-5, atol=1e-5)
+    t_pooled, t_local = torch_.describe_with_local(frames[:6])
+    scale = np.abs(t_pooled).reshape(6, -1).max(axis=1)[:, None, None]
+    assert (np.abs(pooled[:6] - t_pooled) <= 1e-4 * np.abs(t_pooled) + 1e-5 * scale).all()
+    # unit vectors rounded to float16: within a few of its steps (2**-11 near 1)
+    assert np.abs(local[:6].astype(np.float32) - t_local.astype(np.float32)).max() < 2e-3
+    np.testing.assert_allclose(np.linalg.norm(t_local.astype(np.float32), axis=-1), 1.0,
+                               atol=2e-3)
+    # the batch-1 graph (what a node runs) gives the batched graph's values
+    one, one_local = ov.describe_frame(frames[3])
+    np.testing.assert_allclose(one, pooled[3], rtol=1e-5, atol=1e-5)
+    assert np.abs(one_local.astype(np.float32) - local[3].astype(np.float32)).max() < 2e-3
+    assert plain.describe_frame(frames[3])[1] is None
+
+
+@pytest.fixture(scope='module')
+def calibrated(gp_rerank):
+    """evaluate_descriptors with re-ranking: the mask, its acceptance, the decisions."""
+    _, db, _, pooled, local = gp_rerank
+    gt = GroundTruth.from_frames(QUERIES, REFERENCES, 2)
+    calib = np.arange(CALIBRATION)
+    result = evaluate_descriptors(db, pooled, gt, calib, np.arange(CALIBRATION, QUERIES),
+                                  calib, window=5, exclusion=5, target_precision=0.99,
+                                  rerank=RerankSettings(DEFAULT_LOCAL_LAYER),
+                                  query_local=local)
+    return result
+
+
+def test_acceptance_is_chosen_on_the_qualities_the_recogniser_thresholds(gp_rerank,
+                                                                        calibrated):
+    _, db, _, pooled, local = gp_rerank
+    mask, report = calibrated.mask, calibrated.report
+    record = mask.params['acceptance']
+    assert record['rerank'] == RerankSettings(DEFAULT_LOCAL_LAYER).as_dict()
+    single = record['single']
+    rec = PlaceRecognizer(db, 5, mask=mask, rerank=RerankSettings(DEFAULT_LOCAL_LAYER))
+    matches = [rec.match(pooled[i], local[i]) for i in range(CALIBRATION)]
+    right = [abs(best - i) <= 2 for i, (best, _) in enumerate(matches)]
+    assert single['genuine'] == CALIBRATION and single['genuine_right'] == sum(right)
+    # a chosen threshold is one of the right calibration matches' qualities
+    if single['threshold'] > 0:
+        assert min(abs(q - single['threshold']) for (_, q), ok in zip(matches, right) if ok) \
+            < 1e-9
+    # the plain recogniser's qualities are other numbers: it refuses the mask
+    plain = [PlaceRecognizer(db, 5).match(pooled[i])[1] for i in range(CALIBRATION)]
+    assert not np.allclose(plain, [q for _, q in matches])
+    assert report['reranked']['layer'] == DEFAULT_LOCAL_LAYER
+    assert report['reranked']['bytes_per_place'] == 14 * 14 * 112 * 2
+
+
+#: The node's threshold parameter and the evaluate decision entry it must reproduce.
+NODE_RUNS = ((0.0, 'sequence, calibrated'), (0.1, 'sequence, fixed 0.1'))
+
+
+@pytest.mark.parametrize(('threshold', 'entry_name'), NODE_RUNS)
+def test_node_that_reranks_decides_as_evaluate(context, gp_rerank, calibrated, tmp_path,
+                                               threshold, entry_name):
+    root, db, night, _, _ = gp_rerank
+    entry = next(e for e in calibrated.report['decisions'] if e['name'] == entry_name)
+    calibrated.mask.save(tmp_path / 'mask.yaml')
+    assert FeatureMask.load(tmp_path / 'mask.yaml').params['acceptance']['rerank']
+    node = RecognitionNode(context=context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in dict(
+            reference_db=str(root / 'db.npz'), mask_file=str(tmp_path / 'mask.yaml'),
+            window=5, rerank='always', sequence_frame_period=1.0,
+            threshold=threshold).items()])
+    client = Node('client', context=context)
+    pub = client.create_publisher(type(rgb_to_image(night[0], header(0.0))), 'image',
+                                  qos_profile_sensor_data)
+    matches = Collector()
+    client.create_subscription(PointCloud2, 'place_match', matches, 20)
+    got_best, got_accepted = [], []
+    with executor_with(context, node, client) as ex:
+        spin_until(ex, lambda: pub.get_subscription_count() > 0, what='discovery')
+        for k, i in enumerate(range(CALIBRATION, QUERIES)):
+            pub.publish(rgb_to_image(night[i], header(float(i))))
+            top = decode_place_match(wait_for(ex, matches.future(k + 1), what=f'match {i}'))[0]
+            got_best.append(top.reference_index)
+            got_accepted.append(top.accepted)
+    assert got_best == entry['per_query']['best_reference']
+    assert got_accepted == entry['per_query']['accepted']
+    if threshold:
+        assert any(got_accepted)  # the comparison covers accepted frames too
+
+
+def test_rerank_parameter_without_local_descriptors(context, gp_rerank, tmp_path):
+    _, db, night, pooled, _ = gp_rerank
+    plain = ReferenceDatabase(db.descriptors, {k: v for k, v in db.metadata.items()
+                                               if k != 'local'})
+    plain.save(tmp_path / 'plain.npz')
+    with pytest.raises(StartupError, match='build-db --local'):
+        RecognitionNode(context=context, parameter_overrides=[
+            Parameter('reference_db', value=str(tmp_path / 'plain.npz')),
+            Parameter('rerank', value='always')])
+    node = RecognitionNode(context=context, parameter_overrides=[
+        Parameter('reference_db', value=str(tmp_path / 'plain.npz')),
+        Parameter('rerank', value='auto'), Parameter('sequence_length', value=0)])
+    try:
+        assert node.extractor.local_layer == ''  # plain matching, one pass as before
+        assert node._rerank is None
+    finally:
+        node.destroy_node()

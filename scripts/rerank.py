@@ -22,7 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import selection
-from results import SHARED, folder_images
+from results import SHARED, cached_local, folder_images
 from selection import (
     DataSet,
     _figures,
@@ -52,35 +52,10 @@ def describe_local(backbone: str, layer: str, cache: Path, roles: tuple[str, ...
     """(N, H, W, C) float16 unit local descriptors of each folder (unused rows: 0), cached."""
     folders = sorted({f for d in selection.DATASETS if d.role in roles
                       for f in (d.reference, d.query)})
-    out = {}
-    ext = None
-    for folder in folders:
-        path = cache / 'local' / backbone / f'{folder.replace("/", "_")}@{layer}.npy'
-        files = folder_images(folder)
-        rows = np.flatnonzero(needed_rows(folder, len(files), roles))
-        full = None
-        if path.is_file():
-            full = np.load(path, mmap_mode='r')
-            done = np.flatnonzero(np.abs(full[:, 0, 0, :]).sum(axis=1) > 0)
-            if np.isin(rows, done).all():
-                out[folder] = full
-                continue
-            full, rows = np.array(full), rows[~np.isin(rows, done)]
-        if ext is None:
-            ext = FeatureExtractor(backbone, runtime='torch', batch_size=16)
-        t0 = time.time()
-        values = np.concatenate([ext.local_descriptors([read_image(files[i]) for i in
-                                                        rows[b:b + 64]], layer)
-                                 for b in range(0, rows.size, 64)])
-        if full is None:
-            full = np.zeros((len(files), *values.shape[1:]), dtype=np.float16)
-        full[rows] = values
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.save(path, full)
-        out[folder] = full
-        log(f'  local {backbone} {layer}: {rows.size} images of {folder} in '
-            f'{time.time() - t0:.0f} s, {values.shape[1:]}')
-    return out
+    return {folder: cached_local(backbone, folder, layer, cache, log,
+                                 np.flatnonzero(needed_rows(folder, len(folder_images(folder)),
+                                                            roles)))
+            for folder in folders}
 
 
 def figures_from(d: DataSet, sims: np.ndarray, test: np.ndarray, nq: int, nr: int) -> dict:

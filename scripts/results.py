@@ -375,18 +375,20 @@ UNTUNED = {
 DECISIONS_START = '## Decisions: what a navigation stack can act on'
 
 
-def cached_local(backbone: str, folder: str, layer: str, cache: Path,
-                 log=print) -> np.ndarray:
-    """Local descriptors (N, H, W, C) float16 of every image of ``folder``, cached.
+def cached_local(backbone: str, folder: str, layer: str, cache: Path, log=print,
+                 rows: np.ndarray | None = None) -> np.ndarray:
+    """Local descriptors (N, H, W, C) float16 of the images of ``folder``, cached.
 
-    Rows of the cached file that are still zero (another script described only the rows
-    it needed) are described now (torch; the OpenVINO graph's second output agrees).
+    ``rows`` (default: all) are described where the cached file does not hold them yet
+    (its other rows stay zero: unit vectors never are); torch's (the OpenVINO graph's
+    second output agrees, test_rerank_product.py).
     """
     path = cache / 'local' / backbone / f'{folder.replace("/", "_")}@{layer}.npy'
     files = folder_images(folder)
     full = np.load(path) if path.is_file() else None
-    todo = (np.arange(len(files)) if full is None
-            else np.flatnonzero(~np.abs(full[:, 0, 0, :].astype(np.float32)).any(axis=1)))
+    todo = np.arange(len(files)) if rows is None else np.asarray(rows, dtype=np.int64)
+    if full is not None:
+        todo = todo[~np.abs(full[todo, 0, 0, :].astype(np.float32)).any(axis=1)]
     if todo.size:
         extractor = FeatureExtractor(backbone, runtime='torch', batch_size=16)
         t0 = time.time()

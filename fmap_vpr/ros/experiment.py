@@ -45,6 +45,7 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
     negative_candidates,
 )
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, DEFAULT_RERANK_MODE, resolve_rerank
 from fmap_vpr.ros.replay import QueryBag, Replay
 from fmap_vpr.sequence import SequenceParams
 
@@ -105,14 +106,18 @@ class ExperimentConfig:
 # --------------------------------------------------------------------------- database
 def build_or_load_db(reference_bag: str | Path, out_dir: Path, backbone: str | None,
                      layer: str | None, weights: str | None = None,
-                     crop: Sequence[int] | None = (0, 0), progress: bool = True) -> Path:
-    """Build the reference DB from a bag, or reuse ``out_dir/reference_db.npz`` if current."""
+                     crop: Sequence[int] | None = (0, 0), progress: bool = True,
+                     local_layer: str = '') -> Path:
+    """Build the reference DB from a bag, or reuse ``out_dir/reference_db.npz`` if current.
+
+    ``local_layer``: store the references' local descriptors of that layer too (re-ranking).
+    """
     extractor = FeatureExtractor(backbone or DEFAULT_BACKBONE, layer or None, weights=weights,
-                                 crop=tuple(crop or (0, 0)))
+                                 crop=tuple(crop or (0, 0)), local_layer=local_layer or None)
     bag = Path(reference_bag)
     stat = [(str(p), p.stat().st_size, p.stat().st_mtime_ns)
             for p in sorted(bag.rglob('*') if bag.is_dir() else [bag]) if p.is_file()]
-    key = {'bag': stat, 'extractor': extractor.metadata()}
+    key = {'bag': stat, 'extractor': extractor.metadata(), 'local': extractor.local_layer}
     db_path = out_dir / 'reference_db.npz'
     key_path = out_dir / 'reference_db.key.json'
     if (db_path.is_file() and key_path.is_file()
@@ -190,23 +195,26 @@ def _figures_from_hypotheses(results: dict[int, Any], stamps: list[int],
 
 def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentConfig,
                      pooled: np.ndarray, stamps: np.ndarray, hypotheses: dict[int, Any],
-                     test_stamps: list[int], gt_rows: np.ndarray, window: int) -> dict[str, Any]:
+                     test_stamps: list[int], gt_rows: np.ndarray, window: int,
+                     local: np.ndarray | None = None) -> dict[str, Any]:
     """Return the decision node's accept decisions beside the same rule run offline.
 
     ``hypotheses``: what the decision node published per stamp (the config's recognition
     parameters: the node's default rule unless they name one). Offline:
     :func:`fmap_vpr.decisions.run_decisions` with the node's mask (its acceptance record)
     and the same rule and sequence settings (:meth:`SequenceParams.from_parameters`);
-    precision on ``gt_rows`` (hard ground truth of the test frames).
+    precision on ``gt_rows`` (hard ground truth of the test frames). The re-ranking is the
+    node's (its ``rerank`` parameter with ``db``); ``local``: the frames' local descriptors.
     """
     rec = cfg.recognition
+    rerank, _ = resolve_rerank(str(rec.get('rerank', DEFAULT_RERANK_MODE)), db)
     sequence = SequenceParams.from_parameters(rec)
     settings = DecisionSettings.resolve(RULE_SEQUENCE if sequence else RULE_SINGLE,
                                         mask_acceptance(mask),
                                         float(rec.get('threshold', 0.0)) or None)
     recognizer = PlaceRecognizer(db, window, mask=mask, top_k=1, sequence=sequence,
-                                 decision=settings)
-    offline = run_decisions(recognizer, pooled, stamps)
+                                 decision=settings, rerank=rerank)
+    offline = run_decisions(recognizer, pooled, stamps, local if rerank else None)
     ros_best = np.array([hypotheses[s][0].reference_index for s in test_stamps])
     ros = DecisionRun(ros_best, np.array([hypotheses[s][0].quality for s in test_stamps]),
                       np.array([bool(hypotheses[s][0].accepted) for s in test_stamps]), [])
@@ -242,7 +250,9 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
         assert reference_bag is not None  # exactly one of the two was given
         db_path = build_or_load_db(
             reference_bag, out_dir, rec.get('backbone') or None, rec.get('layer') or None,
-            rec.get('weights') or None, rec.get('crop') or (0, 0))
+            rec.get('weights') or None, rec.get('crop') or (0, 0),
+            local_layer=('' if rec.get('rerank', DEFAULT_RERANK_MODE) == 'never'
+                         else DEFAULT_LOCAL_LAYER))
     db = ReferenceDatabase.load(db_path)
     if not db.has_positions or db.positions is None:
         raise FmapVprError('the reference bag has no positions (/ground_truth/pose or GPS)')
@@ -254,7 +264,7 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     # Ground truth and figures of the ROS run.
     extractor = FeatureExtractor(db.backbone, db.layer, weights=rec.get('weights') or None,
                                  crop=tuple(db.metadata.get('crop', (0, 0))),
-                                 pooling=db.pooling)
+                                 pooling=db.pooling, local_layer=db.local_layer or None)
     # The query's positions in the database's frame (its GPS through the DB's geodesy when
     # its poses are in another frame).
     query = describe_bag(extractor, query_bag, progress=False, into=db.position_frame)
@@ -295,7 +305,8 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
                                                     for s in record.test_stamps])),
     }
     decisions = replay_decisions(db, mask, cfg, q_pooled[test_idx], q_stamps[test_idx],
-                                 record.decision, record.test_stamps, rows, window)
+                                 record.decision, record.test_stamps, rows, window,
+                                 None if query.local is None else query.local[test_idx])
     report = {
         'reference_bag': str(reference_bag), 'reference_db': str(db_path),
         'query_bag': str(query_bag),

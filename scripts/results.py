@@ -444,6 +444,47 @@ def decisions(cache: Path, log=print, rerank: bool = False) -> dict:
     return out
 
 
+RERANK_DECISIONS_START = '## Decisions with re-ranking (the nodes\' `rerank`)'
+#: The rules compared with and without re-ranking.
+RERANK_RULES = ('sequence, calibrated', 'single frame, calibrated')
+
+
+def rerank_decisions_lines(off: dict, on: dict) -> list[str]:
+    """The section comparing the decisions without and with re-ranking, per pairing."""
+    layer = next(iter(on.values()))['rerank']['layer']
+    lines = [RERANK_DECISIONS_START, '',
+             'The same runs as "Decisions" (every default; thresholds chosen by the '
+             'calibration for precision 0.99), once as a node with `rerank: never` and once '
+             f'with re-ranking (a database built with `build-db --local {layer}`, the nodes\' '
+             '`rerank: auto`): the 10 most similar references of each frame get 0.5 x the '
+             'spatially consistent mutual-nearest-neighbour score of the local descriptors, '
+             'the calibration chooses its thresholds on those re-ranked qualities, and the '
+             'sequence rule matches the re-ranked similarities. `scripts/results.py --only '
+             'decisions --rerank` (`fmap_vpr.rerank`; the decisions are '
+             '`evaluate --rerank`\'s).', '',
+             '| pairing | rule | precision off -> on | accepted off -> on | FA/1000 off -> on |',
+             '|---|---|---|---|---|']
+    for name, d in on.items():
+        label = f'{name} *(untuned)*' if d['untuned'] else name
+        before = {e['name']: e for e in off[name]['entries']}
+        for e in d['entries']:
+            if e['name'] not in RERANK_RULES:
+                continue
+            b = before[e['name']]
+            which = '**default**: ' if e['default'] else ''
+            lines.append(
+                f'| {label} | {which}{e["name"]} | {_p(b["precision"])} -> '
+                f'{_p(e["precision"])} | {b["accepted_fraction"]:.3f} -> '
+                f'{e["accepted_fraction"]:.3f} | {b["false_accepts_per_1000"]:.1f} -> '
+                f'{e["false_accepts_per_1000"]:.1f} |')
+    lines.append('')
+    return lines
+
+
+def _p(v: float | None) -> str:
+    return 'none accepted' if v is None else f'{v:.3f}'
+
+
 def decisions_lines(dec: dict) -> list[str]:
     """The "Decisions" section: before (fixed 0.1, single frame) and after (defaults)."""
     lines = [DECISIONS_START, '',
@@ -991,8 +1032,9 @@ def main(argv: list[str] | None = None) -> int:
                         help='--only sweep: write the rows here; --only decisions: the '
                              'decisions per pairing')
     parser.add_argument('--rerank', action='store_true',
-                        help='--only decisions: as a recognition node that re-ranks with '
-                             f'the local descriptors of {DEFAULT_LOCAL_LAYER}')
+                        help='--only decisions: also as a recognition node that re-ranks '
+                             f'with the local descriptors of {DEFAULT_LOCAL_LAYER}; writes '
+                             'the section comparing both')
     args = parser.parse_args(argv)
     if not SHARED.is_dir():
         print(f'{SHARED} not found', file=sys.stderr)
@@ -1002,10 +1044,14 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     cache = Path(args.cache)
     if args.only == 'decisions':
-        dec = decisions(cache, rerank=args.rerank)
+        dec = decisions(cache)
+        section = decisions_lines(dec)
+        if args.rerank:  # both, side by side in their own section
+            dec = {'off': dec, 'on': decisions(cache, rerank=True)}
+            section = rerank_decisions_lines(dec['off'], dec['on'])
         if args.json:
             Path(args.json).write_text(json.dumps(dec, indent=1), encoding='utf-8')
-        replace_section(Path(args.out) / 'results.md', decisions_lines(dec))
+        replace_section(Path(args.out) / 'results.md', section)
         print(f'rewrote the decisions section of {args.out}/results.md in '
               f'{time.time() - t0:.0f} s')
         return 0

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fmap_vpr.errors import FmapVprError
+from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.matching import (
     OBS_THRESHOLD,
     Distinct,
@@ -397,16 +397,26 @@ RERANK_MODES = ('auto', 'always', 'never')
 DEFAULT_RERANK_MODE = 'never'
 
 
-def resolve_rerank(mode: str, db: ReferenceDatabase) -> tuple[RerankSettings | None, str]:
+def resolve_rerank(mode: str, db: ReferenceDatabase, approximate: bool = False
+                   ) -> tuple[RerankSettings | None, str]:
     """Return the re-ranking ``mode`` gives with ``db`` and a line saying what was chosen.
 
     Raises :class:`~fmap_vpr.errors.DatabaseMismatchError` for ``always`` when ``db`` stores
-    no local descriptors. The settings are the chosen defaults at the database's layer.
+    no local descriptors, or when the search is ``approximate`` (an index: re-ranking needs
+    the exact one); ``auto`` then matches without. The settings are the chosen defaults at
+    the database's layer.
     """
     if mode not in RERANK_MODES:
         raise FmapVprError(f'rerank must be one of {", ".join(RERANK_MODES)}, got {mode!r}')
     if mode == 'never':
         return None, 're-ranking: never (rerank never)'
+    if approximate:
+        if mode == 'always':
+            raise DatabaseMismatchError('re-ranking needs the exact search, this map is '
+                                        'searched with an approximate index (large maps: '
+                                        'docs/large_maps.md)')
+        return None, ('re-ranking: the map is searched with an approximate index, matching '
+                      'without (docs/large_maps.md)')
     if db.local is None:
         if mode == 'always':
             db.check_local(None)  # raises, saying how to build a database that re-ranks

@@ -308,3 +308,12 @@ def test_resolve_rerank_modes(small_map):
         RerankSettings('l2', 3, 1.5, 'mnn')
     with pytest.raises(FmapVprError, match='weight'):
         RerankSettings('l2', weight=-1.0)
+
+
+def test_auto_rerank_matches_without_on_an_approximate_index(small_map):
+    ref, ref_local, _, _ = small_map
+    db = ReferenceDatabase(ref, {'backbone': 'b', 'layer': 'l'}).with_local(ref_local, 'l2')
+    settings, said = resolve_rerank('auto', db, approximate=True)
+    assert settings is None and 'approximate index' in said
+    with pytest.raises(DatabaseMismatchError, match='exact search'):
+        resolve_rerank('always', db, approximate=True)

@@ -111,7 +111,7 @@ class RecognitionLogic(NodeLogic):
         p = self.params
         loaded = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
-            p['num_threads'], p['runtime'], p['pooling'], p['rerank'])
+            p['num_threads'], p['runtime'], p['pooling'], p['rerank'], p['index'])
         self.db, self.extractor, self._threads = loaded.db, loaded.extractor, loaded.threads
         self._rerank = loaded.rerank
         self._lock = threading.Lock()

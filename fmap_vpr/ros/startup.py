@@ -22,6 +22,7 @@ from fmap_vpr.backbones import resolve_layer
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
+from fmap_vpr.index import APPROXIMATE, resolve_kind
 from fmap_vpr.pooling import Pooling
 from fmap_vpr.rerank import RerankSettings, resolve_rerank
 from fmap_vpr.ros.dds import apply_shm_profile
@@ -117,18 +118,22 @@ class LoadedDatabase:
 def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str,
                                 weights: str, crop: Sequence[int] | None,
                                 num_threads: int = 0, runtime: str = 'auto', pooling: str = '',
-                                rerank: str = 'never') -> LoadedDatabase:
+                                rerank: str = 'never', index: str = 'auto'
+                                ) -> LoadedDatabase:
     """Load the reference DB and the extractor it was built with; raise StartupError.
 
     See :func:`load_reference_database` and :func:`make_query_extractor`; limits torch and
     BLAS to the node's threads (:func:`fmap_vpr.threads.thread_budget`: 0 = all cores;
     :func:`fmap_vpr.threads.limit_threads`: the BLAS at 1) and logs what was loaded.
-    ``rerank`` is the node's parameter (:func:`fmap_vpr.rerank.resolve_rerank`).
+    ``rerank`` is the node's parameter (:func:`fmap_vpr.rerank.resolve_rerank`), ``index``
+    its search (an approximate one does not re-rank; the calibration node, which has no
+    such parameter, decides as a recognition node with the default ``auto`` does).
     """
     db = load_reference_database(path, backbone, layer, crop, pooling)
     threads = limit_threads(thread_budget(num_threads))
     try:
-        settings, said = resolve_rerank(rerank, db)
+        kind = resolve_kind(index, len(db), db.num_maps * db.values)
+        settings, said = resolve_rerank(rerank, db, approximate=kind in APPROXIMATE)
     except FmapVprError as exc:
         raise StartupError(f'parameter rerank {rerank}: {exc}') from None
     try:

@@ -10,10 +10,12 @@ import os
 
 import numpy as np
 import pytest
+from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import PointCloud2
+from sensor_msgs.msg import Image, PointCloud2
+from std_msgs.msg import UInt8MultiArray
 
 from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
@@ -23,10 +25,14 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import list_images, read_image
 from fmap_vpr.mask import FeatureMask
+from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate
 from fmap_vpr.pipeline import PlaceRecognizer
 from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, RerankSettings
+from fmap_vpr.ros.calibration_node import CalibrationNode
 from fmap_vpr.ros.images import rgb_to_image
+from fmap_vpr.ros.mask_msg import msg_to_mask
 from fmap_vpr.ros.place_match import decode_place_match
+from fmap_vpr.ros.qos import MASK_QOS
 from fmap_vpr.ros.recognition_node import RecognitionNode
 
 from node_testing import Collector, executor_with, header, spin_until, wait_for
@@ -165,3 +171,41 @@ def test_rerank_parameter_without_local_descriptors(context, gp_rerank, tmp_path
         assert node._rerank is None
     finally:
         node.destroy_node()
+
+
+def test_calibration_node_that_reranks_chooses_thresholds_as_offline(context, gp_rerank):
+    root, db, night, _, _ = gp_rerank
+    calib = CalibrationNode(context=context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in dict(
+            reference_db=str(root / 'db.npz'), rerank='always', num_pairs=CALIBRATION,
+            stride=1, exclusion=5, pair_tolerance=2.0, window=5, mask_file='').items()])
+    feeder = Node('feeder', context=context)
+    image_pub = feeder.create_publisher(Image, 'image', qos_profile_sensor_data)
+    pose_pub = feeder.create_publisher(PoseStamped, 'position', 10)
+    masks = Collector()
+    feeder.create_subscription(UInt8MultiArray, 'feature_mask', masks, MASK_QOS)
+    with executor_with(context, calib, feeder) as ex:
+        spin_until(ex, lambda: image_pub.get_subscription_count() > 0
+                   and pose_pub.get_subscription_count() > 0, what='discovery')
+        for i in range(CALIBRATION):
+            stamp = 100.0 + i / 15.0
+            pose = PoseStamped(header=header(stamp, 'route'))
+            pose.pose.position.x = float(i)
+            pose_pub.publish(pose)
+            image_pub.publish(rgb_to_image(night[i], header(stamp)))
+            spin_until(ex, lambda i=i: calib.status()['images_in'] > i, what=f'frame {i}')
+        got = msg_to_mask(wait_for(ex, masks.future(1), timeout=120, what='the mask'))
+    # offline: the node's batch-1 graph on the same frames, the same method and settings
+    extractor = FeatureExtractor(local_layer=DEFAULT_LOCAL_LAYER, batch_size=1)
+    pooled, local = zip(*[extractor.describe_frame(f) for f in night[:CALIBRATION]])
+    frames = np.arange(CALIBRATION)
+    settings = RerankSettings(DEFAULT_LOCAL_LAYER)
+    truth = np.abs(np.arange(REFERENCES)[None, :] - frames[:, None]) <= 2
+    want = calibrate(CalibrationPairs({db.layer: np.stack(pooled)}, frames, truth=truth,
+                                      local=np.stack(local)), db,
+                     MethodSettings('paper', exclusion=5, window=5, target_precision=0.99,
+                                    rerank=settings)).mask
+    assert got.kept.tolist() == want.kept.tolist()
+    assert got.params['acceptance']['rerank'] == settings.as_dict()
+    for rule in ('single', 'sequence'):
+        assert got.params['acceptance'][rule] == pytest.approx(want.params['acceptance'][rule])

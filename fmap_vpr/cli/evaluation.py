@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from fmap_vpr.acceptance import TARGET_PRECISION
-from fmap_vpr.backbones import get_spec
+from fmap_vpr.backbones import DEFAULT_BACKBONE, get_spec
 from fmap_vpr.cli.common import (
     add_backbone_args,
     add_calibration_args,
@@ -148,15 +148,20 @@ def add_sequence_args(p: argparse.ArgumentParser) -> None:
                    help='... for M consecutive frames (default N)')
 
 
+#: evaluate's ``--rerank`` default (what the nodes do with default parameters).
+EVALUATE_RERANK = 'off'
+
+
 def add_rerank_args(p: argparse.ArgumentParser) -> None:
     """Re-ranking of the filtered single-frame shortlist with local features."""
-    p.add_argument('--rerank', default=None, metavar='LAYER',
+    p.add_argument('--rerank', default=EVALUATE_RERANK, metavar='LAYER|auto|off',
                    help='re-rank each query\'s shortlist of the filtered match with the '
                         'local descriptors (every position) of this layer of the same '
-                        f'network, e.g. {DEFAULT_LOCAL_LAYER}, as a recognition node with '
-                        '`rerank` does: the report\'s `reranked` figures (and sequences), '
-                        'and its acceptance thresholds and decisions (docs/results.md: '
-                        '"Re-ranking"); off = plain matching')
+                        f'network, as a recognition node with `rerank` does: the report\'s '
+                        '`reranked` figures (and sequences), and its acceptance thresholds '
+                        'and decisions (docs/results.md: "Re-ranking"); auto = '
+                        f'{DEFAULT_LOCAL_LAYER} for {DEFAULT_BACKBONE}, off for other '
+                        'networks; off = plain matching (default %(default)s)')
     p.add_argument('--rerank-k', type=int, default=RERANK_K, help='shortlist length')
     p.add_argument('--rerank-weight', type=float, default=RERANK_WEIGHT,
                    help='weight of the local score added to the global similarity')
@@ -294,8 +299,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(choice.why)
         mask, db = choice.mask, db.for_layer(choice.mask.params['auto']['chosen_layer'])
     rerank, query_local = None, None
-    if args.rerank and args.rerank != 'off':
-        rerank = RerankSettings(extractor.spec.resolve_layer(args.rerank), args.rerank_k,
+    local_layer = (DEFAULT_LOCAL_LAYER if args.backbone == DEFAULT_BACKBONE else None) \
+        if args.rerank == 'auto' else args.rerank
+    if local_layer and local_layer != 'off':
+        rerank = RerankSettings(extractor.spec.resolve_layer(local_layer), args.rerank_k,
                                 args.rerank_weight, args.rerank_score)
         local = _local_descriptors(args, extractor, rerank.layer)
         db, query_local = db.with_local(local['reference'], rerank.layer), local['query']

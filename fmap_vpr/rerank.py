@@ -102,15 +102,14 @@ def spatial_score(query: ArrayLike, references: ArrayLike,
     w = np.shape(query)[1]
     qy, qx = np.divmod(np.arange(nearest.shape[1]), w)
     ry, rx = np.divmod(nearest, w)
-    dy = np.where(mutual, ry - qy, np.nan)
-    dx = np.where(mutual, rx - qx, np.nan)
+    dy, dx = ry - qy, rx - qx
     out = np.zeros(nearest.shape[0], dtype=np.int64)
-    some = mutual.any(axis=1)
-    if some.any():
-        my = np.nanmedian(dy[some], axis=1, keepdims=True)
-        mx = np.nanmedian(dx[some], axis=1, keepdims=True)
-        ok = (np.abs(dy[some] - my) <= tolerance) & (np.abs(dx[some] - mx) <= tolerance)
-        out[some] = ok.sum(axis=1)  # NaN (not mutual) compares False
+    for i in range(nearest.shape[0]):  # a few references: faster than nanmedian of all
+        m = mutual[i]
+        if m.any():
+            y, x = dy[i, m], dx[i, m]
+            ok = (np.abs(y - np.median(y)) <= tolerance) & (np.abs(x - np.median(x)) <= tolerance)
+            out[i] = int(ok.sum())
     return out
 
 

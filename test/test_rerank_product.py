@@ -209,3 +209,22 @@ def test_calibration_node_that_reranks_chooses_thresholds_as_offline(context, gp
     assert got.params['acceptance']['rerank'] == settings.as_dict()
     for rule in ('single', 'sequence'):
         assert got.params['acceptance'][rule] == pytest.approx(want.params['acceptance'][rule])
+
+
+def test_build_db_from_a_bag_stores_the_same_local_descriptors(shared_datasets, gp_rerank,
+                                                               tmp_path):
+    _, db, _, _, _ = gp_rerank
+    bag = tmp_path / 'day_right'
+    assert main(['convert', 'gardens-point', str(shared_datasets / 'gardens_point'), str(bag),
+                 '--sequence', 'day_right', '--end', '12', '--fps', '5', '--no-progress']) == 0
+    assert main(['build-db', '--bag', str(bag), '--out', str(tmp_path / 'bag.npz'),
+                 '--local', DEFAULT_LOCAL_LAYER, '--quiet']) == 0
+    from_bag = ReferenceDatabase.load(tmp_path / 'bag.npz')
+    assert from_bag.local_layer == DEFAULT_LOCAL_LAYER and len(from_bag) == 12
+    # the bag's images are the folder's (rgb8): the same local descriptors
+    assert np.abs(from_bag.local.astype(np.float32)
+                  - db.local[:12].astype(np.float32)).max() < 2e-3
+    assert main(['build-db', '--bag', str(bag), '--out', str(tmp_path / 'bag.npz'),
+                 '--append', '--session', 'second', '--quiet']) == 0
+    both = ReferenceDatabase.load(tmp_path / 'bag.npz')
+    assert both.local.shape == (24, 14, 14, 112)  # the new session stores them too

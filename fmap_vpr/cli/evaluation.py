@@ -440,6 +440,8 @@ def report_rows(report: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
         rows += [(f'{name[:4]}+seq{n}', seq[name]) for name in ('baseline', 'filtered')]
     if report.get('reranked'):
         rows.append(('filt+rerank', report['reranked']))
+    if seq and seq.get('reranked'):
+        rows.append((f'rr+seq{seq["params"]["length"]}', seq['reranked']))
     return rows
 
 

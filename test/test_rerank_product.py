@@ -54,8 +54,10 @@ def gp_rerank(shared_datasets, tmp_path_factory):
     assert main(['build-db', '--images', str(root / 'ref'), '--out', str(root / 'db.npz'),
                  '--local', DEFAULT_LOCAL_LAYER, '--quiet']) == 0
     night = [read_image(p) for p in list_images(gp / 'night_right')[:QUERIES]]
-    extractor = FeatureExtractor(local_layer=DEFAULT_LOCAL_LAYER)
-    pooled, local = extractor.describe_with_local(night)
+    # one frame at a time: the batch-1 graph a node runs, so node and offline get the same bits
+    extractor = FeatureExtractor(local_layer=DEFAULT_LOCAL_LAYER, batch_size=1)
+    pooled, local = (np.stack(v) for v in zip(*[extractor.describe_frame(f) for f in night],
+                                              strict=True))
     return root, ReferenceDatabase.load(root / 'db.npz'), night, pooled, local
 
 
@@ -196,13 +198,12 @@ def test_calibration_node_that_reranks_chooses_thresholds_as_offline(context, gp
             spin_until(ex, lambda i=i: calib.status()['images_in'] > i, what=f'frame {i}')
         got = msg_to_mask(wait_for(ex, masks.future(1), timeout=120, what='the mask'))
     # offline: the node's batch-1 graph on the same frames, the same method and settings
-    extractor = FeatureExtractor(local_layer=DEFAULT_LOCAL_LAYER, batch_size=1)
-    pooled, local = zip(*[extractor.describe_frame(f) for f in night[:CALIBRATION]])
+    pooled, local = gp_rerank[3][:CALIBRATION], gp_rerank[4][:CALIBRATION]
     frames = np.arange(CALIBRATION)
     settings = RerankSettings(DEFAULT_LOCAL_LAYER)
     truth = np.abs(np.arange(REFERENCES)[None, :] - frames[:, None]) <= 2
-    want = calibrate(CalibrationPairs({db.layer: np.stack(pooled)}, frames, truth=truth,
-                                      local=np.stack(local)), db,
+    want = calibrate(CalibrationPairs({db.layer: pooled}, frames, truth=truth, local=local),
+                     db,
                      MethodSettings('paper', exclusion=5, window=5, target_precision=0.99,
                                     rerank=settings)).mask
     assert got.kept.tolist() == want.kept.tolist()

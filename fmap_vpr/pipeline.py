@@ -35,7 +35,12 @@ from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Distinct, Matcher, PlaceMatch
 from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.positions import metric_positions
-from fmap_vpr.rerank import RerankingMatcher, RerankSettings, check_acceptance_scores
+from fmap_vpr.rerank import (
+    LocalRows,
+    RerankingMatcher,
+    RerankSettings,
+    check_acceptance_scores,
+)
 from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
 from fmap_vpr.triplets import draw_negatives
 
@@ -514,7 +519,7 @@ def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: Ar
             raise FmapVprError('re-ranked acceptance needs the local descriptors of every '
                                'calibration frame')
         matcher = RerankingMatcher(cast(Matcher, matcher), view.local, rerank)
-        references = RerankingMatcher.reference_rows(references, view.local)
+        references = cast(np.ndarray, LocalRows(references, view.local))
         queries = RerankingMatcher.reference_rows(queries, query_local)
     acceptance = choose_acceptance(cast(Matcher, matcher), references, queries, true_indices,
                                    tolerance=tolerance,

@@ -248,6 +248,31 @@ def similarity_candidates(similarities: ArrayLike, window: int, top_k: int = 5,
     return out
 
 
+class LocalRows:
+    """Rows of :meth:`RerankingMatcher.reference_rows`, made when indexed (not all at once).
+
+    ``flat`` (N, D) and ``local`` (N, H, W, C): ``rows[i]`` and ``rows[array]`` are what
+    ``reference_rows(flat, local)[...]`` would be, without holding N rows of D + H*W*C
+    values (20,000 places: 2 GB).
+    """
+
+    def __init__(self, flat: np.ndarray, local: np.ndarray) -> None:
+        """Keep the two arrays (one row each per reference)."""
+        if len(flat) != len(local):
+            raise FmapVprError(f'{len(flat)} descriptors for {len(local)} local ones')
+        self.flat, self.local = flat, local
+
+    def __len__(self) -> int:
+        """Return the number of references."""
+        return len(self.flat)
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        """Return one row (an int) or rows (an index array)."""
+        if np.ndim(index) == 0:
+            return RerankingMatcher.query_row(self.flat[index], self.local[index])
+        return RerankingMatcher.reference_rows(self.flat[index], self.local[index])
+
+
 class RerankingMatcher:
     """A :class:`~fmap_vpr.matching.Matcher` whose similarities are re-ranked locally.
 

@@ -317,3 +317,21 @@ def test_auto_rerank_matches_without_on_an_approximate_index(small_map):
     assert settings is None and 'approximate index' in said
     with pytest.raises(DatabaseMismatchError, match='exact search'):
         resolve_rerank('always', db, approximate=True)
+
+
+def test_build_db_local_auto_stores_them_where_a_node_reranks(monkeypatch):
+    import argparse
+
+    from fmap_vpr.cli import database as cli_db
+    from fmap_vpr.index import AUTO_EXACT_MAX_VALUES
+
+    exact_max = AUTO_EXACT_MAX_VALUES // (672 * 5)  # default network: 672 maps x 5 values
+    args = dict(local='auto', backbone='efficientnet_lite0', layer=None, layers=None,
+                feml_mask=None, append=False, ray=None, images='refs', bag=None,
+                pooling=None)
+    for count, want in ((12, '_blocks.9'), (exact_max, '_blocks.9'), (exact_max + 1, None)):
+        monkeypatch.setattr(cli_db, 'list_images', lambda _folder, n=count: [0] * n)
+        assert cli_db._local_layer(argparse.Namespace(**args)) == want, count
+    for other in (dict(backbone='mobilenet_v2'), dict(layers=['conv2']), dict(local='none')):
+        assert cli_db._local_layer(argparse.Namespace(**{**args, **other})) is None
+    assert cli_db._local_layer(argparse.Namespace(**{**args, 'local': 'conv3'})) == 'conv3'

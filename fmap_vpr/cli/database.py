@@ -10,13 +10,18 @@ from typing import Any
 
 import numpy as np
 
-from fmap_vpr.backbones import get_spec
+from fmap_vpr.backbones import DEFAULT_BACKBONE, get_spec
 from fmap_vpr.bags.describe import describe_bag
+from fmap_vpr.bags.messages import IMAGE_TYPES
+from fmap_vpr.bags.reader import bag_info
 from fmap_vpr.cli.common import add_backbone_args, make_extractor
 from fmap_vpr.database import ReferenceDatabase, append_session
 from fmap_vpr.describe import database_from_images
 from fmap_vpr.errors import FmapVprError
+from fmap_vpr.images import list_images
+from fmap_vpr.index import resolve_kind
 from fmap_vpr.mask import FeatureMask
+from fmap_vpr.pooling import Pooling
 from fmap_vpr.positions import MAX_POSITION_GAP_S
 from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER
 from fmap_vpr.rig import declare_offsets
@@ -50,11 +55,13 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p.add_argument('--feml-mask', default=None, metavar='MASK',
                    help='Filter Early, Match Late: describe with the maps this mask removes '
                         'zeroed, at its extraction layer (overrides --backbone/--layer)')
-    p.add_argument('--local', default=None, metavar='LAYER',
+    p.add_argument('--local', default=BUILD_DB_LOCAL, metavar='LAYER|auto|none',
                    help='also store the references\' local descriptors of LAYER (name or '
                         f'alias; {DEFAULT_LOCAL_LAYER} for the default network), float16, '
-                        'for re-ranking (about 43 KB per place; docs/results.md, '
-                        '"Re-ranking")')
+                        'for re-ranking (43.9 KB per place; docs/results.md, "Re-ranking in '
+                        f'the nodes"); auto = {DEFAULT_LOCAL_LAYER} for {DEFAULT_BACKBONE} '
+                        'when the map is small enough for the exact search (a node re-ranks '
+                        'only there), else none; default %(default)s')
     add_ray_args(p)
     p.set_defaults(func=run_build_db)
 
@@ -92,6 +99,38 @@ def cluster_extractor(args: argparse.Namespace, zeroed: tuple[str, list[int]] | 
                         args.ray, args.ray_workers, cpus_per_worker=threads, log=print)
 
 
+#: build-db's ``--local`` default.
+BUILD_DB_LOCAL = 'none'
+
+
+def _local_layer(args: argparse.Namespace) -> str | None:
+    """Return the local layer ``--local`` asks for (None: none), ``auto`` resolved.
+
+    ``auto``: the default network's local layer when the images to describe are few enough
+    for the exact search of a node (:func:`fmap_vpr.index.resolve_kind` with ``auto``) and
+    the database is one plain layer described here; else none.
+    """
+    if args.local in (None, '', 'none'):
+        return None
+    if args.local != 'auto':
+        return str(args.local)
+    if (args.backbone != DEFAULT_BACKBONE or args.layers or args.feml_mask or args.append
+            or getattr(args, 'ray', None)):
+        return None
+    if args.images is not None:
+        count = len(list_images(args.images))
+    else:
+        topics = bag_info(args.bag)['topics'].values()
+        count = max([t['count'] for t in topics if t['type'] in IMAGE_TYPES], default=0)
+    spec = get_spec(args.backbone)
+    dim = spec.layers[spec.resolve_layer(args.layer)] * Pooling.parse(args.pooling).values
+    if resolve_kind('auto', count, dim) != 'exact':
+        print(f'--local auto: {count} images are a map for the approximate index, where '
+              'nodes do not re-rank: no local descriptors stored')
+        return None
+    return DEFAULT_LOCAL_LAYER
+
+
 def run_build_db(args: argparse.Namespace) -> int:
     """Describe reference images (a folder or a bag) and write a reference database."""
     if (args.images is None) == (args.bag is None):
@@ -109,6 +148,7 @@ def run_build_db(args: argparse.Namespace) -> int:
         args.layer = args.layers[0]
         spec = get_spec(args.backbone)
         layers = list(dict.fromkeys(spec.resolve_layer(layer) for layer in args.layers))
+    args.local = _local_layer(args)
     if args.local and (args.layers or args.feml_mask or getattr(args, 'ray', None)):
         raise FmapVprError('--local is for a database of one plain layer, described here '
                            '(not with --layers, --feml-mask or --ray)')

@@ -10,7 +10,16 @@ Two parts (``python -m benchmarks.sequence_index --help``):
 - ``cost``: per-frame wall time of ``SequenceMatcher.match`` (exhaustive, the float16 exact
   matcher) and of the indexed one at 100k references made as ``benchmarks/scale.py`` makes
   them (real summer descriptors plus blends), 200 consecutive real winter queries, with the
-  agreement of the two on that map.
+  agreement of the two on that map and the precision of what each accepts (below).
+
+Ground truth of the large map: winter frame ``i`` is summer place ``i`` (+-10 references,
+the Nordland pairing of ``scripts/results.py``). A real reference stands for its own place.
+A blend ``w s_i + (1 - w) s_j`` (times noise) is no place of the route, so under the
+**strict** rule (the one reported first) a match to a blend is always false: a robot acting
+on it would take the pose of a reference that does not exist. The **dominant** rule is the
+lenient reading: a blend stands for its heavier component (``w >= 0.5``: ``s_i``), which is
+what its descriptor mostly shows. :func:`blend_sources` replays the random draws of
+``write_references`` to know each blend's components.
 
 Descriptors are described once and cached under ``--cache`` (Nordland as
 ``benchmarks/scale.py``, Gardens Point as ``scripts/results.py``).
@@ -44,13 +53,50 @@ def _log(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
+#: Place of a reference that stands for no place of the route (a blend, strict rule).
+NO_PLACE = -(10 ** 9)
+
+
+def blend_sources(real_count: int, n: int, dim: int, seed: int = 0, block: int = 8192,
+                  noise_rows: int = 8192) -> tuple[np.ndarray, ...]:
+    """Return the components ``i``, ``j``, weights ``w`` and noise rows ``e`` of the blends.
+
+    The blends are references ``real_count..n``; replays the draws of
+    :func:`benchmarks.scale.write_references` with the same arguments (the noise values
+    are drawn and dropped: they advance the generator).
+    """
+    rng = np.random.default_rng(seed)
+    rng.standard_normal((noise_rows, dim), dtype=np.float32)
+    parts: list[tuple[np.ndarray, ...]] = []
+    for start in range(0, n, block):
+        stop = min(n, start + block)
+        m = (stop - start) - max(0, min(stop, real_count) - start)
+        if m:
+            i, j = rng.integers(0, real_count, (2, m))
+            w = rng.uniform(0.2, 0.8, (m, 1)).astype(np.float32)[:, 0]
+            parts.append((i, j, w, rng.integers(0, noise_rows, m)))
+    if not parts:
+        return (np.empty(0, np.int64),) * 2 + (np.empty(0, np.float32), np.empty(0, np.int64))
+    return tuple(np.concatenate(p) for p in zip(*parts, strict=True))
+
+
+def reference_places(real_count: int, n: int, dim: int) -> dict[str, np.ndarray]:
+    """Return the place (N,) each reference stands for, per ground-truth rule (docstring)."""
+    own = np.arange(real_count)
+    i, j, w, _ = blend_sources(real_count, n, dim)
+    return {'strict': np.concatenate([own, np.full(i.size, NO_PLACE)]),
+            'dominant': np.concatenate([own, np.where(w >= 0.5, i, j)])}
+
+
 def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.ndarray,
             stamps: np.ndarray | None = None, truth: np.ndarray | None = None,
-            tolerance: int = 0) -> dict:
+            tolerance: int = 0, places: dict[str, np.ndarray] | None = None) -> dict:
     """Feed both matchers the same frames; return agreement, times and precisions.
 
-    ``truth`` (M,): the true reference of each frame; then the precision of the accepted
-    frames (best within ``tolerance`` of the truth) of both matchers.
+    ``truth`` (M,): the true place of each frame; then the precision of the accepted
+    frames (the best's place within ``tolerance`` of the truth) of both matchers.
+    ``places`` maps a ground-truth rule to the place (N,) of each reference (default: a
+    reference is its own place); each rule gets its precisions.
     """
     m = len(queries)
     stamps = np.arange(m, dtype=float) if stamps is None else stamps
@@ -81,11 +127,20 @@ def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.n
             'threshold': t, 'same_decision': float((acc_a == acc_b).mean()),
             'accepted_exhaustive': int(acc_a.sum()), 'accepted_indexed': int(acc_b.sum()),
             'accepted_both_same_best': int((acc_a & acc_b & same[full]).sum())}
-        if truth is not None:
+        # the indexed matcher at its own quantile: as many accepts, ranked by its quality
+        t_b = float(np.quantile(out['q_b'][full], share))
+        own_b = out['q_b'][full] <= t_b
+        if truth is None:
+            continue
+        for rule, place in (places or {'': None}).items():
+            suffix = f'_{rule}' if rule else ''
             for key, acc, best in (('exhaustive', acc_a, out['best_a']),
-                                   ('indexed', acc_b, out['best_b'])):
-                right = np.abs(best[full] - truth[full]) <= tolerance
-                report[f'accept_{share:g}'][f'precision_{key}'] = (
+                                   ('indexed', acc_b, out['best_b']),
+                                   ('indexed_own_quantile', own_b, out['best_b'])):
+                b = best[full].astype(np.int64)
+                at = b if place is None else place[b]
+                right = np.abs(at - truth[full]) <= tolerance
+                report[f'accept_{share:g}'][f'precision_{key}{suffix}'] = (
                     float(right[acc].mean()) if acc.any() else None)
     return report
 
@@ -141,13 +196,15 @@ def cost(workdir: Path, n: int = 100_000, frames: int = 200, train_size: int | N
         params = IndexParams() if train_size is None else IndexParams(train_size=train_size)
         matcher = Matcher(FileRows(path), WINDOW, index='ivf', index_params=params)
         build_s = time.perf_counter() - t0
+        first = 1500
         report = compare(SequenceMatcher.from_matcher(exact, SequenceParams()),
                          SequenceMatcher.from_matcher(matcher, SequenceParams()),
-                         winter[1500:1500 + frames])
+                         winter[first:first + frames], truth=np.arange(first, first + frames),
+                         tolerance=10, places=reference_places(len(summer), n, refs.shape[1]))
         report.update(references=n, index_build_s=build_s, index=asdict(params))
         log(f'N={n}: exhaustive {report["exhaustive_ms"]["median_ms"]:.1f} ms, indexed '
             f'{report["indexed_ms"]["median_ms"]:.2f} ms per frame, same best '
-            f'{report["same_best"]:.3f}')
+            f'{report["same_best"]:.3f}; {json.dumps(report["accept_0.25"])}')
         return report
     finally:
         path.unlink(missing_ok=True)

@@ -397,12 +397,28 @@ def _descriptor_array(values: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(values, dtype=np.float32)
 
 
+def _largest(values: np.ndarray) -> float:
+    return float(np.abs(values).max(initial=0.0))
+
+
+def fits_float16(db: ReferenceDatabase) -> bool:
+    """Return True when every descriptor value of ``db`` (all layers) fits float16."""
+    limit = float(np.finfo(np.float16).max)
+    return all(_largest(v) <= limit for v in (db.descriptors, *db.other_layers.values()))
+
+
+def stored_descriptor_dtype(path: str | os.PathLike[str]) -> str:
+    """Return the dtype the database file ``path`` stores its descriptors in (header only)."""
+    mapped = _npz_memmap(Path(path), 'descriptors')
+    return 'float32' if mapped is None else str(mapped.dtype)
+
+
 def _stored(values: np.ndarray, dtype: str, what: str) -> np.ndarray:
     """Return ``values`` in ``dtype`` for saving; refuse values float16 cannot hold."""
     if values.dtype == dtype:
         return values
     if dtype == 'float16':
-        big = float(np.abs(values).max(initial=0.0))
+        big = _largest(values)
         if big > float(np.finfo(np.float16).max):
             raise FmapVprError(f'{what}: values up to {big:g} do not fit float16; save as '
                                'float32')

@@ -355,3 +355,33 @@ def test_calibration_e2e_smoke(ros_inputs, shm_env):
     assert run['num_maps'] == inputs['maps'] and 1 <= run['kept'] <= run['num_maps']
     assert run['last_pair_to_mask_ms'] > 0
     assert res['last_pair_to_mask']['runs'] == 1
+
+
+def test_the_blend_sources_replay_the_written_references(tmp_path):
+    """Each written blend is rebuilt from its replayed components, weight and noise row."""
+    from benchmarks.scale import write_references
+    from benchmarks.sequence_index import NO_PLACE, blend_sources, reference_places
+
+    rng = np.random.default_rng(5)
+    real = (rng.random((30, 12)) + 0.1).astype(np.float32)
+    written = np.load(write_references(real, 300, tmp_path / 'r.npy', block=128)
+                      ).astype(np.float64)
+    i, j, w, e = blend_sources(30, 300, 12, block=128)
+    noise_rng = np.random.default_rng(0)
+    noise = np.exp(0.25 * noise_rng.standard_normal((8192, 12), dtype=np.float32))
+    rebuilt = (w[:, None] * real[i] + (1 - w[:, None]) * real[j]) * noise[e]
+    rebuilt /= np.linalg.norm(rebuilt, axis=1, keepdims=True)
+    assert i.size == 270
+    np.testing.assert_allclose(written[30:], rebuilt, atol=2e-3)  # float16 rows
+    np.testing.assert_allclose(written[:30], real / np.linalg.norm(real, axis=1, keepdims=True),
+                               atol=2e-3)
+    i, j, _, _ = blend_sources(30, 300, 12)  # what reference_places replays (one block)
+    written = np.load(write_references(real, 300, tmp_path / 'one.npy')).astype(np.float64)
+    places = reference_places(30, 300, 12)
+    assert (places['strict'][:30] == np.arange(30)).all()
+    assert (places['strict'][30:] == NO_PLACE).all()
+    dominant, other = places['dominant'][30:], np.where(places['dominant'][30:] == i, j, i)
+    unit = real / np.linalg.norm(real, axis=1, keepdims=True)
+    closer = (np.einsum('ij,ij->i', written[30:], unit[dominant])
+              >= np.einsum('ij,ij->i', written[30:], unit[other]))
+    assert closer.mean() > 0.8  # the heavier component is what a blend mostly shows

@@ -199,6 +199,28 @@ def test_build_db_and_calibrate(gp_subset, tmp_path):
     assert 0 < naive.kept.size < 96
 
 
+def test_build_db_stores_float16_descriptors_on_request(gp_subset, tmp_path, capsys):
+    paths = {dtype: tmp_path / f'{dtype}.npz' for dtype in ('float32', 'float16')}
+    for dtype, path in paths.items():
+        assert main(['build-db', '--images', str(gp_subset / 'ref'), '--out', str(path),
+                     '--cache', str(gp_subset / 'cache'), '--quiet',
+                     '--descriptor-dtype', dtype]) == 0
+        assert f'maps, {dtype} (' in capsys.readouterr().out
+    full = ReferenceDatabase.load(paths['float32'])
+    mapped = ReferenceDatabase.load(paths['float16'], mmap=True)
+    whole = ReferenceDatabase.load(paths['float16'])
+    assert mapped.memory_mapped and mapped.descriptors.dtype == np.float16
+    assert whole.descriptors.dtype == np.float32 and len(whole) == len(full) == 40
+    np.testing.assert_array_equal(mapped.descriptors, full.descriptors.astype(np.float16))
+    np.testing.assert_array_equal(whole.descriptors, full.descriptors.astype(np.float16))
+    assert whole.fingerprint == full.fingerprint  # the same references, only rounded
+    assert paths['float16'].stat().st_size < 0.6 * paths['float32'].stat().st_size
+    with pytest.raises(SystemExit):  # argparse: the choices are listed
+        main(['build-db', '--images', str(gp_subset / 'ref'), '--out',
+              str(tmp_path / 'x.npz'), '--descriptor-dtype', 'float64'])
+    assert 'float32' in capsys.readouterr().err and not (tmp_path / 'x.npz').exists()
+
+
 def test_user_errors_exit_1_without_traceback(gp_subset, tmp_path, capsys):
     rc = main(['evaluate', '--reference', str(tmp_path / 'missing'), '--query',
                str(gp_subset / 'query'), '--tolerance-frames', '2'])

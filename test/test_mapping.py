@@ -262,6 +262,27 @@ def test_build_db_append_adds_a_session_and_refuses_another_frame(teach_bag, tmp
     assert len(ReferenceDatabase.load(out)) == 2 * N      # nothing lost
 
 
+def test_build_db_append_keeps_the_stored_descriptor_dtype(teach_bag, tmp_path, capsys):
+    from fmap_vpr.cli import main
+    from fmap_vpr.database import stored_descriptor_dtype
+    bag, _ = teach_bag
+    out = str(tmp_path / 'half.npz')
+    common = ['--backbone', TEST_BACKBONE, '--layer', TEST_LAYER, '--quiet']
+    assert main(['build-db', '--bag', str(bag), '--out', out, '--session', 'day',
+                 '--descriptor-dtype', 'float16', *common]) == 0
+    assert stored_descriptor_dtype(out) == 'float16'
+    assert main(['build-db', '--bag', str(bag), '--out', out, '--append', '--session',
+                 'dusk', '--quiet']) == 0
+    assert stored_descriptor_dtype(out) == 'float16'
+    mapped = ReferenceDatabase.load(out, mmap=True)
+    assert mapped.descriptors.dtype == np.float16 and len(mapped) == 2 * N
+    np.testing.assert_array_equal(mapped.descriptors[:N], mapped.descriptors[N:])
+    assert main(['build-db', '--bag', str(bag), '--out', out, '--append', '--session',
+                 'night', '--descriptor-dtype', 'float32', '--quiet']) == 0
+    assert stored_descriptor_dtype(out) == 'float32'
+    assert 'maps, float32 (' in capsys.readouterr().out
+
+
 def test_managed_node_maps_between_activate_and_cleanup(context, teach_bag, tmp_path):
     out = tmp_path / 'managed.npz'
     _map(context, teach_bag[0], out, node_class=ManagedMappingNode)

@@ -13,7 +13,13 @@ import numpy as np
 from fmap_vpr.backbones import get_spec
 from fmap_vpr.bags.describe import describe_bag
 from fmap_vpr.cli.common import add_backbone_args, make_extractor
-from fmap_vpr.database import ReferenceDatabase, append_session
+from fmap_vpr.database import (
+    DESCRIPTOR_DTYPES,
+    ReferenceDatabase,
+    append_session,
+    fits_float16,
+    stored_descriptor_dtype,
+)
 from fmap_vpr.describe import database_from_images
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.mask import FeatureMask
@@ -42,6 +48,10 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
                         'database, its positions in that database\'s frame')
     p.add_argument('--session', default='', help='name of this session (teach run); '
                    'needed with --append')
+    p.add_argument('--descriptor-dtype', choices=DESCRIPTOR_DTYPES, default=None,
+                   help='how the descriptors are stored: float16 halves the file (values '
+                        'rounded to about 3 decimal digits; the nodes map it as it is), for '
+                        'large maps. Default float32; with --append the existing database\'s')
     add_backbone_args(p)
     p.add_argument('--layers', nargs='+', default=None, metavar='LAYER',
                    help='store several layers (names or aliases; the first is the '
@@ -109,6 +119,8 @@ def run_build_db(args: argparse.Namespace) -> int:
             raise FmapVprError('--append adds a bag to a database of one layer (no --images, '
                                '--layers or --feml-mask)')
         existing = ReferenceDatabase.load(args.out)
+        if args.descriptor_dtype is None:
+            args.descriptor_dtype = stored_descriptor_dtype(args.out)
         args.backbone, args.layer = existing.backbone, existing.layer
         args.crop = tuple(existing.metadata.get('crop', (0, 0)))
     with cluster_extractor(args, zeroed) as extractor:
@@ -129,9 +141,13 @@ def run_build_db(args: argparse.Namespace) -> int:
         db = append_session(existing, db, args.session)
     elif args.session:
         db.sessions = np.full(len(db), args.session)
-    db.save(args.out)
+    dtype = args.descriptor_dtype or 'float32'
+    if dtype == 'float16' and not fits_float16(db):  # keep the described images: float32
+        print('warning: descriptor values beyond the float16 range: writing float32')
+        dtype = 'float32'
+    db.save(args.out, descriptor_dtype=dtype)
     where = db.position_frame.describe() if db.has_positions else 'no'
-    print(f'wrote {args.out}: {len(db)} references x {db.num_maps} maps '
+    print(f'wrote {args.out}: {len(db)} references x {db.num_maps} maps, {dtype} '
           f'({db.backbone} {", ".join(db.layers)}, positions: {where}, fingerprint '
           f'{db.fingerprint})')
     if db.rig is not None:

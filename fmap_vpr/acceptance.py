@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from fmap_vpr.errors import FmapVprError
+from fmap_vpr.index import MaskedRows
 from fmap_vpr.matching import Matcher, normalise_distances, quality_at
 from fmap_vpr.sequence import SequenceMatcher, SequenceParams
 
@@ -23,6 +24,9 @@ from fmap_vpr.sequence import SequenceMatcher, SequenceParams
 TARGET_PRECISION = 0.99
 #: Impostors drawn per kind (evenly spaced references): bounds the calibration's cost.
 MAX_IMPOSTORS = 300
+#: Similarities (float32) computed at a time for the impostors: the queries of one pass
+#: over the references (a memory-mapped map is read once per pass).
+SIMILARITY_BLOCK_BYTES = 256 * 2**20
 #: Rules a threshold is chosen for.
 RULE_SINGLE = 'single'
 RULE_SEQUENCE = 'sequence'
@@ -182,6 +186,23 @@ def _spaced(count: int, limit: int) -> np.ndarray:
     return np.unique(np.linspace(0, count - 1, limit).round().astype(np.int64))
 
 
+References = np.ndarray | MaskedRows
+
+
+def _take(references: References, ids: np.ndarray) -> np.ndarray:
+    """Return the flattened rows ``ids`` of ``references`` (an array or masked rows)."""
+    if isinstance(references, MaskedRows):
+        if not ids.size:
+            return np.empty((0, references.dim), dtype=np.float32)
+        return references.take(ids)
+    return np.asarray(references[ids])
+
+
+def _query_chunk(matcher: Matcher) -> int:
+    """Return how many queries' similarities fit :data:`SIMILARITY_BLOCK_BYTES`."""
+    return max(1, SIMILARITY_BLOCK_BYTES // (4 * len(matcher)))
+
+
 def excluded_quality(similarities: np.ndarray, centre: int, exclusion: int,
                      window: int) -> float | None:
     """Return the single-frame quality of the best reference outside ``centre +- exclusion``.
@@ -197,19 +218,28 @@ def excluded_quality(similarities: np.ndarray, centre: int, exclusion: int,
     return quality_at(o, int(np.argmax(o)), window)
 
 
-def single_impostors(ref_matcher: Matcher, references: np.ndarray, queries: np.ndarray,
+def single_impostors(ref_matcher: Matcher, references: References, queries: np.ndarray,
                      true_rows: np.ndarray, exclusion: int,
                      limit: int = MAX_IMPOSTORS) -> np.ndarray:
     """Return impostor qualities: references and queries against the DB without their place.
 
-    ``references`` (N, D) are the database's own (flattened, masked) descriptors,
-    ``queries`` (T, D) the calibration queries and ``true_rows`` (T,) their true rows.
+    ``references`` (N, D) are the database's own (flattened, masked) descriptors, an array
+    or :class:`~fmap_vpr.index.MaskedRows` (only the rows used are read); ``queries``
+    (T, D) the calibration queries and ``true_rows`` (T,) their true rows. Similarities are
+    computed for a block of them at a time (:data:`SIMILARITY_BLOCK_BYTES`).
     """
     rows = _spaced(len(ref_matcher), limit)
-    out = [excluded_quality(ref_matcher.similarities(references[j]), int(j), exclusion,
-                            ref_matcher.window) for j in rows]
-    out += [excluded_quality(ref_matcher.similarities(q), int(r), exclusion, ref_matcher.window)
-            for q, r in zip(queries, true_rows)]
+    centres = np.concatenate([rows, np.asarray(true_rows, dtype=np.int64)])
+    step = _query_chunk(ref_matcher)
+    out = []
+    for start in range(0, centres.size, step):
+        part = np.arange(start, min(centres.size, start + step))
+        own, given = part[part < rows.size], part[part >= rows.size] - rows.size
+        probes = np.concatenate([_take(references, rows[own]).astype(np.float32),
+                                 np.asarray(queries, dtype=np.float32)[given]])
+        sims = ref_matcher.batch_similarities(probes)[1]
+        out += [excluded_quality(row, int(c), exclusion, ref_matcher.window)
+                for row, c in zip(sims, centres[part], strict=True)]
     return np.asarray([q for q in out if q is not None])
 
 
@@ -277,31 +307,37 @@ def sequence_genuine(distances: np.ndarray, rows: np.ndarray, window: int,
     return np.asarray(qualities), np.asarray(right, dtype=bool)
 
 
-def sequence_impostors(ref_matcher: Matcher, references: np.ndarray, params: SequenceParams,
+def sequence_impostors(ref_matcher: Matcher, references: References, params: SequenceParams,
                        exclusion: int, limit: int = MAX_IMPOSTORS) -> np.ndarray:
     """Return impostor qualities of reference sequences matched without their own stretch.
 
     Each impostor is ``length`` consecutive references (a velocity-1 drive along the route)
     matched against the database with the references within ``exclusion`` of any of them
-    removed.
+    removed. The frames of several impostors share a pass over the references
+    (:data:`SIMILARITY_BLOCK_BYTES`).
     """
     length = params.length
     n = len(ref_matcher)
     ends = _spaced(n, limit)
     ends = ends[ends >= length - 1]
+    removed = (np.minimum(n, ends + exclusion + 1) - np.maximum(0, ends - length + 1 - exclusion))
+    ends = ends[n - removed >= max(2, length)]
+    per_pass = max(1, _query_chunk(ref_matcher) // length)
     out = []
-    for end in ends:
-        frames = _line_frames(int(end), length)
-        lo, hi = max(0, frames[0] - exclusion), min(n, int(end) + exclusion + 1)
-        if n - (hi - lo) < max(2, length):
-            continue
-        keep = np.concatenate([np.arange(lo), np.arange(hi, n)])
-        d = 1.0 - ref_matcher.batch_similarities(references[frames])[1][:, keep]
-        out.append(_sequence_quality(d.astype(np.float64), ref_matcher.window, params)[0])
+    for start in range(0, ends.size, per_pass):
+        group = ends[start:start + per_pass]
+        frames = np.concatenate([_line_frames(int(end), length) for end in group])
+        sims = ref_matcher.batch_similarities(_take(references, frames))[1]
+        for k, end in enumerate(group):
+            lo = max(0, int(end) - length + 1 - exclusion)
+            hi = min(n, int(end) + exclusion + 1)
+            keep = np.concatenate([np.arange(lo), np.arange(hi, n)])
+            d = 1.0 - sims[k * length:(k + 1) * length][:, keep]
+            out.append(_sequence_quality(d.astype(np.float64), ref_matcher.window, params)[0])
     return np.asarray(out)
 
 
-def choose_acceptance(matcher: Matcher, references: np.ndarray, queries: np.ndarray,
+def choose_acceptance(matcher: Matcher, references: References, queries: np.ndarray,
                       true_rows: ArrayLike, *, tolerance: int, exclusion: int,
                       target_precision: float = TARGET_PRECISION,
                       sequence: SequenceParams | None = None, seed: int = 0,
@@ -309,7 +345,9 @@ def choose_acceptance(matcher: Matcher, references: np.ndarray, queries: np.ndar
     """Choose the single-frame (and, with ``sequence``, the sequence) thresholds.
 
     ``matcher`` holds the masked references (``references`` (N, D), the same rows,
-    flattened with the mask), ``queries`` (T, D) the masked calibration queries and
+    flattened with the mask: an array or :class:`~fmap_vpr.index.MaskedRows`; the exact
+    matcher of a memory-mapped map streams them, :func:`fmap_vpr.pipeline.exact_matcher`),
+    ``queries`` (T, D) the masked calibration queries and
     ``true_rows`` (T,) their true references. ``tolerance`` (rows): a best match within it
     of the true row is right; ``exclusion`` (rows, >= the window): the neighbourhood an
     impostor's own place removes.

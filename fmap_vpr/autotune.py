@@ -23,7 +23,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Matcher
-from fmap_vpr.pipeline import MIN_CALIBRATION_PAIRS, calibrate_against_database
+from fmap_vpr.pipeline import MIN_CALIBRATION_PAIRS, calibrate_against_database, exact_matcher
 from fmap_vpr.pooling import flatten_descriptors
 
 
@@ -134,8 +134,7 @@ def choose_calibration(queries: Mapping[str, ArrayLike], db: ReferenceDatabase,
                              _calibrate(q[train], true_indices[train], view, rule,
                                         calibration).kept)
                 kept.append(kept_maps.size)
-                matcher = Matcher(flatten_descriptors(view.descriptors, kept_maps,
-                                                      view.values), window)
+                matcher = exact_matcher(view, kept_maps, window)
                 ranks[test] = _ranks(matcher, flatten_descriptors(q[test], kept_maps,
                                                                   view.values),
                                      truth[test])

@@ -9,6 +9,7 @@ its shortlist exactly.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -21,12 +22,15 @@ from fmap_vpr.index import (
     ArrayRows,
     FileRows,
     IndexParams,
+    MaskedRows,
     resolve_kind,
 )
 
 OBS_THRESHOLD = 0.1
 FLOOR = 0.001
 _EPS = 1e-12
+#: Rows per block of a :class:`StreamedRows` scan (55 MB of float32 at 3360 values).
+STREAM_BLOCK = 4096
 #: How a :class:`Matcher` may store its references.
 STORES = ('float32', 'float16')
 #: Similarities this close to the extreme are compared exactly (float64).
@@ -146,6 +150,55 @@ def _check_window(window: int) -> int:
     return window
 
 
+def unit_references(references: np.ndarray, store: str = 'float32') -> np.ndarray:
+    """Return the (N, D) float32 ``references`` scaled to unit norm, stored as ``store``.
+
+    Refuses non-finite values. Norms accumulated in float64: a float32 sum of squares
+    overflows above ~1e19.
+    """
+    check_finite(references, 'the reference descriptors')
+    norms = np.sqrt(np.einsum('ij,ij->i', references, references, dtype=np.float64))
+    inverse = (1.0 / np.maximum(norms, _EPS)).astype(np.float32)[:, None]
+    return np.ascontiguousarray(references * inverse, dtype=store)
+
+
+class StreamedRows:
+    """The unit references of :class:`~fmap_vpr.index.MaskedRows`, made block by block.
+
+    For an exact :class:`Matcher` over a memory-mapped database (offline passes such as
+    the calibration's): each scan reads the masked rows in blocks of :data:`STREAM_BLOCK`
+    and normalises them as the in-memory matcher does (:func:`unit_references`, float32),
+    so its similarities are those of the in-memory matcher and no copy of the map is held.
+    """
+
+    def __init__(self, source: MaskedRows) -> None:
+        """Wrap ``source`` (flattened, not yet normalised rows)."""
+        self.source = source
+
+    def __len__(self) -> int:
+        """Return N."""
+        return len(self.source)
+
+    @property
+    def dim(self) -> int:
+        """Return D."""
+        return self.source.dim
+
+    @property
+    def nbytes(self) -> int:
+        """Return the bytes held in memory (none: the rows stay in the file)."""
+        return 0
+
+    def take(self, ids: np.ndarray) -> np.ndarray:
+        """Return the unit float32 rows ``ids``."""
+        return unit_references(self.source.take(np.asarray(ids, dtype=np.int64)))
+
+    def blocks(self, size: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(start, unit float32 rows)`` blocks in order."""
+        for start, block in self.source.blocks(size or STREAM_BLOCK):
+            yield start, unit_references(block)
+
+
 class Matcher:
     """Prepared reference set for repeated matching (the fast path).
 
@@ -161,10 +214,11 @@ class Matcher:
     and re-ranks its shortlist exactly, ``auto`` (default) scans exactly while the map is
     small enough for a camera frame (:data:`fmap_vpr.index.AUTO_EXACT_MAX_VALUES`). A built
     :class:`~fmap_vpr.index.ApproximateIndex` may be given instead, and the references as
-    the :class:`~fmap_vpr.index.FileRows` it was stored with (large maps stay on disk).
+    the :class:`~fmap_vpr.index.FileRows` it was stored with (large maps stay on disk), or
+    as :class:`StreamedRows` (an exact scan read block by block from a memory-mapped map).
     """
 
-    def __init__(self, reference_descriptors: ArrayLike | FileRows, window: int,
+    def __init__(self, reference_descriptors: ArrayLike | FileRows | StreamedRows, window: int,
                  obs_threshold: float = OBS_THRESHOLD, store: str = 'float32',
                  segments: ArrayLike | None = None, index: str | ApproximateIndex = 'auto',
                  index_params: IndexParams | None = None) -> None:
@@ -176,19 +230,15 @@ class Matcher:
         self.store = store
         self._torch_refs = None
         self._index: ApproximateIndex | None = None
-        if isinstance(reference_descriptors, FileRows):  # unit rows, read as needed
+        if isinstance(reference_descriptors, FileRows | StreamedRows):  # read as needed
             self._refs = None
-            self._rows: ArrayRows | FileRows = reference_descriptors
+            self._rows: ArrayRows | FileRows | StreamedRows = reference_descriptors
         else:
             refs = np.asarray(reference_descriptors, dtype=np.float32)
             if refs.ndim != 2 or refs.shape[0] < 1:
                 raise FmapVprError(f'reference descriptors must be (N, D) with N >= 1, '
                                    f'got {refs.shape}')
-            check_finite(refs, 'the reference descriptors')
-            # Norms accumulated in float64: a float32 sum of squares overflows above ~1e19.
-            norms = np.sqrt(np.einsum('ij,ij->i', refs, refs, dtype=np.float64))
-            inverse = (1.0 / np.maximum(norms, _EPS)).astype(np.float32)[:, None]
-            self._refs = np.ascontiguousarray(refs * inverse, dtype=store)
+            self._refs = unit_references(refs, store)
             self._rows = ArrayRows(self._refs)
             if store == 'float16':  # numpy has no fast float16 product: torch's (its import)
                 import torch
@@ -221,7 +271,7 @@ class Matcher:
         return self._index
 
     @property
-    def rows(self) -> ArrayRows | FileRows:
+    def rows(self) -> ArrayRows | FileRows | StreamedRows:
         """Return the stored unit references (in memory or read from their file)."""
         return self._rows
 

@@ -32,7 +32,7 @@ from fmap_vpr.index import (
     save_index,
 )
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.matching import Distinct, Matcher, PlaceMatch
+from fmap_vpr.matching import Distinct, Matcher, PlaceMatch, StreamedRows
 from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.positions import metric_positions
 from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
@@ -210,6 +210,20 @@ def build_matcher(db: ReferenceDatabase, kept: ArrayLike | None, window: int,
         log(f'{kind} index of {len(db)} references loaded from {Path(index_dir) / key}')
     rows, built = loaded
     return Matcher(rows, window, segments=segments, index=built, index_params=params)
+
+
+def exact_matcher(db: ReferenceDatabase, kept: ArrayLike | None, window: int) -> Matcher:
+    """Return the exact float32 matcher of ``db``'s maps ``kept`` for offline passes.
+
+    The calibration's (acceptance thresholds, self-tuning): in memory as ever for a database
+    in memory; for a memory-mapped one streamed block by block from the file
+    (:class:`~fmap_vpr.matching.StreamedRows`), with the same similarities and no masked
+    copy of the map in memory. Never an approximate index: these passes need every
+    similarity.
+    """
+    if db.memory_mapped:
+        return Matcher(StreamedRows(MaskedRows(db.descriptors, kept)), window, index='exact')
+    return Matcher(flatten_descriptors(db.descriptors, kept, db.values), window, index='exact')
 
 
 @dataclass
@@ -461,8 +475,9 @@ def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: Ar
     """
     view = matching_database(db, mask)
     kept = np.arange(view.num_maps) if mask.extraction_layer else mask.kept
-    references = flatten_descriptors(view.descriptors, kept)
-    matcher = Matcher(references, window)
+    # Block by block: the references of a memory-mapped map are read as the passes need them.
+    references = MaskedRows(view.descriptors, kept)
+    matcher = exact_matcher(view, kept, window)
     queries = flatten_descriptors(np.asarray(query_pooled, dtype=np.float32), kept)
     acceptance = choose_acceptance(matcher, references, queries, true_indices,
                                    tolerance=tolerance,

@@ -236,3 +236,63 @@ def test_hypotheses_on_real_frames_are_distinct_places(databases, night_pooled):
             scores = -frame.sequence.scores
             assert refs == _naive_distinct(np.where(np.isfinite(scores), scores, -np.inf),
                                            4, window)
+
+
+def _naive_single_impostors(matcher, references, queries, true_rows, exclusion, limit):
+    """The impostors as first written: one exact scan per probe, the own block cut out."""
+    rows = np.unique(np.linspace(0, len(matcher) - 1, min(limit, len(matcher))).round()
+                     .astype(int))
+    probes = [(references[j], j) for j in rows] + list(zip(queries, true_rows))
+    out = []
+    for x, centre in probes:
+        s = matcher.similarities(x)
+        rest = np.delete(s, np.arange(max(0, centre - exclusion),
+                                      min(s.size, centre + exclusion + 1)))
+        d = 1.0 - rest.astype(float)
+        o = (d.max() - d) / (d.max() - d.min()) - 0.001
+        o = np.where(o >= 0.1, o, 0.001)
+        best = int(np.argmax(o))
+        outside = np.delete(o, np.arange(max(0, best - matcher.window),
+                                         min(o.size, best + matcher.window + 1)))
+        out.append(np.log(o[best]) / np.log(max(outside.max(initial=0.001), 0.001)))
+    return np.asarray(out)
+
+
+def test_acceptance_of_a_memory_mapped_map_streams_and_equals_the_in_memory_one(
+        calibrated, databases, night_pooled, monkeypatch):
+    """Mapped: no masked copy, a few queries per pass; the choice is the in-memory one."""
+    from fmap_vpr import acceptance as acc
+    from fmap_vpr import pipeline
+    from fmap_vpr.matching import StreamedRows
+    from fmap_vpr.pooling import flatten_descriptors
+
+    db, mask, in_memory = calibrated
+    mapped = ReferenceDatabase.load(databases['route'], mmap=True)
+    assert mapped.memory_mapped
+    frames = np.arange(15)
+    again = FeatureMask(mask.backbone, mask.layer, mask.num_maps, mask.kept,
+                        database_fingerprint=mask.database_fingerprint)
+    real_flatten = pipeline.flatten_descriptors
+
+    def no_masked_copy(pooled, kept=None, values=5):
+        if np.ndim(pooled) == 3 and len(pooled) == len(db):
+            raise AssertionError('the masked references were materialised')
+        return real_flatten(pooled, kept, values)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(pipeline, 'flatten_descriptors', no_masked_copy)
+        patch.setattr(acc, 'SIMILARITY_BLOCK_BYTES', 7 * 4 * len(db))  # 7 queries a pass
+        assert isinstance(pipeline.exact_matcher(mapped, mask.kept, 5).rows, StreamedRows)
+        streamed = attach_acceptance(again, mapped, night_pooled[frames], frames, window=5,
+                                     tolerance=2, sequence=SequenceParams(length=5))
+    assert streamed == in_memory
+    # The impostors are those of one exact scan per probe (the first form, written out).
+    refs = flatten_descriptors(db.descriptors, mask.kept)
+    queries = flatten_descriptors(night_pooled[frames], mask.kept)
+    matcher = pipeline.exact_matcher(db, mask.kept, 5)
+    want = _naive_single_impostors(matcher, refs, queries, frames, 5, 300)
+    # float32 similarities: O near 1 amplifies their rounding in log(O) (1e-7 -> 1e-3)
+    np.testing.assert_allclose(acc.single_impostors(matcher, refs, queries, frames, 5), want,
+                               rtol=5e-3)
+    assert in_memory.single.impostors == want.size + (in_memory.single.genuine
+                                                      - in_memory.single.genuine_right)

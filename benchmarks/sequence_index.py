@@ -47,6 +47,9 @@ from fmap_vpr.sequence import SequenceMatcher, SequenceParams
 from scripts.results import cached_descriptors
 
 WINDOW = 10
+#: Accept thresholds: the quality quantiles of the exhaustive run's full-sequence frames
+#: that accept these shares of them (1 = every frame: the precision is that of the bests).
+SHARES = (0.25, 0.5, 0.75, 0.9, 1.0)
 
 
 def _log(line: str) -> None:
@@ -90,13 +93,15 @@ def reference_places(real_count: int, n: int, dim: int) -> dict[str, np.ndarray]
 
 def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.ndarray,
             stamps: np.ndarray | None = None, truth: np.ndarray | None = None,
-            tolerance: int = 0, places: dict[str, np.ndarray] | None = None) -> dict:
+            tolerance: int = 0, places: dict[str, np.ndarray] | None = None,
+            dump: Path | None = None) -> dict:
     """Feed both matchers the same frames; return agreement, times and precisions.
 
     ``truth`` (M,): the true place of each frame; then the precision of the accepted
     frames (the best's place within ``tolerance`` of the truth) of both matchers.
     ``places`` maps a ground-truth rule to the place (N,) of each reference (default: a
-    reference is its own place); each rule gets its precisions.
+    reference is its own place); each rule gets its precisions. ``dump``: write the
+    per-frame results there (.npz).
     """
     m = len(queries)
     stamps = np.arange(m, dtype=float) if stamps is None else stamps
@@ -112,6 +117,8 @@ def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.n
         out['best_b'][i], out['q_b'][i], out['ms_b'][i] = b.best, b.quality, (t2 - t1) * 1e3
         warm[i] = a.warming_up
     full = ~warm
+    if dump is not None:
+        np.savez(dump, warm=warm, truth=np.full(m, -1) if truth is None else truth, **out)
     same = out['best_a'] == out['best_b']
     rel = np.abs(out['q_b'] - out['q_a']) / np.maximum(out['q_a'], 1e-12)
     report = {'frames': int(m), 'full_sequence_frames': int(full.sum()),
@@ -120,23 +127,19 @@ def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.n
               'quality_rel_diff_p95': float(np.percentile(rel[full & same], 95)),
               'exhaustive_ms': summary(out['ms_a'][full]),
               'indexed_ms': summary(out['ms_b'][full])}
-    for share in (0.25, 0.5):
+    for share in SHARES:
         t = float(np.quantile(out['q_a'][full], share))
         acc_a, acc_b = out['q_a'][full] <= t, out['q_b'][full] <= t
         report[f'accept_{share:g}'] = {
             'threshold': t, 'same_decision': float((acc_a == acc_b).mean()),
             'accepted_exhaustive': int(acc_a.sum()), 'accepted_indexed': int(acc_b.sum()),
             'accepted_both_same_best': int((acc_a & acc_b & same[full]).sum())}
-        # the indexed matcher at its own quantile: as many accepts, ranked by its quality
-        t_b = float(np.quantile(out['q_b'][full], share))
-        own_b = out['q_b'][full] <= t_b
         if truth is None:
             continue
         for rule, place in (places or {'': None}).items():
             suffix = f'_{rule}' if rule else ''
             for key, acc, best in (('exhaustive', acc_a, out['best_a']),
-                                   ('indexed', acc_b, out['best_b']),
-                                   ('indexed_own_quantile', own_b, out['best_b'])):
+                                   ('indexed', acc_b, out['best_b'])):
                 b = best[full].astype(np.int64)
                 at = b if place is None else place[b]
                 right = np.abs(at - truth[full]) <= tolerance
@@ -177,11 +180,13 @@ def agreement(cache: Path, log=_log) -> dict:
 
 
 def cost(workdir: Path, n: int = 100_000, frames: int = 200, train_size: int | None = None,
-         log=_log) -> dict:
-    """Per-frame cost and agreement at ``n`` references (made as benchmarks/scale.py).
+         starts: tuple[int, ...] = (1500,), dump: Path | None = None, log=_log) -> dict:
+    """Per-frame cost, agreement and precision at ``n`` references (as benchmarks/scale.py).
 
-    ``train_size``: train the index on fewer rows than the default (a quicker build; the
-    per-frame cost of the sequence matcher hardly depends on it).
+    ``frames`` consecutive winter frames from each of ``starts`` (a stamp gap between two
+    stretches resets both matchers). ``train_size``: train the index on fewer rows than the
+    default (a quicker build; the per-frame cost of the sequence matcher hardly depends on
+    it). ``dump``: write the per-frame bests and qualities there (.npz).
     """
     import torch
 
@@ -196,15 +201,17 @@ def cost(workdir: Path, n: int = 100_000, frames: int = 200, train_size: int | N
         params = IndexParams() if train_size is None else IndexParams(train_size=train_size)
         matcher = Matcher(FileRows(path), WINDOW, index='ivf', index_params=params)
         build_s = time.perf_counter() - t0
-        first = 1500
+        truth = np.concatenate([np.arange(s, s + frames) for s in starts])
+        stamps = truth + np.repeat(np.arange(len(starts)) * 10 * n, frames)  # gaps reset
         report = compare(SequenceMatcher.from_matcher(exact, SequenceParams()),
                          SequenceMatcher.from_matcher(matcher, SequenceParams()),
-                         winter[first:first + frames], truth=np.arange(first, first + frames),
-                         tolerance=10, places=reference_places(len(summer), n, refs.shape[1]))
-        report.update(references=n, index_build_s=build_s, index=asdict(params))
+                         winter[truth], stamps.astype(float), truth=truth, tolerance=10,
+                         places=reference_places(len(summer), n, refs.shape[1]), dump=dump)
+        report.update(references=n, index_build_s=build_s, index=asdict(params),
+                      starts=list(starts), frames_per_start=frames)
         log(f'N={n}: exhaustive {report["exhaustive_ms"]["median_ms"]:.1f} ms, indexed '
             f'{report["indexed_ms"]["median_ms"]:.2f} ms per frame, same best '
-            f'{report["same_best"]:.3f}; {json.dumps(report["accept_0.25"])}')
+            f'{report["same_best"]:.3f}')
         return report
     finally:
         path.unlink(missing_ok=True)
@@ -217,7 +224,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--only', choices=('agreement', 'cost'), default=None)
     parser.add_argument('--cache', default=str(Path(tempfile.gettempdir()) / 'fmap_vpr_seqidx'))
     parser.add_argument('--references', type=int, default=100_000)
-    parser.add_argument('--frames', type=int, default=200, help='cost: query frames')
+    parser.add_argument('--frames', type=int, default=200,
+                        help='cost: consecutive query frames per start')
+    parser.add_argument('--starts', default='1500',
+                        help='cost: first winter frame of each stretch (comma-separated)')
+    parser.add_argument('--dump', default=None, help='cost: per-frame results (.npz)')
     parser.add_argument('--train-size', type=int, default=None,
                         help='cost: index training rows (default: the index default)')
     args = parser.parse_args(argv)
@@ -227,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, 'agreement'):
         result['agreement'] = agreement(cache)
     if args.only in (None, 'cost'):
-        result['cost'] = cost(cache, args.references, args.frames, args.train_size)
+        result['cost'] = cost(cache, args.references, args.frames, args.train_size,
+                              tuple(int(x) for x in args.starts.split(',')),
+                              Path(args.dump) if args.dump else None)
     json.dump(result, sys.stdout, indent=1)
     print()
     return 0

@@ -61,3 +61,30 @@ def test_no_filtering_wins_ties_and_errors_are_clear():
         choose_calibration({'x': place[frames]}, db, frames, truth[:, :5], window=2)
     with pytest.raises(FmapVprError, match='holds layers x, not'):
         choose_calibration({'y': place[frames]}, db, frames, truth, window=2)
+
+
+def test_a_memory_mapped_database_is_tuned_as_in_memory_without_a_masked_copy(tmp_path,
+                                                                               monkeypatch):
+    from fmap_vpr import pipeline
+    from fmap_vpr.matching import StreamedRows
+
+    db, queries = _traverses()
+    db.save(tmp_path / 'db.npz')
+    mapped = ReferenceDatabase.load(tmp_path / 'db.npz', mmap=True)
+    assert mapped.memory_mapped and mapped.for_layer('good').memory_mapped
+    frames = np.arange(T) * 3
+    truth = np.abs(np.arange(N)[None] - frames[:, None]) <= 1
+    args = ({k: v[frames] for k, v in queries.items()},)
+    want = choose_calibration(*args, db, frames, truth, window=2, exclusion=3, seed=0)
+    streamed = []
+    real = pipeline.Matcher
+
+    def matcher(references, *a, **k):  # every matcher of the mapped run streams its rows
+        streamed.append(isinstance(references, StreamedRows))
+        return real(references, *a, **k)
+
+    monkeypatch.setattr(pipeline, 'Matcher', matcher)
+    got = choose_calibration(*args, mapped, frames, truth, window=2, exclusion=3, seed=0)
+    assert streamed and all(streamed)
+    assert [tr.as_dict() for tr in got.trials] == [tr.as_dict() for tr in want.trials]
+    assert got.mask.kept.tolist() == want.mask.kept.tolist() and got.why == want.why

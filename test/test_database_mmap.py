@@ -137,3 +137,34 @@ def test_recognizer_over_a_mapped_database_matches_as_in_memory(tmp_path, monkey
                 for c in b:
                     assert c.similarity == pytest.approx(sims[c.reference_index], abs=2e-3)
 
+
+
+def test_streamed_exact_matcher_of_a_mapped_file_equals_the_in_memory_one(tmp_path):
+    from fmap_vpr import matching
+    from fmap_vpr.matching import StreamedRows
+
+    db, base = make_db()
+    db.save(tmp_path / 'db.npz', descriptor_dtype='float16')
+    mapped = ReferenceDatabase.load(tmp_path / 'db.npz', mmap=True)
+    whole = ReferenceDatabase.load(tmp_path / 'db.npz')  # the same float16 values, in memory
+    kept = np.arange(1, C, 2)
+    streamed = pipeline.exact_matcher(mapped, kept, 5)
+    in_memory = pipeline.exact_matcher(whole, kept, 5)
+    assert isinstance(streamed.rows, StreamedRows) and streamed.nbytes == 0
+    assert in_memory.nbytes == N * kept.size * 5 * 4
+    queries = flatten_descriptors(base[:9] * 1.05, kept)
+    blocks = matching.STREAM_BLOCK
+    try:
+        matching.STREAM_BLOCK = 128  # several blocks per scan
+        # float32 products over other block shapes differ in their last bit at most
+        np.testing.assert_allclose(streamed.batch_similarities(queries)[1],
+                                   in_memory.batch_similarities(queries)[1], rtol=2e-6)
+        for q in queries:
+            np.testing.assert_allclose(streamed.similarities(q), in_memory.similarities(q),
+                                       rtol=2e-6)
+            assert streamed.match(q) == in_memory.match(q)  # the exact (float64) quality
+        assert (streamed.match_batch(queries)[0] == in_memory.match_batch(queries)[0]).all()
+        np.testing.assert_array_equal(streamed.rows.take(np.array([599, 3])),
+                                      in_memory.rows.take(np.array([599, 3])))
+    finally:
+        matching.STREAM_BLOCK = blocks

@@ -494,7 +494,8 @@ def format_decisions(report: dict[str, Any]) -> str:
 
 def run_calibrate(args: argparse.Namespace) -> int:
     """Calibrate a feature-map mask from query images against a reference database."""
-    db = ReferenceDatabase.load(args.db)
+    # Memory-mapped: the calibration reads its pairs' rows, the thresholds stream the rest.
+    db = ReferenceDatabase.load(args.db, mmap=True)
     args.backbone = db.backbone
     args.layer = db.layer
     if args.crop == (0, 0):  # no --crop given: describe the queries as the DB was built

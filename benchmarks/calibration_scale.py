@@ -10,8 +10,9 @@ summer places the true rows, +-10 references right), the mask keeps every second
 ``--load mapped`` loads the database memory-mapped (what the nodes do: the exact matcher
 streams the masked references block by block), ``--load whole`` reads it into memory (the
 matcher then holds the masked unit references, as every calibration did before). Run each
-in its own process: the figures are that process's peak resident memory (``VmHWM``) and
-the wall time of the choice.
+in its own process: the figures are the peak resident memory (``VmHWM``, reset after the
+map is written and the winter frames read) of loading the database and choosing the
+thresholds, and their wall times.
 
     flock /tmp/fmap-heavy.lock python -m benchmarks.calibration_scale --work /tmp/x --load mapped
 """
@@ -45,6 +46,12 @@ def status_mib(key: str) -> float:
     return float('nan')
 
 
+def reset_peak() -> None:
+    """Reset this process's ``VmHWM`` to its current resident memory (Linux >= 4.0)."""
+    with open('/proc/self/clear_refs', 'w') as f:
+        f.write('5')
+
+
 def bench_calibration(work: Path, places: int, load: str, cache: Path | None = None) -> dict:
     """Choose the thresholds on the ``places`` map loaded as ``load``; return the figures."""
     path = write_database(work, places, cache)
@@ -52,7 +59,8 @@ def bench_calibration(work: Path, places: int, load: str, cache: Path | None = N
     maps = FeatureExtractor().num_maps
     queries = winter[FIRST:FIRST + PAIRS].reshape(PAIRS, maps, -1)
     rows = np.arange(FIRST, FIRST + PAIRS)
-    before = status_mib('VmHWM')
+    reset_peak()
+    before = status_mib('VmRSS')
     t0 = time.perf_counter()
     db = ReferenceDatabase.load(path, mmap=load == 'mapped')
     loaded_s = time.perf_counter() - t0
@@ -63,7 +71,7 @@ def bench_calibration(work: Path, places: int, load: str, cache: Path | None = N
                                    tolerance=TOLERANCE)
     return {'places': places, 'load': load, 'memory_mapped': db.memory_mapped,
             'load_s': loaded_s, 'choose_s': time.perf_counter() - t0,
-            'peak_rss_mib_before_load': before, 'peak_rss_mib': status_mib('VmHWM'),
+            'rss_mib_before_load': before, 'peak_rss_mib': status_mib('VmHWM'),
             'rss_mib_end': status_mib('VmRSS'), 'acceptance': acceptance.to_dict(),
             'summary': acceptance.summary()}
 

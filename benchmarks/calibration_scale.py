@@ -54,7 +54,8 @@ def reset_peak() -> None:
 
 def bench_calibration(work: Path, places: int, load: str, cache: Path | None = None) -> dict:
     """Choose the thresholds on the ``places`` map loaded as ``load``; return the figures."""
-    path = write_database(work, places, cache)
+    path = write_database(work, places, cache,
+                          log=lambda line: print(line, file=sys.stderr, flush=True))
     _, winter = nordland(cache or work / 'descriptors')
     maps = FeatureExtractor().num_maps
     queries = winter[FIRST:FIRST + PAIRS].reshape(PAIRS, maps, -1)

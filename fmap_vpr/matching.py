@@ -252,6 +252,9 @@ class Matcher:
                                    f'references, not ({n}, {dim})')
             self._index = index
         elif resolve_kind(index, n, dim) in APPROXIMATE:
+            if isinstance(self._rows, StreamedRows):
+                raise FmapVprError("streamed references are scanned exactly (index='exact'); "
+                                   'an index needs their unit rows (pipeline.build_matcher)')
             self._index = ApproximateIndex.build(self._rows, resolve_kind(index, n, dim),
                                                  index_params)
         if self._index is not None:

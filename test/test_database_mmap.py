@@ -168,3 +168,5 @@ def test_streamed_exact_matcher_of_a_mapped_file_equals_the_in_memory_one(tmp_pa
                                       in_memory.rows.take(np.array([599, 3])))
     finally:
         matching.STREAM_BLOCK = blocks
+    with pytest.raises(FmapVprError, match='exactly'):  # an index needs stored unit rows
+        matching.Matcher(StreamedRows(MaskedRows(mapped.descriptors, kept)), 5, index='ivf')

@@ -25,12 +25,12 @@ from fmap_vpr.acceptance import RULE_SEQUENCE, RULE_SINGLE
 from fmap_vpr.ambiguity import Ambiguity, assess
 from fmap_vpr.database import QuerySizeCheck, ReferenceDatabase
 from fmap_vpr.decisions import DecisionSettings
-from fmap_vpr.errors import DatabaseMismatchError, FmapVprError, StartupError
+from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import BitDepth, image_message_to_rgb
 from fmap_vpr.index import index_directory
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance, matching_database
+from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance
 from fmap_vpr.positions import ROUTE_FRAME, metric_positions
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
@@ -51,10 +51,10 @@ from fmap_vpr.ros.recognition_status import (
 )
 from fmap_vpr.ros.recognizers import (
     BoundedCache,
+    FemlReferences,
     MaskRequest,
     PreparedRecognizer,
     RecognizerSlots,
-    prune_files,
 )
 from fmap_vpr.ros.startup import (
     load_database_and_extractor,
@@ -64,7 +64,6 @@ from fmap_vpr.ros.startup import (
 )
 from fmap_vpr.ros.sync import stamp_to_sec
 from fmap_vpr.ros.worker import NewestItemWorker
-from fmap_vpr.runtime import cache_dir
 from fmap_vpr.sequence import RESET_REASONS, SequenceParams
 
 NODE_NAME = 'recognition_node'
@@ -117,7 +116,13 @@ class RecognitionLogic(NodeLogic):
         self._sizes = QuerySizeCheck(self.db)
         self._extractors: BoundedCache[tuple, FeatureExtractor] = BoundedCache(MAX_EXTRACTORS)
         self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
-        self._feml_dbs: BoundedCache[str, ReferenceDatabase] = BoundedCache(MAX_FEML_DATABASES)
+        log = self.get_logger()
+        self._feml = FemlReferences(
+            self.db, lambda template: make_query_extractor(
+                template, p['weights'], p['runtime'], self._threads, batch_size=16, check=False),
+            p['redescribe_references'], log=log.info, warn=log.warning,
+            progress=self._describing, memory=BoundedCache(MAX_FEML_DATABASES),
+            max_files=MAX_FEML_CACHE_FILES)
         self._slots = RecognizerSlots()
         self._preparing = ''
         self._preparing_since = 0.0
@@ -189,7 +194,7 @@ class RecognitionLogic(NodeLogic):
             self._destroy_publisher(pub)
         self.destroy_publisher(self._diag_pub)
         self._extractors.clear()
-        self._feml_dbs.clear()
+        self._feml.clear()
         self._configured = False
 
     def _stop_workers(self) -> None:
@@ -211,7 +216,7 @@ class RecognitionLogic(NodeLogic):
                 self.get_logger().warning(f'mask file {Path(mask_file).resolve()} does not '
                                           f'exist (yet): {until} until a mask arrives on '
                                           'feature_mask')
-        if mask is not None and not self._needs_redescription(mask):
+        if mask is not None and not self._feml.needed(mask):
             try:
                 self._slots.set_active(self._prepare(MaskRequest(f'file {mask_file}', mask)))
             except FmapVprError as exc:
@@ -224,18 +229,6 @@ class RecognitionLogic(NodeLogic):
             self.get_logger().info(f'mask file {mask_file}: the references are described '
                                    'again in the background (progress on /diagnostics)')
             self._submit(MaskRequest(f'file {mask_file}', mask))
-
-    def _needs_redescription(self, mask: FeatureMask) -> bool:
-        """Return True for a Filter Early, Match Late mask whose references must be described."""
-        if not mask.extraction_layer or not self.params['redescribe_references']:
-            return False
-        if mask.database_fingerprint and mask.database_fingerprint != self.db.fingerprint:
-            return False  # refused at once, by the recognizer
-        try:
-            matching_database(self.db, mask)
-        except DatabaseMismatchError:
-            return True
-        return False
 
     def _prepare(self, request: MaskRequest) -> PreparedRecognizer:
         """Build the recognizer (and extractor) of ``request`` with the current parameters."""
@@ -260,14 +253,7 @@ class RecognitionLogic(NodeLogic):
                                       index_dir=(p['index_dir']
                                                  or index_directory(p['reference_db'])),
                                       decision=self._decision(mask))
-        try:
-            return PlaceRecognizer(self.db, p['window'], **kwargs)
-        except DatabaseMismatchError:
-            if mask is None or not mask.extraction_layer or not p['redescribe_references']:
-                raise
-        key = f'{self.db.fingerprint}-{mask.fingerprint}'
-        db = self._feml_dbs.get(key, lambda: self._feml_database(key, mask))
-        return PlaceRecognizer(db, p['window'], **kwargs)
+        return self._feml.recognizer(mask, lambda db: PlaceRecognizer(db, p['window'], **kwargs))
 
     def _decision(self, mask: FeatureMask | None) -> DecisionSettings:
         """Return the accept rule: the given threshold, else the mask's calibrated one."""
@@ -275,42 +261,8 @@ class RecognitionLogic(NodeLogic):
         return DecisionSettings.resolve(rule, mask_acceptance(mask),
                                         self.params['threshold'] or None)
 
-    def _feml_database(self, key: str, mask: FeatureMask) -> ReferenceDatabase:
-        """Return the references described by the mask's zeroed network (cached on disk)."""
-        folder = cache_dir()
-        path = folder / f'feml-{key}.npz'
-        if path.is_file():
-            try:
-                db = ReferenceDatabase.load(path)
-                path.touch()  # used now: pruned last
-                self.get_logger().info(f'Filter Early, Match Late references from {path}')
-                return db
-            except FmapVprError as exc:
-                self.get_logger().warning(f'ignoring cached {path}: {exc}')
-        zeroed = mask.zeroed_maps()
-        template = ReferenceDatabase(
-            self.db.descriptors, dict(self.db.metadata, layer=mask.extraction_layer,
-                                      zeroed={'layer': zeroed[0], 'maps': zeroed[1]}))
-        p = self.params
-        extractor = make_query_extractor(template, p['weights'], p['runtime'], self._threads,
-                                         batch_size=16, check=False)
-        t0 = time.monotonic()
-        what = (f'describing {len(self.db)} references with {len(zeroed[1])} maps of '
-                f'{zeroed[0]} zeroed (mask {mask.label})')
-        self._preparing = what
-        self.get_logger().info(f'Filter Early, Match Late: {what}')
-        # Imported here: the bag readers (rosbags, mcap) cost every start 0.35 s, and only
-        # a Filter Early, Match Late mask needs them.
-        from fmap_vpr.bags.describe import redescribe_database
-        db = redescribe_database(self.db, extractor)
-        self.get_logger().info(f'described the references in {time.monotonic() - t0:.1f} s; '
-                               f'cached as {path}')
-        try:
-            db.save(path)
-            prune_files(folder, 'feml-*.npz', MAX_FEML_CACHE_FILES)
-        except OSError as exc:
-            self.get_logger().warning(f'cannot cache {path}: {exc}')
-        return db
+    def _describing(self, what: str) -> None:
+        self._preparing = what  # shown on /diagnostics while the references are described
 
     def _extractor_for(self, db: ReferenceDatabase) -> FeatureExtractor:
         """Return (building once) the extractor that describes queries as ``db`` does."""

@@ -1,22 +1,30 @@
 """The recognition node's recognizers: the one in use, the one prepared next, bounded caches.
 
 ROS-free: a mask (or a parameter change) is prepared on a worker thread while frames are
-matched with the active recognizer; the prepared one replaces it at the next frame. Tests
-drive these without rclpy.
+matched with the active recognizer; the prepared one replaces it at the next frame;
+:class:`FemlReferences` describes the references a Filter Early, Match Late mask needs.
+Tests drive these without rclpy.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Generic, TypeVar
+from typing import TYPE_CHECKING, Generic, TypeVar
 
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.pipeline import PlaceRecognizer
+from fmap_vpr.pipeline import PlaceRecognizer, matching_database
+from fmap_vpr.runtime import cache_dir
+
+if TYPE_CHECKING:
+    from fmap_vpr.describe import Describer
 
 K = TypeVar('K')
 V = TypeVar('V')
@@ -158,3 +166,103 @@ def prune_files(folder: Path, pattern: str, keep: int) -> list[Path]:
         except OSError:
             pass
     return deleted
+
+
+def _ignore(message: str) -> None:
+    """Say nothing (the default of the log callbacks)."""
+
+
+@dataclass
+class FemlReferences:
+    """The references a Filter Early, Match Late mask matches with, described when needed.
+
+    Such a mask matches at its extraction layer, whose references must come from the
+    network with the mask's maps zeroed; a database described otherwise cannot serve it.
+    With ``redescribe`` they are then described again from the source ``db`` records
+    (:func:`fmap_vpr.bags.describe.redescribe_database`) by ``describer(template)``, the
+    extractor that describes as ``template`` (``db`` at the extraction layer, with the
+    zeroed maps) says. The results are kept in ``memory`` and as ``feml-*.npz`` files in
+    ``folder`` (None: :func:`fmap_vpr.runtime.cache_dir`; all but the ``max_files`` newest
+    are deleted). ``log`` and ``warn`` take the messages, ``progress`` what is being
+    described (for diagnostics).
+    """
+
+    db: ReferenceDatabase
+    describer: Callable[[ReferenceDatabase], Describer]
+    redescribe: bool = True
+    log: Callable[[str], None] = _ignore
+    warn: Callable[[str], None] = _ignore
+    progress: Callable[[str], None] = _ignore
+    folder: Path | None = None
+    memory: BoundedCache[str, ReferenceDatabase] = field(
+        default_factory=lambda: BoundedCache(2))
+    max_files: int = 4
+
+    def needed(self, mask: FeatureMask) -> bool:
+        """Return True when ``mask`` is matched only after the references are described."""
+        if not mask.extraction_layer or not self.redescribe:
+            return False
+        if mask.database_fingerprint and mask.database_fingerprint != self.db.fingerprint:
+            return False  # refused at once, by the recognizer
+        try:
+            matching_database(self.db, mask)
+        except DatabaseMismatchError:
+            return True
+        return False
+
+    def recognizer(self, mask: FeatureMask | None,
+                   make: Callable[[ReferenceDatabase], PlaceRecognizer]) -> PlaceRecognizer:
+        """Return ``make(db)``, else, for a mask ``db`` cannot serve, ``make`` of its references.
+
+        The DatabaseMismatchError of ``make(db)`` is raised for a plain mask, or when
+        ``redescribe`` is off.
+        """
+        try:
+            return make(self.db)
+        except DatabaseMismatchError:
+            if mask is None or not mask.extraction_layer or not self.redescribe:
+                raise
+        return make(self.database(mask))
+
+    def database(self, mask: FeatureMask) -> ReferenceDatabase:
+        """Return the references described by ``mask``'s zeroed network (from a cache if kept)."""
+        key = f'{self.db.fingerprint}-{mask.fingerprint}'
+        return self.memory.get(key, lambda: self._load_or_describe(key, mask))
+
+    def _load_or_describe(self, key: str, mask: FeatureMask) -> ReferenceDatabase:
+        folder = self.folder if self.folder is not None else cache_dir()
+        path = folder / f'feml-{key}.npz'
+        if path.is_file():
+            try:
+                db = ReferenceDatabase.load(path)
+                path.touch()  # used now: pruned last
+                self.log(f'Filter Early, Match Late references from {path}')
+                return db
+            except FmapVprError as exc:
+                self.warn(f'ignoring cached {path}: {exc}')
+        zeroed = mask.zeroed_maps()
+        template = ReferenceDatabase(
+            self.db.descriptors, dict(self.db.metadata, layer=mask.extraction_layer,
+                                      zeroed={'layer': zeroed[0], 'maps': zeroed[1]}))
+        extractor = self.describer(template)
+        t0 = time.monotonic()
+        what = (f'describing {len(self.db)} references with {len(zeroed[1])} maps of '
+                f'{zeroed[0]} zeroed (mask {mask.label})')
+        self.progress(what)
+        self.log(f'Filter Early, Match Late: {what}')
+        # Imported here: the bag readers (rosbags, mcap) cost every start 0.35 s, and only
+        # a Filter Early, Match Late mask needs them.
+        from fmap_vpr.bags.describe import redescribe_database
+        db = redescribe_database(self.db, extractor)
+        self.log(f'described the references in {time.monotonic() - t0:.1f} s; cached as '
+                 f'{path}')
+        try:
+            db.save(path)
+            prune_files(folder, 'feml-*.npz', self.max_files)
+        except OSError as exc:
+            self.warn(f'cannot cache {path}: {exc}')
+        return db
+
+    def clear(self) -> None:
+        """Forget the references kept in memory (the files stay)."""
+        self.memory.clear()

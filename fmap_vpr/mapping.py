@@ -9,12 +9,14 @@ that session (frames no newer than its last keyframe are skipped, so a bag playe
 from its start after a crash adds only what was lost) or appends a new one
 (:func:`fmap_vpr.database.append_session`). The database equals what
 :func:`fmap_vpr.bags.describe.describe_bag` makes of a bag holding the same keyframes.
+:class:`MapFrameRule` says which frame the map's positions are in.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +25,8 @@ import numpy as np
 
 from fmap_vpr.database import ReferenceDatabase, append_session, concatenate_yaws
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
-from fmap_vpr.positions import PositionFrame
+from fmap_vpr.position_messages import fix_of, pose_of
+from fmap_vpr.positions import ROUTE_FRAME, PositionFrame
 from fmap_vpr.rig import ReferenceRig
 
 #: Why a frame was not made a keyframe (the counters' names).
@@ -103,6 +106,64 @@ class KeyframeSelector:
     def _skip(self, reason: str) -> str:
         self.skipped[reason] += 1
         return reason
+
+
+@dataclass(frozen=True)
+class MapFrameRule:
+    """Which frame a map's positions are in: the map's own, an origin given, the first position.
+
+    ``source`` is the position source (``navsat``, a pose source, or ``none``);
+    ``navsat_origin`` ``[lat, lon(, alt)]`` puts GPS fixes in ENU at that origin; ``path``
+    names the map in the errors. The sessions of one map share one frame.
+    """
+
+    source: str
+    navsat_origin: Sequence[float] | None = None
+    path: str | os.PathLike[str] = ''
+
+    def known(self, existing: ReferenceDatabase | None) -> PositionFrame | None:
+        """Return the frame before the first position (None: none yet, or no positions).
+
+        ``existing`` is the map continued (None: a new one). Raises FmapVprError when its
+        frame or kind of position does not fit the source or the origin.
+        """
+        source, origin = self.source, self.navsat_origin
+        if source == 'none':
+            return None
+        if source == 'navsat' and origin is not None:
+            lat, lon, *alt = (float(v) for v in origin)
+            frame = PositionFrame.enu(lat, lon, alt[0] if alt else 0.0)
+            if existing is not None and existing.has_positions and \
+                    not existing.position_frame.compatible(frame):
+                raise FmapVprError(f'navsat_origin {origin} gives the {frame.describe()}, the '
+                                   f'map {self.path} is in the '
+                                   f'{existing.position_frame.describe()}: the sessions of '
+                                   'one map share one frame')
+            return frame
+        if existing is None:
+            return None
+        if not existing.has_positions:
+            raise FmapVprError(f'output_db {self.path} has no positions, position_source is '
+                               f'{source}: the sessions of one map share one kind of position '
+                               '(position_source none, or a new output_db)')
+        frame = existing.position_frame
+        if source == 'navsat' and not frame.is_geodetic:
+            raise FmapVprError(f'position_source navsat: the map {self.path} is in the '
+                               f'{frame.describe()}, GPS fixes cannot be placed in it')
+        return frame
+
+    def first(self, msg: Any) -> PositionFrame:
+        """Return the frame a new map takes from its first position message (as build-db --bag).
+
+        A fix: ENU at it (altitude 0 when unknown); a pose: the ``route`` frame for frame id
+        ``route`` or none, else a metric frame of that id.
+        """
+        if self.source == 'navsat':
+            lat, lon, alt = fix_of(msg)
+            return PositionFrame.enu(lat, lon, alt if np.isfinite(alt) else 0.0)
+        frame_id, _ = pose_of(msg)
+        return (PositionFrame.route() if frame_id in (ROUTE_FRAME, '')
+                else PositionFrame.metric(frame_id))
 
 
 def path_length(positions: np.ndarray | None) -> float:

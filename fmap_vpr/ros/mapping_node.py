@@ -30,15 +30,15 @@ from fmap_vpr.describe import source_metadata
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.image_messages import image_message_to_rgb
-from fmap_vpr.mapping import SKIP_REASONS, KeyframeRule, KeyframeSelector, MapBuilder
-from fmap_vpr.position_messages import (
-    POSITION_SOURCES,
-    PositionConverter,
-    fix_of,
-    pose_of,
-    tracked_frame_of,
+from fmap_vpr.mapping import (
+    SKIP_REASONS,
+    KeyframeRule,
+    KeyframeSelector,
+    MapBuilder,
+    MapFrameRule,
 )
-from fmap_vpr.positions import ROUTE_FRAME, PositionFrame
+from fmap_vpr.position_messages import POSITION_SOURCES, PositionConverter, tracked_frame_of
+from fmap_vpr.positions import PositionFrame
 from fmap_vpr.rig import declare_offsets, rig_of_source
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.calibration_node import POSITION_MESSAGES
@@ -110,7 +110,11 @@ class MappingLogic(NodeLogic):
                         'session': p['session'], 'position_source': p['position_source']}
         self._converter: PositionConverter | None = None
         self.builder: MapBuilder | None = None
-        frame = self._known_frame(p, existing)
+        self._frame_rule = MapFrameRule(p['position_source'], p['navsat_origin'], self._path)
+        try:
+            frame = self._frame_rule.known(existing)
+        except FmapVprError as exc:
+            raise StartupError(str(exc)) from None
         if p['position_source'] == 'none' or frame is not None:
             self._start_map(frame)
         self._jobs: queue.Queue = queue.Queue()
@@ -188,35 +192,6 @@ class MappingLogic(NodeLogic):
             f'{getattr(extractor.runtime, "name", "torch")} ({threads} threads)')
         return extractor
 
-    def _known_frame(self, p: NodeParameters, existing: ReferenceDatabase | None
-                     ) -> PositionFrame | None:
-        """Return the frame of this run's positions if known before the first (else None)."""
-        source = p['position_source']
-        if source == 'none':
-            return None
-        origin = p['navsat_origin']
-        if source == 'navsat' and origin is not None:
-            lat, lon, *alt = (float(v) for v in origin)
-            frame = PositionFrame.enu(lat, lon, alt[0] if alt else 0.0)
-            if existing is not None and existing.has_positions and \
-                    not existing.position_frame.compatible(frame):
-                raise StartupError(f'navsat_origin {origin} gives the {frame.describe()}, the '
-                                   f'map {self._path} is in the '
-                                   f'{existing.position_frame.describe()}: the sessions of '
-                                   'one map share one frame')
-            return frame
-        if existing is None:
-            return None
-        if not existing.has_positions:
-            raise StartupError(f'output_db {self._path} has no positions, position_source is '
-                               f'{source}: the sessions of one map share one kind of position '
-                               '(position_source none, or a new output_db)')
-        frame = existing.position_frame
-        if source == 'navsat' and not frame.is_geodetic:
-            raise StartupError(f'position_source navsat: the map {self._path} is in the '
-                               f'{frame.describe()}, GPS fixes cannot be placed in it')
-        return frame
-
     def _start_map(self, frame: PositionFrame | None) -> None:
         """Create the converter and the map builder once the frame is known."""
         p = self.params
@@ -267,7 +242,9 @@ class MappingLogic(NodeLogic):
     def _on_position(self, msg: Any) -> None:
         try:
             if self._converter is None:
-                self._start_map(self._first_frame(msg))
+                frame = self._frame_rule.first(msg)
+                self.get_logger().info(f'new map in the {frame.describe()}')
+                self._start_map(frame)
             converter = self._converter
             assert converter is not None, 'the map starts with its first position'
             position = converter(msg)
@@ -296,18 +273,6 @@ class MappingLogic(NodeLogic):
                 f'poses in frame {next(iter(converter.other_frames))!r}, the map in '
                 f'{converter.frame.frame_id!r}: used as they are (require_pose_frame '
                 'false)')
-
-    def _first_frame(self, msg: Any) -> PositionFrame:
-        """Return the frame a new map takes from its first position (as build-db --bag)."""
-        if self.params['position_source'] == 'navsat':
-            lat, lon, alt = fix_of(msg)
-            frame = PositionFrame.enu(lat, lon, alt if np.isfinite(alt) else 0.0)
-        else:
-            frame_id, _ = pose_of(msg)
-            frame = (PositionFrame.route() if frame_id in (ROUTE_FRAME, '')
-                     else PositionFrame.metric(frame_id))
-        self.get_logger().info(f'new map in the {frame.describe()}')
-        return frame
 
     def _offer_pairs(self, pairs: Iterable[Pair]) -> None:
         # The lock is held.

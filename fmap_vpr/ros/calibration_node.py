@@ -395,14 +395,12 @@ class CalibrationLogic(NodeLogic):
                 self.collection.failed(generation, str(exc))
             self.get_logger().error(f'calibration failed: {exc}; call ~/recalibrate to retry')
             return
-        mask = result.mask
         with self._lock:
-            if not self.collection.calibrated(generation):
+            done = self.collection.finish(generation, result, len(pairs))
+            if done is None:
                 return
-            self.mask = mask
-            counts = self.collection.counts.as_dict()
-            self._mask_source = f'calibration {counts["calibrations"]}'
-            position_error = self.collection.last_position_error
+            self.mask = mask = done.mask
+            self._mask_source = f'calibration {done.number}'
         self._mask_pub.publish(mask_to_msg(mask))
         where = ''
         if p['mask_file']:
@@ -411,14 +409,7 @@ class CalibrationLogic(NodeLogic):
                 where = f', written to {p["mask_file"]}'
             except OSError as exc:
                 self.get_logger().error(f'cannot write mask file {p["mask_file"]}: {exc}')
-        why = f' ({result.why})' if result.why else ''
-        self.get_logger().info(
-            f'calibrated {mask.label}: {mask.kept.size}/{mask.num_maps} maps kept from '
-            f'{len(pairs)} pairs{why}{where}; rejected: {counts["rejected_pairs"]} pairs '
-            f'beyond pair_tolerance, {counts["unpaired_gap"]} frames in position gaps > '
-            f'{p["max_position_gap"]:g} s, {counts["unpaired_before_positions"]} frames '
-            f'before the first position, {counts["rejected_positions"]} positions '
-            f'({position_error or "none"}), {counts["rejected_images"]} images')
+        self.get_logger().info(done.summary(where))
 
     # ----------------------------------------------------------------- diagnostics
     def status(self) -> dict:

@@ -14,7 +14,8 @@ import numpy as np
 
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError
-from fmap_vpr.methods import CalibrationPairs
+from fmap_vpr.mask import FeatureMask
+from fmap_vpr.methods import CalibrationPairs, MethodResult
 from fmap_vpr.ros.sync import InterpolatingSynchroniser, Pair
 from fmap_vpr.triplets import STREAM_TRUE_REFERENCE_MODES, find_true_references
 
@@ -122,6 +123,42 @@ def true_reference_by_index(mode: str, pose_source: bool, db: ReferenceDatabase)
         raise FmapVprError('true_reference index needs a pose position_source (x = frame '
                            'index), not navsat')
     return mode == 'index'
+
+
+@dataclass(frozen=True)
+class Calibrated:
+    """A collection's calibration: the method's result and the counters when it ended.
+
+    ``pairs`` is the number of pairs calibrated with, ``number`` the calibrations since
+    start-up (this one included), ``counts`` and ``position_error`` the collection's
+    :class:`CollectionCounts` and last refused position then.
+    """
+
+    result: MethodResult
+    pairs: int
+    number: int
+    counts: dict[str, int]
+    position_error: str
+    max_position_gap: float
+
+    @property
+    def mask(self) -> FeatureMask:
+        """Return the calibrated mask."""
+        return self.result.mask
+
+    def summary(self, where: str = '') -> str:
+        """Return the log line: maps kept, the method's words, ``where``, input refused.
+
+        ``where`` says where the mask was written (``', written to PATH'``; '' if not).
+        """
+        mask, counts = self.mask, self.counts
+        why = f' ({self.result.why})' if self.result.why else ''
+        return (f'calibrated {mask.label}: {mask.kept.size}/{mask.num_maps} maps kept from '
+                f'{self.pairs} pairs{why}{where}; rejected: {counts["rejected_pairs"]} pairs '
+                f'beyond pair_tolerance, {counts["unpaired_gap"]} frames in position gaps > '
+                f'{self.max_position_gap:g} s, {counts["unpaired_before_positions"]} frames '
+                f'before the first position, {counts["rejected_positions"]} positions '
+                f'({self.position_error or "none"}), {counts["rejected_images"]} images')
 
 
 @dataclass
@@ -265,6 +302,17 @@ class CalibrationCollection:
         self.state = CollectionState.DONE
         self.counts.calibrations += 1
         return True
+
+    def finish(self, generation: int, result: MethodResult, pairs: int) -> Calibrated | None:
+        """Record ``result``, the calibration of ``generation`` with ``pairs`` pairs.
+
+        Returns it with the counters now; None (nothing recorded) when that collection was
+        abandoned meanwhile.
+        """
+        if not self.calibrated(generation):
+            return None
+        return Calibrated(result, pairs, self.counts.calibrations, self.counts.as_dict(),
+                          self.last_position_error, self.settings.max_position_gap)
 
     def failed(self, generation: int, error: str = '') -> None:
         """Record that calibrating ``generation`` failed (``error``: an expected one)."""

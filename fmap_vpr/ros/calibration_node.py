@@ -412,7 +412,7 @@ class CalibrationLogic(NodeLogic):
         self.get_logger().info(done.summary(where))
 
     # ----------------------------------------------------------------- diagnostics
-    def status(self) -> dict:
+    def status(self) -> dict[str, Any]:
         """Return the state, progress, counters and the stall reason ('' when none)."""
         c = self.collection
         with self._lock:
@@ -434,7 +434,7 @@ class CalibrationLogic(NodeLogic):
                                   level, message, values)
         self._diag_pub.publish(diag.make_array(self.get_clock().now().to_msg(), status))
 
-    def diagnostic_status(self) -> tuple[int, str, dict]:
+    def diagnostic_status(self) -> tuple[int, str, dict[str, Any]]:
         """Return (level, message, values) of the node's state now (also for tests)."""
         values = self.status()
         c = self.collection

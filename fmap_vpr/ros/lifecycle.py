@@ -19,6 +19,9 @@ from rclpy.qos import QoSProfile
 
 from fmap_vpr.errors import FmapVprError
 
+if TYPE_CHECKING:
+    from rclpy.impl.rcutils_logger import RcutilsLogger
+
 # The behaviour is written against rclpy's Node (its publishers, timers, logger); at run
 # time it is mixed in front of a Node or a LifecycleNode.
 if TYPE_CHECKING:
@@ -31,6 +34,11 @@ class NodeLogic(_Base):
     """A node's behaviour: the lifecycle steps and how it makes its output publishers."""
 
     _configured = False
+
+    if TYPE_CHECKING:
+        # rclpy's is untyped, and reached through this class untyped_calls_exclude misses it
+        def get_logger(self) -> RcutilsLogger:
+            """Return the node's logger."""
 
     def _declare(self) -> None:
         raise NotImplementedError

@@ -54,6 +54,8 @@ from fmap_vpr.threads import limit_threads, thread_budget
 NODE_NAME = 'mapping_node'
 #: Keyframes waiting to be described; beyond this the newest are dropped (counted).
 MAX_PENDING_KEYFRAMES = 64
+#: A keyframe to describe: stamp, frame index, image message, position, yaw.
+Keyframe = tuple[float, int, Any, np.ndarray | None, float | None]
 
 
 class MappingLogic(NodeLogic):
@@ -117,7 +119,7 @@ class MappingLogic(NodeLogic):
             raise StartupError(str(exc)) from None
         if p['position_source'] == 'none' or frame is not None:
             self._start_map(frame)
-        self._jobs: queue.Queue = queue.Queue()
+        self._jobs: queue.Queue[Keyframe | None] = queue.Queue()
         self._worker = threading.Thread(target=self._work, name='fmap_vpr_mapping',
                                         daemon=True)
         self._worker.start()
@@ -356,7 +358,7 @@ class MappingLogic(NodeLogic):
         return response
 
     # ----------------------------------------------------------------- diagnostics
-    def status(self) -> dict:
+    def status(self) -> dict[str, Any]:
         """Return the counters, keyframes, distance and skips (also for tests)."""
         with self._lock:
             values: dict[str, Any] = dict(self._counts)
@@ -374,7 +376,7 @@ class MappingLogic(NodeLogic):
         values['session'] = self.params['session']
         return values
 
-    def diagnostic_status(self) -> tuple[int, str, dict]:
+    def diagnostic_status(self) -> tuple[int, str, dict[str, Any]]:
         """Return (level, message, values) of the node's state now."""
         v = self.status()
         skipped = ', '.join(f'{v[f"skipped_{k}"]} {k}' for k in SKIP_REASONS

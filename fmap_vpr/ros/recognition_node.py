@@ -76,9 +76,11 @@ MAX_FEML_CACHE_FILES = 4
 #: Seconds cleanup waits for each worker to finish the item in hand.
 WORKER_STOP_TIMEOUT_S = 10.0
 ALL_MAPS = 'all maps (no mask yet)'
+#: What tells query extractors apart: the layer, and the zeroed (layer, maps) or None.
+ExtractorKey = tuple[str, tuple[str, tuple[int, ...]] | None]
 
 
-def extractor_key(db: ReferenceDatabase) -> tuple:
+def extractor_key(db: ReferenceDatabase) -> ExtractorKey:
     """Return what tells query extractors apart: the layer and the zeroed maps."""
     zeroed = db.metadata.get('zeroed')
     return db.layer, None if not zeroed else (zeroed['layer'], tuple(zeroed['maps']))
@@ -114,7 +116,8 @@ class RecognitionLogic(NodeLogic):
         self._lock = threading.Lock()
         self._depth = BitDepth(p['bit_depth'])
         self._sizes = QuerySizeCheck(self.db)
-        self._extractors: BoundedCache[tuple, FeatureExtractor] = BoundedCache(MAX_EXTRACTORS)
+        self._extractors: BoundedCache[ExtractorKey, FeatureExtractor] = BoundedCache(
+            MAX_EXTRACTORS)
         self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
         log = self.get_logger()
         self._feml = FemlReferences(
@@ -334,9 +337,11 @@ class RecognitionLogic(NodeLogic):
         self._frames.submit(msg)
 
     def _frame_problem(self, kind: str, message: str) -> None:
-        log = self.get_logger()
-        (log.error if kind == 'failed' else log.warning)(
-            f'frame {kind}: {message}', throttle_duration_sec=1.0)
+        log, text = self.get_logger(), f'frame {kind}: {message}'
+        if kind == 'failed':
+            log.error(text, throttle_duration_sec=1.0)
+        else:
+            log.warning(text, throttle_duration_sec=1.0)
 
     def _process_frame(self, msg: Image | CompressedImage, received: float) -> bool:
         active = self._slots.take()
@@ -412,7 +417,7 @@ class RecognitionLogic(NodeLogic):
         entries = self._slots.entries()
         return entries[-1].recognizer if entries else None
 
-    def counts(self) -> dict:
+    def counts(self) -> dict[str, int]:
         """Return a snapshot of the frame and mask counters."""
         frames, masks = self._frames.snapshot(), self._masks.snapshot()
         with self._lock:
@@ -426,7 +431,7 @@ class RecognitionLogic(NodeLogic):
                         ambiguous_accepted=self._counts['ambiguous_accepted'],
                         poses_withheld=self._counts['poses_withheld'])
 
-    def diagnostic_status(self) -> tuple[int, str, dict]:
+    def diagnostic_status(self) -> tuple[int, str, dict[str, Any]]:
         """Return (level, message, values) of the node's state now (also for tests)."""
         counts = self.counts()
         self._rates.sample(counts)

@@ -9,8 +9,10 @@ Two parts (``python -m benchmarks.sequence_index --help``):
   thresholds that accept a quarter and a half of the exhaustive run's full-sequence frames.
 - ``cost``: per-frame wall time of ``SequenceMatcher.match`` (exhaustive, the float16 exact
   matcher) and of the indexed one at 100k references made as ``benchmarks/scale.py`` makes
-  them (real summer descriptors plus blends), 200 consecutive real winter queries, with the
-  agreement of the two on that map and the precision of what each accepts (below).
+  them (real summer descriptors plus blends), stretches of consecutive real winter queries
+  (``--starts``, ``--frames`` each; a stamp gap between stretches resets both matchers),
+  with the agreement of the two on that map and the precision of what each accepts at
+  thresholds accepting 25% .. 100% of the exhaustive run's frames (ground truth below).
 
 Ground truth of the large map: winter frame ``i`` is summer place ``i`` (+-10 references,
 the Nordland pairing of ``scripts/results.py``). A real reference stands for its own place.

@@ -256,8 +256,12 @@ class LocalRows:
     values (20,000 places: 2 GB).
     """
 
-    def __init__(self, flat: np.ndarray, local: np.ndarray) -> None:
-        """Keep the two arrays (one row each per reference)."""
+    def __init__(self, flat: Any, local: np.ndarray) -> None:
+        """Keep the two (one row each per reference); ``flat`` may be masked rows.
+
+        ``flat``: an (N, D) array, or :class:`~fmap_vpr.index.MaskedRows` (rows read as
+        taken).
+        """
         if len(flat) != len(local):
             raise FmapVprError(f'{len(flat)} descriptors for {len(local)} local ones')
         self.flat, self.local = flat, local
@@ -266,11 +270,16 @@ class LocalRows:
         """Return the number of references."""
         return len(self.flat)
 
+    def _flat(self, ids: np.ndarray) -> np.ndarray:
+        if isinstance(self.flat, np.ndarray):
+            return self.flat[ids]
+        return self.flat.take(ids) if ids.size else np.empty((0, self.flat.dim), np.float32)
+
     def __getitem__(self, index: Any) -> np.ndarray:
         """Return one row (an int) or rows (an index array)."""
-        if np.ndim(index) == 0:
-            return RerankingMatcher.query_row(self.flat[index], self.local[index])
-        return RerankingMatcher.reference_rows(self.flat[index], self.local[index])
+        ids = np.atleast_1d(np.asarray(index, dtype=np.int64))
+        rows = RerankingMatcher.reference_rows(self._flat(ids), self.local[ids])
+        return rows[0] if np.ndim(index) == 0 else rows
 
 
 class RerankingMatcher:

@@ -181,3 +181,18 @@ def recognition_client(context: Context, image_qos: QoSProfile | int = SENSOR_QO
     matches = Collector()
     client.create_subscription(PointCloud2, 'place_match', matches, 10)
     return client, image_pub, mask_pub, matches
+
+
+def calibration_feeder(context: Context) -> tuple[Node, object, object, Collector]:
+    """A feeder of a calibration node: image and route-pose publishers, a mask collector.
+
+    Returns ``(feeder node, image publisher, pose publisher, feature_mask Collector)``.
+    """
+    from geometry_msgs.msg import PoseStamped
+
+    feeder = Node('feeder', context=context)
+    image_pub = feeder.create_publisher(Image, 'image', SENSOR_QOS)
+    pose_pub = feeder.create_publisher(PoseStamped, 'position', 10)
+    masks = Collector()
+    feeder.create_subscription(UInt8MultiArray, 'feature_mask', masks, MASK_QOS)
+    return feeder, image_pub, pose_pub, masks

@@ -14,8 +14,7 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import Image, PointCloud2
-from std_msgs.msg import UInt8MultiArray
+from sensor_msgs.msg import PointCloud2
 
 from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
@@ -32,10 +31,16 @@ from fmap_vpr.ros.calibration_node import CalibrationNode
 from fmap_vpr.ros.images import rgb_to_image
 from fmap_vpr.ros.mask_msg import msg_to_mask
 from fmap_vpr.ros.place_match import decode_place_match
-from fmap_vpr.ros.qos import MASK_QOS
 from fmap_vpr.ros.recognition_node import RecognitionNode
 
-from node_testing import Collector, executor_with, header, spin_until, wait_for
+from node_testing import (
+    Collector,
+    calibration_feeder,
+    executor_with,
+    header,
+    spin_until,
+    wait_for,
+)
 
 # Real networks, real frames, an in-process node: not in the fast tier.
 pytestmark = pytest.mark.slow
@@ -181,11 +186,7 @@ def test_calibration_node_that_reranks_chooses_thresholds_as_offline(context, gp
         Parameter(k, value=v) for k, v in dict(
             reference_db=str(root / 'db.npz'), rerank='always', num_pairs=CALIBRATION,
             stride=1, exclusion=5, pair_tolerance=2.0, window=5, mask_file='').items()])
-    feeder = Node('feeder', context=context)
-    image_pub = feeder.create_publisher(Image, 'image', qos_profile_sensor_data)
-    pose_pub = feeder.create_publisher(PoseStamped, 'position', 10)
-    masks = Collector()
-    feeder.create_subscription(UInt8MultiArray, 'feature_mask', masks, MASK_QOS)
+    feeder, image_pub, pose_pub, masks = calibration_feeder(context)
     with executor_with(context, calib, feeder) as ex:
         spin_until(ex, lambda: image_pub.get_subscription_count() > 0
                    and pose_pub.get_subscription_count() > 0, what='discovery')

@@ -7,10 +7,8 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from lifecycle_msgs.srv import ChangeState
-from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import Image, PointCloud2
+from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
@@ -28,6 +26,7 @@ from fmap_vpr.ros.qos import MASK_QOS
 from fmap_vpr.ros.recognition_node import RecognitionNode
 
 from node_testing import Collector, executor_with, header, spin_until, wait_for
+from node_testing import calibration_feeder as _feeder
 
 # In-process ROS graphs, node processes or real data: not in the fast tier.
 pytestmark = pytest.mark.slow
@@ -62,15 +61,6 @@ def _feed(ex, calib, image_pub, pose_pub, night, frames, start=100.0):
         pose_pub.publish(pose)
         image_pub.publish(rgb_to_image(night[i], header(stamp)))
         spin_until(ex, lambda k=k: calib.status()['images_in'] > seen + k, what=f'frame {i}')
-
-
-def _feeder(context):
-    feeder = Node('feeder', context=context)
-    image_pub = feeder.create_publisher(Image, 'image', qos_profile_sensor_data)
-    pose_pub = feeder.create_publisher(PoseStamped, 'position', 10)
-    masks = Collector()
-    feeder.create_subscription(UInt8MultiArray, 'feature_mask', masks, MASK_QOS)
-    return feeder, image_pub, pose_pub, masks
 
 
 def _discovered(ex, image_pub, pose_pub):

@@ -129,6 +129,7 @@ def run_decisions(recognizer: PlaceRecognizer, pooled: ArrayLike, stamps: ArrayL
     if pooled.shape[0] != stamps.shape[0]:
         raise FmapVprError(f'{stamps.shape[0]} stamps for {pooled.shape[0]} frames')
     recognizer.restart()
+    local = None if local is None else np.asarray(local)
     m = pooled.shape[0]
     best, quality = np.empty(m, dtype=np.int64), np.empty(m)
     accepted = np.zeros(m, dtype=bool)

@@ -114,6 +114,7 @@ def _describe_batches(extractor: Describer, layers: list[str] | None,
     are the same either way, so are the descriptors. ``local``: (pooled, local) per batch.
     """
     out: list[Any] = []
+    results: Iterable[Any]
     batches = _batches(images, extractor.batch_size)
     mapper = getattr(extractor, 'map_batches', None)
     if local:

@@ -139,11 +139,12 @@ def score_queries(ref_pooled: ArrayLike, query_pooled: ArrayLike, gt_rows: Array
     with), for single frames and sequences alike (exact search only).
     """
     values = np.shape(ref_pooled)[-1]  # V of the pooling (5: the paper's)
-    matcher: Matcher | RerankingMatcher = Matcher(flatten_descriptors(ref_pooled, kept, values),
-                                                  window, segments=segments, index=index)
+    base = Matcher(flatten_descriptors(ref_pooled, kept, values), window, segments=segments,
+                   index=index)
+    matcher: Matcher | RerankingMatcher = base
     queries = flatten_descriptors(query_pooled, kept, values)
     if rerank is not None:
-        matcher = RerankingMatcher(matcher, rerank.reference, rerank.settings, segments)
+        matcher = RerankingMatcher(base, rerank.reference, rerank.settings, segments)
         queries = RerankingMatcher.reference_rows(queries, rerank.query)
     run = None
     t0 = time.perf_counter()

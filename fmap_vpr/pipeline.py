@@ -343,9 +343,10 @@ class PlaceRecognizer:
         kept = (np.arange(view.num_maps) if mask is None or mask.extraction_layer
                 else mask.kept)
         sessions = view.session_ids()
-        matcher: Matcher | RerankingMatcher = build_matcher(
+        base = build_matcher(
             view, kept, self.window, self.store, self.index, self.index_dir,
             None if mask is None else mask.fingerprint, segments=sessions, log=self._log)
+        matcher: Matcher | RerankingMatcher = base
         problem = check_acceptance_scores(mask, self.rerank)
         if problem:
             raise DatabaseMismatchError(problem)
@@ -354,7 +355,7 @@ class PlaceRecognizer:
                 raise DatabaseMismatchError('re-ranking works with plain masks, not Filter '
                                             'Early, Match Late ones')
             assert view.local is not None  # checked when the recogniser was made
-            matcher = RerankingMatcher(matcher, view.local, self.rerank, sessions)
+            matcher = RerankingMatcher(base, view.local, self.rerank, sessions)
         self.db, self.mask, self._matcher = view, mask, matcher
         # Per frame only a few rows are annotated: not a pass over a large map's references.
         self._sessions = sessions
@@ -524,16 +525,18 @@ def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: Ar
     view = matching_database(db, mask)
     kept = np.arange(view.num_maps) if mask.extraction_layer else mask.kept
     # Block by block: the references of a memory-mapped map are read as the passes need them.
-    references = MaskedRows(view.descriptors, kept)
-    matcher: Matcher | RerankingMatcher = exact_matcher(view, kept, window)
+    references: np.ndarray | MaskedRows = MaskedRows(view.descriptors, kept)
+    base = exact_matcher(view, kept, window)
+    matcher: Matcher | RerankingMatcher = base
     queries = flatten_descriptors(np.asarray(query_pooled, dtype=np.float32), kept)
     if rerank is not None:
         view.check_local(rerank.layer)
         assert view.local is not None  # just checked
+        query_local = None if query_local is None else np.asarray(query_local)
         if query_local is None or len(query_local) != len(queries):
             raise FmapVprError('re-ranked acceptance needs the local descriptors of every '
                                'calibration frame')
-        matcher = RerankingMatcher(cast(Matcher, matcher), view.local, rerank)
+        matcher = RerankingMatcher(base, view.local, rerank)
         references = cast(np.ndarray, LocalRows(references, view.local))
         queries = RerankingMatcher.reference_rows(queries, query_local)
     acceptance = choose_acceptance(cast(Matcher, matcher), references, queries, true_indices,

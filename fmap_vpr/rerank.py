@@ -272,7 +272,8 @@ class LocalRows:
 
     def _flat(self, ids: np.ndarray) -> np.ndarray:
         if isinstance(self.flat, np.ndarray):
-            return self.flat[ids]
+            rows: np.ndarray = self.flat[ids]
+            return rows
         return self.flat.take(ids) if ids.size else np.empty((0, self.flat.dim), np.float32)
 
     def __getitem__(self, index: Any) -> np.ndarray:
@@ -306,7 +307,7 @@ class RerankingMatcher:
             raise FmapVprError(f'local descriptors {local.shape} for {len(matcher)} references: '
                                'expected (N, H, W, C)')
         self.inner, self.local, self.settings = matcher, local, settings
-        self.local_shape: tuple[int, int, int] = tuple(local.shape[1:])  # type: ignore[assignment]
+        self.local_shape = (int(local.shape[1]), int(local.shape[2]), int(local.shape[3]))
         self.window, self.obs_threshold = matcher.window, matcher.obs_threshold
         self._segments = None if segments is None else np.asarray(segments)
         self._bounds = segment_bounds(segments, len(matcher))
@@ -363,7 +364,8 @@ class RerankingMatcher:
 
     def similarities(self, query_row: ArrayLike) -> np.ndarray:
         """Return the re-ranked similarities (N,) of one query row."""
-        return self.batch_similarities(np.asarray(query_row)[None])[1][0]
+        reranked: np.ndarray = self.batch_similarities(np.asarray(query_row)[None])[1]
+        return np.asarray(reranked[0])
 
     def candidates(self, query_row: ArrayLike, top_k: int = 5, threshold: float | None = None,
                    distinct: int | Distinct | None = None) -> list[PlaceMatch]:

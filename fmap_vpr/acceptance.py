@@ -341,7 +341,9 @@ def choose_acceptance(matcher: Matcher, references: References, queries: np.ndar
                       true_rows: ArrayLike, *, tolerance: int, exclusion: int,
                       target_precision: float = TARGET_PRECISION,
                       sequence: SequenceParams | None = None, seed: int = 0,
-                      limit: int = MAX_IMPOSTORS) -> Acceptance:
+                      limit: int = MAX_IMPOSTORS,
+                      sequence_scores: tuple[Matcher, References, np.ndarray] | None = None
+                      ) -> Acceptance:
     """Choose the single-frame (and, with ``sequence``, the sequence) thresholds.
 
     ``matcher`` holds the masked references (``references`` (N, D), the same rows,
@@ -350,7 +352,10 @@ def choose_acceptance(matcher: Matcher, references: References, queries: np.ndar
     ``queries`` (T, D) the masked calibration queries and
     ``true_rows`` (T,) their true references. ``tolerance`` (rows): a best match within it
     of the true row is right; ``exclusion`` (rows, >= the window): the neighbourhood an
-    impostor's own place removes.
+    impostor's own place removes. ``sequence_scores``: the matcher, references and
+    queries (the same places, in the same order) the sequence rule is matched with, when
+    they are not those of single frames (a recogniser that re-ranks single frames matches
+    sequences on the plain similarities).
     """
     target = _check_target(target_precision)
     true_rows = np.asarray(true_rows, dtype=np.int64)
@@ -365,10 +370,17 @@ def choose_acceptance(matcher: Matcher, references: References, queries: np.ndar
     single = choose_threshold(quality, right, impostors, target, RULE_SINGLE)
     seq_choice = None
     if sequence is not None:
+        seq_matcher, seq_references = matcher, references
+        if sequence_scores is not None:
+            seq_matcher, seq_references, seq_queries = sequence_scores
+            if len(seq_matcher) != len(matcher) or len(seq_queries) != len(queries):
+                raise FmapVprError('the sequence scores must cover the same references and '
+                                   'calibration queries')
+            sims = seq_matcher.batch_similarities(np.asarray(seq_queries))[1]
         distances = 1.0 - sims.astype(np.float64)
-        g_q, g_right = sequence_genuine(distances, true_rows, matcher.window, sequence,
+        g_q, g_right = sequence_genuine(distances, true_rows, seq_matcher.window, sequence,
                                         int(tolerance), seed=seed)
-        seq_imp = sequence_impostors(matcher, references, sequence, exclusion, limit)
+        seq_imp = sequence_impostors(seq_matcher, seq_references, sequence, exclusion, limit)
         if g_q.size:
             seq_choice = choose_threshold(g_q, g_right, seq_imp, target, RULE_SEQUENCE)
     return Acceptance(target, matcher.window, single, seq_choice,

@@ -273,9 +273,11 @@ class PlaceRecognizer:
         ``sequence``); without it, by ``threshold`` on whatever the frame was matched with.
         ``distinct_m``: candidates also lie more than this many metres apart when the
         database has metric positions (0 = ``window`` references only; :attr:`distinct`).
-        ``rerank``: re-rank every frame's similarities with the database's local
-        descriptors (:class:`~fmap_vpr.rerank.RerankingMatcher`; the queries then come with
-        theirs, ``local=``): single frames, sequences and decisions all see the re-ranked
+        ``rerank``: re-rank every frame's single-frame similarities with the database's
+        local descriptors (:class:`~fmap_vpr.rerank.RerankingMatcher`; the queries then come
+        with theirs, ``local=``); sequences keep the plain similarities (re-ranking lifts
+        only a row's shortlist, so a sequence's sum would mix lifted and plain entries).
+        Single frames, their decisions and the single-frame fallback see the re-ranked
         similarities. Refused (:class:`DatabaseMismatchError`) when the database stores no
         local descriptors of ``rerank.layer``, with an approximate index, and for masks whose
         acceptance thresholds were calibrated on other scores.
@@ -299,6 +301,7 @@ class PlaceRecognizer:
             db.check_local(rerank.layer)
         self.mask: FeatureMask | None = None
         self._matcher: Matcher | RerankingMatcher  # set_mask sets it
+        self._base: Matcher  # the plain matcher (sequences); set_mask sets it
         self._sequence: SequenceMatcher | None = None
         self.set_mask(mask)
 
@@ -356,14 +359,13 @@ class PlaceRecognizer:
                                             'Early, Match Late ones')
             assert view.local is not None  # checked when the recogniser was made
             matcher = RerankingMatcher(base, view.local, self.rerank, sessions)
-        self.db, self.mask, self._matcher = view, mask, matcher
+        self.db, self.mask, self._matcher, self._base = view, mask, matcher, base
         # Per frame only a few rows are annotated: not a pass over a large map's references.
         self._sessions = sessions
         self._positions = view.positions if view.has_positions else None
         self._previous_best: tuple[int, float] | None = None
         if self.sequence_params is not None:
-            self._sequence = SequenceMatcher.from_matcher(cast(Matcher, matcher),
-                                                        self.sequence_params)
+            self._sequence = SequenceMatcher.from_matcher(base, self.sequence_params)
 
     def describe_query(self, pooled: ArrayLike, local: ArrayLike | None = None) -> np.ndarray:
         """Flatten one (C, V) pooled query with the current mask.
@@ -393,10 +395,17 @@ class PlaceRecognizer:
     def similarities(self, pooled: ArrayLike, local: ArrayLike | None = None) -> np.ndarray:
         """Return the cosine similarities (N,) of one pooled query (C, V) to every reference.
 
-        With the current mask (and re-ranked when re-ranking): what sequence matching takes
-        per frame (as ``1 - s``).
+        With the current mask, re-ranked when re-ranking: what single frames are matched on.
         """
         return self._matcher.similarities(self.describe_query(pooled, local))
+
+    def sequence_row(self, query: np.ndarray) -> np.ndarray:
+        """Return the part of a :meth:`describe_query` row that sequence matching takes.
+
+        The flattened global descriptor: sequences match the plain similarities, also when
+        single frames are re-ranked (the local descriptors after it are dropped).
+        """
+        return query if self.rerank is None else query[:self._base.dim]
 
     def annotate(self, candidates: list[PlaceMatch]) -> list[PlaceMatch]:
         """Return ``candidates`` with their references' stamps, frames and positions.
@@ -457,16 +466,15 @@ class PlaceRecognizer:
             return self._decide(pooled, stamp, rows, local)
         if self._sequence is None:
             return Recognition(self.recognise(pooled, rows, local=local))
-        result = self._sequence.match(self.describe_query(pooled, local), stamp, self.top_k,
-                                      self.threshold, self.distinct, rows)
+        result = self._sequence.match(self.sequence_row(self.describe_query(pooled, local)),
+                                      stamp, self.top_k, self.threshold, self.distinct, rows)
         return Recognition(self.annotate(result.candidates), result)
 
     def restart(self) -> None:
         """Start the sequence again (a fresh stream); nothing to do for single frames."""
         self._previous_best = None
         if self.sequence_params is not None:
-            self._sequence = SequenceMatcher.from_matcher(cast(Matcher, self._matcher),
-                                                        self.sequence_params)
+            self._sequence = SequenceMatcher.from_matcher(self._base, self.sequence_params)
 
     def _decide(self, pooled: ArrayLike, stamp: float,
                 rows: ArrayLike | None = None, local: ArrayLike | None = None) -> Recognition:
@@ -476,8 +484,9 @@ class PlaceRecognizer:
         if rule.rule != RULE_SEQUENCE:
             return Recognition(self.recognise(pooled, rows, rule.single_threshold, local))
         assert self._sequence is not None  # the sequence rule has sequence settings
-        result = self._sequence.match(self.describe_query(pooled, local), stamp, self.top_k,
-                                      rule.sequence_threshold, self.distinct, rows)
+        result = self._sequence.match(self.sequence_row(self.describe_query(pooled, local)),
+                                      stamp, self.top_k, rule.sequence_threshold,
+                                      self.distinct, rows)
         previous, self._previous_best = self._previous_best, (result.best, stamp)
         if result.warming_up and result.frames_used < WARM_UP_SEQUENCE_FRAMES:
             return Recognition(self.recognise(pooled, rows, rule.single_threshold, local),
@@ -516,10 +525,12 @@ def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: Ar
     ``query_pooled`` (T, C, 5) are the calibration frames, ``true_indices`` (T,) their true
     DB rows; ``tolerance`` (rows): a match this close to the true row is right;
     ``exclusion``: an impostor's removed neighbourhood (default the window). See
-    :mod:`fmap_vpr.acceptance`. With ``rerank`` the qualities are those of the re-ranked
-    similarities (:class:`~fmap_vpr.rerank.RerankingMatcher`, what a recogniser with the
-    same settings thresholds): ``query_local`` (T, H, W, C) are the frames' local
-    descriptors, the database's come from ``db``; the record names the settings.
+    :mod:`fmap_vpr.acceptance`. With ``rerank`` the single-frame qualities are those of the
+    re-ranked similarities (:class:`~fmap_vpr.rerank.RerankingMatcher`) and the sequence
+    qualities those of the plain ones: what a recogniser with the same settings
+    thresholds for each rule (:class:`PlaceRecognizer`). ``query_local`` (T, H, W, C) are
+    the frames' local descriptors, the database's come from ``db``; the record names the
+    settings.
     Returns the choice (also ``mask.params['acceptance']``).
     """
     view = matching_database(db, mask)
@@ -529,7 +540,9 @@ def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: Ar
     base = exact_matcher(view, kept, window)
     matcher: Matcher | RerankingMatcher = base
     queries = flatten_descriptors(np.asarray(query_pooled, dtype=np.float32), kept)
+    plain: tuple[Matcher, MaskedRows | np.ndarray, np.ndarray] | None = None
     if rerank is not None:
+        plain = (base, references, queries)
         view.check_local(rerank.layer)
         assert view.local is not None  # just checked
         query_local = None if query_local is None else np.asarray(query_local)
@@ -542,7 +555,8 @@ def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: Ar
     acceptance = choose_acceptance(cast(Matcher, matcher), references, queries, true_indices,
                                    tolerance=tolerance,
                                    exclusion=window if exclusion is None else exclusion,
-                                   target_precision=target_precision, sequence=sequence)
+                                   target_precision=target_precision, sequence=sequence,
+                                   sequence_scores=plain)
     mask.params['acceptance'] = acceptance.to_dict()
     if rerank is not None:
         mask.params['acceptance']['rerank'] = rerank.as_dict()

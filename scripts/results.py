@@ -458,8 +458,11 @@ def rerank_decisions_lines(off: dict, on: dict) -> list[str]:
              f'with re-ranking (a database built with `build-db --local {layer}`, the nodes\' '
              '`rerank: auto`): the 10 most similar references of each frame get 0.5 x the '
              'spatially consistent mutual-nearest-neighbour score of the local descriptors, '
-             'the calibration chooses its thresholds on those re-ranked qualities, and the '
-             'sequence rule matches the re-ranked similarities. `scripts/results.py --only '
+             'the single-frame rule (and the sequence rule\'s single-frame warm-up) decides '
+             'on those re-ranked qualities, the sequence rule on the plain similarities (a '
+             'sequence\'s sum would mix lifted shortlists with plain entries), and the '
+             'calibration chooses each rule\'s threshold on the qualities that rule '
+             'thresholds. `scripts/results.py --only '
              'decisions --rerank` (`fmap_vpr.rerank`; the decisions are '
              '`evaluate --rerank`\'s).', '',
              '| pairing | rule | precision off -> on | accepted off -> on | FA/1000 off -> on |',

@@ -1,13 +1,16 @@
 import numpy as np
 import pytest
 
+from fmap_vpr.acceptance import RULE_SEQUENCE, choose_acceptance
 from fmap_vpr.database import ReferenceDatabase, append_session
+from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.evaluation import score_queries, score_similarities
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Matcher
-from fmap_vpr.pipeline import PlaceRecognizer
+from fmap_vpr.pipeline import PlaceRecognizer, attach_acceptance
 from fmap_vpr.rerank import (
+    LocalRows,
     RerankingMatcher,
     RerankSettings,
     local_scores,
@@ -19,6 +22,7 @@ from fmap_vpr.rerank import (
     unit_positions,
     whitening,
 )
+from fmap_vpr.sequence import SequenceMatcher, SequenceParams
 
 
 def naive_pairs(q: np.ndarray, r: np.ndarray) -> list[tuple[int, int]]:
@@ -335,3 +339,64 @@ def test_build_db_local_auto_stores_them_where_a_node_reranks(monkeypatch):
     for other in (dict(backbone='mobilenet_v2'), dict(layers=['conv2']), dict(local='none')):
         assert cli_db._local_layer(argparse.Namespace(**{**args, **other})) is None
     assert cli_db._local_layer(argparse.Namespace(**{**args, 'local': 'conv3'})) == 'conv3'
+
+
+def test_a_recogniser_that_reranks_single_frames_matches_sequences_on_plain_similarities(
+        small_map):
+    ref, ref_local, qry, q_local = small_map
+    db = ReferenceDatabase(ref, {'backbone': 'b', 'layer': 'l'}).with_local(ref_local, 'l2')
+    settings = RerankSettings('l2')
+    params = SequenceParams(length=3, contrast_window=0)
+    rule = DecisionSettings(RULE_SEQUENCE, 0.9, 0.9, 'fixed')
+    rec = PlaceRecognizer(db, 2, sequence=params, decision=rule, rerank=settings)
+    reranking = RerankingMatcher(Matcher(ref.reshape(30, -1), 2), ref_local, settings)
+    # the independent sequence: plain cosine distances of the flattened descriptors
+    r = ref.reshape(30, -1).astype(np.float64)
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    naive = SequenceMatcher(30, 2, params)
+    for m in range(4):
+        q = qry[m].ravel().astype(np.float64)
+        want = naive.update(1.0 - r @ (q / np.linalg.norm(q)), float(m), top_k=5,
+                            threshold=0.9, distinct=2)
+        got = rec.recognise_frame(qry[m], float(m), local=q_local[m])
+        assert got.sequence.best == want.best
+        assert got.sequence.quality == pytest.approx(want.quality, rel=1e-4)
+        if got.basis == 'single':  # the warm-up's single frames are re-ranked
+            row = RerankingMatcher.query_row(qry[m].ravel(), q_local[m])
+            expected = reranking.candidates(row, 5, 0.9, 2)
+            assert [(c.reference_index, c.quality) for c in got.candidates] == \
+                [(c.reference_index, c.quality) for c in expected]
+        else:
+            assert [c.reference_index for c in got.candidates] == \
+                [c.reference_index for c in want.candidates]
+    assert rec.recognise_frame(qry[0], 4.0, local=q_local[0]).basis == 'sequence'
+
+
+def test_reranked_acceptance_chooses_the_sequence_threshold_on_plain_similarities(small_map):
+    ref, ref_local, _, _ = small_map
+    rng = np.random.default_rng(5)
+    rows = np.arange(8, 22)
+    pooled = (ref[rows] + 0.3 * rng.random((rows.size, 8, 5))).astype(np.float32)
+    noisy = ref_local[rows].astype(np.float32) + 0.4 * rng.normal(size=(rows.size, 3, 4, 6))
+    local = (noisy / np.linalg.norm(noisy, axis=-1, keepdims=True)).astype(np.float16)
+    db = ReferenceDatabase(ref, {'backbone': 'b', 'layer': 'l'}).with_local(ref_local, 'l2')
+    settings, params = RerankSettings('l2', k=5), SequenceParams(length=4)
+
+    def mask():
+        return FeatureMask('b', 'l', 8, np.arange(8), np.zeros(8, dtype=int), {})
+
+    kw = dict(window=2, tolerance=1, sequence=params)
+    plain, reranked = mask(), mask()
+    attach_acceptance(plain, db, pooled, rows, **kw)
+    attach_acceptance(reranked, db, pooled, rows, rerank=settings, query_local=local, **kw)
+    got, off = reranked.params['acceptance'], plain.params['acceptance']
+    assert got['sequence'] == off['sequence'] and got['sequence'] is not None
+    # the single-frame threshold: the re-ranked calibration's, on its own
+    matcher = RerankingMatcher(Matcher(ref.reshape(30, -1), 2), ref_local, settings)
+    queries = RerankingMatcher.reference_rows(pooled.reshape(rows.size, -1), local)
+    alone = choose_acceptance(matcher, LocalRows(ref.reshape(30, -1), ref_local), queries,
+                              rows, tolerance=1, exclusion=2)
+    assert got['single'] == alone.single.as_dict()
+    qualities = [matcher.match(q)[1] for q in queries]
+    if got['single']['threshold'] > 0:  # one of the re-ranked qualities
+        assert min(abs(q - got['single']['threshold']) for q in qualities) < 1e-9

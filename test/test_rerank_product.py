@@ -6,6 +6,7 @@ _blocks.9); each expectation is computed independently (torch beside OpenVINO, t
 recogniser's own qualities beside the calibration's, evaluate beside the node).
 """
 
+import copy
 import os
 
 import numpy as np
@@ -25,7 +26,7 @@ from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import list_images, read_image
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate
-from fmap_vpr.pipeline import PlaceRecognizer
+from fmap_vpr.pipeline import PlaceRecognizer, attach_acceptance
 from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, RerankSettings
 from fmap_vpr.ros.calibration_node import CalibrationNode
 from fmap_vpr.ros.images import rgb_to_image
@@ -122,6 +123,13 @@ def test_acceptance_is_chosen_on_the_qualities_the_recogniser_thresholds(gp_rera
     # the plain recogniser's qualities are other numbers: it refuses the mask
     plain = [PlaceRecognizer(db, 5).match(pooled[i])[1] for i in range(CALIBRATION)]
     assert not np.allclose(plain, [q for _, q in matches])
+    # sequences match the plain similarities: the sequence threshold is a plain calibration's
+    off = copy.deepcopy(mask)
+    attach_acceptance(off, db, pooled[:CALIBRATION], np.arange(CALIBRATION), window=5,
+                      tolerance=2, exclusion=5, target_precision=0.99)
+    assert record['sequence'] is not None
+    assert record['sequence'] == pytest.approx(off.params['acceptance']['sequence'])
+    assert record['single'] != pytest.approx(off.params['acceptance']['single'])
     assert report['reranked']['layer'] == DEFAULT_LOCAL_LAYER
     assert report['reranked']['bytes_per_place'] == 14 * 14 * 112 * 2
 

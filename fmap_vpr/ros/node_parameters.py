@@ -62,13 +62,14 @@ INPUT = (
       'cores. The matcher\'s BLAS always gets 1 (its idle threads spin)', minimum=0),
     P('runtime', 'auto', 'Where the network runs: auto (OpenVINO on CPU when installed, else '
       'torch), openvino or torch', choices=RUNTIMES),
-    P('rerank', DEFAULT_RERANK_MODE, 'Re-rank each frame\'s 10 most similar references with '
-      'the local descriptors the DB stores (build-db --local; the network gives the query\'s '
-      'in the same pass); the calibration chooses the acceptance thresholds on the same '
-      're-ranked scores: auto = when the DB stores them (else plain matching, said once in '
-      'the log), always = the DB must store them (start-up error otherwise), never. Read '
-      'at start; the recognition and the calibration node must agree (a mask calibrated '
-      'otherwise is refused). Exact search only', choices=RERANK_MODES),
+    P('rerank', DEFAULT_RERANK_MODE, 'Re-rank each single frame\'s 10 most similar references '
+      'with the local descriptors the DB stores (build-db --local; the network gives the '
+      'query\'s in the same pass; sequences match the plain similarities); the calibration '
+      'chooses each rule\'s threshold on the scores that rule uses: auto = when the DB '
+      'stores them (else plain matching, said once in the log), always = the DB must '
+      'store them (start-up error otherwise), never. Read at start; the recognition and '
+      'the calibration node must agree (a mask calibrated otherwise is refused). Exact '
+      'search only', choices=RERANK_MODES),
     P('executor', 'single_threaded', 'How the process waits for messages (read at start): '
       'single_threaded = rclpy\'s SingleThreadedExecutor; events = rclpy\'s experimental '
       'EventsExecutor, less than half the CPU per message (lower latency at high frame '

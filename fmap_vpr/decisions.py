@@ -11,9 +11,23 @@ the user fixes one):
   the same way once it holds :data:`~fmap_vpr.pipeline.WARM_UP_SEQUENCE_FRAMES` frames;
   the frames before fall back to single-frame matching with the single-frame threshold
   (relocalisation right after a reset; under strong appearance change that threshold
-  accepts almost nothing, by design). A robot that stops, or drives
-  the route backwards, leaves the velocity range of the lines: the sequence quality
-  degrades and frames are rejected, not falsely accepted, until it drives forward again.
+  accepts almost nothing, by design).
+
+  **Relocalisation check** (:class:`PlaceTrack`): a place the rule would accept that lies
+  off the track of the accepted decisions (more than :data:`TRACK_SLACK` references behind
+  the newest accepted place, or further ahead than ``v_max`` references per frame period
+  since it, + the slack) claims the robot is elsewhere: such a claim is accepted once it
+  has held :data:`RELOCALIZE_FRAMES` consecutive frames, or at once when the frame on its
+  own passes the single-frame threshold within ``window`` of it. A sequence that drifts
+  onto a wrong stretch is thus rejected until that stretch has held for 5 frames. The
+  track starts empty (start-up, a new mask, a stamp going backwards: a new stream), and
+  the first accepted place needs no confirmation; a stamp gap keeps it (the robot moved
+  on: the track's reach grows with the time since). A robot that stops stays on its track
+  (behind by at most the slack); its frames leave the velocity range of the lines, the
+  sequence quality degrades and they are rejected until it drives on. Driving the route
+  backwards no positive-velocity line fits the true place: frames are mostly rejected, and
+  a spurious forward line that passes the threshold lies behind the track, so it must
+  hold 5 frames; after a long loss the track's reach ahead is wide and checks little.
 - ``single``: every frame on its own, accepted when its quality <= the single threshold.
 
 :func:`run_decisions` feeds a whole query stream through the same
@@ -23,6 +37,8 @@ so offline reports and the node's decisions are the same numbers.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -36,6 +52,14 @@ if TYPE_CHECKING:  # the pipeline imports this module
     from fmap_vpr.pipeline import PlaceRecognizer
 
 RULES = (RULE_SEQUENCE, RULE_SINGLE)
+#: An accepted place off the track of the accepted decisions (a relocalisation claim) is
+#: accepted once it has held for this many consecutive frames (each passing the sequence
+#: threshold and continuing the one before), or at once when the frame on its own passes
+#: the single-frame threshold there. Chosen on the tuning protocols of docs/results.md.
+RELOCALIZE_FRAMES = 5
+#: References a best may lie behind the newest accepted place and still be on its track
+#: (the robot stopped, or the reference frames are dense).
+TRACK_SLACK = 2
 #: Where a rule's threshold came from.
 SOURCE_CALIBRATED = 'calibrated'
 SOURCE_FIXED = 'fixed'
@@ -90,6 +114,56 @@ class DecisionSettings:
         return {'rule': self.rule, 'threshold': self.threshold,
                 'single_threshold': self.single_threshold,
                 'sequence_threshold': self.sequence_threshold, 'source': self.source}
+
+
+@dataclass
+class PlaceTrack:
+    """Where the accepted decisions have put the robot, and a claim to move it elsewhere.
+
+    ``place``: reference index and stamp of the newest accepted decision (None: none since
+    start-up or since the stream restarted); ``previous``: the previous frame's best and
+    stamp (the continuity check); ``claim``: consecutive frames the current off-track
+    claim has held.
+    """
+
+    place: tuple[int, float] | None = None
+    previous: tuple[int, float] | None = None
+    claim: int = 0
+
+    def admits(self, best: int, stamp: float, period: float | None, v_max: float) -> bool:
+        """Return True when ``best`` at ``stamp`` lies on the track of the accepted place.
+
+        On the track: at most :data:`TRACK_SLACK` references behind the newest accepted
+        place and at most ``v_max`` references per frame period ahead of it (+ the slack),
+        over the time since. Without an accepted place (start-up, a new stream) every place
+        is: nothing contradicts it.
+        """
+        if self.place is None:
+            return True
+        place, since = self.place
+        frames = 1.0 if not period else max(1.0, (stamp - since) / period)
+        return -TRACK_SLACK <= best - place <= math.ceil(v_max * frames) + TRACK_SLACK
+
+    def decide(self, accepted: bool, best: int, stamp: float, on_track: bool,
+               confirmed: Callable[[], bool]) -> bool:
+        """Return the decision of a frame the rule would accept (``accepted``) and update.
+
+        A frame off the track (``on_track`` False) is a relocalisation claim: accepted
+        when it has held :data:`RELOCALIZE_FRAMES` frames or ``confirmed()`` (called only
+        then) says the single frame agrees.
+        """
+        if accepted and not on_track:
+            self.claim += 1
+            accepted = self.claim >= RELOCALIZE_FRAMES or confirmed()
+        elif not accepted:
+            self.claim = 0
+        if accepted:
+            self.accept(best, stamp)
+        return accepted
+
+    def accept(self, best: int, stamp: float) -> None:
+        """Record an accepted decision: the track moves there, any claim is settled."""
+        self.place, self.claim = (best, stamp), 0
 
 
 @dataclass

@@ -144,7 +144,8 @@ def database_from_images(extractor: Describer, folder: str | Path,
     """Describe every image of ``folder`` (natural order) into a reference database.
 
     ``positions_csv`` gives one position per image (x,y[,z] metres, or lat,lon into ENU at
-    the first row: :func:`fmap_vpr.positions.load_positions_with_frame`); with ``layers`` (the
+    the first row: :func:`fmap_vpr.positions.load_positions_with_frame`; an optional ``yaw``
+    column, radians, becomes the references' recorded yaws); with ``layers`` (the
     extractor's layer first) the database holds all of them. The folder, its file names and
     the positions file are recorded as the database's ``source`` (its fingerprint, and what
     a re-description reads).
@@ -157,10 +158,10 @@ def database_from_images(extractor: Describer, folder: str | Path,
     else:
         pooled = describe_paths(extractor, paths, f'describe {folder}', progress, cache_dir)
         others = {}
-    positions, frame = None, PositionFrame.route()
+    positions, frame, yaws = None, PositionFrame.route(), None
     if positions_csv:
         # lat/lon: ENU at the first row, recorded, so queries are converted alike
-        positions, frame = load_positions_with_frame(positions_csv)
+        positions, frame, yaws = load_positions_with_frame(positions_csv)
         if len(positions) != len(paths):
             raise FmapVprError(f'{positions_csv} has {len(positions)} rows for {len(paths)} '
                                f'images in {folder}')
@@ -170,9 +171,11 @@ def database_from_images(extractor: Describer, folder: str | Path,
               'positions_path': (str(Path(positions_csv).resolve()) if positions_csv
                                  else None)}
     rig = rig_of_source('csv') if positions is not None else None
+    if yaws is not None and not np.isfinite(yaws).any():
+        yaws = None  # an empty yaw column records nothing
     return ReferenceDatabase(pooled, source_metadata(extractor, source, width, height),
                              positions=positions, position_frame=frame, other_layers=others,
-                             rig=rig)
+                             rig=rig, yaws=yaws)
 
 
 def source_metadata(extractor: Describer, source: dict[str, Any], width: int,

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike
 from fmap_vpr.acceptance import RULE_SEQUENCE, Acceptance, choose_acceptance
 from fmap_vpr.calibration import calibrate
 from fmap_vpr.database import ReferenceDatabase
-from fmap_vpr.decisions import DecisionSettings
+from fmap_vpr.decisions import DecisionSettings, PlaceTrack
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.index import (
     APPROXIMATE,
@@ -35,7 +35,12 @@ from fmap_vpr.mask import FeatureMask
 from fmap_vpr.matching import Distinct, Matcher, PlaceMatch
 from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.positions import metric_positions
-from fmap_vpr.sequence import SequenceMatcher, SequenceParams, SequenceResult
+from fmap_vpr.sequence import (
+    RESET_TIME_BACKWARDS,
+    SequenceMatcher,
+    SequenceParams,
+    SequenceResult,
+)
 from fmap_vpr.triplets import draw_negatives
 
 MIN_CALIBRATION_PAIRS = 2
@@ -320,7 +325,7 @@ class PlaceRecognizer:
         # Per frame only a few rows are annotated: not a pass over a large map's references.
         self._sessions = sessions
         self._positions = view.positions if view.has_positions else None
-        self._previous_best: tuple[int, float] | None = None
+        self._track = PlaceTrack()
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(matcher, self.sequence_params)
 
@@ -407,7 +412,7 @@ class PlaceRecognizer:
 
     def restart(self) -> None:
         """Start the sequence again (a fresh stream); nothing to do for single frames."""
-        self._previous_best = None
+        self._track = PlaceTrack()
         if self.sequence_params is not None:
             self._sequence = SequenceMatcher.from_matcher(self._matcher, self.sequence_params)
 
@@ -421,14 +426,32 @@ class PlaceRecognizer:
         assert self._sequence is not None  # the sequence rule has sequence settings
         result = self._sequence.match(self.describe_query(pooled), stamp, self.top_k,
                                       rule.sequence_threshold, self.distinct, rows)
-        previous, self._previous_best = self._previous_best, (result.best, stamp)
+        track = self._track
+        if result.reset == RESET_TIME_BACKWARDS:  # a new stream: the old track says nothing
+            track.place = None
+        previous, track.previous = track.previous, (result.best, stamp)
         if result.warming_up and result.frames_used < WARM_UP_SEQUENCE_FRAMES:
-            return Recognition(self.recognise(pooled, rows, rule.single_threshold), result,
-                               'single')
+            single = self.recognise(pooled, rows, rule.single_threshold)
+            if single[0].accepted:  # it passed the single-frame threshold: no claim to hold
+                track.accept(single[0].reference_index, stamp)
+            return Recognition(single, result, 'single')
         candidates = result.candidates
-        if candidates[0].accepted and not self._continues(previous, result.best, stamp):
+        best = result.best
+        accepted = candidates[0].accepted and self._continues(previous, best, stamp)
+        assert self.sequence_params is not None  # the sequence rule has sequence settings
+        on_track = track.admits(best, stamp, self._sequence.frame_period,
+                                self.sequence_params.v_max)
+        decided = track.decide(accepted, best, stamp, on_track,
+                               lambda: self._single_agrees(pooled, rows, best))
+        if not decided:
             candidates = [replace(c, accepted=False) for c in candidates]
         return Recognition(self.annotate(candidates), result, 'sequence')
+
+    def _single_agrees(self, pooled: ArrayLike, rows: ArrayLike | None, best: int) -> bool:
+        """Return True when the frame on its own accepts a place within ``window`` of ``best``."""
+        assert self.decision is not None
+        top = self.recognise(pooled, rows, self.decision.single_threshold)[0]
+        return top.accepted and abs(top.reference_index - best) <= self.window
 
     def _continues(self, previous: tuple[int, float] | None, best: int, stamp: float) -> bool:
         """Return True when ``best`` continues the previous frame's best along the route.

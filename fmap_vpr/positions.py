@@ -338,37 +338,48 @@ def load_positions_csv(path: str | Path, origin: tuple[float, ...] | None = None
 
 
 def load_positions_with_frame(path: str | Path, frame: PositionFrame | None = None
-                              ) -> tuple[np.ndarray, PositionFrame]:
+                              ) -> tuple[np.ndarray, PositionFrame, np.ndarray | None]:
     """Read a positions CSV into ``frame`` (e.g. a database's), or into the file's own frame.
 
     With ``frame``, lat/lon rows are converted through it (it must be geodetic) and metric
     ``x,y[,z]`` rows are taken as already in it. Without, lat/lon rows go to ENU at the
-    first row and metric rows to a ``metric`` frame. Returns (N, 3) positions and the frame.
+    first row and metric rows to a ``metric`` frame. Returns (N, 3) positions, the frame
+    and the (N,) yaws of an optional ``yaw`` column (None without one; NaN = empty cell).
     """
     table = read_positions_csv(path)
     if table.latlon is None:
         assert table.xyz is not None  # a table holds one of the two
-        return table.xyz, frame if frame is not None else PositionFrame.metric()
+        return table.xyz, frame if frame is not None else PositionFrame.metric(), table.yaw
     lat, lon, alt = table.latlon
     if frame is None:
         frame = PositionFrame.enu(float(lat[0]), float(lon[0]), 0.0)
     elif not frame.is_geodetic:
         raise FmapVprError(f'{path} has lat/lon, but the positions it must match are in the '
                            f'{frame.describe()}')
-    return frame.from_latlon(lat, lon, alt if table.has_altitude else None), frame
+    return frame.from_latlon(lat, lon, alt if table.has_altitude else None), frame, table.yaw
 
 
 @dataclass
 class PositionTable:
-    """The position columns of a CSV: metric ``xyz`` or ``latlon`` (lat, lon, alt)."""
+    """The position columns of a CSV: metric ``xyz`` or ``latlon`` (lat, lon, alt).
+
+    ``yaw``: the optional ``yaw`` column (rad, counter-clockwise from the frame's x axis:
+    east for lat/lon; NaN where a cell is empty), None without the column.
+    """
 
     xyz: np.ndarray | None
     latlon: tuple[np.ndarray, np.ndarray, np.ndarray] | None
     has_altitude: bool = False
+    yaw: np.ndarray | None = None
 
 
 def read_positions_csv(path: str | Path) -> PositionTable:
-    """Parse a positions CSV (see :func:`load_positions_csv`) without converting it."""
+    """Parse a positions CSV (see :func:`load_positions_csv`) without converting it.
+
+    An optional ``yaw`` column (radians, |yaw| <= 2 pi; an empty cell = unknown) is the
+    tracked frame's yaw in the positions' frame (REP-103: counter-clockwise from x, east
+    for lat/lon files).
+    """
     path = Path(path)
     if not path.is_file():
         raise FmapVprError(f'positions file {path} does not exist')
@@ -379,30 +390,61 @@ def read_positions_csv(path: str | Path) -> PositionTable:
     if not rows:
         raise FmapVprError(f'positions file {path} has no rows')
 
-    def column(name: str, limit: float = math.inf) -> np.ndarray:
+    def column(name: str, limit: float = math.inf, empty_nan: bool = False) -> np.ndarray:
         values = []
         for line, r in enumerate(rows, 2):  # line 1 is the header
+            cell = r[cols[name]]
+            if empty_nan and (cell is None or not cell.strip()):
+                values.append(math.nan)
+                continue
             try:
-                value = float(r[cols[name]])
+                value = float(cell)
             except (ValueError, TypeError):
-                raise FmapVprError(f'{path}:{line}: non-numeric value {r[cols[name]]!r} in '
+                raise FmapVprError(f'{path}:{line}: non-numeric value {cell!r} in '
                                    f'column {name!r}') from None
             if not abs(value) <= limit or not math.isfinite(value):
                 raise FmapVprError(f'{path}:{line}: {name} {value} is '
                                    + ('not finite' if not math.isfinite(value)
-                                      else f'out of range (|{name}| <= {limit:g})'))
+                                      else f'out of range (|{name}| <= {limit:g}'
+                                      + (', radians' if name == 'yaw' else '') + ')'))
             values.append(value)
         return np.array(values)
 
+    yaw = column('yaw', 2 * math.pi, empty_nan=True) if 'yaw' in cols else None
     if 'x' in cols and 'y' in cols:
         z = column('z') if 'z' in cols else np.zeros(len(rows))
-        return PositionTable(np.column_stack([column('x'), column('y'), z]), None)
+        return PositionTable(np.column_stack([column('x'), column('y'), z]), None, yaw=yaw)
     lat_key = next((k for k in ('lat', 'latitude') if k in cols), None)
     lon_key = next((k for k in ('lon', 'lng', 'longitude') if k in cols), None)
     if lat_key and lon_key:
         alt_key = next((k for k in ('alt', 'altitude') if k in cols), None)
         alt = column(alt_key) if alt_key else np.zeros(len(rows))
         return PositionTable(None, (column(lat_key, 90.0), column(lon_key, 180.0), alt),
-                             alt_key is not None)
-    raise FmapVprError(f'{path}: need columns x,y[,z] or lat,lon[,alt]; '
+                             alt_key is not None, yaw)
+    raise FmapVprError(f'{path}: need columns x,y[,z] or lat,lon[,alt] (and optional yaw); '
                        f'found {list(cols)}')
+
+
+def write_positions_csv(path: str | Path, positions: ArrayLike,
+                        yaws: ArrayLike | None = None) -> Path:
+    """Write ``index,x,y[,z][,yaw]`` rows (metres to the millimetre, yaw in rad to 1e-9).
+
+    ``positions`` (N, 2) or (N, 3); ``yaws`` (N,) with NaN = unknown (an empty cell).
+    :func:`read_positions_csv` reads it back.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] not in (2, 3) or not np.isfinite(p).all():
+        raise FmapVprError(f'positions must be finite (N, 2) or (N, 3), got {p.shape}')
+    y = None if yaws is None else np.asarray(yaws, dtype=np.float64).reshape(-1)
+    if y is not None and y.shape != (p.shape[0],):
+        raise FmapVprError(f'{y.size} yaws for {p.shape[0]} positions')
+    header = ['index', 'x', 'y', 'z'][:p.shape[1] + 1] + ([] if y is None else ['yaw'])
+    lines = [','.join(header)]
+    for i, row in enumerate(p):
+        cells = [str(i)] + [f'{v:.3f}' for v in row]
+        if y is not None:
+            cells.append(f'{y[i]:.9f}' if math.isfinite(y[i]) else '')
+        lines.append(','.join(cells))
+    path = Path(path)
+    path.write_text('\n'.join(lines) + '\n', encoding='utf-8')
+    return path

@@ -425,9 +425,16 @@ def decisions_lines(dec: dict) -> list[str]:
              '0.680, no false accept; on the Nordland tuning sections it changed nothing: '
              '0.755 and 0.000 accepted; `fmap_vpr.pipeline.WARM_UP_SEQUENCE_FRAMES`). The '
              'per-frame decisions of GP day_right->night_right were looked at to locate its '
-             'two false accepts (frames 192 and 193 matched to references 150 and 151: a '
-             'sequence that continues along a wrong stretch at the route\'s end); nothing '
-             'was changed for them: the tuning sets have no false accept to choose a fix on.',
+             'two false accepts then (frames 192 and 193 matched to references 150 and 151: '
+             'a sequence that continues along a wrong stretch at the route\'s end); the '
+             'relocalisation check that answers that failure mode in general (an accepted '
+             'place off the track of the accepted decisions must hold for 5 frames or pass '
+             'the single-frame threshold; `fmap_vpr.decisions.PlaceTrack`) was chosen on '
+             'the tuning protocols alone (those above, and Nordland winter->summer on the '
+             'same sections), by running every variant with its thresholds scaled x1 to x5 '
+             'to get false accepts to count: at the calibrated thresholds it changed no '
+             'decision there; at x1.5 to x5 it removed 64 of 66 false accepts for 0 to 5.3 '
+             '(median 0.7) points fewer accepted frames (`scripts/decision_tuning.py`).',
              '',
              '| pairing | rule | threshold (source) | precision | accepted | FA/1000 |',
              '|---|---|---|---|---|---|']

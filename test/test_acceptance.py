@@ -158,10 +158,29 @@ def test_sequence_rule_falls_back_to_single_frames_while_warming_up(calibrated,
         if i >= 2:
             assert (run.best[i], run.quality[i]) == pytest.approx((res.best, res.quality))
     # accepted = quality within the threshold and the best continues the previous frame's
-    # sequence best (advance -2..4 references per frame for velocities 0.8..1.2)
+    # sequence best (advance -2..4 references per frame for velocities 0.8..1.2), and a
+    # best off the track of the accepted places (more than 2 behind the newest or more
+    # than 1.2 per frame + 2 ahead of it) holds 5 frames or the frame alone accepts there
+    place = next(((run.best[i], 15.0 + i) for i in (1, 0) if run.accepted[i]), None)
+    claim, held_back = 0, 0
     for i in range(2, 15):
         advance = run.best[i] - (sequence_best[1] if i == 2 else run.best[i - 1])
-        assert run.accepted[i] == (run.quality[i] <= 0.05 and -2 <= advance <= 4)
+        rule = run.quality[i] <= 0.05 and -2 <= advance <= 4
+        best, stamp = run.best[i], 15.0 + i
+        on_track = place is None or -2 <= best - place[0] <= math.ceil(
+            1.2 * (stamp - place[1])) + 2
+        if rule and not on_track:
+            claim += 1
+            alone = single.recognise(night_pooled[15 + i])[0]
+            agreed = alone.accepted and abs(alone.reference_index - best) <= 5
+            held_back += not (claim >= 5 or agreed)
+            rule = claim >= 5 or agreed
+        elif not rule:
+            claim = 0
+        if rule:
+            place, claim = (best, stamp), 0
+        assert run.accepted[i] == rule, i
+    assert held_back  # this stretch has a claim the check holds back
     assert not run.accepted[run.quality > 0.05].any()
     # a second run starts fresh (warm-up again), so it repeats the first exactly
     again = run_decisions(recognizer, night_pooled[15:30], np.arange(15, 30.0))

@@ -163,6 +163,20 @@ def test_folder_csv_latlon_and_xy(tmp_path):
         folder_source(folder, tmp_path / 'short.csv')
 
 
+def test_folder_csv_yaw_becomes_the_pose_orientation(tmp_path):
+    folder = _image_folder(tmp_path / 'walk', 3)
+    # yaw in radians; an empty cell is unknown: that pose carries no orientation
+    (tmp_path / 'yaw.csv').write_text('x,y,yaw\n0,0,1.5\n1,0,\n2,0,-3.0\n')
+    convert(folder_source(folder, tmp_path / 'yaw.csv'), tmp_path / 'bag',
+            ConvertOptions(**QUIET))
+    frames = list(read_bag_frames(tmp_path / 'bag'))
+    assert frames[0].yaw == pytest.approx(1.5) and frames[2].yaw == pytest.approx(-3.0)
+    assert frames[1].yaw is None
+    (tmp_path / 'deg.csv').write_text('x,y,yaw\n0,0,0\n1,0,90\n2,0,0\n')
+    with pytest.raises(FmapVprError, match=r'yaw 90.0 of image img1.jpg .*radians'):
+        folder_source(folder, tmp_path / 'deg.csv')
+
+
 def test_demo_route_is_written_straight_to_a_bag(tmp_path):
     from fmap_vpr.cli import main
     from fmap_vpr.synthetic import demo_traverses

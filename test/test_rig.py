@@ -291,3 +291,100 @@ def test_build_db_records_the_antenna_and_camera_offsets(tmp_path, capsys):
                  '--antenna-offset', '0', '0', '1', *common]) != 0
     assert 'antenna offset needs GNSS' in capsys.readouterr().err
     assert not (tmp_path / 'x.npz').exists()
+
+
+# ------------------------------------------------------------------- positions CSV yaw
+def test_positions_csv_yaw_column_reads_writes_and_old_files_load_as_before(tmp_path):
+    from fmap_vpr.positions import (
+        load_positions_with_frame,
+        read_positions_csv,
+        write_positions_csv,
+    )
+    path = write_positions_csv(tmp_path / 'p.csv', [[0, 0, 0], [2.5, -1, 0.25], [5, -2, 0]],
+                               [0.5, np.nan, -3.0])
+    # written by hand: millimetres, radians, an unknown yaw as an empty cell
+    assert path.read_text() == ('index,x,y,z,yaw\n0,0.000,0.000,0.000,0.500000000\n'
+                                '1,2.500,-1.000,0.250,\n2,5.000,-2.000,0.000,-3.000000000\n')
+    positions, frame, yaws = load_positions_with_frame(path)
+    np.testing.assert_allclose(positions, [[0, 0, 0], [2.5, -1, 0.25], [5, -2, 0]])
+    np.testing.assert_array_equal(yaws, [0.5, np.nan, -3.0])
+    assert frame.kind == 'metric'
+    # a file without the column (every file written before it): the same positions, no yaw
+    (tmp_path / 'old.csv').write_text('index,x,y\n0,0,0\n1,2.5,-1\n')
+    old = read_positions_csv(tmp_path / 'old.csv')
+    assert old.yaw is None and old.xyz.tolist() == [[0, 0, 0], [2.5, -1, 0]]
+    assert write_positions_csv(tmp_path / 'xy.csv', [[1, 2]]).read_text() == \
+        'index,x,y\n0,1.000,2.000\n'
+    # lat/lon files: the yaw is ENU's (counter-clockwise from east), kept as given
+    (tmp_path / 'll.csv').write_text('lat,lon,yaw\n-27.5,153.0,1.5708\n-27.5,153.00001,\n')
+    _, frame, yaws = load_positions_with_frame(tmp_path / 'll.csv')
+    assert frame.is_geodetic and yaws[0] == pytest.approx(1.5708) and math.isnan(yaws[1])
+    # degrees by mistake, and a non-number, name the line
+    (tmp_path / 'deg.csv').write_text('x,y,yaw\n0,0,0\n1,0,90\n')
+    with pytest.raises(FmapVprError, match=r'deg.csv:3: yaw 90.0 is out of range .*radians'):
+        read_positions_csv(tmp_path / 'deg.csv')
+    (tmp_path / 'nan.csv').write_text('x,y,yaw\n0,0,east\n')
+    with pytest.raises(FmapVprError, match=r"nan.csv:2: non-numeric value 'east' in column"):
+        read_positions_csv(tmp_path / 'nan.csv')
+    with pytest.raises(FmapVprError, match='2 yaws for 1 positions'):
+        write_positions_csv(tmp_path / 'bad.csv', [[0, 0]], [0.0, 1.0])
+
+
+@pytest.mark.slow  # describes images with a network
+def test_a_positions_csv_yaw_is_the_reference_yaw_of_place_pose(extractor, tmp_path):
+    import cv2
+
+    from fmap_vpr.describe import database_from_images
+    from fmap_vpr.positions import write_positions_csv
+    folder = tmp_path / 'refs'
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f'{i:03d}.png'), np.full((32, 32, 3), 60 * i, np.uint8))
+    # driving east along x, the camera looking north (yaw recorded pi/2), one unknown
+    csv = write_positions_csv(tmp_path / 'p.csv', [[0, 0], [1, 0], [2, 0]],
+                              [math.pi / 2, np.nan, math.pi / 2])
+    db = database_from_images(extractor, folder, csv, progress=False)
+    np.testing.assert_allclose(db.yaws, [math.pi / 2, np.nan, math.pi / 2], atol=1e-9)
+    # recorded where given, the track heading (east) where not
+    assert reference_yaws(db.positions, db.yaws) == pytest.approx([math.pi / 2, 0.0,
+                                                                   math.pi / 2])
+    # without the column: nothing recorded, as before
+    plain = database_from_images(extractor, folder,
+                                 write_positions_csv(tmp_path / 'q.csv', [[0, 0], [1, 0],
+                                                                         [2, 0]]),
+                                 progress=False)
+    assert plain.yaws is None
+
+
+def test_candidate_poses_are_the_poses_place_pose_would_publish():
+    from std_msgs.msg import Header
+
+    from fmap_vpr.ros.place_messages import candidates_pose_array
+    # the side camera of test_a_side_camera_on_the_query_robot_gives_its_base_pose:
+    # reference camera 1 m ahead, query camera 0.5 m left looking left. difference =
+    # (1, 0, 0) o inverse(0, 0.5, pi/2) = (1, 0, 0) o (-0.5, 0, -pi/2) = (0.5, 0, -pi/2).
+    rig = rig_of_source('odometry', 'base_link', camera_offset=(1.0, 0.0, 0.0))
+    geometry, _ = resolve_geometry(rig, (0.0, 0.5, math.pi / 2))
+    candidates = [PlaceMatch(0, 0.9, 0.0, True, (10.0, 20.0, 0.0)),   # facing east
+                  PlaceMatch(1, 0.8, 0.5, False, (0.0, 0.0, 0.0)),    # facing north
+                  PlaceMatch(2, 0.7, 0.9, False, (5.0, 5.0, 0.0))]    # yaw unknown
+    headings = np.array([0.0, math.pi / 2, np.nan])
+    msg = candidates_pose_array(Header(), candidates, 'map', headings, geometry)
+
+    def planar(pose):
+        return (pose.position.x, pose.position.y,
+                2 * math.atan2(pose.orientation.z, pose.orientation.w))
+    # east: base 0.5 m ahead of the tracked point, facing south; north: 0.5 m north,
+    # facing east; unknown yaw: the position as it is, no orientation
+    assert planar(msg.poses[0]) == pytest.approx((10.5, 20.0, -math.pi / 2))
+    assert planar(msg.poses[1]) == pytest.approx((0.0, 0.5, 0.0), abs=1e-12)
+    assert planar(msg.poses[2]) == pytest.approx((5.0, 5.0, 0.0))
+    assert msg.poses[2].orientation.w == 1.0
+    # the best's pose is place_pose's
+    est = estimate_pose(candidates[:1], sigma=1.0, threshold=0.1, heading=0.0,
+                        geometry=geometry)
+    assert planar(msg.poses[0]) == pytest.approx((*est.position[:2], est.yaw))
+    # one rig: the tracked poses as they are
+    same = candidates_pose_array(Header(), candidates, 'map', headings,
+                                 resolve_geometry(rig, (1.0, 0.0, 0.0))[0])
+    assert planar(same.poses[1]) == pytest.approx((0.0, 0.0, math.pi / 2))

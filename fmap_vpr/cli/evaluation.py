@@ -513,7 +513,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         if not db.has_positions:
             raise FmapVprError(f'--query-positions: the database {args.db} has no positions')
         # lat/lon through the database's own frame (origin / UTM zone), not the file's
-        pos, _ = load_positions_with_frame(args.query_positions, db.position_frame)
+        pos, _, _ = load_positions_with_frame(args.query_positions, db.position_frame)
         true_refs = find_true_references('position', query_positions=pos[idx],
                                          reference_positions=db.positions).indices
     elif args.ground_truth:

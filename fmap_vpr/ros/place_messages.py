@@ -8,6 +8,7 @@ from std_msgs.msg import Header
 
 from fmap_vpr.matching import PlaceMatch
 from fmap_vpr.place_pose import PoseEstimate
+from fmap_vpr.rig import PoseGeometry
 
 
 def heading_of(headings: np.ndarray | None, index: int) -> float | None:
@@ -18,17 +19,23 @@ def heading_of(headings: np.ndarray | None, index: int) -> float | None:
 
 
 def candidates_pose_array(header: Header, candidates: list[PlaceMatch], frame: str,
-                          headings: np.ndarray | None) -> PoseArray:
-    """Return the candidates as poses (x = reference index without positions), for RViz."""
+                          headings: np.ndarray | None,
+                          geometry: PoseGeometry | None = None) -> PoseArray:
+    """Return the candidates as poses (x = reference index without positions), for RViz.
+
+    With positions, each is the pose place_pose would publish for it: ``geometry``
+    (:func:`fmap_vpr.rig.resolve_geometry`) applied to its position and heading.
+    """
     msg = PoseArray()
     msg.header.stamp, msg.header.frame_id = header.stamp, frame
     for c in candidates:
         pose = Pose()
+        heading = heading_of(headings, c.reference_index)
         if c.position is not None:
-            pose.position.x, pose.position.y, pose.position.z = c.position
+            position, heading, _ = (geometry or PoseGeometry()).apply(c.position, heading)
+            pose.position.x, pose.position.y, pose.position.z = (float(v) for v in position)
         else:
             pose.position.x = float(c.reference_index)
-        heading = heading_of(headings, c.reference_index)
         if heading is not None:
             pose.orientation.z, pose.orientation.w = np.sin(heading / 2), np.cos(heading / 2)
         else:

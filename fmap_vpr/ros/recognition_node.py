@@ -424,7 +424,7 @@ class RecognitionLogic(NodeLogic):
         self._match_pub.publish(encode_place_match(
             header, candidates, frame, None if mask is None else mask.fingerprint))
         self._candidates_pub.publish(candidates_pose_array(header, candidates, frame,
-                                                           self._nav.yaws))
+                                                           self._nav.yaws, self._nav.geometry))
         if not candidates[0].accepted:
             return
         threshold = (recognizer.threshold if recognizer.decision is None

@@ -11,6 +11,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from fmap_vpr.positions import write_positions_csv
 from fmap_vpr.synthetic.camera import Camera
 from fmap_vpr.synthetic.render import LOOKS, Renderer, finish, jitter
 from fmap_vpr.synthetic.world import BEHIND, DS, LANE, make_cars, make_world
@@ -125,8 +126,7 @@ def _write_folder(folder: Path, images: list[np.ndarray], positions: np.ndarray)
                            [cv2.IMWRITE_PNG_COMPRESSION, 1]):
             raise OSError(f'could not write {p}')
         paths.append(p)
-    lines = ['index,x,y'] + [f'{i},{x:.3f},{y:.3f}' for i, (x, y) in enumerate(positions)]
-    (folder / 'positions.csv').write_text('\n'.join(lines) + '\n', encoding='utf-8')
+    write_positions_csv(folder / 'positions.csv', positions)
     return paths
 
 

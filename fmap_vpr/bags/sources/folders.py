@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import math
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -12,6 +13,7 @@ from typing import cast
 
 import numpy as np
 
+from fmap_vpr.bags.messages import quaternion_from_rpy
 from fmap_vpr.bags.sources.base import Selection, Source, SourceFrame, synthetic_stamp_ns
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.images import list_images, natural_key, read_image
@@ -77,17 +79,23 @@ def gardens_point_source(path: Path, sequence: str | None = None, fps: float = 1
 _COLS = {'filename': ('filename', 'file', 'image', 'name'),
          'timestamp': ('timestamp', 'stamp', 'time', 't'),
          'lat': ('lat', 'latitude'), 'lon': ('lon', 'lng', 'longitude'),
-         'alt': ('alt', 'altitude', 'height'), 'x': ('x',), 'y': ('y',), 'z': ('z',)}
+         'alt': ('alt', 'altitude', 'height'), 'x': ('x',), 'y': ('y',), 'z': ('z',),
+         'yaw': ('yaw',)}
 
 
 @dataclass
 class CsvFolder(Source):
-    """Any sorted image folder with a CSV of per-image timestamp and lat/lon or x/y."""
+    """Any sorted image folder with a CSV of per-image timestamp and lat/lon or x/y.
+
+    ``yaws``: the optional ``yaw`` column (rad, in the positions' frame; NaN = empty cell),
+    written as the poses' orientation.
+    """
 
     files: list[Path] = field(default_factory=list)
     stamps_ns: list[int] = field(default_factory=list)
     positions: np.ndarray | None = None
     navsats: np.ndarray | None = None
+    yaws: np.ndarray | None = None
 
     def __len__(self) -> int:
         """Return the number of images."""
@@ -114,8 +122,12 @@ class CsvFolder(Source):
                 'tuple[float, float, float]', tuple(float(v) for v in self.positions[index])))
             nav = (None if self.navsats is None else cast(
                 'tuple[float, float, float]', tuple(float(v) for v in self.navsats[index])))
+            yaw = None if self.yaws is None else float(self.yaws[index])
+            orientation = (quaternion_from_rpy(0.0, 0.0, yaw)
+                           if pos is not None and yaw is not None and math.isfinite(yaw)
+                           else None)
             yield SourceFrame(index, self.stamps_ns[index], functools.partial(read_image, path),
-                              position=pos, navsat=nav)
+                              position=pos, orientation=orientation, navsat=nav)
 
 
 def folder_source(path: Path, csv_path: Path | None = None, fps: float = 10.0,
@@ -124,7 +136,8 @@ def folder_source(path: Path, csv_path: Path | None = None, fps: float = 10.0,
     """Any image folder (natural sort); with ``csv_path``, per-image stamps and positions.
 
     The CSV has a header naming its columns: optional ``filename`` (else rows follow the sorted
-    images), optional ``timestamp`` (seconds), and ``lat,lon[,alt]`` or ``x,y[,z]`` (metres).
+    images), optional ``timestamp`` (seconds), and ``lat,lon[,alt]`` or ``x,y[,z]`` (metres),
+    optional ``yaw`` (radians, counter-clockwise from x, east for lat/lon; empty = unknown).
     """
     files = list_images(path, pattern)
     if csv_path is None:
@@ -177,6 +190,12 @@ def _csv_source(path: Path, files: list[Path], rows: dict[str, list[str]], csv_p
         raise FmapVprError(f'{csv_path} needs timestamp, lat,lon or x,y columns')
     else:
         src.positions = np.array([[float(i), 0.0, 0.0] for i in range(len(files))])
+    if 'yaw' in rows:
+        src.yaws = np.array([float(rows['yaw'][i] or 'nan') for i in order])
+        bad = np.flatnonzero(~(np.abs(src.yaws) <= 2 * math.pi) & ~np.isnan(src.yaws))
+        if bad.size:
+            raise FmapVprError(f'{csv_path}: yaw {src.yaws[bad[0]]} of image '
+                               f'{files[bad[0]].name} is outside [-2 pi, 2 pi] (radians)')
     return src
 
 

@@ -26,13 +26,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import fmap_vpr.decisions as decisions  # noqa: E402
-from fmap_vpr.backbones import DEFAULT_BACKBONE, get_spec  # noqa: E402
-from fmap_vpr.database import ReferenceDatabase  # noqa: E402
-from fmap_vpr.evaluation import evaluate_descriptors  # noqa: E402
-from fmap_vpr.extractor import FeatureExtractor  # noqa: E402
 from fmap_vpr.pipeline import PlaceRecognizer, mask_acceptance  # noqa: E402
 from fmap_vpr.sequence import SequenceParams  # noqa: E402
-from scripts.results import Pairing, cached_descriptors, pairing_inputs  # noqa: E402
+from scripts.results import Pairing, calibrated_decisions  # noqa: E402
 
 GP, NL = 'gardens_point', 'nordland_tiny'
 TUNING = {
@@ -61,20 +57,11 @@ def main() -> int:
     parser.add_argument('--cache', default='out/cache')
     parser.add_argument('names', nargs='*', help='run the protocols whose name holds these')
     args = parser.parse_args()
-    layer = get_spec(DEFAULT_BACKBONE).default_layer
-    meta = FeatureExtractor(DEFAULT_BACKBONE, layer).metadata()
     for name, p in TUNING.items():
         if args.names and not any(part in name for part in args.names):
             continue
-        ref = cached_descriptors(DEFAULT_BACKBONE, p.reference, [layer], Path(args.cache))[layer]
-        qry = cached_descriptors(DEFAULT_BACKBONE, p.query, [layer], Path(args.cache))[layer]
-        gt, soft, tol, calib, test, found = pairing_inputs(p, len(qry), len(ref))
-        db = ReferenceDatabase(ref, {**meta, 'layer': layer, 'num_maps': int(ref.shape[1])})
         t0 = time.time()
-        res = evaluate_descriptors(db, qry, gt, calib, test, found, window=p.window,
-                                   pair_tolerance=tol, soft_gt=soft,
-                                   exclusion=max(p.window, p.tolerance or 0),
-                                   target_precision=0.99)
+        res, db, qry, gt, test = calibrated_decisions(p, Path(args.cache))
         acc = mask_acceptance(res.mask)
         assert acc is not None and acc.sequence is not None
         print(f'{name}: calibrated sequence {acc.sequence.threshold:.4g}, single '

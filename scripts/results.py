@@ -374,22 +374,33 @@ UNTUNED = {
 DECISIONS_START = '## Decisions: what a navigation stack can act on'
 
 
+def calibrated_decisions(p: Pairing, cache: Path, backbone: str = DEFAULT_BACKBONE, log=print
+                         ) -> tuple:
+    """Evaluate ``p`` with every default at the default layer, choosing the acceptance.
+
+    Returns the evaluation (its report's ``decisions``), the database, the query
+    descriptors, the hard ground truth and the test frames.
+    """
+    layer = get_spec(backbone).default_layer
+    meta = FeatureExtractor(backbone, layer).metadata()
+    ref = cached_descriptors(backbone, p.reference, [layer], cache, log=log)[layer]
+    qry = cached_descriptors(backbone, p.query, [layer], cache, log=log)[layer]
+    gt, soft, tolerance, calib, test, found = pairing_inputs(p, len(qry), len(ref))
+    db = ReferenceDatabase(ref, {**meta, 'layer': layer, 'num_maps': int(ref.shape[1])})
+    res = evaluate_descriptors(db, qry, gt, calib, test, found, window=p.window,
+                               pair_tolerance=tolerance, soft_gt=soft,
+                               exclusion=max(p.window, p.tolerance or 0),
+                               target_precision=0.99)
+    return res, db, qry, gt, test
+
+
 def decisions(cache: Path, log=print) -> dict:
     """The report's ``decisions`` per pairing, as ``evaluate --json`` writes them."""
     backbone = DEFAULT_BACKBONE
-    layer = get_spec(backbone).default_layer
-    meta = FeatureExtractor(backbone, layer).metadata()
     out = {}
     for name, p in {**PAIRINGS, **UNTUNED}.items():
-        ref = cached_descriptors(backbone, p.reference, [layer], cache, log=log)[layer]
-        qry = cached_descriptors(backbone, p.query, [layer], cache, log=log)[layer]
-        gt, soft, tolerance, calib, test, found = pairing_inputs(p, len(qry), len(ref))
-        db = ReferenceDatabase(ref, {**meta, 'layer': layer, 'num_maps': int(ref.shape[1])})
         t0 = time.time()
-        res = evaluate_descriptors(db, qry, gt, calib, test, found, window=p.window,
-                                   pair_tolerance=tolerance, soft_gt=soft,
-                                   exclusion=max(p.window, p.tolerance or 0),
-                                   target_precision=0.99)
+        res, *_ = calibrated_decisions(p, cache, backbone, log)
         entries = [{k: v for k, v in e.items() if k != 'per_query'}
                    for e in res.report['decisions']]
         out[name] = {'untuned': name in UNTUNED, 'acceptance': res.report['acceptance'],

@@ -9,8 +9,19 @@ Two parts (``python -m benchmarks.sequence_index --help``):
   thresholds that accept a quarter and a half of the exhaustive run's full-sequence frames.
 - ``cost``: per-frame wall time of ``SequenceMatcher.match`` (exhaustive, the float16 exact
   matcher) and of the indexed one at 100k references made as ``benchmarks/scale.py`` makes
-  them (real summer descriptors plus blends), 200 consecutive real winter queries, with the
-  agreement of the two on that map.
+  them (real summer descriptors plus blends), stretches of consecutive real winter queries
+  (``--starts``, ``--frames`` each; a stamp gap between stretches resets both matchers),
+  with the agreement of the two on that map and the precision of what each accepts at
+  thresholds accepting 25% .. 100% of the exhaustive run's frames (ground truth below).
+
+Ground truth of the large map: winter frame ``i`` is summer place ``i`` (+-10 references,
+the Nordland pairing of ``scripts/results.py``). A real reference stands for its own place.
+A blend ``w s_i + (1 - w) s_j`` (times noise) is no place of the route, so under the
+**strict** rule (the one reported first) a match to a blend is always false: a robot acting
+on it would take the pose of a reference that does not exist. The **dominant** rule is the
+lenient reading: a blend stands for its heavier component (``w >= 0.5``: ``s_i``), which is
+what its descriptor mostly shows. :func:`blend_sources` replays the random draws of
+``write_references`` to know each blend's components.
 
 Descriptors are described once and cached under ``--cache`` (Nordland as
 ``benchmarks/scale.py``, Gardens Point as ``scripts/results.py``).
@@ -38,19 +49,61 @@ from fmap_vpr.sequence import SequenceMatcher, SequenceParams
 from scripts.results import cached_descriptors
 
 WINDOW = 10
+#: Accept thresholds: the quality quantiles of the exhaustive run's full-sequence frames
+#: that accept these shares of them (1 = every frame: the precision is that of the bests).
+SHARES = (0.25, 0.5, 0.75, 0.9, 1.0)
 
 
 def _log(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
+#: Place of a reference that stands for no place of the route (a blend, strict rule).
+NO_PLACE = -(10 ** 9)
+
+
+def blend_sources(real_count: int, n: int, dim: int, seed: int = 0, block: int = 8192,
+                  noise_rows: int = 8192) -> tuple[np.ndarray, ...]:
+    """Return the components ``i``, ``j``, weights ``w`` and noise rows ``e`` of the blends.
+
+    The blends are references ``real_count..n``; replays the draws of
+    :func:`benchmarks.scale.write_references` with the same arguments (the noise values
+    are drawn and dropped: they advance the generator).
+    """
+    rng = np.random.default_rng(seed)
+    rng.standard_normal((noise_rows, dim), dtype=np.float32)
+    parts: list[tuple[np.ndarray, ...]] = []
+    for start in range(0, n, block):
+        stop = min(n, start + block)
+        m = (stop - start) - max(0, min(stop, real_count) - start)
+        if m:
+            i, j = rng.integers(0, real_count, (2, m))
+            w = rng.uniform(0.2, 0.8, (m, 1)).astype(np.float32)[:, 0]
+            parts.append((i, j, w, rng.integers(0, noise_rows, m)))
+    if not parts:
+        return (np.empty(0, np.int64),) * 2 + (np.empty(0, np.float32), np.empty(0, np.int64))
+    return tuple(np.concatenate(p) for p in zip(*parts, strict=True))
+
+
+def reference_places(real_count: int, n: int, dim: int) -> dict[str, np.ndarray]:
+    """Return the place (N,) each reference stands for, per ground-truth rule (docstring)."""
+    own = np.arange(real_count)
+    i, j, w, _ = blend_sources(real_count, n, dim)
+    return {'strict': np.concatenate([own, np.full(i.size, NO_PLACE)]),
+            'dominant': np.concatenate([own, np.where(w >= 0.5, i, j)])}
+
+
 def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.ndarray,
             stamps: np.ndarray | None = None, truth: np.ndarray | None = None,
-            tolerance: int = 0) -> dict:
+            tolerance: int = 0, places: dict[str, np.ndarray] | None = None,
+            dump: Path | None = None) -> dict:
     """Feed both matchers the same frames; return agreement, times and precisions.
 
-    ``truth`` (M,): the true reference of each frame; then the precision of the accepted
-    frames (best within ``tolerance`` of the truth) of both matchers.
+    ``truth`` (M,): the true place of each frame; then the precision of the accepted
+    frames (the best's place within ``tolerance`` of the truth) of both matchers.
+    ``places`` maps a ground-truth rule to the place (N,) of each reference (default: a
+    reference is its own place); each rule gets its precisions. ``dump``: write the
+    per-frame results there (.npz).
     """
     m = len(queries)
     stamps = np.arange(m, dtype=float) if stamps is None else stamps
@@ -66,6 +119,8 @@ def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.n
         out['best_b'][i], out['q_b'][i], out['ms_b'][i] = b.best, b.quality, (t2 - t1) * 1e3
         warm[i] = a.warming_up
     full = ~warm
+    if dump is not None:
+        np.savez(dump, warm=warm, truth=np.full(m, -1) if truth is None else truth, **out)
     same = out['best_a'] == out['best_b']
     rel = np.abs(out['q_b'] - out['q_a']) / np.maximum(out['q_a'], 1e-12)
     report = {'frames': int(m), 'full_sequence_frames': int(full.sum()),
@@ -74,18 +129,23 @@ def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.n
               'quality_rel_diff_p95': float(np.percentile(rel[full & same], 95)),
               'exhaustive_ms': summary(out['ms_a'][full]),
               'indexed_ms': summary(out['ms_b'][full])}
-    for share in (0.25, 0.5):
+    for share in SHARES:
         t = float(np.quantile(out['q_a'][full], share))
         acc_a, acc_b = out['q_a'][full] <= t, out['q_b'][full] <= t
         report[f'accept_{share:g}'] = {
             'threshold': t, 'same_decision': float((acc_a == acc_b).mean()),
             'accepted_exhaustive': int(acc_a.sum()), 'accepted_indexed': int(acc_b.sum()),
             'accepted_both_same_best': int((acc_a & acc_b & same[full]).sum())}
-        if truth is not None:
+        if truth is None:
+            continue
+        for rule, place in (places or {'': None}).items():
+            suffix = f'_{rule}' if rule else ''
             for key, acc, best in (('exhaustive', acc_a, out['best_a']),
                                    ('indexed', acc_b, out['best_b'])):
-                right = np.abs(best[full] - truth[full]) <= tolerance
-                report[f'accept_{share:g}'][f'precision_{key}'] = (
+                b = best[full].astype(np.int64)
+                at = b if place is None else place[b]
+                right = np.abs(at - truth[full]) <= tolerance
+                report[f'accept_{share:g}'][f'precision_{key}{suffix}'] = (
                     float(right[acc].mean()) if acc.any() else None)
     return report
 
@@ -122,11 +182,13 @@ def agreement(cache: Path, log=_log) -> dict:
 
 
 def cost(workdir: Path, n: int = 100_000, frames: int = 200, train_size: int | None = None,
-         log=_log) -> dict:
-    """Per-frame cost and agreement at ``n`` references (made as benchmarks/scale.py).
+         starts: tuple[int, ...] = (1500,), dump: Path | None = None, log=_log) -> dict:
+    """Per-frame cost, agreement and precision at ``n`` references (as benchmarks/scale.py).
 
-    ``train_size``: train the index on fewer rows than the default (a quicker build; the
-    per-frame cost of the sequence matcher hardly depends on it).
+    ``frames`` consecutive winter frames from each of ``starts`` (a stamp gap between two
+    stretches resets both matchers). ``train_size``: train the index on fewer rows than the
+    default (a quicker build; the per-frame cost of the sequence matcher hardly depends on
+    it). ``dump``: write the per-frame bests and qualities there (.npz).
     """
     import torch
 
@@ -141,10 +203,14 @@ def cost(workdir: Path, n: int = 100_000, frames: int = 200, train_size: int | N
         params = IndexParams() if train_size is None else IndexParams(train_size=train_size)
         matcher = Matcher(FileRows(path), WINDOW, index='ivf', index_params=params)
         build_s = time.perf_counter() - t0
+        truth = np.concatenate([np.arange(s, s + frames) for s in starts])
+        stamps = truth + np.repeat(np.arange(len(starts)) * 10 * n, frames)  # gaps reset
         report = compare(SequenceMatcher.from_matcher(exact, SequenceParams()),
                          SequenceMatcher.from_matcher(matcher, SequenceParams()),
-                         winter[1500:1500 + frames])
-        report.update(references=n, index_build_s=build_s, index=asdict(params))
+                         winter[truth], stamps.astype(float), truth=truth, tolerance=10,
+                         places=reference_places(len(summer), n, refs.shape[1]), dump=dump)
+        report.update(references=n, index_build_s=build_s, index=asdict(params),
+                      starts=list(starts), frames_per_start=frames)
         log(f'N={n}: exhaustive {report["exhaustive_ms"]["median_ms"]:.1f} ms, indexed '
             f'{report["indexed_ms"]["median_ms"]:.2f} ms per frame, same best '
             f'{report["same_best"]:.3f}')
@@ -160,7 +226,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--only', choices=('agreement', 'cost'), default=None)
     parser.add_argument('--cache', default=str(Path(tempfile.gettempdir()) / 'fmap_vpr_seqidx'))
     parser.add_argument('--references', type=int, default=100_000)
-    parser.add_argument('--frames', type=int, default=200, help='cost: query frames')
+    parser.add_argument('--frames', type=int, default=200,
+                        help='cost: consecutive query frames per start')
+    parser.add_argument('--starts', default='1500',
+                        help='cost: first winter frame of each stretch (comma-separated)')
+    parser.add_argument('--dump', default=None, help='cost: per-frame results (.npz)')
     parser.add_argument('--train-size', type=int, default=None,
                         help='cost: index training rows (default: the index default)')
     args = parser.parse_args(argv)
@@ -170,7 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, 'agreement'):
         result['agreement'] = agreement(cache)
     if args.only in (None, 'cost'):
-        result['cost'] = cost(cache, args.references, args.frames, args.train_size)
+        result['cost'] = cost(cache, args.references, args.frames, args.train_size,
+                              tuple(int(x) for x in args.starts.split(',')),
+                              Path(args.dump) if args.dump else None)
     json.dump(result, sys.stdout, indent=1)
     print()
     return 0

@@ -49,6 +49,9 @@ class FeatureMask:
     extraction_layer: str | None = None
     database_fingerprint: str | None = None
     pooling: str = REFERENCE_POOLING
+    # (inputs, fingerprint) of the last fingerprint: the nodes stamp it on every message
+    _fingerprint: tuple[tuple[Any, ...], str] | None = field(
+        default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         """Normalise and check the kept indices and the pooling's name."""
@@ -80,10 +83,15 @@ class FeatureMask:
         The reference pooling adds nothing (fingerprints made before poolings were recorded
         stay valid).
         """
+        key = (self.label, self.num_maps, self.pooling, self.kept.tobytes())
+        if self._fingerprint is not None and self._fingerprint[0] == key:
+            return self._fingerprint[1]
         text = f'{self.label}:{self.num_maps}:' + ','.join(str(int(i)) for i in self.kept)
         if self.pooling != REFERENCE_POOLING:
             text += f':{self.pooling}'
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        value = hashlib.sha256(text.encode()).hexdigest()[:16]
+        self._fingerprint = (key, value)
+        return value
 
     def zeroed_maps(self) -> tuple[str, list[int]]:
         """Return ``(filter_layer, maps to zero)`` of a Filter Early, Match Late mask."""

@@ -400,6 +400,7 @@ class SequenceMatcher:
         self._count = 0  # frames buffered
         self._last_stamp: float | None = None
         self._diffs: deque[float] = deque(maxlen=PERIOD_HISTORY)
+        self._median_diff: float | None = None  # of _diffs: asked several times a frame
         self._poor = 0
         self._patterns: dict[tuple[int, ...], np.ndarray] = {}
         self.resets = dict.fromkeys(RESET_REASONS, 0)
@@ -437,7 +438,7 @@ class SequenceMatcher:
         """Return the frame period in use: given, else the median stamp difference."""
         if self.params.frame_period is not None:
             return float(self.params.frame_period)
-        return float(np.median(self._diffs)) if self._diffs else None
+        return self._median_diff
 
     @property
     def buffer_nbytes(self) -> int:
@@ -509,6 +510,7 @@ class SequenceMatcher:
             return RESET_GAP
         if diff > 0:
             self._diffs.append(diff)
+            self._median_diff = float(np.median(self._diffs))
         return None
 
     def _push(self, distances: np.ndarray, stamp: float) -> None:

@@ -268,3 +268,17 @@ def test_truncated_foreign_and_future_files_are_refused_with_the_reason(tmp_path
     del old['format_version']  # written before masks had a version: read as version 1
     (tmp_path / 'old.json').write_text(json.dumps(old))
     assert FeatureMask.load(tmp_path / 'old.json').kept.tolist() == [1, 2]
+
+
+def test_mask_fingerprint_is_the_hash_of_what_it_names_also_after_a_change():
+    import hashlib
+    mask = FeatureMask('mobilenet_v2', 'features.11', 8, [1, 3, 4])
+    assert mask.fingerprint == hashlib.sha256(
+        b'mobilenet_v2/features.11:8:1,3,4').hexdigest()[:16]
+    assert mask.fingerprint == mask.fingerprint  # asked again (once per message)
+    mask.kept = np.array([1, 3, 5])  # changed after the first ask: named anew
+    assert mask.fingerprint == FeatureMask('mobilenet_v2', 'features.11', 8,
+                                           [1, 3, 5]).fingerprint
+    mask.pooling = 'pool5'
+    assert mask.fingerprint == FeatureMask('mobilenet_v2', 'features.11', 8, [1, 3, 5],
+                                           pooling='pool5').fingerprint

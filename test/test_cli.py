@@ -219,6 +219,39 @@ def test_user_errors_exit_1_without_traceback(gp_subset, tmp_path, capsys):
     assert not (tmp_path / 'd.npz').exists()
 
 
+def test_evaluate_refuses_bad_options_before_describing(gp_subset, tmp_path, capsys,
+                                                        monkeypatch):
+    """Mistakes that the file lists reveal end the run before any image is described."""
+    import fmap_vpr.cli.evaluation as cli_evaluation
+
+    def no_description(*args):
+        raise AssertionError('the images were described before the options were checked')
+    monkeypatch.setattr(cli_evaluation, '_describe', no_description)
+    base = ['evaluate', '--reference', str(gp_subset / 'ref'), '--query',
+            str(gp_subset / 'query'), '--quiet']
+    sections = ['--calibration', '0:10', '--test', '10:']
+    metric, latlon = tmp_path / 'metric.csv', tmp_path / 'latlon.csv'
+    metric.write_text('x,y\n' + ''.join(f'{2.0 * i},0\n' for i in range(40)))
+    latlon.write_text('lat,lon\n' + ''.join(f'{-27.47 + 1e-5 * i},153.02\n'
+                                              for i in range(40)))
+    cases = [
+        (['--tolerance-frames', '2', '--calibration', '0:1'],
+         'too few calibration frames: --calibration 0:1 selects 1 of 40 query images'),
+        (['--tolerance-frames', '2', '--test', '40:'], '--test 40: selects no query image'),
+        (sections + ['--tolerance-meters', '5', '--reference-positions', str(metric),
+                     '--query-positions', str(tmp_path / 'missing.csv')], 'missing.csv'),
+        # lat/lon and metric files cannot share a frame: refused, not scored as if they did
+        (sections + ['--tolerance-meters', '5', '--reference-positions', str(latlon),
+                     '--query-positions', str(metric)], 'lat,lon columns and --query-positions'),
+        (sections + ['--tolerance-meters', '5', '--reference-positions', str(metric),
+                     '--query-positions', str(latlon)], 'metric x,y[,z] columns'),
+    ]
+    for extra, message in cases:
+        assert main(base + extra) == 1, extra
+        err = capsys.readouterr().err
+        assert message in err and 'Traceback' not in err, (extra, err)
+
+
 def test_layers_lists_default_backbone(capsys):
     assert main(['layers', '--backbone', 'mobilenet_v2']) == 0
     out = capsys.readouterr().out

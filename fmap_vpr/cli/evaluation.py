@@ -209,7 +209,14 @@ def _protocol(args: argparse.Namespace, nq: int, nr: int, calib_idx: np.ndarray)
             raise FmapVprError('--tolerance-meters needs --reference-positions and '
                                '--query-positions')
         ref_pos, origin = load_positions_csv(args.reference_positions)
-        query_pos, _ = load_positions_csv(args.query_positions, origin)
+        query_pos, query_origin = load_positions_csv(args.query_positions, origin)
+        if (origin is None) != (query_origin is None):
+            kinds = {None: 'metric x,y[,z]'}
+            raise FmapVprError(
+                f'--reference-positions {args.reference_positions} has '
+                f'{kinds.get(origin, "lat,lon")} columns and --query-positions '
+                f'{args.query_positions} {kinds.get(query_origin, "lat,lon")}: give both '
+                'in the same kind')
         if len(ref_pos) != nr or len(query_pos) != nq:
             raise FmapVprError(f'positions files have {len(ref_pos)} and {len(query_pos)} '
                                f'rows, folders have {nr} and {nq} images')
@@ -254,9 +261,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if layers:
         args.layer = layers[0]
     extractor = make_extractor(args)
-    ref = _describe(extractor, args.reference, args, 'reference', layers)
-    query = _describe(extractor, args.query, args, 'query', layers)
-    nq, nr = len(query[extractor.layer]), len(ref[extractor.layer])
+    # every check that needs only the file lists runs before the (long) description
+    nq, nr = len(list_images(args.query)), len(list_images(args.reference))
     all_q = np.arange(nq)
     calib_idx, test_idx = all_q[calib_slice], all_q[test_slice]
     if calib_idx.size < 2:
@@ -265,6 +271,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if test_idx.size == 0:
         raise FmapVprError(f'--test {args.test} selects no query image (of {nq})')
     proto = _protocol(args, nq, nr, calib_idx)
+    ref = _describe(extractor, args.reference, args, 'reference', layers)
+    query = _describe(extractor, args.query, args, 'query', layers)
     others = {k: v for k, v in ref.items() if k != extractor.layer}
     db = ReferenceDatabase(ref[extractor.layer], extractor.metadata(),
                            positions=proto.reference_positions, other_layers=others)

@@ -98,3 +98,73 @@ def test_the_python_api_of_the_usage_page_runs(gp):
     best, quality = fmap_vpr.match(fmap_vpr.flatten_descriptors(qry[60], kept), refs, 10)
     assert scope['best'] == best and np.isclose(scope['quality'], quality)
     assert scope['accepted'] == (quality <= 0.1)
+
+
+def _documented_commands() -> list[tuple[str, str, str]]:
+    """Every ``fmap-vpr SUB ...`` the README and docs/ write: (document, subcommand, rest)."""
+    found = []
+    for path in [REPO / 'README.md', *sorted((REPO / 'docs').glob('*.md'))]:
+        text = path.read_text().replace('\\\n', ' ')  # a command continued over lines
+        for line in text.splitlines():
+            for sub, rest in re.findall(r'fmap-vpr ([a-z][a-z0-9-]*)([^`|\n;#]*)', line):
+                found.append((path.name, sub, rest))
+    return found
+
+
+def test_every_documented_command_and_flag_exists():
+    """Each `fmap-vpr SUB [KIND] --flag` of the documents is one the parser accepts."""
+    import argparse
+
+    from fmap_vpr.cli import build_parser
+
+    def commands(parser):
+        return next((a.choices for a in parser._actions
+                     if isinstance(a, argparse._SubParsersAction)), {})
+
+    def flags(parser):
+        return {o for a in parser._actions for o in a.option_strings}
+
+    top = commands(build_parser())
+    documented = _documented_commands()
+    assert len(documented) > 50
+    wrong = []
+    for doc, sub, rest in documented:
+        if sub not in top:
+            wrong.append(f'{doc}: fmap-vpr {sub}')
+            continue
+        kinds, words = commands(top[sub]), rest.split()
+        if kinds and words and words[0] in kinds:
+            known = flags(kinds[words[0]])
+        elif kinds:  # `convert KIND ...` or no kind: a flag of any of them
+            known = set().union(*(flags(k) for k in kinds.values()))
+        else:
+            known = flags(top[sub])
+        wrong += [f'{doc}: fmap-vpr {sub} {flag}'
+                  for flag in re.findall(r'(?<![\w-])(--[a-z][a-z0-9-]*)', rest)
+                  if flag not in known]
+    assert not wrong, f'documented commands or flags that do not exist: {wrong}'
+
+
+def test_every_documented_node_parameter_exists():
+    """Each `-p name:=value` the documents give a node is a parameter of the nodes."""
+    from fmap_vpr.ros import node_parameters
+    known = {s.name for node in ('RECOGNITION', 'CALIBRATION', 'MAPPING')
+             for s in getattr(node_parameters, node)}
+    given = []
+    for path in [REPO / 'README.md', *sorted((REPO / 'docs').glob('*.md'))]:
+        given += [(path.name, name)
+                  for name in re.findall(r'(?<!\w)-p ([a-z_]+):=', path.read_text())]
+    assert len(given) > 10
+    wrong = [f'{doc}: -p {name}' for doc, name in given
+             if name not in known and name != 'name']  # `-p name:=value`, the syntax
+    assert not wrong, f'documented node parameters that do not exist: {wrong}'
+
+
+def test_every_documented_params_file_exists():
+    """Each `--params-file config/X.yaml` of the documents is a shipped config file."""
+    named = {(path.name, name)
+             for path in [REPO / 'README.md', *sorted((REPO / 'docs').glob('*.md'))]
+             for name in re.findall(r'(?<![\w/)])(config/[\w.]+\.yaml)', path.read_text())}
+    assert named
+    missing = [f'{doc}: {name}' for doc, name in sorted(named) if not (REPO / name).is_file()]
+    assert not missing, f'documented config files that do not exist: {missing}'

@@ -461,9 +461,10 @@ def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: Ar
     """
     view = matching_database(db, mask)
     kept = np.arange(view.num_maps) if mask.extraction_layer else mask.kept
-    references = flatten_descriptors(view.descriptors, kept)
+    references = flatten_descriptors(view.descriptors, kept, view.values)
     matcher = Matcher(references, window)
-    queries = flatten_descriptors(np.asarray(query_pooled, dtype=np.float32), kept)
+    queries = flatten_descriptors(np.asarray(query_pooled, dtype=np.float32), kept,
+                                  view.values)
     acceptance = choose_acceptance(matcher, references, queries, true_indices,
                                    tolerance=tolerance,
                                    exclusion=window if exclusion is None else exclusion,

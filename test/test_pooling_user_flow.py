@@ -123,3 +123,24 @@ def test_mapping_node_pools_keyframes(context, teach_bag, tmp_path):  # noqa: F8
                          progress=False)
     rows = [int(np.flatnonzero(built.stamps == s)[0]) for s in live.stamps]
     np.testing.assert_allclose(live.descriptors, built.descriptors[rows], rtol=1e-5, atol=1e-6)
+
+
+def test_a_pooling_of_other_than_5_values_calibrates_and_evaluates(built, tmp_path):
+    """`max:1,3` (10 values per map): the acceptance thresholds are chosen on those values."""
+    common = ['--backbone', TEST_BACKBONE, '--layer', TEST_LAYER, '--pooling', 'max:1,3',
+              '--quiet']
+    report = tmp_path / 'report.json'
+    assert main(['evaluate', '--reference', str(built / 'ref'), '--query', str(built / 'query'),
+                 '--tolerance-frames', '2', '--calibration', '0:10', '--test', '10:',
+                 '--window', '5', '--json', str(report), *common]) == 0
+    import json
+    assert json.loads(report.read_text())['acceptance']
+    db_path, mask_path = tmp_path / 'db.npz', tmp_path / 'mask.yaml'
+    assert main(['build-db', '--images', str(built / 'ref'), '--out', str(db_path),
+                 *common]) == 0
+    assert main(['calibrate', '--db', str(db_path), '--query', str(built / 'query'),
+                 '--calibration', '0:10', '--window', '5', '--out', str(mask_path),
+                 '--quiet']) == 0
+    db, mask = ReferenceDatabase.load(db_path), FeatureMask.load(mask_path)
+    assert db.values == 10 and mask.pooling == 'max:1,3'
+    assert 'acceptance' in mask.params

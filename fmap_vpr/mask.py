@@ -88,7 +88,9 @@ class FeatureMask:
     def zeroed_maps(self) -> tuple[str, list[int]]:
         """Return ``(filter_layer, maps to zero)`` of a Filter Early, Match Late mask."""
         if not self.extraction_layer:
-            raise FmapVprError(f'mask {self.label} is not a Filter Early, Match Late mask')
+            raise FmapVprError(f'mask {self.label} is not a Filter Early, Match Late mask (one '
+                               'has an extraction layer: calibration_node -p method:=feml '
+                               'writes it)')
         return self.layer, np.flatnonzero(~self.as_bool()).tolist()
 
     def as_bool(self) -> np.ndarray:

@@ -319,6 +319,18 @@ def test_filter_early_match_late(gp_subset, tmp_path, capsys):
     assert report['sequence']['warmup_queries'] == 2
 
 
+def test_build_db_refuses_a_plain_mask_as_a_feml_mask(gp_subset, tmp_path, capsys):
+    """--feml-mask with an ordinary mask says what a Filter Early, Match Late mask is."""
+    FeatureMask('mobilenet_v2', 'features.7.conv.0', 192, np.arange(0, 192, 3)).save(
+        tmp_path / 'plain.yaml')
+    assert main(['build-db', '--images', str(gp_subset / 'ref'), '--out',
+                 str(tmp_path / 'db.npz'), '--feml-mask', str(tmp_path / 'plain.yaml'),
+                 '--quiet']) == 1
+    err = capsys.readouterr().err
+    assert 'is not a Filter Early, Match Late mask' in err and 'method:=feml' in err
+    assert not (tmp_path / 'db.npz').exists()
+
+
 @pytest.mark.slow
 def test_build_db_for_a_filter_early_match_late_mask(gp_subset, tmp_path, capsys):
     from fmap_vpr.bags.describe import redescribe_database

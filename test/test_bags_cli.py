@@ -46,6 +46,25 @@ def test_cli_errors(tmp_path, shared_datasets, capsys):
         assert err.startswith('fmap-vpr: error: ') and message in err, err
 
 
+def test_build_db_names_the_bags_topics_for_a_wrong_image_topic(shared_datasets, tmp_path,
+                                                                capsys):
+    """build-db --bag --topic X, X no image topic of the bag: the bag's topics, not 'no image'."""
+    bag = tmp_path / 'summer'
+    assert _run('convert', 'nordland', shared_datasets / 'nordland_tiny', bag, '--sequence',
+                'summer', '--end', 3, '--no-progress') == 0
+    capsys.readouterr()
+    for topic, message in (
+            ('/camera/image_raw/compressed', 'image topic /camera/image_raw/compressed is not '
+             'in the bag (topics: /camera/image_raw, /ground_truth/pose)'),
+            ('/ground_truth/pose', 'image topic /ground_truth/pose has type '
+             'geometry_msgs/msg/PoseStamped')):
+        assert _run('build-db', '--bag', bag, '--topic', topic, '--out', tmp_path / 'db.npz',
+                    '--quiet') == 1
+        err = capsys.readouterr().err
+        assert message in err, err
+    assert not (tmp_path / 'db.npz').exists()
+
+
 def test_convert_skips_or_refuses_an_unreadable_image(tmp_path, capsys):
     import cv2
     import numpy as np

@@ -18,7 +18,7 @@ from fmap_vpr.describe import (
     describe_stream_layers,
     source_metadata,
 )
-from fmap_vpr.errors import FmapVprError
+from fmap_vpr.errors import BagError, FmapVprError
 from fmap_vpr.position_messages import source_of_type
 from fmap_vpr.positions import MAX_POSITION_GAP_S, PositionFrame
 from fmap_vpr.rig import rig_of_source
@@ -80,8 +80,8 @@ def describe_bag(extractor: Describer, bag: str | Path, image_topic: str | None 
             pooled = by_layer.pop(extractor.layer)
         else:
             by_layer, pooled = {}, describe_stream(extractor, images(), total, desc, progress)
-    except FmapVprError:
-        if not stamps:
+    except FmapVprError as exc:
+        if not stamps and not isinstance(exc, BagError):  # the bag's own reason says more
             raise FmapVprError(f'bag {bag} holds no image' + (
                 f' with a position on {track.topic} (every image is outside the track or in '
                 f'a gap longer than {max_position_gap:g} s)' if positions else '')) from None

@@ -168,3 +168,55 @@ def test_every_documented_params_file_exists():
     assert named
     missing = [f'{doc}: {name}' for doc, name in sorted(named) if not (REPO / name).is_file()]
     assert not missing, f'documented config files that do not exist: {missing}'
+
+
+def test_every_documented_import_exists():
+    """Each `from fmap_vpr... import NAME` of the documents' code imports (modules move)."""
+    import importlib
+    imports = [(path.name, module, name.strip())
+               for path in [REPO / 'README.md', *sorted((REPO / 'docs').glob('*.md'))]
+               for module, names in re.findall(r'^\s*from (fmap_vpr[\w.]*) import ([\w, ]+)$',
+                                               path.read_text(), re.M)
+               for name in names.split(',')]
+    assert len(imports) > 5
+    wrong = []
+    for doc, module, name in imports:
+        try:
+            found = hasattr(importlib.import_module(module), name)
+        except ImportError:
+            found = False
+        if not found:
+            wrong.append(f'{doc}: from {module} import {name}')
+    assert not wrong, f'documented imports that fail: {wrong}'
+
+
+#: Keys of a converted bag's ``custom_data`` (docs/datasets.md), not Python names.
+BAG_CUSTOM_DATA_KEYS = {'fps', 'frame_indices', 'kind', 'options', 'origin', 'origin_utm',
+                        'pose_frame', 'position_frame', 'source'}
+
+
+def test_every_documented_python_name_exists():
+    """Each `fmap_vpr.module[.name]` the documents write is a module or one of its names."""
+    import importlib
+
+    def resolves(dotted: str) -> bool:
+        parts = dotted.split('.')
+        for i in range(len(parts), 0, -1):
+            try:
+                obj = importlib.import_module('.'.join(parts[:i]))
+            except ImportError:
+                continue
+            for attribute in parts[i:]:
+                if not hasattr(obj, attribute):
+                    return False
+                obj = getattr(obj, attribute)
+            return True
+        return False
+
+    named = {(path.name, name)
+             for path in [REPO / 'README.md', *sorted((REPO / 'docs').glob('*.md'))]
+             for name in re.findall(r'`(fmap_vpr(?:\.\w+)+)', path.read_text())}
+    assert len(named) > 50
+    wrong = [f'{doc}: {name}' for doc, name in sorted(named)
+             if name.removeprefix('fmap_vpr.') not in BAG_CUSTOM_DATA_KEYS and not resolves(name)]
+    assert not wrong, f'documented Python names that do not exist: {wrong}'

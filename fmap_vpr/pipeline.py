@@ -552,7 +552,8 @@ def attach_acceptance(mask: FeatureMask, db: ReferenceDatabase, query_pooled: Ar
     references: np.ndarray | MaskedRows = MaskedRows(view.descriptors, kept)
     base = exact_matcher(view, kept, window)
     matcher: Matcher | RerankingMatcher = base
-    queries = flatten_descriptors(np.asarray(query_pooled, dtype=np.float32), kept)
+    queries = flatten_descriptors(np.asarray(query_pooled, dtype=np.float32), kept,
+                                  view.values)
     if rerank is not None:
         view.check_local(rerank.layer)
         assert view.local is not None  # just checked

@@ -8,10 +8,12 @@ played at ``rate`` by a :class:`~fmap_vpr.ros.player.BagPlayer` in this process;
 ``recognition_node`` runs as its own process with ``config/default.yaml``, the database
 (loaded memory-mapped), ``index:=ivf`` and the single-frame rule (``sequence_length:=0``).
 
-The node is started twice: the first start builds the index and stores it beside the
-database (its start-up time and peak resident memory are reported), the second loads it, is
-fed at ``rate`` and reports the answered fraction, the latency (image published ->
-place_match received) and its resident memory (``VmRSS`` / ``VmHWM`` of ``/proc/<pid>``).
+The index is built once, before the node starts, by the code the node runs
+(:func:`fmap_vpr.pipeline.build_matcher`, in this process: its time and the benchmark's peak
+resident memory are reported) and stored in ``index_dir``; the node is then started once,
+loads it, is fed at ``rate`` and reports its start-up time, the answered fraction, the
+latency (image published -> place_match received) and its resident memory (``VmRSS`` /
+``VmHWM`` of ``/proc/<pid>``). ``--build-in-node`` lets a first node start build it instead.
 Everything written is removed at the end unless ``--keep``.
 
     flock /tmp/fmap-heavy.lock python -m benchmarks.large_map --work /tmp/fmap_vpr_large
@@ -47,6 +49,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.describe import source_metadata
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.images import list_images, read_image
+from fmap_vpr.pipeline import build_matcher
 from scripts.results import SHARED
 
 PLACES = 1_000_000
@@ -104,10 +107,25 @@ def write_bag(work: Path, frames: int) -> Path:
     return bag
 
 
+def build_index(db_path: Path, index_dir: Path, log: Callable = print) -> dict:
+    """Build and store the node's index of all maps of ``db_path`` as the node would."""
+    import resource
+
+    t0 = time.perf_counter()
+    db = ReferenceDatabase.load(db_path, mmap=True)
+    matcher = build_matcher(db, np.arange(db.num_maps), 1, index='ivf', index_dir=index_dir,
+                            log=log)
+    out = {'build_s': time.perf_counter() - t0, 'kind': matcher.index_kind,
+           'bench_peak_rss_mib': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    log(f'large map: index built and stored in {out["build_s"]:.0f} s')
+    return out
+
+
 def bench_large_map(work: str | Path, places: int = PLACES, rate: float = RATE_HZ,
                     seconds: float = SECONDS, domain_id: int = 65, keep: bool = False,
-                    cache: str | Path | None = None, log: Callable = print) -> dict:
-    """Build the map, start the node twice (build, then load the index), feed it at ``rate``."""
+                    cache: str | Path | None = None, build_in_node: bool = False,
+                    log: Callable = print) -> dict:
+    """Build the map and its index, start the node (loading the index), feed it at ``rate``."""
     work = Path(work).resolve()
     work.mkdir(parents=True, exist_ok=True)
     frames = int(round(rate * seconds))
@@ -120,8 +138,10 @@ def bench_large_map(work: str | Path, places: int = PLACES, rate: float = RATE_H
         client = Client(domain_id)
         client.watch_diagnostics()
         nodes = []
+        if not build_in_node:
+            result['offline_build'] = build_index(db, work / 'index', log)
         try:
-            for start in ('build', 'load'):
+            for start in (('build', 'load') if build_in_node else ('load',)):
                 t0 = time.monotonic()
                 node = start_recognition_node(work, db, domain_id, params=params,
                                               cache_dir=work / 'model_cache',
@@ -169,12 +189,19 @@ def summary_lines(res: dict) -> list[str]:
     run, meta = res['run'], res['index_meta']
     lat = run['latency']
     peak = max(res['load_ready']['hwm_mib'], run['node_hwm_mib'])
+    if 'build_startup_s' in res:
+        built = (f'start-up: {res["build_startup_s"]:.0f} s building the index (peak RSS '
+                 f'{res["build_ready"]["hwm_mib"]:.0f} MiB), ')
+    else:
+        off = res['offline_build']
+        built = (f'index built once before the node started: {off["build_s"]:.0f} s (peak RSS '
+                 f'{off["bench_peak_rss_mib"]:.0f} MiB); start-up: ')
     return [
         f'map: {res["places"]} places, database {res["db_file_gib"]:.1f} GiB (float16), index '
         f'{meta["kind"]} {meta["params"]}, built in {meta["build_seconds"]:.0f} s, files '
         + ', '.join(f'{k} {v:.0f} MiB' for k, v in res['index_files_mib'].items()),
-        f'start-up: {res["build_startup_s"]:.0f} s building the index (peak RSS '
-        f'{res["build_ready"]["hwm_mib"]:.0f} MiB), {res["load_startup_s"]:.0f} s loading it',
+        f'{built}{res["load_startup_s"]:.0f} s loading it (RSS '
+        f'{res["load_ready"]["rss_mib"]:.0f} MiB)',
         f'{run["rate_hz"]:g} Hz for {res["seconds"]:g} s: published {run["published"]} (at '
         f'{run["publish_hz"]:.1f} Hz), answered {run["answered"]} '
         f'({run["answered_percent"]:.1f}%), node drops {run["node_counts"]["dropped"]}, DDS '
@@ -198,10 +225,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--domain-id', type=int, default=65)
     parser.add_argument('--keep', action='store_true', help='keep the map and its index')
     parser.add_argument('--cache', help='folder of the described Nordland frames (reused)')
+    parser.add_argument('--build-in-node', action='store_true',
+                        help='let a first node start build the index (else built beforehand)')
     parser.add_argument('--json', help='write the figures to this file')
     args = parser.parse_args(argv)
     res = bench_large_map(args.work, args.places, args.rate, args.seconds, args.domain_id,
-                          args.keep, args.cache)
+                          args.keep, args.cache, args.build_in_node)
     for line in summary_lines(res):
         print(line)
     if args.json:

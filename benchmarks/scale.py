@@ -110,6 +110,43 @@ def time_exact_scan(path: Path, n: int, queries: np.ndarray, repeats: int) -> di
     return summary(times)
 
 
+def profile_match(matcher: Matcher, queries: np.ndarray) -> dict:
+    """Median ms per query of each stage of ``matcher.match`` with an index (one thread).
+
+    Stages: the unit query and its projection, the index's near search (its shortlist) and
+    far search (the least similar references), reading the shortlist's rows, and the exact
+    re-rank with the quality; ``match`` is the whole call.
+    """
+    index = matcher.index
+    assert index is not None
+    p = index.params
+    units = np.stack([matcher.unit_query(x) for x in queries])
+    projected = index._project(units)
+    lists = [index.shortlists(u[None], p.shortlist, p.far)[0] for u in units]
+    rows = matcher._rows
+    stages: dict[str, Callable[[int], object]] = {
+        'match': lambda i: matcher.match(queries[i]),
+        'unit_query': lambda i: matcher.unit_query(queries[i]),
+        'projection': lambda i: index._project(units[i:i + 1]),
+        'near_search': lambda i: index.index.search(projected[i:i + 1], p.shortlist),
+        'far_search': lambda i: index.index.search(-projected[i:i + 1], p.far,
+                                                   params=index._far),
+        'read_rows': lambda i: rows.take(lists[i]),
+        're_rank': lambda i: matcher._shortlist_candidates(units[i], lists[i], 1, None),
+    }
+    out = {}
+    for name, f in stages.items():
+        for i in range(min(5, len(queries))):
+            f(i)
+        times = []
+        for i in range(len(queries)):
+            t0 = time.perf_counter()
+            f(i)
+            times.append((time.perf_counter() - t0) * 1e3)
+        out[name] = float(np.median(times))
+    return out
+
+
 def bench_scale(workdir: str | Path, sizes: Sequence[int] = SIZES, kind: str = 'ivf',
                 params: IndexParams | None = None, queries: int = QUERIES,
                 window: int = WINDOW, probe_fractions: Sequence[float] = (),
@@ -179,12 +216,17 @@ def bench_scale(workdir: str | Path, sizes: Sequence[int] = SIZES, kind: str = '
                        'index_bytes': index.nbytes, 'rows_file_bytes': rows.file_bytes,
                        'build_s': build_s, 'resident_mib': resident_mib(),
                        'index_resident_mib': resident_mib() - base}
+                if probes == index.params.probes_for(lists):
+                    row['stages_ms'] = profile_match(matcher, q)
                 rows_out.append(row)
                 log(f'scale N={n}: {kind} {probes}/{lists} lists '
                     f'{row["approx"]["median_ms"]:.2f} ms (p95 {row["p95_ms"]:.2f}), '
                     f'agreement {row["agreement"]:.3f}, exact '
                     f'{exact["median_ms"]:.1f} ms, build {build_s:.0f} s, index '
                     f'{row["index_bytes"] / 2**20:.0f} MiB, RSS {row["resident_mib"]:.0f} MiB')
+                if 'stages_ms' in row:
+                    log(f'scale N={n}: ms per stage (median) ' + ', '.join(
+                        f'{k} {v:.2f}' for k, v in row['stages_ms'].items()))
             del index, rows
     finally:
         torch.set_num_threads(threads)

@@ -234,3 +234,27 @@ def test_index_over_rows_in_memory_matches_rows_on_disk(tmp_path, nordland):
     b = ApproximateIndex.build(FileRows(tmp_path / 'rows.npy'), 'ivf', params)
     unit = queries[:5] / np.linalg.norm(queries[:5], axis=1, keepdims=True)
     np.testing.assert_array_equal(a.search(unit, 10), b.search(unit, 10))
+
+
+def test_index_built_before_the_node_starts_is_loaded_not_rebuilt(tmp_path, nordland,
+                                                                  monkeypatch):
+    """The large-map benchmark's offline build stores the index a recognizer then loads."""
+    from benchmarks.large_map import build_index
+
+    refs, queries = nordland
+    pooled = refs.astype(np.float32).reshape(len(refs), -1, 5)
+    path = tmp_path / 'db.npz'
+    ReferenceDatabase(pooled, {'backbone': 'b', 'layer': 'l'}).save(path)
+    folder = tmp_path / 'index'
+    assert build_index(path, folder, log=lambda _: None)['kind'] == 'ivf'
+    built = []
+    real_build = ApproximateIndex.build
+    monkeypatch.setattr(ApproximateIndex, 'build', classmethod(
+        lambda cls, *a, **k: built.append(1) or real_build(*a, **k)))
+    db = ReferenceDatabase.load(path, mmap=True)
+    recognizer = PlaceRecognizer(db, WINDOW, index='ivf', index_dir=folder)
+    assert built == [] and recognizer.matcher.index_kind == 'ivf'
+    q = queries[0].astype(np.float32).reshape(-1, 5)
+    best, _ = recognizer.match(q)
+    exact = Matcher(refs, WINDOW, index='exact')
+    assert best in [c.reference_index for c in exact.candidates(queries[0], 20)]

@@ -9,12 +9,13 @@ played at ``rate`` by a :class:`~fmap_vpr.ros.player.BagPlayer` in this process;
 (loaded memory-mapped), ``index:=ivf`` and the single-frame rule (``sequence_length:=0``).
 
 The index is built once, before the node starts, by the code the node runs
-(:func:`fmap_vpr.pipeline.build_matcher`, in this process: its time and the benchmark's peak
-resident memory are reported) and stored in ``index_dir``; the node is then started once,
-loads it, is fed at ``rate`` and reports its start-up time, the answered fraction, the
-latency (image published -> place_match received) and its resident memory (``VmRSS`` /
-``VmHWM`` of ``/proc/<pid>``). ``--build-in-node`` lets a first node start build it instead.
-Everything written is removed at the end unless ``--keep``.
+(:func:`fmap_vpr.pipeline.build_matcher`, in this process: its time is reported, and the
+process's peak resident memory, which counts the map's writing too) and stored in
+``index_dir``; the node is then started once, loads it, is fed at ``rate`` and reports its
+start-up time, the answered fraction, the latency (image published -> place_match
+received) and its resident memory (``VmRSS`` / ``VmHWM`` of ``/proc/<pid>``).
+``--build-in-node`` lets a first node start build it instead. Everything written is
+removed at the end unless ``--keep``.
 
     flock /tmp/fmap-heavy.lock python -m benchmarks.large_map --work /tmp/fmap_vpr_large
 """
@@ -195,6 +196,7 @@ def summary_lines(res: dict) -> list[str]:
     else:
         off = res['offline_build']
         built = (f'index built once before the node started: {off["build_s"]:.0f} s (peak RSS '
+                 f'of the benchmark process, writing the map included: '
                  f'{off["bench_peak_rss_mib"]:.0f} MiB); start-up: ')
     return [
         f'map: {res["places"]} places, database {res["db_file_gib"]:.1f} GiB (float16), index '

@@ -62,6 +62,7 @@ from fmap_vpr.methods import (  # noqa: E402
     calibrate_auto,
     calibrate_feml,
 )
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, RerankSettings  # noqa: E402
 from fmap_vpr.sequence import SequenceParams  # noqa: E402
 from fmap_vpr.triplets import TrueReferences, find_true_references  # noqa: E402
 
@@ -374,31 +375,114 @@ UNTUNED = {
 DECISIONS_START = '## Decisions: what a navigation stack can act on'
 
 
-def decisions(cache: Path, log=print) -> dict:
-    """The report's ``decisions`` per pairing, as ``evaluate --json`` writes them."""
+def cached_local(backbone: str, folder: str, layer: str, cache: Path, log=print,
+                 rows: np.ndarray | None = None) -> np.ndarray:
+    """Local descriptors (N, H, W, C) float16 of the images of ``folder``, cached.
+
+    ``rows`` (default: all) are described where the cached file does not hold them yet
+    (its other rows stay zero: unit vectors never are); torch's (the OpenVINO graph's
+    second output agrees, test_rerank_product.py).
+    """
+    path = cache / 'local' / backbone / f'{folder.replace("/", "_")}@{layer}.npy'
+    files = folder_images(folder)
+    full = np.load(path) if path.is_file() else None
+    todo = np.arange(len(files)) if rows is None else np.asarray(rows, dtype=np.int64)
+    if full is not None:
+        todo = todo[~np.abs(full[todo, 0, 0, :].astype(np.float32)).any(axis=1)]
+    if todo.size:
+        extractor = FeatureExtractor(backbone, runtime='torch', batch_size=16)
+        t0 = time.time()
+        values = np.concatenate([extractor.local_descriptors(
+            [read_image(files[i]) for i in todo[b:b + 64]], layer)
+            for b in range(0, todo.size, 64)])
+        if full is None:
+            full = np.zeros((len(files), *values.shape[1:]), dtype=np.float16)
+        full[todo] = values
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, full)
+        log(f'  local {backbone} {layer}: {todo.size} images of {folder} in '
+            f'{time.time() - t0:.0f} s')
+    return full
+
+
+def decisions(cache: Path, log=print, rerank: bool = False) -> dict:
+    """The report's ``decisions`` per pairing, as ``evaluate --json`` writes them.
+
+    ``rerank``: as ``evaluate --rerank`` (the default network's local layer): the
+    acceptance thresholds and the decisions of a recognition node that re-ranks.
+    """
     backbone = DEFAULT_BACKBONE
     layer = get_spec(backbone).default_layer
     meta = FeatureExtractor(backbone, layer).metadata()
+    settings = RerankSettings(DEFAULT_LOCAL_LAYER) if rerank else None
     out = {}
     for name, p in {**PAIRINGS, **UNTUNED}.items():
         ref = cached_descriptors(backbone, p.reference, [layer], cache, log=log)[layer]
         qry = cached_descriptors(backbone, p.query, [layer], cache, log=log)[layer]
         gt, soft, tolerance, calib, test, found = pairing_inputs(p, len(qry), len(ref))
         db = ReferenceDatabase(ref, {**meta, 'layer': layer, 'num_maps': int(ref.shape[1])})
+        query_local = None
+        if settings is not None:
+            db = db.with_local(cached_local(backbone, p.reference, settings.layer, cache, log),
+                               settings.layer)
+            query_local = cached_local(backbone, p.query, settings.layer, cache, log)
         t0 = time.time()
         res = evaluate_descriptors(db, qry, gt, calib, test, found, window=p.window,
                                    pair_tolerance=tolerance, soft_gt=soft,
                                    exclusion=max(p.window, p.tolerance or 0),
-                                   target_precision=0.99)
+                                   target_precision=0.99, rerank=settings,
+                                   query_local=query_local)
         entries = [{k: v for k, v in e.items() if k != 'per_query'}
                    for e in res.report['decisions']]
         out[name] = {'untuned': name in UNTUNED, 'acceptance': res.report['acceptance'],
                      'entries': entries, 'seconds': time.time() - t0,
-                     'recall_at_1': res.report['filtered']['recall_at_1']}
+                     'recall_at_1': res.report['filtered']['recall_at_1'],
+                     'rerank': None if settings is None else settings.as_dict()}
         log(f'decisions {name}: ' + '; '.join(
             f'{e["name"]} precision {_nan0(e["precision"]):.3f} accepted '
             f'{e["accepted_fraction"]:.2f}' for e in entries))
     return out
+
+
+RERANK_DECISIONS_START = '## Decisions with re-ranking (the nodes\' `rerank`)'
+#: The rules compared with and without re-ranking.
+RERANK_RULES = ('sequence, calibrated', 'single frame, calibrated')
+
+
+def rerank_decisions_lines(off: dict, on: dict) -> list[str]:
+    """The section comparing the decisions without and with re-ranking, per pairing."""
+    layer = next(iter(on.values()))['rerank']['layer']
+    lines = [RERANK_DECISIONS_START, '',
+             'The same runs as "Decisions" (every default; thresholds chosen by the '
+             'calibration for precision 0.99), once as a node with `rerank: never` and once '
+             f'with re-ranking (a database built with `build-db --local {layer}`, the nodes\' '
+             '`rerank: auto`): the 10 most similar references of each frame get 0.5 x the '
+             'spatially consistent mutual-nearest-neighbour score of the local descriptors, '
+             'the calibration chooses its thresholds on those re-ranked qualities, and the '
+             'sequence rule matches the re-ranked similarities. `scripts/results.py --only '
+             'decisions --rerank` (`fmap_vpr.rerank`; the decisions are '
+             '`evaluate --rerank`\'s).', '',
+             '| pairing | rule | precision off -> on | accepted off -> on | FA/1000 off -> on |',
+             '|---|---|---|---|---|']
+    for name, d in on.items():
+        label = f'{name} *(untuned)*' if d['untuned'] else name
+        before = {e['name']: e for e in off[name]['entries']}
+        for e in d['entries']:
+            if e['name'] not in RERANK_RULES:
+                continue
+            b = before[e['name']]
+            which = '**default**: ' if e['default'] else ''
+            lines.append(
+                f'| {label} | {which}{e["name"]} | {_p(b["precision"])} -> '
+                f'{_p(e["precision"])} | {b["accepted_fraction"]:.3f} -> '
+                f'{e["accepted_fraction"]:.3f} | {b["false_accepts_per_1000"]:.1f} -> '
+                f'{e["false_accepts_per_1000"]:.1f} |')
+    lines.append('')
+    return lines
+
+
+def _p(v: float | None) -> str:
+    return 'none accepted' if v is None else f'{v:.3f}'
 
 
 def decisions_lines(dec: dict) -> list[str]:
@@ -944,7 +1028,13 @@ def main(argv: list[str] | None = None) -> int:
                         help='--only sweep: the first K layers of each backbone')
     parser.add_argument('--backbones', nargs='+', default=list(BACKBONES),
                         choices=BACKBONES, help='--only sweep: these backbones')
-    parser.add_argument('--json', default=None, help='--only sweep: write the rows here')
+    parser.add_argument('--json', default=None,
+                        help='--only sweep: write the rows here; --only decisions: the '
+                             'decisions per pairing')
+    parser.add_argument('--rerank', action='store_true',
+                        help='--only decisions: also as a recognition node that re-ranks '
+                             f'with the local descriptors of {DEFAULT_LOCAL_LAYER}; writes '
+                             'the section comparing both')
     args = parser.parse_args(argv)
     if not SHARED.is_dir():
         print(f'{SHARED} not found', file=sys.stderr)
@@ -954,7 +1044,14 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     cache = Path(args.cache)
     if args.only == 'decisions':
-        replace_section(Path(args.out) / 'results.md', decisions_lines(decisions(cache)))
+        dec = decisions(cache)
+        section = decisions_lines(dec)
+        if args.rerank:  # both, side by side in their own section
+            dec = {'off': dec, 'on': decisions(cache, rerank=True)}
+            section = rerank_decisions_lines(dec['off'], dec['on'])
+        if args.json:
+            Path(args.json).write_text(json.dumps(dec, indent=1), encoding='utf-8')
+        replace_section(Path(args.out) / 'results.md', section)
         print(f'rewrote the decisions section of {args.out}/results.md in '
               f'{time.time() - t0:.0f} s')
         return 0

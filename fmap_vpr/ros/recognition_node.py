@@ -76,14 +76,16 @@ MAX_FEML_CACHE_FILES = 4
 #: Seconds cleanup waits for each worker to finish the item in hand.
 WORKER_STOP_TIMEOUT_S = 10.0
 ALL_MAPS = 'all maps (no mask yet)'
-#: What tells query extractors apart: the layer, and the zeroed (layer, maps) or None.
-ExtractorKey = tuple[str, tuple[str, tuple[int, ...]] | None]
+#: What tells query extractors apart: the layer, the zeroed (layer, maps) or None, the
+#: local layer ('' for none).
+ExtractorKey = tuple[str, tuple[str, tuple[int, ...]] | None, str]
 
 
-def extractor_key(db: ReferenceDatabase) -> ExtractorKey:
-    """Return what tells query extractors apart: the layer and the zeroed maps."""
+def extractor_key(db: ReferenceDatabase, local_layer: str = '') -> ExtractorKey:
+    """Return what tells query extractors apart: the layer, the zeroed maps, the local layer."""
     zeroed = db.metadata.get('zeroed')
-    return db.layer, None if not zeroed else (zeroed['layer'], tuple(zeroed['maps']))
+    return (db.layer, None if not zeroed else (zeroed['layer'], tuple(zeroed['maps'])),
+            local_layer)
 
 
 class RecognitionLogic(NodeLogic):
@@ -111,14 +113,16 @@ class RecognitionLogic(NodeLogic):
         p = self.params
         loaded = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
-            p['num_threads'], p['runtime'], p['pooling'])
+            p['num_threads'], p['runtime'], p['pooling'], p['rerank'], p['index'])
         self.db, self.extractor, self._threads = loaded.db, loaded.extractor, loaded.threads
+        self._rerank = loaded.rerank
         self._lock = threading.Lock()
         self._depth = BitDepth(p['bit_depth'])
         self._sizes = QuerySizeCheck(self.db)
         self._extractors: BoundedCache[ExtractorKey, FeatureExtractor] = BoundedCache(
             MAX_EXTRACTORS)
-        self._extractors.get(extractor_key(self.db), lambda: loaded.extractor)
+        self._extractors.get(extractor_key(self.db, self.extractor.local_layer),
+                             lambda: loaded.extractor)
         log = self.get_logger()
         self._feml = FemlReferences(
             self.db, lambda template: make_query_extractor(
@@ -255,7 +259,7 @@ class RecognitionLogic(NodeLogic):
                                       log=self.get_logger().info,
                                       index_dir=(p['index_dir']
                                                  or index_directory(p['reference_db'])),
-                                      decision=self._decision(mask))
+                                      decision=self._decision(mask), rerank=self._rerank)
         return self._feml.recognizer(mask, lambda db: PlaceRecognizer(db, p['window'], **kwargs))
 
     def _decision(self, mask: FeatureMask | None) -> DecisionSettings:
@@ -270,8 +274,9 @@ class RecognitionLogic(NodeLogic):
     def _extractor_for(self, db: ReferenceDatabase) -> FeatureExtractor:
         """Return (building once) the extractor that describes queries as ``db`` does."""
         p = self.params
-        return self._extractors.get(extractor_key(db), lambda: make_query_extractor(
-            db, p['weights'], p['runtime'], self._threads))
+        local = self._rerank.layer if self._rerank else ''
+        return self._extractors.get(extractor_key(db, local), lambda: make_query_extractor(
+            db, p['weights'], p['runtime'], self._threads, local_layer=local))
 
     def _submit(self, request: MaskRequest) -> None:
         self._slots.request(request)
@@ -356,8 +361,8 @@ class RecognitionLogic(NodeLogic):
         rgb = image_message_to_rgb(msg, self._depth)
         if self._sizes.update(rgb.shape[1], rgb.shape[0]):  # once per new size
             self.get_logger().warning(self._sizes.warning)
-        pooled = active.extractor.describe_one(rgb)
-        result = recognizer.recognise_frame(pooled, stamp, self._prior.rows(stamp))
+        pooled, local = active.extractor.describe_frame(rgb)
+        result = recognizer.recognise_frame(pooled, stamp, self._prior.rows(stamp), local)
         if self._frames.stopping:
             return False
         self._publish(msg.header, recognizer, result)

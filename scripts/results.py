@@ -405,33 +405,43 @@ def cached_local(backbone: str, folder: str, layer: str, cache: Path, log=print,
     return full
 
 
+def calibrated_decisions(p: Pairing, cache: Path, backbone: str = DEFAULT_BACKBONE, log=print,
+                         rerank: RerankSettings | None = None) -> tuple:
+    """Evaluate ``p`` with every default at the default layer, choosing the acceptance.
+
+    ``rerank``: as ``evaluate --rerank`` (the acceptance thresholds and the decisions of a
+    recognition node that re-ranks). Returns the evaluation (its report's ``decisions``),
+    the database, the query descriptors, the hard ground truth and the test frames.
+    """
+    layer = get_spec(backbone).default_layer
+    meta = FeatureExtractor(backbone, layer).metadata()
+    ref = cached_descriptors(backbone, p.reference, [layer], cache, log=log)[layer]
+    qry = cached_descriptors(backbone, p.query, [layer], cache, log=log)[layer]
+    gt, soft, tolerance, calib, test, found = pairing_inputs(p, len(qry), len(ref))
+    db = ReferenceDatabase(ref, {**meta, 'layer': layer, 'num_maps': int(ref.shape[1])})
+    query_local = None
+    if rerank is not None:
+        db = db.with_local(cached_local(backbone, p.reference, rerank.layer, cache, log),
+                           rerank.layer)
+        query_local = cached_local(backbone, p.query, rerank.layer, cache, log)
+    res = evaluate_descriptors(db, qry, gt, calib, test, found, window=p.window,
+                               pair_tolerance=tolerance, soft_gt=soft,
+                               exclusion=max(p.window, p.tolerance or 0),
+                               target_precision=0.99, rerank=rerank, query_local=query_local)
+    return res, db, qry, gt, test
+
+
 def decisions(cache: Path, log=print, rerank: bool = False) -> dict:
     """The report's ``decisions`` per pairing, as ``evaluate --json`` writes them.
 
-    ``rerank``: as ``evaluate --rerank`` (the default network's local layer): the
-    acceptance thresholds and the decisions of a recognition node that re-ranks.
+    ``rerank``: with the default network's local layer (see :func:`calibrated_decisions`).
     """
     backbone = DEFAULT_BACKBONE
-    layer = get_spec(backbone).default_layer
-    meta = FeatureExtractor(backbone, layer).metadata()
     settings = RerankSettings(DEFAULT_LOCAL_LAYER) if rerank else None
     out = {}
     for name, p in {**PAIRINGS, **UNTUNED}.items():
-        ref = cached_descriptors(backbone, p.reference, [layer], cache, log=log)[layer]
-        qry = cached_descriptors(backbone, p.query, [layer], cache, log=log)[layer]
-        gt, soft, tolerance, calib, test, found = pairing_inputs(p, len(qry), len(ref))
-        db = ReferenceDatabase(ref, {**meta, 'layer': layer, 'num_maps': int(ref.shape[1])})
-        query_local = None
-        if settings is not None:
-            db = db.with_local(cached_local(backbone, p.reference, settings.layer, cache, log),
-                               settings.layer)
-            query_local = cached_local(backbone, p.query, settings.layer, cache, log)
         t0 = time.time()
-        res = evaluate_descriptors(db, qry, gt, calib, test, found, window=p.window,
-                                   pair_tolerance=tolerance, soft_gt=soft,
-                                   exclusion=max(p.window, p.tolerance or 0),
-                                   target_precision=0.99, rerank=settings,
-                                   query_local=query_local)
+        res, *_ = calibrated_decisions(p, cache, backbone, log, settings)
         entries = [{k: v for k, v in e.items() if k != 'per_query'}
                    for e in res.report['decisions']]
         out[name] = {'untuned': name in UNTUNED, 'acceptance': res.report['acceptance'],
@@ -509,9 +519,16 @@ def decisions_lines(dec: dict) -> list[str]:
              '0.680, no false accept; on the Nordland tuning sections it changed nothing: '
              '0.755 and 0.000 accepted; `fmap_vpr.pipeline.WARM_UP_SEQUENCE_FRAMES`). The '
              'per-frame decisions of GP day_right->night_right were looked at to locate its '
-             'two false accepts (frames 192 and 193 matched to references 150 and 151: a '
-             'sequence that continues along a wrong stretch at the route\'s end); nothing '
-             'was changed for them: the tuning sets have no false accept to choose a fix on.',
+             'two false accepts then (frames 192 and 193 matched to references 150 and 151: '
+             'a sequence that continues along a wrong stretch at the route\'s end); the '
+             'relocalisation check that answers that failure mode in general (an accepted '
+             'place off the track of the accepted decisions must hold for 5 frames or pass '
+             'the single-frame threshold; `fmap_vpr.decisions.PlaceTrack`) was chosen on '
+             'the tuning protocols alone (those above, and Nordland winter->summer on the '
+             'same sections), by running every variant with its thresholds scaled x1 to x5 '
+             'to get false accepts to count: at the calibrated thresholds it changed no '
+             'decision there; at x1.5 to x5 it removed 64 of 66 false accepts for 0 to 5.3 '
+             '(median 0.7) points fewer accepted frames (`scripts/decision_tuning.py`).',
              '',
              '| pairing | rule | threshold (source) | precision | accepted | FA/1000 |',
              '|---|---|---|---|---|---|']

@@ -25,7 +25,10 @@ Sections (``--only`` picks some):
   6.7 GB at 1M) and removed afterwards.
 - ``match-image``: the recognition node's ``~/match_image`` per frame, watched and unwatched.
 - ``default-rule``: the node's default decision rule (sequences of 10 frames) at 60 Hz beside
-  the single-frame rule (``sequence_length:=0``), one after the other in one run.
+  the single-frame rule (``sequence_length:=0``), each also with re-ranking (a DB built with
+  ``--local _blocks.9``, ``rerank:=auto``), the default rule with one network thread and on
+  a cold model cache: one node after the other, ``--default-rule-rounds`` rounds in turn,
+  every node but the cold one on a warm model cache (benchmarks/default_rule.py).
 
 Every timing is the median of repeated runs after warm-up, printed with min and max;
 figures whose ratio is a target are timed round-robin in one run. The targets are reported
@@ -605,34 +608,72 @@ def run_ros(args: argparse.Namespace) -> dict:
 
 
 def run_default_rule(args: argparse.Namespace) -> dict:
-    """Time the node's default decision rule (sequences) and the single-frame rule at 60 Hz.
+    """Time the default decision rule (sequences) and the single-frame rule at 60 Hz.
 
-    Both nodes in one run, one after the other, on the same bag: the figures are compared
-    as a ratio. Neither node has a mask (all maps, the larger descriptor): the default
-    rule's work per frame is the same with one.
+    Variants (benchmarks/default_rule.py) alternated ``--default-rule-rounds`` times, every
+    node on a warm model cache: the ratios of their medians are the figures. Neither node
+    has a mask (all maps, the larger descriptor).
     """
-    res = bench_recognition_e2e(Path(args.out) / 'ros', rates=(TARGET_HZ,),
-                                seconds=3.0 if args.quick else 10.0, domain_id=args.domain_id,
-                                probe_steps=0, startup=False, single_rates=(TARGET_HZ,),
-                                inputs=_inputs(args))
-    rule = {r['rate_hz']: r for r in res['rates']}.get(TARGET_HZ)
-    single = {r['rate_hz']: r for r in res['single_rates']}.get(TARGET_HZ)
-    targets = rate_targets(rule, f', default rule (sequence {SEQUENCE_LENGTH})')
-    if rule and single and single['cpu_ms_per_frame']:
-        ratio = rule['cpu_ms_per_frame'] / single['cpu_ms_per_frame']
-        targets.append(target(f'default rule / single-frame rule, CPU per frame at '
-                              f'{TARGET_HZ:g} Hz', 'report', f'x{ratio:.2f} '
-                              f'({rule["cpu_ms_per_frame"]:.1f} / '
-                              f'{single["cpu_ms_per_frame"]:.1f} ms)', 'info'))
-    lines = (_rate_lines(res['rates'], f'default rule (sequence {SEQUENCE_LENGTH})')
-             + _rate_lines(res['single_rates'], 'single-frame rule'))
-    note = (f'recognition_node with config/default.yaml (decision rule: sequences of '
-            f'{SEQUENCE_LENGTH} frames), then with sequence_length:=0, '
-            f'{res["seconds_per_rate"]:g} s each, the ros section\'s bag and DB; CPU ms per '
-            'answered frame')
+    from benchmarks.default_rule import (
+        COLD,
+        DEFAULT,
+        ONE_THREAD,
+        RERANK,
+        RERANK_SINGLE,
+        SINGLE,
+        bench_default_rule,
+        variants,
+    )
+    chosen = variants(rerank=True, threads=not args.quick, cold=not args.quick)
+    res = bench_default_rule(Path(args.out) / 'ros', _inputs(args), chosen, rate=TARGET_HZ,
+                             seconds=3.0 if args.quick else 10.0,
+                             rounds=1 if args.quick else args.default_rule_rounds,
+                             domain_id=args.domain_id)
+    got = {name: v['median'] for name, v in res['variants'].items()}
+    targets = []
+    for name in (DEFAULT, RERANK):
+        m = got.get(name)
+        if m is None:
+            continue
+        what = f'{TARGET_HZ:g} Hz, {name} (sequence {SEQUENCE_LENGTH}), median of {m["rounds"]}'
+        targets += [target(f'answered at {what}', f'>= {TARGET_ANSWERED_PERCENT:g}%',
+                           f'{m["answered_percent"]:.1f}% (worst '
+                           f'{m["min_answered_percent"]:.1f}%)',
+                           m['answered_percent'] >= TARGET_ANSWERED_PERCENT),
+                    target(f'p95 latency at {what}', f'<= {TARGET_P95_MS:g} ms',
+                           f'{m["p95_ms"]:.1f} ms (worst {m["max_p95_ms"]:.1f} ms)',
+                           m['p95_ms'] <= TARGET_P95_MS)]
+
+    def ratio(a: str, b: str, key: str, unit: str) -> None:
+        if a in got and b in got and got[b][key]:
+            targets.append(target(f'{a} / {b}: {key}', 'report',
+                                  f'x{got[a][key] / got[b][key]:.2f} ({got[a][key]:.1f} / '
+                                  f'{got[b][key]:.1f} {unit})', 'info'))
+    for a, b in ((DEFAULT, SINGLE), (RERANK, RERANK_SINGLE), (RERANK, DEFAULT),
+                 (ONE_THREAD, DEFAULT), (COLD, DEFAULT)):
+        for key, unit in (('p95_ms', 'ms'), ('cpu_ms_per_frame', 'ms'), ('rss_mib', 'MiB')):
+            ratio(a, b, key, unit)
+    header = ['variant', 'round'] + RATE_HEADER[2:]
+    lines = []
+    for name, v in res['variants'].items():
+        lines += [[name, r['round']] + line[2:]
+                  for r, line in zip(v['rows'], _rate_lines(v['rows'], name))]
+    medians = ['  medians over rounds: ' + '; '.join(
+        f'{name} p95 {m["p95_ms"]:.1f} ms, CPU {m["cpu_ms_per_frame"]:.1f} ms/frame, '
+        f'RSS {m["rss_mib"]:.0f} MiB' for name, m in got.items())]
+    note = (f'recognition_node processes with config/default.yaml (decision rule: sequences '
+            f'of {SEQUENCE_LENGTH} frames) and the overrides of each variant ('
+            + '; '.join(f'{n}: {" ".join(v["params"]) or "none"}'
+                        + (', DB with --local' if v['local_db'] else '')
+                        + (', empty model cache' if v['cold_cache'] else '')
+                        for n, v in res['variants'].items())
+            + f'), one after the other, {res["rounds"]} rounds in turn, '
+            f'{res["seconds_per_run"]:g} s each, the ros section\'s bag and DB (and the same '
+            'DB built with --local _blocks.9); every node but the cold one on a warm model '
+            'cache; no mask; CPU ms per answered frame')
     return {**res, 'targets': targets,
-            'table': table(f'The default decision rule at {TARGET_HZ:g} Hz',
-                           ['rule'] + RATE_HEADER[1:], lines, targets) + f'\n  {note}'}
+            'table': table(f'The default decision rule at {TARGET_HZ:g} Hz', header, lines,
+                           targets) + '\n' + '\n'.join(medians) + f'\n  {note}'}
 
 
 def run_ros_two_nodes(args: argparse.Namespace) -> dict:
@@ -906,6 +947,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--out', default='out/bench', help='output folder (bench.json, bags)')
     parser.add_argument('--only', nargs='+', choices=SECTIONS, help='sections to run')
     parser.add_argument('--quick', action='store_true', help='fewer sizes, rates and repeats')
+    parser.add_argument('--default-rule-rounds', type=int, default=2,
+                        help='default-rule section: times each variant runs, in turn')
     parser.add_argument('--threads', type=int, default=2,
                         help='torch threads of the calibration / matching / DB sections')
     parser.add_argument('--domain-id', type=int,

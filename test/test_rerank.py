@@ -400,3 +400,51 @@ def test_reranked_acceptance_chooses_the_sequence_threshold_on_plain_similaritie
     qualities = [matcher.match(q)[1] for q in queries]
     if got['single']['threshold'] > 0:  # one of the re-ranked qualities
         assert min(abs(q - got['single']['threshold']) for q in qualities) < 1e-9
+
+
+def test_the_sequence_rule_reranks_only_the_frames_whose_decision_needs_it():
+    # A route driven forward (places 0..19), then a jump to 30..39: the warm-up frames and
+    # the single-frame check of the relocalisation claim need re-ranked single frames; the
+    # steady state on the track does not. The decisions equal a recogniser that re-ranks
+    # every frame (eagerly, its result unused).
+    rng = np.random.default_rng(3)
+    ref = rng.random((40, 8, 5)).astype(np.float32)
+    ref_local = np.stack([random_local(rng, 6, 3, 4) for _ in range(40)]).astype(np.float16)
+    places = list(range(20)) + list(range(30, 40))
+    qry = (ref[places] + 0.05 * rng.random((len(places), 8, 5))).astype(np.float32)
+    q_local = ref_local[places]
+    db = ReferenceDatabase(ref, {'backbone': 'b', 'layer': 'l'}).with_local(ref_local, 'l2')
+    params = SequenceParams(length=3, contrast_window=0)
+    rule = DecisionSettings(RULE_SEQUENCE, 0.9, 0.9, 'fixed')
+
+    def recogniser():
+        return PlaceRecognizer(db, 2, sequence=params, decision=rule,
+                               rerank=RerankSettings('l2', k=5))
+
+    lazy, eager = recogniser(), recogniser()
+    calls = []
+    inner = lazy.matcher.batch_similarities
+
+    def counted(rows):
+        calls.append(len(rows))
+        return inner(rows)
+
+    lazy.matcher.batch_similarities = counted
+    reranked_at, bases = [], []
+    for m in range(len(places)):
+        before = len(calls)
+        got = lazy.recognise_frame(qry[m], float(m), local=q_local[m])
+        eager.recognise(qry[m], threshold=0.9, local=q_local[m])  # computed, not used
+        want = eager.recognise_frame(qry[m], float(m), local=q_local[m])
+        assert got.basis == want.basis
+        assert [(c.reference_index, c.quality, c.accepted) for c in got.candidates] == \
+            [(c.reference_index, c.quality, c.accepted) for c in want.candidates], m
+        reranked_at += [m] * (len(calls) - before)
+        bases.append(got.basis)
+    warm_up = [m for m, b in enumerate(bases) if b == 'single']
+    assert warm_up == [0, 1]  # single frames until the sequence holds 3
+    forward = [m for m in reranked_at if m < 20]
+    assert forward == warm_up  # on the track: plain sequences only
+    after = [m for m in reranked_at if m >= 20]
+    assert 1 <= len(after) <= 5 and len(set(after)) == len(after)  # the claim's checks
+    assert all(c == 1 for c in calls)  # one frame each time

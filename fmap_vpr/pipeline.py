@@ -278,13 +278,15 @@ class PlaceRecognizer:
         ``sequence``); without it, by ``threshold`` on whatever the frame was matched with.
         ``distinct_m``: candidates also lie more than this many metres apart when the
         database has metric positions (0 = ``window`` references only; :attr:`distinct`).
-        ``rerank``: re-rank every frame's single-frame similarities with the database's
-        local descriptors (:class:`~fmap_vpr.rerank.RerankingMatcher`; the queries then come
+        ``rerank``: re-rank the single-frame similarities with the database's local
+        descriptors (:class:`~fmap_vpr.rerank.RerankingMatcher`; the queries then come
         with theirs, ``local=``); sequences keep the plain similarities (re-ranking lifts
         only a row's shortlist, so a sequence's sum would mix lifted and plain entries).
         Single frames, their decisions and the single-frame fallback see the re-ranked
-        similarities. Refused (:class:`DatabaseMismatchError`) when the database stores no
-        local descriptors of ``rerank.layer``, with an approximate index, and for masks whose
+        similarities; under the sequence rule only the frames whose decision uses them
+        are re-ranked (warm-up, the single-frame check of a relocalisation claim).
+        Refused (:class:`DatabaseMismatchError`) when the database stores no local
+        descriptors of ``rerank.layer``, with an approximate index, and for masks whose
         acceptance thresholds were calibrated on other scores.
         """
         if decision is not None and decision.rule == RULE_SEQUENCE and sequence is None:

@@ -385,3 +385,21 @@ def test_the_blend_sources_replay_the_written_references(tmp_path):
     closer = (np.einsum('ij,ij->i', written[30:], unit[dominant])
               >= np.einsum('ij,ij->i', written[30:], unit[other]))
     assert closer.mean() > 0.8  # the heavier component is what a blend mostly shows
+
+
+def test_default_rule_variants_and_their_medians():
+    from benchmarks.default_rule import COLD, DEFAULT, RERANK, SINGLE, median_row, variants
+
+    chosen = {v.name: v for v in variants()}
+    assert chosen[SINGLE].params == ('sequence_length:=0',) and not chosen[DEFAULT].params
+    assert chosen[RERANK].local and 'rerank:=auto' in chosen[RERANK].params
+    assert chosen[COLD].cold and chosen[COLD].once
+    assert [v.name for v in variants(rerank=False, threads=False, cold=False)] == \
+        [DEFAULT, SINGLE]
+    rows = [{'answered_percent': a, 'latency': {'p50_ms': p, 'p95_ms': 2 * p},
+             'cpu_ms_per_frame': c, 'node_rss_mib': 400.0}
+            for a, p, c in ((100.0, 10.0, 15.0), (98.0, 14.0, 19.0), (99.0, 12.0, 17.0))]
+    m = median_row(rows)
+    assert (m['rounds'], m['answered_percent'], m['min_answered_percent']) == (3, 99.0, 98.0)
+    assert (m['p50_ms'], m['p95_ms'], m['max_p95_ms'], m['cpu_ms_per_frame']) == \
+        (12.0, 24.0, 28.0, 17.0)

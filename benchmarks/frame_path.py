@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import io
 import os
 import pstats
@@ -53,8 +54,8 @@ def inputs(out: Path) -> tuple[Path, Path]:
 
 
 def run(db: Path, mask: Path, sequence_length: int, frames: list[np.ndarray], count: int,
-        profile: bool) -> tuple[float, cProfile.Profile | None]:
-    """Return the thread CPU ms per frame of one node (and its profile)."""
+        profile: bool) -> tuple[float, cProfile.Profile | None, list[int]]:
+    """Return the thread CPU ms per frame of one node, its profile, GC passes per generation."""
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0')))
     base = yaml.safe_load((REPO / 'config' / 'default.yaml').read_text())['/**'][
@@ -77,6 +78,7 @@ def run(db: Path, mask: Path, sequence_length: int, frames: list[np.ndarray], co
     for i, m in enumerate(msgs):  # stamps go on increasing: one stream
         m.header.stamp = Time(sec=2000 + i)
     prof = cProfile.Profile() if profile else None
+    gc0 = [g['collections'] for g in gc.get_stats()]
     c0 = time.thread_time()
     if prof is not None:
         prof.enable()
@@ -85,10 +87,11 @@ def run(db: Path, mask: Path, sequence_length: int, frames: list[np.ndarray], co
     if prof is not None:
         prof.disable()
     cpu = (time.thread_time() - c0) / count * 1e3
+    passes = [g['collections'] - b for g, b in zip(gc.get_stats(), gc0)]
     executor.remove_node(node)
     node.destroy_node()
     rclpy.shutdown(context=ctx)
-    return cpu, prof
+    return cpu, prof, passes
 
 
 def main() -> int:
@@ -104,10 +107,12 @@ def main() -> int:
     frames = [read_image(p) for p in list_images(GP / 'day_right')[50:200]]
     ratios = []
     for rep in range(args.reps):
-        seq, single = (run(db, mask, n, frames, args.frames, False)[0] for n in (10, 0))
+        (seq, _, seq_gc), (single, _, single_gc) = (run(db, mask, n, frames, args.frames,
+                                                         False) for n in (10, 0))
         ratios.append(seq / single)
         print(f'rep {rep}: CPU ms per frame: sequence rule {seq:.2f}, single-frame rule '
-              f'{single:.2f}: x{seq / single:.3f}', flush=True)
+              f'{single:.2f}: x{seq / single:.3f}; GC passes per generation in '
+              f'{args.frames} frames: {seq_gc} / {single_gc}', flush=True)
     print(f'median ratio x{np.median(ratios):.3f} over {args.reps} repetitions')
     if args.profile:
         for n in (10, 0):

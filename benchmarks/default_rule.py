@@ -143,7 +143,9 @@ def bench_default_rule(out_dir: str | Path, inputs: dict, chosen: Sequence[Varia
                     continue
                 if v.cold:
                     shutil.rmtree(cold_cache, ignore_errors=True)
-                name = 'recognition_' + ''.join(c if c.isalnum() else '_' for c in v.name)
+                # a ROS name: letters, digits and single underscores
+                name = '_'.join(['recognition', *''.join(c if c.isalnum() else ' '
+                                                         for c in v.name).split()])
                 t0 = time.monotonic()
                 node = start_recognition_node(out_dir, dbs[v.local], domain_id,
                                               params=list(v.params), name=name,

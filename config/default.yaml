@@ -4,7 +4,9 @@
 #       ros2 run fmap_vpr calibration_node --ros-args --params-file default.yaml \
 #         -p reference_db:=/path/to/reference.npz -r image:=/camera/image_raw \
 #         -r position:=/your/pose/topic
-# One `/**` section for both nodes (each reads the parameters it declares); `-p name:=value`
+#       ros2 run fmap_vpr mapping_node --ros-args --params-file default.yaml \
+#         -p output_db:=/path/to/map.npz -r image:=/camera/image_raw -r position:=/your/pose/topic
+# One `/**` section for the nodes (each reads the parameters it declares); `-p name:=value`
 # given after --params-file overrides any value here. mask_file is shared:
 # calibration_node writes it, recognition_node starts from it. Reference: docs/ros_nodes.md.
 /**:
@@ -41,6 +43,10 @@
     # reference_camera_offset: [x, y, yaw]  # where it differs from the reference robot's
     sequence_length: 10     # decide on 10-frame sequences (single frames while warming up); 0 = single-frame rule
     redescribe_references: true  # Filter Early, Match Late masks: describe refs again
+
+    # mapping_node (the teach run; docs/teach_and_repeat.md)
+    local: auto             # local descriptors stored for re-ranking (as build-db --local): auto (the
+                            # map's own; a new map of the default backbone: _blocks.9) | LAYER | none
 
     # calibration_node
     position_source: pose   # pose (PoseStamped) | pose_cov (PoseWithCovarianceStamped) |

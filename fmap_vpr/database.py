@@ -565,10 +565,7 @@ def append_session(db: ReferenceDatabase, new: ReferenceDatabase,
         raise DatabaseMismatchError(f'the database holds session {session!r} already '
                                     f'(sessions: {", ".join(map(repr, db.session_names))})')
     db.check_extractor(new.metadata)
-    if db.local_layer != new.local_layer:
-        raise DatabaseMismatchError(f'the database stores local descriptors of '
-                                    f'{db.local_layer or "no layer"}, the new session of '
-                                    f'{new.local_layer or "no layer"}')
+    check_local_layers(db.local_layer, new.local_layer)
     if set(db.layers) != set(new.layers):
         raise DatabaseMismatchError(f'the database holds layers {", ".join(db.layers)}, the '
                                     f'new session {", ".join(new.layers)}')
@@ -606,6 +603,17 @@ def append_session(db: ReferenceDatabase, new: ReferenceDatabase,
         concatenate_yaws(db, new), db.rig or new.rig,
         None if db.local is None or new.local is None
         else np.concatenate([db.local, new.local]))
+
+
+def check_local_layers(stored: str, new: str) -> None:
+    """Raise :class:`DatabaseMismatchError` unless ``new`` is the ``stored`` local layer.
+
+    Every session of a map stores the local descriptors the first did (``''``: none).
+    """
+    if stored != new:
+        raise DatabaseMismatchError(f'the database stores local descriptors of '
+                                    f'{stored or "no layer"}, the new session of '
+                                    f'{new or "no layer"}')
 
 
 def concatenate_yaws(first: ReferenceDatabase, second: ReferenceDatabase) -> np.ndarray | None:

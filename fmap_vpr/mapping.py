@@ -9,7 +9,8 @@ that session (frames no newer than its last keyframe are skipped, so a bag playe
 from its start after a crash adds only what was lost) or appends a new one
 (:func:`fmap_vpr.database.append_session`). The database equals what
 :func:`fmap_vpr.bags.describe.describe_bag` makes of a bag holding the same keyframes.
-:class:`MapFrameRule` says which frame the map's positions are in.
+:class:`MapFrameRule` says which frame the map's positions are in, :func:`map_local_layer`
+which local descriptors (re-ranking) the map stores.
 """
 
 from __future__ import annotations
@@ -23,10 +24,17 @@ from typing import Any
 
 import numpy as np
 
-from fmap_vpr.database import ReferenceDatabase, append_session, concatenate_yaws
+from fmap_vpr.backbones import DEFAULT_BACKBONE, get_spec
+from fmap_vpr.database import (
+    ReferenceDatabase,
+    append_session,
+    check_local_layers,
+    concatenate_yaws,
+)
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.position_messages import fix_of, pose_of
 from fmap_vpr.positions import ROUTE_FRAME, PositionFrame
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER
 from fmap_vpr.rig import ReferenceRig
 
 #: Why a frame was not made a keyframe (the counters' names).
@@ -166,6 +174,41 @@ class MapFrameRule:
                 else PositionFrame.metric(frame_id))
 
 
+def map_local_layer(requested: str, backbone: str,
+                    existing: ReferenceDatabase | None = None) -> str:
+    """Return the local layer a teach run stores ('' = none), as ``build-db --local``.
+
+    Parameters
+    ----------
+    requested : str
+        ``LAYER`` (name or alias of ``backbone``), ``auto`` or ``none`` (or '').
+    backbone : str
+        The backbone describing the run.
+    existing : ReferenceDatabase, optional
+        The map continued or appended to.
+
+    Returns
+    -------
+    str
+        ``auto``: the existing map's own local layer (every session stores what the first
+        did), else for a new map the default network's local layer
+        (:data:`fmap_vpr.rerank.DEFAULT_LOCAL_LAYER`) when ``backbone`` is the default one,
+        else none. A layer given is resolved to its name; one the existing map does not
+        store raises :class:`DatabaseMismatchError` (as :func:`append_session`).
+    """
+    if requested in ('', 'none'):
+        layer = ''
+    elif requested == 'auto':
+        if existing is not None:
+            return existing.local_layer
+        layer = DEFAULT_LOCAL_LAYER if backbone == DEFAULT_BACKBONE else ''
+    else:
+        layer = get_spec(backbone).resolve_layer(requested)
+    if existing is not None:
+        check_local_layers(existing.local_layer, layer)
+    return layer
+
+
 def path_length(positions: np.ndarray | None) -> float:
     """Return the length of the polyline through ``positions`` (0 for none)."""
     if positions is None or len(positions) < 2:
@@ -180,21 +223,25 @@ class MapBuilder:
     with the run's ``source``; ``frame`` the frame of this run's positions (None: no
     positions); ``rig`` what they are of (:class:`fmap_vpr.rig.ReferenceRig`). ``existing``
     is the database on disk: when ``session`` is its last session
-    (or both are unnamed) this run continues it, else it appends ``session`` to it. Thread
-    safe: the worker adds, the executor saves.
+    (or both are unnamed) this run continues it, else it appends ``session`` to it.
+    ``local_layer``: each keyframe comes with its local descriptors of that layer
+    (re-ranking; '' = none), as the existing database's sessions do. Thread safe: the
+    worker adds, the executor saves.
     """
 
     def __init__(self, metadata: dict[str, Any], frame: PositionFrame | None, session: str = '',
                  existing: ReferenceDatabase | None = None,
-                 rig: ReferenceRig | None = None) -> None:
+                 rig: ReferenceRig | None = None, local_layer: str = '') -> None:
         """Check that ``existing`` can be continued or appended to; DatabaseMismatchError."""
         self.metadata = dict(metadata)
         self.session = session
         self.frame = frame
         self.rig = rig if frame is not None and frame.is_metric else None
+        self.local_layer = local_layer
         self._yaws: list[float] = []
         self._lock = threading.Lock()
         self._rows: list[np.ndarray] = []
+        self._locals: list[np.ndarray] = []
         self._stamps: list[float] = []
         self._indices: list[int] = []
         self._positions: list[np.ndarray] = []
@@ -204,6 +251,7 @@ class MapBuilder:
         if existing is None:
             return
         existing.check_extractor(metadata)
+        check_local_layers(existing.local_layer, local_layer)
         if (existing.positions is None) != (frame is None):
             raise DatabaseMismatchError(
                 f'{"the existing database has no positions" if frame is not None else "this run has no positions"}'  # noqa: E501
@@ -272,14 +320,24 @@ class MapBuilder:
             return self._dirty
 
     def add(self, pooled: np.ndarray, stamp: float, index: int,
-            position: np.ndarray | None, yaw: float | None = None) -> None:
-        """Add one described keyframe (pooled (C, 5)) with its yaw (None = unknown)."""
+            position: np.ndarray | None, yaw: float | None = None,
+            local: np.ndarray | None = None) -> None:
+        """Add one described keyframe (pooled (C, V)) with its yaw (None = unknown).
+
+        ``local``: its local descriptors (H, W, C) of :attr:`local_layer` (None without).
+        """
         pooled = np.asarray(pooled, dtype=np.float32)
         if (self.frame is None) != (position is None):
             raise FmapVprError('a keyframe of this run must have a position' if self.frame
                                is not None else 'this run has no positions')
+        if bool(self.local_layer) != (local is not None):
+            raise FmapVprError(f'a keyframe of this run must have local descriptors of '
+                               f'{self.local_layer}' if self.local_layer else
+                               'this run stores no local descriptors')
         with self._lock:
             self._rows.append(pooled)
+            if local is not None:
+                self._locals.append(np.asarray(local, dtype=np.float16))
             self._stamps.append(float(stamp))
             self._indices.append(int(index))
             if position is not None:
@@ -290,7 +348,7 @@ class MapBuilder:
     def database(self) -> ReferenceDatabase | None:
         """Return the whole database now (None while it has no reference)."""
         with self._lock:
-            rows, stamps = list(self._rows), list(self._stamps)
+            rows, stamps, local = list(self._rows), list(self._stamps), list(self._locals)
             indices, positions = list(self._indices), list(self._positions)
             yaws = np.asarray(self._yaws, dtype=np.float64)
         run = None
@@ -303,6 +361,8 @@ class MapBuilder:
                 sessions=np.full(len(rows), self.session),
                 yaws=yaws if self.rig is not None and np.isfinite(yaws).any() else None,
                 rig=self.rig)
+            if local:
+                run = run.with_local(np.stack(local), self.local_layer)
         if self.continued is not None:
             run = self.continued if run is None else _concatenate(self.continued, run)
         if self.base is None:
@@ -342,7 +402,8 @@ def _rows(db: ReferenceDatabase, rows: slice) -> ReferenceDatabase:
         db.descriptors[rows], meta, np.asarray(db.stamps)[rows], np.asarray(db.indices)[rows],
         None if db.positions is None else db.positions[rows], db.position_frame,
         dict(db.extra), {k: v[rows] for k, v in db.other_layers.items()}, sessions[rows],
-        None if db.yaws is None else db.yaws[rows], db.rig)
+        None if db.yaws is None else db.yaws[rows], db.rig,
+        None if db.local is None else db.local[rows])
 
 
 def _concatenate(stored: ReferenceDatabase, run: ReferenceDatabase) -> ReferenceDatabase:
@@ -356,4 +417,6 @@ def _concatenate(stored: ReferenceDatabase, run: ReferenceDatabase) -> Reference
                                                               run.positions]),
         stored.position_frame, dict(stored.extra), {},
         np.concatenate([stored.sessions, run.sessions]), concatenate_yaws(stored, run),
-        stored.rig or run.rig)
+        stored.rig or run.rig,
+        None if stored.local is None or run.local is None
+        else np.concatenate([stored.local, run.local]))

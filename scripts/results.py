@@ -957,14 +957,43 @@ def _pairing_lines(plt, name: str, p: Pairing, rows: list[dict], chosen: tuple[s
              'Layers: conv2..conv5 of each backbone and the default.', '']
     lines += figure_table(sel, chosen)
     slug = name.split()[0] + '_' + name.split()[1].replace('->', '_to_')
-    _pr_figure(plt, next(r for r in sel if (r['backbone'], r['layer']) == chosen), name,
-               fig_dir / f'{slug}_pr.png')
+    if plt is not None:
+        _pr_figure(plt, next(r for r in sel if (r['backbone'], r['layer']) == chosen), name,
+                   fig_dir / f'{slug}_pr.png')
     lines += ['', f'![PR curves of the default](results/{slug}_pr.png)']
     ex = next((r for r in sel if r['fixed'].get('rel')), None)
     if ex is not None:
-        _examples_figure(plt, ex, p, fig_dir / f'{slug}_examples.jpg')
+        if plt is not None:
+            _examples_figure(plt, ex, p, fig_dir / f'{slug}_examples.jpg')
         lines.append(f'![filtering fixes these matches](results/{slug}_examples.jpg)')
     return [*lines, '']
+
+
+def table_layers(default: tuple[str, str]) -> dict[str, list[str]]:
+    """The layers of the per-pairing tables: conv2..conv5 of each backbone and the default."""
+    out = {}
+    for backbone in BACKBONES:
+        spec = get_spec(backbone)
+        names = [spec.aliases[a] for a in ('conv2', 'conv3', 'conv4', 'conv5')]
+        if backbone == default[0]:
+            names.append(default[1])
+        out[backbone] = [n for n in spec.layers if n in names]  # the sweep's order
+    return out
+
+
+def rewrite_tables(cache: Path, out: Path, log=print) -> None:
+    """``--only tables``: the per-pairing and "Beyond the paper" sections of results.md.
+
+    The rows of only the layers those tables show, with the default of the products
+    (the sweep's choice, see "Every layer"); the figures in ``docs/results/`` are kept.
+    """
+    default = {'backbone': DEFAULT_BACKBONE, 'layer': get_spec(DEFAULT_BACKBONE).default_layer}
+    chosen = (default['backbone'], default['layer'])
+    rows = sweep(BACKBONES, cache, log=log, layers=table_layers(chosen))
+    path = out / 'results.md'
+    for name, p in PAIRINGS.items():
+        replace_section(path, _pairing_lines(None, name, p, rows, chosen, out / 'results'))
+    replace_section(path, beyond_lines(beyond_paper(default, cache, log=log)))
 
 
 def _selection_lines(path: Path) -> list[str]:
@@ -1033,10 +1062,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--out', default='docs')
     parser.add_argument('--cache', default='out/cache')
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: all)')
-    parser.add_argument('--only', choices=('decisions', 'sweep'), default=None,
-                        help='run one section: decisions (rewrites its block of results.md) '
-                             'or sweep (the layer sweep alone: prints its wall time, writes '
-                             '--json)')
+    parser.add_argument('--only', choices=('decisions', 'sweep', 'tables'), default=None,
+                        help='run one section: decisions (rewrites its block of results.md), '
+                             'sweep (the layer sweep alone: prints its wall time, writes '
+                             '--json) or tables (rewrites the per-pairing and "Beyond the '
+                             'paper" sections, with the default layer; keeps the figures)')
     parser.add_argument('--ray', default=None, metavar='local|ADDRESS',
                         help='run the layer sweep on Ray: a local cluster for the run, or '
                              'join the cluster at ADDRESS (docs/cluster.md)')
@@ -1074,6 +1104,11 @@ def main(argv: list[str] | None = None) -> int:
         replace_section(Path(args.out) / 'results.md', section)
         print(f'rewrote the decisions section of {args.out}/results.md in '
               f'{time.time() - t0:.0f} s')
+        return 0
+    if args.only == 'tables':
+        rewrite_tables(cache, Path(args.out))
+        print(f'rewrote the per-pairing and "Beyond the paper" sections of {args.out}/'
+              f'results.md in {time.time() - t0:.0f} s')
         return 0
     if args.only == 'sweep':
         pairings = {k: p for k, p in PAIRINGS.items()

@@ -113,6 +113,46 @@ def test_builder_continues_the_last_session_and_appends_a_new_one(tmp_path):
         MapBuilder(meta, frame, 'day', ReferenceDatabase.load(path))
 
 
+def test_builder_keeps_each_keyframes_local_descriptors_across_sessions(tmp_path):
+    """Continued (one session), appended, continued after another session: every row keeps
+    the local descriptors it was added with; a keyframe without them is refused."""
+    from fmap_vpr.errors import FmapVprError
+    from fmap_vpr.mapping import map_local_layer
+    from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER
+
+    meta = {'backbone': 'b', 'layer': 'l', 'num_maps': 4}
+    frame = PositionFrame.metric('map')
+    path = tmp_path / 'map.npz'
+    rng = np.random.default_rng(1)
+    rows = rng.random((9, 4, 5), dtype=np.float32)
+    local = rng.random((9, 2, 3, 4)).astype(np.float16)
+    plan = [('day', range(0, 3)), ('day', range(3, 5)), ('night', range(5, 7)),
+            ('night', range(7, 9))]
+    for session, idx in plan:
+        existing = ReferenceDatabase.load(path) if path.exists() else None
+        builder = MapBuilder(meta, frame, session, existing, local_layer='x')
+        for i in idx:
+            builder.add(rows[i], 10.0 * i, i, np.array([i, 0.0, 0.0]), local=local[i])
+        builder.save(path)
+    db = ReferenceDatabase.load(path)
+    assert db.sessions.tolist() == ['day'] * 5 + ['night'] * 4 and db.local_layer == 'x'
+    np.testing.assert_array_equal(db.local, local)
+    np.testing.assert_array_equal(db.descriptors, rows)
+    with pytest.raises(FmapVprError, match='must have local descriptors of x'):
+        MapBuilder(meta, frame, 'night', db, local_layer='x').add(
+            rows[0], 100.0, 9, np.array([9.0, 0.0, 0.0]))
+    with pytest.raises(DatabaseMismatchError, match='of x, the new session of no layer'):
+        MapBuilder(meta, frame, 'rain', db)
+    # auto: the map's own layer, else the default network's; a layer named is checked
+    assert map_local_layer('auto', 'efficientnet_lite0') == DEFAULT_LOCAL_LAYER
+    assert map_local_layer('auto', 'mobilenet_v2') == ''
+    assert map_local_layer('auto', 'efficientnet_lite0', db) == 'x'
+    assert map_local_layer('none', 'efficientnet_lite0') == ''
+    assert map_local_layer('conv2', 'mobilenet_v2') == 'features.11.conv.0'
+    with pytest.raises(DatabaseMismatchError, match='of x, the new session of _blocks.9'):
+        map_local_layer(DEFAULT_LOCAL_LAYER, 'efficientnet_lite0', db)
+
+
 # --------------------------------------------------------------------------- node
 @pytest.fixture(scope='module')
 def teach_bag(gp, tmp_path_factory):
@@ -178,17 +218,9 @@ def _map(context, bag, output, stop_after=None, node_class=MappingNode, **params
     return node.status()
 
 
-def test_node_map_equals_build_db_of_the_same_keyframes(context, teach_bag, tmp_path):
-    bag, frames = teach_bag
-    status = _map(context, bag, tmp_path / 'live.npz')
-    live = ReferenceDatabase.load(tmp_path / 'live.npz')
-    picked = [int(i) for i in live.indices]
-    assert picked == list(range(0, N, 3))       # 1.118 m of path per frame, 2.5 m spacing
-    assert status['skipped_spacing'] == N - len(picked)
-    assert status['distance_mapped'] == pytest.approx(np.hypot(21, 10.5), abs=1e-3)
-    # A bag of exactly those keyframes (and the whole pose track) through build-db --bag.
-    kept = tmp_path / 'keyframes'
-    with BagWriter(kept) as writer:
+def _keyframe_bag(out, frames, picked):
+    """A bag of the frames ``picked`` (their indices recorded) and the whole pose track."""
+    with BagWriter(out) as writer:
         writer.add_topic('/camera/image_raw', m.IMAGE)
         writer.add_topic('/pose', m.POSE_STAMPED)
         writer.set_custom_data(FRAME_INDICES_KEY, encode_frame_indices(picked))
@@ -199,6 +231,19 @@ def test_node_map_equals_build_db_of_the_same_keyframes(context, teach_bag, tmp_
             writer.write('/pose', T0 + i * DT + 1, m.pose_msg(
                 (i * STEP, 0.5 * i, 0.0), T0 + i * DT, 'map', m.quaternion_from_rpy(
                     0.0, 0.0, _yaw(i))))
+    return out
+
+
+def test_node_map_equals_build_db_of_the_same_keyframes(context, teach_bag, tmp_path):
+    bag, frames = teach_bag
+    status = _map(context, bag, tmp_path / 'live.npz')
+    live = ReferenceDatabase.load(tmp_path / 'live.npz')
+    picked = [int(i) for i in live.indices]
+    assert picked == list(range(0, N, 3))       # 1.118 m of path per frame, 2.5 m spacing
+    assert status['skipped_spacing'] == N - len(picked)
+    assert status['distance_mapped'] == pytest.approx(np.hypot(21, 10.5), abs=1e-3)
+    # A bag of exactly those keyframes (and the whole pose track) through build-db --bag.
+    kept = _keyframe_bag(tmp_path / 'keyframes', frames, picked)
     describe_bag(FeatureExtractor(TEST_BACKBONE, TEST_LAYER), kept,
                  progress=False).save(tmp_path / 'built.npz')
     built = ReferenceDatabase.load(tmp_path / 'built.npz')
@@ -389,3 +434,74 @@ def test_node_checks_the_rig_geometry_at_start_up(context, tmp_path, params, mat
     with pytest.raises(StartupError, match=f'rig geometry: .*{match}'):
         MappingNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in {
             'output_db': str(tmp_path / 'map.npz'), **params}.items()]).destroy_node()
+
+
+def test_node_stores_the_local_descriptors_build_db_stores(context, gp, teach_bag, tmp_path,
+                                                           capsys):
+    """The default network with ``local`` at its default (auto): the map stores the local
+    descriptors of each keyframe, those build-db --local stores for the same frames, and a
+    recogniser re-ranks with them; sessions appended keep storing them."""
+    from fmap_vpr.cli import main
+    from fmap_vpr.errors import StartupError
+    from fmap_vpr.pipeline import PlaceRecognizer
+    from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, RerankSettings, local_scores
+
+    bag, frames = teach_bag
+    live_path = tmp_path / 'live.npz'
+    _map(context, bag, live_path, backbone='', layer='')
+    live = ReferenceDatabase.load(live_path)
+    picked = [int(i) for i in live.indices]
+    assert picked == list(range(0, N, 3)) and live.backbone == 'efficientnet_lite0'
+    assert live.local_layer == DEFAULT_LOCAL_LAYER
+    assert live.local.shape == (len(picked), 14, 14, 112) and live.local.dtype == np.float16
+    kept = _keyframe_bag(tmp_path / 'keyframes', frames, picked)
+    assert main(['build-db', '--bag', str(kept), '--out', str(tmp_path / 'built.npz'),
+                 '--local', DEFAULT_LOCAL_LAYER, '--quiet']) == 0
+    built = ReferenceDatabase.load(tmp_path / 'built.npz')
+    assert built.local_layer == live.local_layer
+    np.testing.assert_allclose(live.descriptors, built.descriptors, rtol=1e-4, atol=1e-4)
+    # unit vectors in float16 (steps of 2**-11 near 1), batch-1 graph vs batched graph
+    assert np.abs(live.local.astype(np.float32) - built.local.astype(np.float32)).max() < 2e-3
+    strip = ('source', 'fingerprint')
+    assert {k: v for k, v in live.metadata.items() if k not in strip} == \
+        {k: v for k, v in built.metadata.items() if k not in strip}
+    # Re-ranking over the node's map: the global similarities with 0.5 x the local score
+    # added to each frame's 10 most similar references.
+    night = [cv2.resize(f, (320, 180), interpolation=cv2.INTER_AREA)
+             for f in gardens_point_images(gp / 'night_right', picked)]
+    query = FeatureExtractor(local_layer=DEFAULT_LOCAL_LAYER, batch_size=1)
+    settings = RerankSettings(DEFAULT_LOCAL_LAYER, k=3)
+    reranked = PlaceRecognizer(live, 1, rerank=settings)
+    plain = PlaceRecognizer(live, 1)
+    lifted = 0
+    for f in night:
+        pooled, local = query.describe_frame(f)
+        base = plain.similarities(pooled)
+        short = np.argsort(-base, kind='stable')[:3]
+        want = base.astype(np.float64).copy()
+        want[short] += 0.5 * local_scores(local, live.local[short])
+        got = reranked.similarities(pooled, local)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+        lifted += int((got - base > 1e-3).sum())
+    assert lifted >= len(night)
+    # A second session appended to the map stores them too; one that would not is refused.
+    _map(context, bag, live_path, backbone='', layer='', session='second')
+    both = ReferenceDatabase.load(live_path)
+    assert both.session_names == ['session0', 'second'] and both.local.shape[0] == 2 * len(picked)
+    np.testing.assert_array_equal(both.local[:len(picked)], live.local)
+    with pytest.raises(StartupError, match='stores local descriptors of _blocks.9, the new '
+                                           'session of no layer'):
+        MappingNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in {
+            'output_db': str(live_path), 'session': 'third', 'local': 'none',
+            'position_topic': '/pose'}.items()]).destroy_node()
+    # A map without local descriptors (another backbone: auto stores none) keeps none, and
+    # asking for them is refused the same way.
+    plain_path = tmp_path / 'plain.npz'
+    _map(context, bag, plain_path, stop_after=0.5)
+    assert ReferenceDatabase.load(plain_path).local is None
+    _map(context, bag, plain_path, session='second', local='auto')
+    assert ReferenceDatabase.load(plain_path).local is None
+    with pytest.raises(StartupError, match='no layer, the new session of features.11.conv.0'):
+        MappingNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in {
+            'output_db': str(plain_path), 'session': 'third', 'local': 'conv2',
+            'position_topic': '/pose'}.items()]).destroy_node()

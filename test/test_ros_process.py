@@ -186,9 +186,11 @@ def test_shipped_configs_load(config):
     from rclpy.context import Context
 
     from fmap_vpr.ros.calibration_node import ManagedCalibrationNode
+    from fmap_vpr.ros.mapping_node import ManagedMappingNode
     from fmap_vpr.ros.recognition_node import ManagedRecognitionNode
     declared = {'recognition_node': declared_parameters(ManagedRecognitionNode),
-                'calibration_node': declared_parameters(ManagedCalibrationNode)}
+                'calibration_node': declared_parameters(ManagedCalibrationNode),
+                'mapping_node': declared_parameters(ManagedMappingNode)}
     data = yaml.safe_load((CONFIG / config).read_text())
     # One wildcard section for the nodes, so that -p overrides it; the replay experiment's
     # own settings may sit beside it under a name no node has.
@@ -196,7 +198,7 @@ def test_shipped_configs_load(config):
     for key in set(data) - {'/**'}:
         assert key not in declared
     given = set(data['/**']['ros__parameters'])
-    assert given <= declared['recognition_node'] | declared['calibration_node']
+    assert given <= set.union(*declared.values())
     for name in declared:
         ctx = Context()
         rclpy.init(context=ctx, args=['--ros-args', '--params-file', str(CONFIG / config),

@@ -36,6 +36,7 @@ from fmap_vpr.mapping import (
     KeyframeSelector,
     MapBuilder,
     MapFrameRule,
+    map_local_layer,
 )
 from fmap_vpr.position_messages import POSITION_SOURCES, PositionConverter, tracked_frame_of
 from fmap_vpr.positions import PositionFrame
@@ -174,13 +175,16 @@ class MappingLogic(NodeLogic):
         meta = existing.metadata if existing is not None else {}
         crop = p['crop'] if p['crop'] is not None else meta.get('crop', (0, 0))
         threads = limit_threads(thread_budget(p['num_threads']))
+        backbone = p['backbone'] or meta.get('backbone') or DEFAULT_BACKBONE
         try:
+            # one pass gives both outputs: the pooled descriptor and the local ones
+            local = map_local_layer(p['local'], backbone, existing)
             extractor = FeatureExtractor(
-                p['backbone'] or meta.get('backbone') or DEFAULT_BACKBONE,
-                p['layer'] or meta.get('layer') or None, weights=p['weights'] or None,
+                backbone, p['layer'] or meta.get('layer') or None, weights=p['weights'] or None,
                 crop=(int(crop[0]), int(crop[1])),
                 overlap=bool(meta.get('overlap', True)), batch_size=1, runtime=p['runtime'],
-                num_threads=threads, pooling=p['pooling'] or meta.get('pooling') or None)
+                num_threads=threads, pooling=p['pooling'] or meta.get('pooling') or None,
+                local_layer=local or None)
             if existing is not None:
                 existing.check_extractor(extractor.metadata())
         except FmapVprError as exc:
@@ -189,8 +193,8 @@ class MappingLogic(NodeLogic):
         extractor.describe([np.zeros((h + sum(extractor.crop), w, 3), dtype=np.uint8)])
         self.get_logger().info(
             f'describing keyframes with {extractor.backbone}/{extractor.layer} '
-            f'({extractor.num_maps} maps), pooling {extractor.pooling}, crop '
-            f'{tuple(extractor.crop)}, runtime '
+            f'({extractor.num_maps} maps), pooling {extractor.pooling}, local descriptors '
+            f'{extractor.local_layer or "none"}, crop {tuple(extractor.crop)}, runtime '
             f'{getattr(extractor.runtime, "name", "torch")} ({threads} threads)')
         return extractor
 
@@ -204,7 +208,8 @@ class MappingLogic(NodeLogic):
             rig = declare_offsets(rig_of_source(p['position_source']), p['antenna_offset'],
                                   p['camera_offset']) if frame is not None else None
             self.builder = MapBuilder(dict(self.extractor.metadata(), source=self._source),
-                                      frame, p['session'], self._existing, rig)
+                                      frame, p['session'], self._existing, rig,
+                                      self.extractor.local_layer)
         except FmapVprError as exc:
             raise StartupError(f'output_db {self._path}: {exc}') from None
         last = self.builder.last_keyframe
@@ -312,8 +317,8 @@ class MappingLogic(NodeLogic):
                 if 'source_image' not in builder.metadata:  # as build-db records it
                     builder.metadata = source_metadata(self.extractor, self._source,
                                                        rgb.shape[1], rgb.shape[0])
-                pooled = self.extractor.describe_one(rgb)
-                builder.add(pooled, stamp, index, position, yaw)
+                pooled, local = self.extractor.describe_frame(rgb)
+                builder.add(pooled, stamp, index, position, yaw, local)
             except FmapVprError as exc:
                 with self._lock:
                     self._counts['rejected_images'] += 1

@@ -21,7 +21,7 @@ from fmap_vpr.methods import METHODS
 from fmap_vpr.pipeline import DEFAULT_DISTINCT_M
 from fmap_vpr.position_messages import POSITION_SOURCES
 from fmap_vpr.positions import MAX_POSITION_GAP_S
-from fmap_vpr.rerank import DEFAULT_RERANK_MODE, RERANK_MODES
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, DEFAULT_RERANK_MODE, RERANK_MODES
 from fmap_vpr.ros.images import IMAGE_TYPES
 from fmap_vpr.ros.parameters import ParameterSpec as P
 from fmap_vpr.ros.prior import PRIOR_TYPES
@@ -254,6 +254,11 @@ MAPPING = (
     _as(_INPUT['pooling'], 'Values per map: pool5 (the paper\'s) or a pyramid such as '
         'max:1,2,3,4 / gem3:1,2,3,4; empty = output_db\'s, else pool5'),
     _INPUT['weights'],
+    P('local', 'auto', 'Local descriptors stored with each keyframe for re-ranking (the '
+      'nodes\' rerank), as build-db --local: a layer (name or alias), auto = output_db\'s '
+      f'own, else {DEFAULT_LOCAL_LAYER} of the default backbone (none for another), or none. '
+      'The network gives them in the same pass; every session of a map stores what the '
+      'first did (a mismatch is a start-up error)'),
     _as(_INPUT['crop'], '[top, bottom] px cropped before resizing; unset = output_db\'s, '
         'else none'),
     _as(_INPUT['num_threads'], 'CPU threads of the network; 0 = all cores'),

@@ -19,6 +19,10 @@ Sections:
   (``evaluate --feml``), each single-frame and with sequence matching (``--sequence-length``),
   in both metric families; the recommendation is the best by the same protocol.
 
+``--only tables`` rewrites just the per-pairing sections and "Beyond the paper" (the rows of
+the layers they show, the default layer as the sweep chose it; the figures are kept): the
+full run describes every layer of both backbones on every folder, this one 5 + 4 layers.
+
 Descriptors are cached per backbone, dataset and layer under ``--cache`` (float32 .npy).
 ``--ray local|ADDRESS`` runs the sweep on Ray (docs/cluster.md): the images described on the
 workers, one task per (layer, pairing), the same rows; ``--only sweep`` runs it alone.
@@ -810,7 +814,8 @@ def _intro_lines() -> list[str]:
     """Title, machine and the protocol of every row."""
     return ['# Results: Feature Map Filtering on the shared datasets', '',
             'Regenerate with `make results` (`scripts/results.py`: this file, the figures in '
-            '`docs/results/`; the raw figures go to `docs/results/results.json`, not tracked).',
+            '`docs/results/`; the raw figures go to `docs/results/results.json`, not tracked); '
+            'some sections alone with `scripts/results.py --only decisions|tables`.',
             f'Machine: {cpu_model()}, {os.cpu_count()} CPU cores, '
             f'{platform.python_implementation()} {platform.python_version()}, torch '
             f'{torch.__version__}; generated {time.strftime("%Y-%m-%d")}. Only networks '

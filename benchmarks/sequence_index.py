@@ -7,12 +7,18 @@ Two parts (``python -m benchmarks.sequence_index --help``):
   all maps, the default sequence settings. Per frame: the same best sequence end as the
   exhaustive matcher, the quality's relative difference, and the same accepted decision at
   thresholds that accept a quarter and a half of the exhaustive run's full-sequence frames.
-- ``cost``: per-frame wall time of ``SequenceMatcher.match`` (exhaustive, the float16 exact
-  matcher) and of the indexed one at 100k references made as ``benchmarks/scale.py`` makes
-  them (real summer descriptors plus blends), stretches of consecutive real winter queries
-  (``--starts``, ``--frames`` each; a stamp gap between stretches resets both matchers),
-  with the agreement of the two on that map and the precision of what each accepts at
-  thresholds accepting 25% .. 100% of the exhaustive run's frames (ground truth below).
+- ``cost``: per-frame wall time of ``SequenceMatcher.match`` (exhaustive and indexed) at
+  100k references made as ``benchmarks/scale.py`` makes them (real summer descriptors plus
+  blends; the float16 database of ``benchmarks/large_map.py``, memory-mapped), stretches of
+  consecutive real winter queries (``--starts``, ``--frames`` each; a stamp gap between
+  stretches resets both matchers), with the agreement of the two on that map and the
+  precision of what each accepts at thresholds accepting 25% .. 100% of the exhaustive
+  run's frames (ground truth below). Both sides are the nodes' code: the exhaustive one is
+  :func:`fmap_vpr.pipeline.exact_matcher` (the calibration's exact float32 matcher, which
+  streams a memory-mapped map in blocks: no copy of the map in memory, so 1M references
+  fit), fed every frame's similarities from one streamed pass over the map (a pass per
+  frame would read the whole map per frame); the indexed one is the stored index of
+  :func:`fmap_vpr.pipeline.build_matcher`, which a recognition node over the database loads.
 
 Ground truth of the large map: winter frame ``i`` is summer place ``i`` (+-10 references,
 the Nordland pairing of ``scripts/results.py``). A real reference stands for its own place.
@@ -31,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -39,11 +46,15 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.scale import nordland, write_references
+from benchmarks.calibration_scale import reset_peak, status_mib
+from benchmarks.large_map import write_database
+from benchmarks.scale import nordland
 from benchmarks.timing import summary
 from fmap_vpr.backbones import DEFAULT_BACKBONE, get_spec
-from fmap_vpr.index import FileRows, IndexParams, set_threads
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.index import IndexParams, set_threads
 from fmap_vpr.matching import Matcher
+from fmap_vpr.pipeline import build_matcher, exact_matcher
 from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.sequence import SequenceMatcher, SequenceParams
 from scripts.results import cached_descriptors
@@ -96,14 +107,17 @@ def reference_places(real_count: int, n: int, dim: int) -> dict[str, np.ndarray]
 def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.ndarray,
             stamps: np.ndarray | None = None, truth: np.ndarray | None = None,
             tolerance: int = 0, places: dict[str, np.ndarray] | None = None,
-            dump: Path | None = None) -> dict:
+            dump: Path | None = None, similarities: np.ndarray | None = None) -> dict:
     """Feed both matchers the same frames; return agreement, times and precisions.
 
     ``truth`` (M,): the true place of each frame; then the precision of the accepted
     frames (the best's place within ``tolerance`` of the truth) of both matchers.
     ``places`` maps a ground-truth rule to the place (N,) of each reference (default: a
     reference is its own place); each rule gets its precisions. ``dump``: write the
-    per-frame results there (.npz).
+    per-frame results there (.npz). ``similarities`` (M, N): the exhaustive matcher's
+    single-frame similarities of every frame, computed beforehand (one pass over a streamed
+    map); the exhaustive side is then fed them as its :meth:`SequenceMatcher.match` feeds
+    its own (``1 - s`` in float64), and its times leave the scan out.
     """
     m = len(queries)
     stamps = np.arange(m, dtype=float) if stamps is None else stamps
@@ -111,7 +125,8 @@ def compare(exhaustive: SequenceMatcher, indexed: SequenceMatcher, queries: np.n
     warm = np.empty(m, dtype=bool)
     for i, q in enumerate(queries):
         t0 = time.perf_counter()
-        a = exhaustive.match(q, stamps[i], top_k=1)
+        a = (exhaustive.match(q, stamps[i], top_k=1) if similarities is None else
+             exhaustive.update(1.0 - similarities[i].astype(np.float64), stamps[i], top_k=1))
         t1 = time.perf_counter()
         b = indexed.match(q, stamps[i], top_k=1)
         t2 = time.perf_counter()
@@ -181,42 +196,79 @@ def agreement(cache: Path, log=_log) -> dict:
     return out
 
 
+def cost_sides(db: ReferenceDatabase, index_dir: Path,
+               params: IndexParams | None = None) -> tuple[Matcher, Matcher]:
+    """Return the exact and the indexed matchers of ``db`` (all maps), as the nodes make them.
+
+    Exhaustive: :func:`fmap_vpr.pipeline.exact_matcher` (streamed from a memory-mapped
+    ``db``); indexed: :func:`fmap_vpr.pipeline.build_matcher`'s index stored in (or loaded
+    from) ``index_dir``, what a recognition node over ``db`` with that folder loads.
+    """
+    return exact_matcher(db, None, WINDOW), build_matcher(
+        db, None, WINDOW, index='ivf', index_dir=index_dir, params=params,
+        segments=db.session_ids())
+
+
 def cost(workdir: Path, n: int = 100_000, frames: int = 200, train_size: int | None = None,
-         starts: tuple[int, ...] = (1500,), dump: Path | None = None, log=_log) -> dict:
+         starts: tuple[int, ...] = (1500,), dump: Path | None = None, keep: bool = False,
+         log=_log) -> dict:
     """Per-frame cost, agreement and precision at ``n`` references (as benchmarks/scale.py).
 
     ``frames`` consecutive winter frames from each of ``starts`` (a stamp gap between two
     stretches resets both matchers). ``train_size``: train the index on fewer rows than the
     default (a quicker build; the per-frame cost of the sequence matcher hardly depends on
-    it). ``dump``: write the per-frame bests and qualities there (.npz).
+    it). ``dump``: write the per-frame bests and qualities there (.npz). ``keep``: keep the
+    database and the index under ``workdir`` (else removed at the end; a kept pair is
+    reused). Peak resident memory (``VmHWM``) is reset after the map is written (the pages
+    of the file being written count in it) and read after the index build and at the end.
     """
     import torch
 
+    torch.set_num_threads(1)
+    set_threads(1)
     summer, winter = nordland(workdir / 'descriptors')
-    path = write_references(summer, n, workdir / 'sequence_references.npy')
+    t0 = time.perf_counter()
+    path = write_database(workdir, n, workdir / 'descriptors', log=log)
+    write_s = time.perf_counter() - t0
+    index_dir = workdir / f'sequence_index_{n}'
     try:
-        refs = np.load(path, mmap_mode='r')
-        torch.set_num_threads(1)
-        set_threads(1)
-        exact = Matcher(np.asarray(refs), WINDOW, store='float16', index='exact')
+        reset_peak()
+        db = ReferenceDatabase.load(path, mmap=True)
         t0 = time.perf_counter()
-        params = IndexParams() if train_size is None else IndexParams(train_size=train_size)
-        matcher = Matcher(FileRows(path), WINDOW, index='ivf', index_params=params)
+        params = None if train_size is None else IndexParams(train_size=train_size)
+        exact, matcher = cost_sides(db, index_dir, params)
         build_s = time.perf_counter() - t0
+        peak_build = status_mib('VmHWM')
         truth = np.concatenate([np.arange(s, s + frames) for s in starts])
         stamps = truth + np.repeat(np.arange(len(starts)) * 10 * n, frames)  # gaps reset
+        queries = winter[truth]
+        t0 = time.perf_counter()
+        sims = exact.batch_similarities(queries)[1]
+        scan_s = time.perf_counter() - t0
+        log(f'N={n}: streamed exact pass over {len(queries)} frames {scan_s:.0f} s')
         report = compare(SequenceMatcher.from_matcher(exact, SequenceParams()),
-                         SequenceMatcher.from_matcher(matcher, SequenceParams()),
-                         winter[truth], stamps.astype(float), truth=truth, tolerance=10,
-                         places=reference_places(len(summer), n, refs.shape[1]), dump=dump)
-        report.update(references=n, index_build_s=build_s, index=asdict(params),
-                      starts=list(starts), frames_per_start=frames)
-        log(f'N={n}: exhaustive {report["exhaustive_ms"]["median_ms"]:.1f} ms, indexed '
+                         SequenceMatcher.from_matcher(matcher, SequenceParams()), queries,
+                         stamps.astype(float), truth=truth, tolerance=10,
+                         places=reference_places(len(summer), n, exact.dim), dump=dump,
+                         similarities=sims)
+        report.update(references=n, database_write_s=write_s, index_build_s=build_s,
+                      index=asdict(params or IndexParams()), starts=list(starts),
+                      frames_per_start=frames, memory_mapped=db.memory_mapped,
+                      exhaustive_scan={'kind': 'one streamed pass, all frames',
+                                       'total_s': scan_s,
+                                       'ms_per_frame': scan_s * 1e3 / len(queries)},
+                      peak_rss_mib={'index_build': peak_build,
+                                    'end': status_mib('VmHWM')},
+                      rss_mib_end=status_mib('VmRSS'))
+        log(f'N={n}: exhaustive {report["exhaustive_ms"]["median_ms"]:.1f} ms (+ scan '
+            f'{scan_s * 1e3 / len(queries):.0f} ms), indexed '
             f'{report["indexed_ms"]["median_ms"]:.2f} ms per frame, same best '
-            f'{report["same_best"]:.3f}')
+            f'{report["same_best"]:.3f}, peak RSS {report["peak_rss_mib"]["end"]:.0f} MiB')
         return report
     finally:
-        path.unlink(missing_ok=True)
+        if not keep:
+            path.unlink(missing_ok=True)
+            shutil.rmtree(index_dir, ignore_errors=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -233,6 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--dump', default=None, help='cost: per-frame results (.npz)')
     parser.add_argument('--train-size', type=int, default=None,
                         help='cost: index training rows (default: the index default)')
+    parser.add_argument('--keep', action='store_true',
+                        help='cost: keep the database and its index under --cache (reused)')
     args = parser.parse_args(argv)
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
@@ -242,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, 'cost'):
         result['cost'] = cost(cache, args.references, args.frames, args.train_size,
                               tuple(int(x) for x in args.starts.split(',')),
-                              Path(args.dump) if args.dump else None)
+                              Path(args.dump) if args.dump else None, args.keep)
     json.dump(result, sys.stdout, indent=1)
     print()
     return 0

@@ -232,6 +232,7 @@ def cost(workdir: Path, n: int = 100_000, frames: int = 200, train_size: int | N
     write_s = time.perf_counter() - t0
     index_dir = workdir / f'sequence_index_{n}'
     try:
+        peak_write = status_mib('VmHWM')
         reset_peak()
         db = ReferenceDatabase.load(path, mmap=True)
         t0 = time.perf_counter()
@@ -257,7 +258,7 @@ def cost(workdir: Path, n: int = 100_000, frames: int = 200, train_size: int | N
                       exhaustive_scan={'kind': 'one streamed pass, all frames',
                                        'total_s': scan_s,
                                        'ms_per_frame': scan_s * 1e3 / len(queries)},
-                      peak_rss_mib={'index_build': peak_build,
+                      peak_rss_mib={'database_write': peak_write, 'index_build': peak_build,
                                     'end': status_mib('VmHWM')},
                       rss_mib_end=status_mib('VmRSS'))
         log(f'N={n}: exhaustive {report["exhaustive_ms"]["median_ms"]:.1f} ms (+ scan '

@@ -20,7 +20,7 @@
                             # 0 = the stream's range; 16 = the top byte
     num_threads: 0          # network and resize threads (the matcher's BLAS: 1); 0 = all cores
     runtime: auto           # auto (OpenVINO on CPU if installed, else torch) | openvino | torch
-    rerank: never           # auto (when the DB stores local descriptors: build-db --local) | always | never
+    rerank: auto            # re-rank when the DB stores local descriptors (build-db --local) | always | never
     executor: single_threaded  # | events (rclpy's experimental EventsExecutor: less CPU per
                             # message, lower latency at 60 Hz; read at start)
     diagnostics_period: 1.0

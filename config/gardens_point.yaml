@@ -8,6 +8,7 @@
     reference_db: ""
     image_type: raw
     diagnostics_period: 1.0
+    rerank: auto            # both nodes: re-rank when the DB stores local descriptors (build-db --local)
     # recognition_node
     window: 10
     top_k: 10

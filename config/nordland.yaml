@@ -13,6 +13,7 @@
     image_type: raw
     diagnostics_period: 1.0
 
+    rerank: auto            # both nodes: re-rank when the DB stores local descriptors (build-db --local)
     # recognition_node
     window: 10              # Rwindow 10 on Nordland
     top_k: 5

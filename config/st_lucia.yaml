@@ -20,6 +20,7 @@
     image_type: raw
     diagnostics_period: 1.0
 
+    rerank: auto            # both nodes: re-rank when the DB stores local descriptors (build-db --local)
     # recognition_node
     window: 20              # Rwindow (frame skip 3)
     top_k: 5

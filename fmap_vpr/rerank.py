@@ -420,7 +420,8 @@ def check_acceptance_scores(mask: Any, rerank: RerankSettings | None) -> str:
                 f'similarities re-ranked with {s.layer} (k {s.k}, weight {s.weight:g}, {s.mode})')
     return (f'mask {mask.label}: its acceptance thresholds were calibrated on {what(have)}, '
             f'this recogniser matches with {what(rerank)}: calibrate with the same rerank '
-            'setting (or set it as the calibration did)')
+            'setting (`fmap-vpr calibrate --rerank`, the calibration node\'s rerank '
+            'parameter) or set it as the calibration did')
 
 
 #: Values of the nodes' ``rerank`` parameter: ``auto`` re-ranks when the database stores
@@ -428,8 +429,10 @@ def check_acceptance_scores(mask: Any, rerank: RerankSettings | None) -> str:
 #: clear start-up error otherwise), ``never`` does not re-rank. (Not on/off: YAML reads
 #: those as booleans.)
 RERANK_MODES = ('auto', 'always', 'never')
-#: The nodes' default (``rerank`` parameter).
-DEFAULT_RERANK_MODE = 'never'
+#: The nodes' default (``rerank`` parameter): re-rank when the database stores local
+#: descriptors (``fmap-vpr build-db --local auto``, the default, stores them for a map of
+#: the exact search).
+DEFAULT_RERANK_MODE = 'auto'
 
 
 def resolve_rerank(mode: str, db: ReferenceDatabase, approximate: bool = False
@@ -462,3 +465,18 @@ def resolve_rerank(mode: str, db: ReferenceDatabase, approximate: bool = False
     return settings, (f're-ranking the {settings.k} best of every frame with the local '
                       f'descriptors of {settings.layer} (weight {settings.weight:g}, '
                       f'{settings.mode})')
+
+
+def node_rerank(mode: str, db: ReferenceDatabase, index: str = 'auto'
+                ) -> tuple[RerankSettings | None, str]:
+    """Return what a node with parameters ``rerank`` = ``mode`` and ``index`` does with ``db``.
+
+    :func:`resolve_rerank` with the search the node's ``index`` gives for ``db``
+    (:func:`fmap_vpr.index.resolve_kind`: a large map is searched approximately, and then
+    ``auto`` does not re-rank). Every tool that decides as a node does (``fmap-vpr
+    calibrate``, the replay experiment) asks here.
+    """
+    from fmap_vpr.index import APPROXIMATE, resolve_kind
+
+    kind = resolve_kind(index, len(db), db.num_maps * db.values)
+    return resolve_rerank(mode, db, approximate=kind in APPROXIMATE)

@@ -203,8 +203,8 @@ def test_build_db_stores_float16_descriptors_on_request(gp_subset, tmp_path, cap
     paths = {dtype: tmp_path / f'{dtype}.npz' for dtype in ('float32', 'float16')}
     for dtype, path in paths.items():
         assert main(['build-db', '--images', str(gp_subset / 'ref'), '--out', str(path),
-                     '--cache', str(gp_subset / 'cache'), '--quiet',
-                     '--descriptor-dtype', dtype]) == 0
+                     '--cache', str(gp_subset / 'cache'), '--quiet', '--local', 'none',
+                     '--descriptor-dtype', dtype]) == 0  # the global descriptors' size alone
         assert f'maps, {dtype} (' in capsys.readouterr().out
     full = ReferenceDatabase.load(paths['float32'])
     mapped = ReferenceDatabase.load(paths['float16'], mmap=True)

@@ -19,7 +19,7 @@ from sensor_msgs.msg import PointCloud2
 
 from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
-from fmap_vpr.errors import StartupError
+from fmap_vpr.errors import DatabaseMismatchError, StartupError
 from fmap_vpr.evaluation import evaluate_descriptors
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.groundtruth import GroundTruth
@@ -54,9 +54,13 @@ def gp_rerank(shared_datasets, tmp_path_factory):
     """40 day_right references (a DB built with --local), 40 night_right queries."""
     root = tmp_path_factory.mktemp('rerank')
     (root / 'ref').mkdir()
+    (root / 'query').mkdir()
     gp = shared_datasets / 'gardens_point'
     for i in range(REFERENCES):
         os.symlink(gp / 'day_right' / f'Image{i:03d}.jpg', root / 'ref' / f'Image{i:03d}.jpg')
+    for i in range(QUERIES):
+        os.symlink(gp / 'night_right' / f'Image{i:03d}.jpg',
+                   root / 'query' / f'Image{i:03d}.jpg')
     assert main(['build-db', '--images', str(root / 'ref'), '--out', str(root / 'db.npz'),
                  '--local', DEFAULT_LOCAL_LAYER, '--quiet']) == 0
     night = [read_image(p) for p in list_images(gp / 'night_right')[:QUERIES]]
@@ -238,3 +242,93 @@ def test_build_db_from_a_bag_stores_the_same_local_descriptors(shared_datasets, 
                  '--append', '--session', 'second', '--quiet']) == 0
     both = ReferenceDatabase.load(tmp_path / 'bag.npz')
     assert both.local.shape == (24, 14, 14, 112)  # the new session stores them too
+
+
+def _cli_calibrate(root, db_path, out, *extra):
+    """``fmap-vpr calibrate`` on the first CALIBRATION night frames (frame-aligned pairs)."""
+    assert main(['calibrate', '--db', str(db_path), '--query', str(root / 'query'),
+                 '--calibration', f'0:{CALIBRATION}', '--window', '5', '--exclusion', '5',
+                 '--out', str(out), '--quiet', *extra]) == 0
+    return FeatureMask.load(out)
+
+
+def test_calibrate_cli_reranks_as_the_nodes_and_evaluate(gp_rerank, tmp_path, capsys):
+    root, db, _, pooled, local = gp_rerank
+    got = _cli_calibrate(root, root / 'db.npz', tmp_path / 'mask.yaml')  # every default
+    assert 're-ranking the 10 best' in capsys.readouterr().out
+    settings = RerankSettings(DEFAULT_LOCAL_LAYER)
+    frames = np.arange(CALIBRATION)
+    # the calibration node's computation (test above) on the node's batch-1 descriptors
+    want = calibrate(CalibrationPairs({db.layer: pooled[:CALIBRATION]}, frames,
+                                      local=local[:CALIBRATION]), db,
+                     MethodSettings('paper', exclusion=5, window=5, target_precision=0.99,
+                                    rerank=settings)).mask
+    # evaluate's, with the exact frame as the ground truth of the pairs
+    evaluated = evaluate_descriptors(db, pooled, GroundTruth.from_frames(QUERIES, REFERENCES, 0),
+                                     frames, np.arange(CALIBRATION, QUERIES), frames, window=5,
+                                     exclusion=5, target_precision=0.99, rerank=settings,
+                                     query_local=local).mask
+    record = got.params['acceptance']
+    assert record['rerank'] == settings.as_dict()
+    for other in (want, evaluated):
+        assert got.kept.tolist() == other.kept.tolist()
+        theirs = other.params['acceptance']
+        assert sorted(record) == sorted(theirs)
+        assert record['rerank'] == theirs['rerank']
+        for rule in ('single', 'sequence'):
+            assert record[rule] == pytest.approx(theirs[rule])
+    # not the plain calibration's single-frame threshold: the qualities differ
+    plain = _cli_calibrate(root, root / 'db.npz', tmp_path / 'plain.yaml', '--rerank', 'off')
+    assert plain.kept.tolist() == got.kept.tolist()
+    assert plain.params['acceptance'].get('rerank') is None
+    assert plain.params['acceptance']['single'] != pytest.approx(record['single'])
+    assert plain.params['acceptance']['sequence'] == pytest.approx(record['sequence'])
+
+
+def test_nodes_with_default_rerank_accept_a_calibrate_mask_and_refuse_a_plain_one(
+        context, gp_rerank, tmp_path):
+    root, db, _, pooled, local = gp_rerank
+    reranked = _cli_calibrate(root, root / 'db.npz', tmp_path / 'mask.yaml')
+    _cli_calibrate(root, root / 'db.npz', tmp_path / 'plain.yaml', '--rerank', 'off')
+    settings = RerankSettings(DEFAULT_LOCAL_LAYER)
+    rec = PlaceRecognizer(db, 5, mask=reranked, rerank=settings)
+    best, quality = rec.match(pooled[3], local[3])
+    assert rec.matcher.index_kind == 'exact' and np.isfinite(quality)
+    # a node with every default (rerank auto) re-ranks with this database and takes the mask
+    node = RecognitionNode(context=context, parameter_overrides=[
+        Parameter('reference_db', value=str(root / 'db.npz')),
+        Parameter('mask_file', value=str(tmp_path / 'mask.yaml'))])
+    try:
+        assert node._rerank == settings
+    finally:
+        node.destroy_node()
+    # a mask calibrated on plain qualities: refused, the error says how to calibrate
+    with pytest.raises(StartupError, match='calibrate --rerank'):
+        RecognitionNode(context=context, parameter_overrides=[
+            Parameter('reference_db', value=str(root / 'db.npz')),
+            Parameter('mask_file', value=str(tmp_path / 'plain.yaml'))])
+    with pytest.raises(DatabaseMismatchError, match='plain similarities'):
+        PlaceRecognizer(db, 5, mask=FeatureMask.load(tmp_path / 'plain.yaml'), rerank=settings)
+    # ... and taken by a node that does not re-rank
+    node = RecognitionNode(context=context, parameter_overrides=[
+        Parameter('reference_db', value=str(root / 'db.npz')), Parameter('rerank', value='never'),
+        Parameter('mask_file', value=str(tmp_path / 'plain.yaml'))])
+    node.destroy_node()
+
+
+def test_calibrate_rerank_with_a_database_without_local_descriptors(gp_rerank, tmp_path,
+                                                                    capsys):
+    root, db, _, _, _ = gp_rerank
+    plain_db = ReferenceDatabase(db.descriptors, {k: v for k, v in db.metadata.items()
+                                                  if k != 'local'})
+    plain_db.save(tmp_path / 'plain.npz')
+    assert main(['calibrate', '--db', str(tmp_path / 'plain.npz'), '--query',
+                 str(root / 'query'), '--calibration', f'0:{CALIBRATION}', '--quiet',
+                 '--out', str(tmp_path / 'm.yaml'), '--rerank', DEFAULT_LOCAL_LAYER]) == 1
+    assert 'build-db --local' in capsys.readouterr().err
+    assert not (tmp_path / 'm.yaml').exists()
+    # auto, the default: plain, as a node with rerank auto matches this database
+    mask = _cli_calibrate(root, tmp_path / 'plain.npz', tmp_path / 'm.yaml')
+    assert 'stores no local descriptors, matching without' in capsys.readouterr().out
+    assert mask.params['acceptance'].get('rerank') is None
+    PlaceRecognizer(plain_db, 5, mask=mask)  # the plain recogniser takes it

@@ -110,7 +110,7 @@ def cluster_extractor(args: argparse.Namespace, zeroed: tuple[str, list[int]] | 
 
 
 #: build-db's ``--local`` default.
-BUILD_DB_LOCAL = 'none'
+BUILD_DB_LOCAL = 'auto'
 
 
 def _local_layer(args: argparse.Namespace) -> str | None:
@@ -124,8 +124,14 @@ def _local_layer(args: argparse.Namespace) -> str | None:
         return None
     if args.local != 'auto':
         return str(args.local)
-    if (args.backbone != DEFAULT_BACKBONE or args.layers or args.feml_mask or args.append
-            or getattr(args, 'ray', None)):
+    if args.append:
+        return None  # the database's own (run_build_db)
+    off = ('--feml-mask (re-ranking works with plain masks)' if args.feml_mask else
+           '--layers' if args.layers else '--ray' if getattr(args, 'ray', None) else
+           f'{args.backbone} (auto stores those of {DEFAULT_BACKBONE})'
+           if args.backbone != DEFAULT_BACKBONE else '')
+    if off:
+        print(f'--local auto: no local descriptors stored with {off}')
         return None
     if args.images is not None:
         count = len(list_images(args.images))

@@ -32,7 +32,7 @@ from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
 from fmap_vpr.images import list_images, read_image
-from fmap_vpr.index import KINDS
+from fmap_vpr.index import APPROXIMATE, KINDS, resolve_kind
 from fmap_vpr.methods import (
     CalibrationPairs,
     MethodSettings,
@@ -49,6 +49,7 @@ from fmap_vpr.rerank import (
     RERANK_K,
     RERANK_WEIGHT,
     RerankSettings,
+    node_rerank,
 )
 from fmap_vpr.sequence import SequenceParams, parse_velocities
 from fmap_vpr.triplets import (
@@ -124,6 +125,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p.add_argument('--window', type=int, default=10)
     p.add_argument('--out', required=True, help='mask file (.yaml or .json)')
     add_acceptance_args(p)
+    add_rerank_args(p, calibrate=True)
     add_backbone_args(p)
     add_calibration_args(p)
     p.set_defaults(func=run_calibrate)
@@ -148,20 +150,30 @@ def add_sequence_args(p: argparse.ArgumentParser) -> None:
                    help='... for M consecutive frames (default N)')
 
 
-#: evaluate's ``--rerank`` default (what the nodes do with default parameters).
-EVALUATE_RERANK = 'off'
+#: evaluate's and calibrate's ``--rerank`` default (what the nodes do with default
+#: parameters and a database of the default ``build-db --local auto``).
+EVALUATE_RERANK = 'auto'
 
 
-def add_rerank_args(p: argparse.ArgumentParser) -> None:
+def add_rerank_args(p: argparse.ArgumentParser, calibrate: bool = False) -> None:
     """Re-ranking of the filtered single-frame shortlist with local features."""
+    if calibrate:
+        what = ('choose the single-frame acceptance threshold on the qualities re-ranked with '
+                'the local descriptors of this layer, which the database must store, as a '
+                'calibration node with `rerank` does (the mask records it, and a '
+                'recognition node that re-ranks otherwise refuses the mask); auto = when '
+                'the database stores local descriptors and a node searches it exactly; off '
+                '= plain qualities')
+    else:
+        what = ('re-rank each query\'s shortlist of the filtered match with the local '
+                'descriptors (every position) of this layer of the same network, as a '
+                'recognition node with `rerank` does: the report\'s `reranked` figures '
+                '(and sequences), and its acceptance thresholds and decisions '
+                f'(docs/results.md: "Re-ranking"); auto = {DEFAULT_LOCAL_LAYER} for '
+                f'{DEFAULT_BACKBONE} on a map of the exact search, off for other networks, '
+                '--feml and an approximate index; off = plain matching')
     p.add_argument('--rerank', default=EVALUATE_RERANK, metavar='LAYER|auto|off',
-                   help='re-rank each query\'s shortlist of the filtered match with the '
-                        'local descriptors (every position) of this layer of the same '
-                        f'network, as a recognition node with `rerank` does: the report\'s '
-                        '`reranked` figures (and sequences), and its acceptance thresholds '
-                        'and decisions (docs/results.md: "Re-ranking"); auto = '
-                        f'{DEFAULT_LOCAL_LAYER} for {DEFAULT_BACKBONE}, off for other '
-                        'networks; off = plain matching (default %(default)s)')
+                   help=what + ' (default %(default)s)')
     p.add_argument('--rerank-k', type=int, default=RERANK_K, help='shortlist length')
     p.add_argument('--rerank-weight', type=float, default=RERANK_WEIGHT,
                    help='weight of the local score added to the global similarity')
@@ -292,6 +304,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
     mask = None
     if args.feml:
         assert layers is not None  # --feml chose them
+        if args.rerank not in ('auto', 'off'):
+            raise FmapVprError('--rerank works with plain masks, not Filter Early, Match Late '
+                               'ones (--feml): leave it at auto or off')
+        if args.rerank == 'auto':
+            print('re-ranking: off with Filter Early, Match Late (as the nodes)')
         return _run_feml(args, extractor, layers, ref, query, proto, calib_idx, test_idx,
                          sequence)
     if args.auto:
@@ -306,12 +323,9 @@ def run_evaluate(args: argparse.Namespace) -> int:
         choice = calibrate_auto(pairs, db, settings)
         print(choice.why)
         mask, db = choice.mask, db.for_layer(choice.mask.params['auto']['chosen_layer'])
-    rerank, query_local = None, None
-    local_layer = (DEFAULT_LOCAL_LAYER if args.backbone == DEFAULT_BACKBONE else None) \
-        if args.rerank == 'auto' else args.rerank
-    if local_layer and local_layer != 'off':
-        rerank = RerankSettings(extractor.spec.resolve_layer(local_layer), args.rerank_k,
-                                args.rerank_weight, args.rerank_score)
+    query_local = None
+    rerank = _evaluate_rerank(args, extractor, db)
+    if rerank is not None:
         local = _local_descriptors(args, extractor, rerank.layer)
         db, query_local = db.with_local(local['reference'], rerank.layer), local['query']
     result = evaluate_descriptors(db, query[db.layer], proto.gt, calib_idx, test_idx,
@@ -361,6 +375,53 @@ def run_evaluate(args: argparse.Namespace) -> int:
             test, title)
         print('figures: ' + ', '.join(str(p) for p in written.values()))
     return 0
+
+
+def _rerank_settings(args: argparse.Namespace, layer: str) -> RerankSettings:
+    """Return the re-ranking at ``layer`` with the ``--rerank-*`` options."""
+    return RerankSettings(layer, args.rerank_k, args.rerank_weight, args.rerank_score)
+
+
+def _evaluate_rerank(args: argparse.Namespace, extractor: FeatureExtractor,
+                     db: ReferenceDatabase) -> RerankSettings | None:
+    """Return how ``evaluate`` re-ranks (None: plain matching); ``auto`` says so in one line.
+
+    ``auto`` re-ranks as a node with a database built with the default ``build-db --local
+    auto`` does: at the default network's local layer, on a map of the exact search.
+    """
+    if args.rerank == 'off':
+        return None
+    if args.rerank != 'auto':
+        return _rerank_settings(args, extractor.spec.resolve_layer(args.rerank))
+    if args.backbone != DEFAULT_BACKBONE:
+        print(f're-ranking: off (--rerank auto re-ranks {DEFAULT_BACKBONE}; name a local '
+              f'layer of {args.backbone} to re-rank it)')
+        return None
+    if resolve_kind(args.index, len(db), db.num_maps * db.values) in APPROXIMATE:
+        print('re-ranking: off, the map is searched with an approximate index (as the nodes; '
+              'docs/large_maps.md)')
+        return None
+    return _rerank_settings(args, DEFAULT_LOCAL_LAYER)
+
+
+def _calibrate_rerank(args: argparse.Namespace, db: ReferenceDatabase
+                      ) -> RerankSettings | None:
+    """Return how ``calibrate`` re-ranks (None: plain); ``auto`` as a node with ``db``.
+
+    ``auto`` is :func:`fmap_vpr.rerank.node_rerank` with the nodes' defaults (``rerank:
+    auto``, ``index: auto``): re-ranked when ``db`` stores local descriptors and is searched
+    exactly (one line says what was chosen). A layer needs ``db`` to store its local
+    descriptors.
+    """
+    if args.rerank == 'off':
+        return None
+    if args.rerank == 'auto':
+        settings, said = node_rerank('auto', db)
+        print(said)
+        return None if settings is None else _rerank_settings(args, settings.layer)
+    layer = get_spec(db.backbone).resolve_layer(args.rerank)
+    db.check_local(layer)
+    return _rerank_settings(args, layer)
 
 
 def _local_descriptors(args: argparse.Namespace, extractor: FeatureExtractor,
@@ -518,14 +579,21 @@ def run_calibrate(args: argparse.Namespace) -> int:
         args.crop = tuple(db.metadata.get('crop', (0, 0)))
     if args.pooling is None:  # likewise the pooling
         args.pooling = db.pooling
+    rerank = _calibrate_rerank(args, db)
+    args.local = None if rerank is None else rerank.layer
     extractor = make_extractor(args)
     db.check_extractor(extractor.metadata())
     paths = list_images(args.query)
     idx = np.arange(len(paths))[parse_slice(args.calibration)]
     if idx.size < 2:
         raise FmapVprError(f'too few calibration frames: {idx.size}')
-    pooled = describe_paths(extractor, [paths[i] for i in idx], desc='calibrate',
-                            progress=not args.quiet, cache_dir=args.cache)
+    local = None
+    if rerank is None:
+        pooled = describe_paths(extractor, [paths[i] for i in idx], desc='calibrate',
+                                progress=not args.quiet, cache_dir=args.cache)
+    else:  # one frame at a time through the network's two outputs, as a calibration node
+        pooled, local = (np.stack(v) for v in zip(
+            *[extractor.describe_frame(read_image(paths[i])) for i in idx], strict=True))
     if args.query_positions:
         if not db.has_positions:
             raise FmapVprError(f'--query-positions: the database {args.db} has no positions')
@@ -544,9 +612,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
         true_refs = found.indices
     settings = method_settings(
         args, exclusion=args.exclusion if args.exclusion is not None else args.window,
-        window=args.window, target_precision=args.target_precision or None)
+        window=args.window, target_precision=args.target_precision or None, rerank=rerank)
     truth = gt.matrix[idx] if args.ground_truth else None
-    pairs = CalibrationPairs({db.layer: pooled}, true_refs, truth=truth)
+    pairs = CalibrationPairs({db.layer: pooled}, true_refs, truth=truth, local=local)
     result = add_acceptance(calibrate_paper(pairs, db, settings), pairs, db, settings)
     mask = result.mask
     if result.why:

@@ -31,7 +31,7 @@ from fmap_vpr.bags.describe import describe_bag
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.decisions import DecisionRun, DecisionSettings, run_decisions
 from fmap_vpr.errors import FmapVprError
-from fmap_vpr.evaluation import score_queries
+from fmap_vpr.evaluation import Reranking, score_queries
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
@@ -45,7 +45,7 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
     negative_candidates,
 )
-from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, DEFAULT_RERANK_MODE, resolve_rerank
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, DEFAULT_RERANK_MODE, RerankSettings, node_rerank
 from fmap_vpr.ros.replay import QueryBag, Replay
 from fmap_vpr.sequence import SequenceParams
 
@@ -193,6 +193,12 @@ def _figures_from_hypotheses(results: dict[int, Any], stamps: list[int],
     return summarise(quality, best, gt_rows, topk if k >= 10 else None)
 
 
+def node_reranking(params: dict[str, Any], db: ReferenceDatabase) -> RerankSettings | None:
+    """Return how a recognition node with ``params`` re-ranks with ``db`` (None: it does not)."""
+    return node_rerank(str(params.get('rerank', DEFAULT_RERANK_MODE)), db,
+                       str(params.get('index', 'auto')))[0]
+
+
 def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentConfig,
                      pooled: np.ndarray, stamps: np.ndarray, hypotheses: dict[int, Any],
                      test_stamps: list[int], gt_rows: np.ndarray, window: int,
@@ -207,7 +213,7 @@ def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentCo
     node's (its ``rerank`` parameter with ``db``); ``local``: the frames' local descriptors.
     """
     rec = cfg.recognition
-    rerank, _ = resolve_rerank(str(rec.get('rerank', DEFAULT_RERANK_MODE)), db)
+    rerank = node_reranking(rec, db)
     sequence = SequenceParams.from_parameters(rec)
     settings = DecisionSettings.resolve(RULE_SEQUENCE if sequence else RULE_SINGLE,
                                         mask_acceptance(mask),
@@ -294,10 +300,14 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     offline_mask = calibrate_paper(pairs, db, settings).mask
     window = int(rec.get('window', 20))
     sessions = db.session_ids()
+    # the single-frame nodes re-rank as their parameters say: so does the offline run
+    rerank = node_reranking(rec, db)
+    reranking = (None if rerank is None or db.local is None or query.local is None else
+                 Reranking(rerank, db.local, query.local[test_idx]))
     off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window,
-                             segments=sessions)
+                             segments=sessions, rerank=reranking)
     off_filt = score_queries(db.descriptors, q_pooled[test_idx], rows, offline_mask.kept,
-                             window, segments=sessions)
+                             window, segments=sessions, rerank=reranking)
     same_best = {
         'baseline': float(np.mean(off_base.best == [record.baseline[s][0].reference_index
                                                     for s in record.test_stamps])),

@@ -22,9 +22,8 @@ from fmap_vpr.backbones import resolve_layer
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import FmapVprError, StartupError
 from fmap_vpr.extractor import FeatureExtractor
-from fmap_vpr.index import APPROXIMATE, resolve_kind
 from fmap_vpr.pooling import Pooling
-from fmap_vpr.rerank import RerankSettings, resolve_rerank
+from fmap_vpr.rerank import RerankSettings, node_rerank
 from fmap_vpr.ros.dds import apply_shm_profile
 from fmap_vpr.threads import limit_threads, thread_budget
 
@@ -125,15 +124,14 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
     See :func:`load_reference_database` and :func:`make_query_extractor`; limits torch and
     BLAS to the node's threads (:func:`fmap_vpr.threads.thread_budget`: 0 = all cores;
     :func:`fmap_vpr.threads.limit_threads`: the BLAS at 1) and logs what was loaded.
-    ``rerank`` is the node's parameter (:func:`fmap_vpr.rerank.resolve_rerank`), ``index``
+    ``rerank`` is the node's parameter (:func:`fmap_vpr.rerank.node_rerank`), ``index``
     its search (an approximate one does not re-rank; the calibration node, which has no
     such parameter, decides as a recognition node with the default ``auto`` does).
     """
     db = load_reference_database(path, backbone, layer, crop, pooling)
     threads = limit_threads(thread_budget(num_threads))
     try:
-        kind = resolve_kind(index, len(db), db.num_maps * db.values)
-        settings, said = resolve_rerank(rerank, db, approximate=kind in APPROXIMATE)
+        settings, said = node_rerank(rerank, db, index)
     except FmapVprError as exc:
         raise StartupError(f'parameter rerank {rerank}: {exc}') from None
     try:

@@ -27,6 +27,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.describe import database_from_images
 from fmap_vpr.extractor import FeatureExtractor
+from fmap_vpr.images import list_images, read_image
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pipeline import PlaceRecognizer
 from fmap_vpr.ros.images import rgb_to_image
@@ -307,6 +308,34 @@ def test_filter_early_match_late_mask_redescribes_the_references(context, feml, 
     _same(decode_place_match(msg), offline.recognise(zeroed.describe_one(night[9])))
     cached = list(Path(os.environ['FMAP_VPR_CACHE_DIR']).glob('feml-*.npz'))
     assert any(db.fingerprint in p.name and mask.fingerprint in p.name for p in cached)
+
+
+def test_feml_mask_with_a_database_that_reranks_matches_plainly(context, feml, night,
+                                                                 tmp_path):
+    """The default rerank (auto) leaves Filter Early, Match Late masks to plain matching."""
+    db_path, db, mask, zeroed, feml_db = feml
+    frames = [read_image(p) for p in list_images(db_path.parent / 'references')]
+    local = FeatureExtractor('mobilenet_v2', LAYER, local_layer=LAYER).describe_with_local(
+        frames)[1]
+    db.with_local(local, LAYER).save(tmp_path / 'local.npz')
+    offline = PlaceRecognizer(ReferenceDatabase(feml_db.descriptors, feml_db.metadata), 5,
+                              mask=None)
+    node = RecognitionNode(context=context, parameter_overrides=_params(
+        reference_db=str(tmp_path / 'local.npz'), window=5, **SINGLE))
+    assert node._rerank is not None  # all maps: re-ranked
+    assert node.recognizer.rerank is not None
+    client, pub, mask_pub, matches = recognition_client(context)
+    with executor_with(context, node, client) as ex:
+        spin_until(ex, lambda: pub.get_subscription_count() > 0
+                   and mask_pub.get_subscription_count() > 0, what='discovery')
+        mask_pub.publish(mask_to_msg(mask))
+        spin_until(ex, lambda: node.counts()['masks_received'] == 1, timeout=180,
+                   what='the references described with the zeroed network')
+        msg = _publish_and_get(ex, pub, matches, night[9], 9.0)
+        assert node.recognizer.zeroed == mask.zeroed_maps()
+        assert node.recognizer.rerank is None
+        assert node.counts()['masks_rejected'] == 0
+    _same(decode_place_match(msg), offline.recognise(zeroed.describe_one(night[9])))
 
 
 def test_feml_mask_file_is_prepared_in_the_background(context, feml, night, tmp_path,

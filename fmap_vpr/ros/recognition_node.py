@@ -32,6 +32,7 @@ from fmap_vpr.index import index_directory
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance
 from fmap_vpr.positions import ROUTE_FRAME, metric_positions
+from fmap_vpr.rerank import RerankSettings
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
@@ -244,7 +245,7 @@ class RecognitionLogic(NodeLogic):
         self._preparing_since = time.monotonic()
         try:
             recognizer = self._build_recognizer(mask)
-            extractor = self._extractor_for(recognizer.db)
+            extractor = self._extractor_for(recognizer.db, recognizer.rerank)
         finally:
             self._preparing = ''
         return PreparedRecognizer(recognizer, extractor, request)
@@ -252,6 +253,12 @@ class RecognitionLogic(NodeLogic):
     def _build_recognizer(self, mask: FeatureMask | None) -> PlaceRecognizer:
         """Return a recognizer for ``mask``; for FEML, describe the references if needed."""
         p = self.params
+        rerank = self._rerank
+        if rerank is not None and mask is not None and mask.extraction_layer \
+                and p['rerank'] == 'auto':  # always: PlaceRecognizer refuses the mask
+            self.get_logger().info('re-ranking: off with Filter Early, Match Late masks '
+                                   '(rerank auto)', once=True)
+            rerank = None
         kwargs: dict[str, Any] = dict(mask=mask, top_k=p['top_k'], threshold=p['threshold'],
                                       distinct_m=p['distinct_m'],
                                       store=p['reference_store'],
@@ -259,7 +266,7 @@ class RecognitionLogic(NodeLogic):
                                       log=self.get_logger().info,
                                       index_dir=(p['index_dir']
                                                  or index_directory(p['reference_db'])),
-                                      decision=self._decision(mask), rerank=self._rerank)
+                                      decision=self._decision(mask), rerank=rerank)
         return self._feml.recognizer(mask, lambda db: PlaceRecognizer(db, p['window'], **kwargs))
 
     def _decision(self, mask: FeatureMask | None) -> DecisionSettings:
@@ -271,10 +278,11 @@ class RecognitionLogic(NodeLogic):
     def _describing(self, what: str) -> None:
         self._preparing = what  # shown on /diagnostics while the references are described
 
-    def _extractor_for(self, db: ReferenceDatabase) -> FeatureExtractor:
+    def _extractor_for(self, db: ReferenceDatabase, rerank: RerankSettings | None
+                       ) -> FeatureExtractor:
         """Return (building once) the extractor that describes queries as ``db`` does."""
         p = self.params
-        local = self._rerank.layer if self._rerank else ''
+        local = rerank.layer if rerank else ''
         return self._extractors.get(extractor_key(db, local), lambda: make_query_extractor(
             db, p['weights'], p['runtime'], self._threads, local_layer=local))
 

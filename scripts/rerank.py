@@ -315,9 +315,9 @@ def section_lines(data: dict) -> list[str]:
                   '(VPR_Tutorial\'s `recallAtK` with its soft ground truth, the convention of '
                   f'HDC-DELF\'s 0.85): {_f(f["recall_at_1_std"])}; strict, the exact frame '
                   f'against every other reference: {_f(f["recall_at_1_exact_strict"])}. '
-                  'Re-ranking is an option of '
-                  '`fmap-vpr evaluate` (`--rerank _blocks.9`), not yet of the database and the '
-                  'nodes: the default of the nodes is unchanged.', '']
+                  'This re-ranking is the default (`build-db --local auto`, the nodes\' '
+                  '`rerank: auto`, `evaluate` / `calibrate --rerank auto`): see "Re-ranking '
+                  'in the nodes" for the figures with every default.', '']
     return lines
 
 

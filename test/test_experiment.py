@@ -11,6 +11,7 @@ from fmap_vpr.bags import bag_info
 from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.mask import FeatureMask
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, RerankSettings
 from fmap_vpr.ros.experiment import ExperimentConfig, format_experiment, run_experiment
 from scripts.dataset_layouts import rosbag2_to_ros1
 
@@ -64,6 +65,9 @@ def test_replay_experiment_agrees_with_offline(gp_bags, shared_datasets, tmp_pat
                             node_params={'num_pairs': 20}, log=lambda *a: None)
     assert report['num_test_queries'] == N - 20 and report['num_references'] == N
     assert report['mask_equals_offline']
+    # the defaults re-rank single frames (the database stores local descriptors): the
+    # nodes and the offline run alike
+    assert report['rerank'] == RerankSettings(DEFAULT_LOCAL_LAYER).as_dict()
     assert report['offline']['same_best_match_fraction'] == {'baseline': 1.0,
                                                              'filtered': 1.0}
     # the decision node's accept decisions (the node's default rule: the config names

@@ -290,40 +290,23 @@ def feml(gp, tmp_path_factory):
     return tmp_path / 'db.npz', db, mask, zeroed, feml_db
 
 
-def test_filter_early_match_late_mask_redescribes_the_references(context, feml, night):
+@pytest.mark.parametrize('stores_local', [False, True], ids=['plain-db', 'db-with-local'])
+def test_filter_early_match_late_mask_redescribes_the_references(context, feml, night,
+                                                                 tmp_path, stores_local):
+    """With a database that stores local descriptors the default rerank (auto) re-ranks
+    with all maps and leaves the Filter Early, Match Late mask to plain matching."""
     db_path, db, mask, zeroed, feml_db = feml
+    if stores_local:
+        frames = [read_image(p) for p in list_images(db_path.parent / 'references')]
+        local = FeatureExtractor('mobilenet_v2', LAYER,
+                                 local_layer=LAYER).describe_with_local(frames)[1]
+        db_path = tmp_path / 'local.npz'
+        db.with_local(local, LAYER).save(db_path)
     offline = PlaceRecognizer(ReferenceDatabase(feml_db.descriptors, feml_db.metadata), 5,
                               mask=None)
     node = RecognitionNode(context=context, parameter_overrides=_params(
         reference_db=str(db_path), window=5, **SINGLE))
-    client, pub, mask_pub, matches = recognition_client(context)
-    with executor_with(context, node, client) as ex:
-        spin_until(ex, lambda: pub.get_subscription_count() > 0
-                   and mask_pub.get_subscription_count() > 0, what='discovery')
-        mask_pub.publish(mask_to_msg(mask))
-        spin_until(ex, lambda: node.counts()['masks_received'] == 1, timeout=180,
-                   what='the references described with the zeroed network')
-        msg = _publish_and_get(ex, pub, matches, night[9], 9.0)
-        assert node.recognizer.zeroed == mask.zeroed_maps()
-    _same(decode_place_match(msg), offline.recognise(zeroed.describe_one(night[9])))
-    cached = list(Path(os.environ['FMAP_VPR_CACHE_DIR']).glob('feml-*.npz'))
-    assert any(db.fingerprint in p.name and mask.fingerprint in p.name for p in cached)
-
-
-def test_feml_mask_with_a_database_that_reranks_matches_plainly(context, feml, night,
-                                                                 tmp_path):
-    """The default rerank (auto) leaves Filter Early, Match Late masks to plain matching."""
-    db_path, db, mask, zeroed, feml_db = feml
-    frames = [read_image(p) for p in list_images(db_path.parent / 'references')]
-    local = FeatureExtractor('mobilenet_v2', LAYER, local_layer=LAYER).describe_with_local(
-        frames)[1]
-    db.with_local(local, LAYER).save(tmp_path / 'local.npz')
-    offline = PlaceRecognizer(ReferenceDatabase(feml_db.descriptors, feml_db.metadata), 5,
-                              mask=None)
-    node = RecognitionNode(context=context, parameter_overrides=_params(
-        reference_db=str(tmp_path / 'local.npz'), window=5, **SINGLE))
-    assert node._rerank is not None  # all maps: re-ranked
-    assert node.recognizer.rerank is not None
+    assert (node.recognizer.rerank is not None) == stores_local  # all maps
     client, pub, mask_pub, matches = recognition_client(context)
     with executor_with(context, node, client) as ex:
         spin_until(ex, lambda: pub.get_subscription_count() > 0
@@ -334,8 +317,9 @@ def test_feml_mask_with_a_database_that_reranks_matches_plainly(context, feml, n
         msg = _publish_and_get(ex, pub, matches, night[9], 9.0)
         assert node.recognizer.zeroed == mask.zeroed_maps()
         assert node.recognizer.rerank is None
-        assert node.counts()['masks_rejected'] == 0
     _same(decode_place_match(msg), offline.recognise(zeroed.describe_one(night[9])))
+    cached = list(Path(os.environ['FMAP_VPR_CACHE_DIR']).glob('feml-*.npz'))
+    assert any(db.fingerprint in p.name and mask.fingerprint in p.name for p in cached)
 
 
 def test_feml_mask_file_is_prepared_in_the_background(context, feml, night, tmp_path,

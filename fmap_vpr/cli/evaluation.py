@@ -174,12 +174,14 @@ def add_rerank_args(p: argparse.ArgumentParser, calibrate: bool = False) -> None
                 '--feml and an approximate index; off = plain matching')
     p.add_argument('--rerank', default=EVALUATE_RERANK, metavar='LAYER|auto|off',
                    help=what + ' (default %(default)s)')
-    p.add_argument('--rerank-k', type=int, default=RERANK_K, help='shortlist length')
+    # the nodes re-rank with the defaults: a mask calibrated otherwise, they refuse
+    node = ' (the nodes\' is the default)' if calibrate else ''
+    p.add_argument('--rerank-k', type=int, default=RERANK_K, help='shortlist length' + node)
     p.add_argument('--rerank-weight', type=float, default=RERANK_WEIGHT,
-                   help='weight of the local score added to the global similarity')
+                   help='weight of the local score added to the global similarity' + node)
     p.add_argument('--rerank-score', default='spatial', choices=LOCAL_MODES,
                    help='local score: spatially consistent (default) or all mutual nearest '
-                        'neighbours')
+                        'neighbours' + node)
 
 
 def add_acceptance_args(p: argparse.ArgumentParser) -> None:

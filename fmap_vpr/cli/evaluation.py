@@ -328,7 +328,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     query_local = None
     rerank = _evaluate_rerank(args, extractor, db)
     if rerank is not None:
-        local = _local_descriptors(args, extractor, rerank.layer)
+        local = _local_descriptors(args, rerank.layer)
         db, query_local = db.with_local(local['reference'], rerank.layer), local['query']
     result = evaluate_descriptors(db, query[db.layer], proto.gt, calib_idx, test_idx,
                                   proto.calibration_references, mask=mask,
@@ -426,19 +426,18 @@ def _calibrate_rerank(args: argparse.Namespace, db: ReferenceDatabase
     return _rerank_settings(args, layer)
 
 
-def _local_descriptors(args: argparse.Namespace, extractor: FeatureExtractor,
-                       layer: str) -> dict[str, np.ndarray]:
+def _local_descriptors(args: argparse.Namespace, layer: str) -> dict[str, np.ndarray]:
     """Local descriptors (N, H, W, C) float16 of ``layer``: the references' and queries'.
 
-    The torch network's (the OpenVINO graph's second output agrees to float16 rounding,
-    test_runtime.py).
+    The network's second output in the runtime of the options (what `build-db` stores and
+    a node computes; OpenVINO when installed), one batch at a time.
     """
+    extractor = make_extractor(argparse.Namespace(**{**vars(args), 'local': layer}))
     local = {}
     for name, folder in (('reference', args.reference), ('query', args.query)):
         paths = list_images(folder)
-        local[name] = np.concatenate([extractor.local_descriptors(
-            [read_image(p) for p in paths[b:b + 64]], layer)
-            for b in range(0, len(paths), 64)])
+        local[name] = np.concatenate([extractor.describe_with_local(
+            [read_image(p) for p in paths[b:b + 64]])[1] for b in range(0, len(paths), 64)])
     return local
 
 

@@ -22,10 +22,12 @@ DEFAULT = ('efficientnet_lite0', '_blocks.9._act1')
 #: The pinned figures: (paper max F1, paper R@1, standard single-match AUC-PR, strict
 #: standard R@1) for all maps and for the filtered descriptor, and the maps kept.
 PINNED = {'baseline': (0.9547, 0.9133, 0.9619, 0.9133),
-          'filtered': (0.9655, 0.9333, 0.9771, 0.9333)}
+          'filtered': (0.9655, 0.9333, 0.9771, 0.9333),
+          # the default re-ranks single frames (evaluate --rerank auto, as the nodes)
+          'reranked': (0.9865, 0.9733, 1.0, 0.9733)}
 PINNED_KEPT = 655
 #: Standard R@1 in VPR_Tutorial's convention (soft ground truth +-8, 4 x the tolerance).
-PINNED_STANDARD_R1 = {'baseline': 0.9667, 'filtered': 0.9733}
+PINNED_STANDARD_R1 = {'baseline': 0.9667, 'filtered': 0.9733, 'reranked': 0.9933}
 #: One query of 150 moves R@1 by 0.0067; runtimes agree to 1e-4 relative.
 TOLERANCE = 0.007
 
@@ -47,3 +49,4 @@ def test_default_configuration_on_gardens_point(shared_datasets, tmp_path, capsy
         assert figures['standard']['recall_at_1'] == pytest.approx(PINNED_STANDARD_R1[part],
                                                                    abs=TOLERANCE), part
     assert abs(report['maps_kept'] - PINNED_KEPT) <= 2
+    assert report['reranked']['layer'] == '_blocks.9' and report['reranked']['k'] == 10

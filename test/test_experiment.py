@@ -12,7 +12,12 @@ from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, RerankSettings
-from fmap_vpr.ros.experiment import ExperimentConfig, format_experiment, run_experiment
+from fmap_vpr.ros.experiment import (
+    ExperimentConfig,
+    format_experiment,
+    reference_local_layer,
+    run_experiment,
+)
 from scripts.dataset_layouts import rosbag2_to_ros1
 
 # In-process ROS graphs, node processes or real data: not in the fast tier.
@@ -37,6 +42,14 @@ def test_config_sections_and_overrides():
     assert cfg.tolerance == 3.0
     assert cfg.calibration['num_pairs'] == 7 and cfg.recognition['window'] == 10
     assert cfg.calibration['delta_mode'] == 'relative'
+
+
+def test_the_experiments_database_stores_local_descriptors_as_build_db_auto():
+    assert reference_local_layer({}) == DEFAULT_LOCAL_LAYER  # the nodes' default re-ranks
+    assert reference_local_layer({'rerank': 'always'}) == DEFAULT_LOCAL_LAYER
+    assert reference_local_layer({'rerank': 'never'}) == ''
+    # another network: none (build-db --local auto), the nodes' auto then matches plainly
+    assert reference_local_layer({'backbone': 'mobilenet_v2'}) == ''
 
 
 def test_replay_keeps_the_configs_position_source_and_the_bags_topics():

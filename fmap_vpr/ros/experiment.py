@@ -193,6 +193,18 @@ def _figures_from_hypotheses(results: dict[int, Any], stamps: list[int],
     return summarise(quality, best, gt_rows, topk if k >= 10 else None)
 
 
+def reference_local_layer(params: dict[str, Any]) -> str:
+    """Return the local layer the experiment's database stores for nodes with ``params``.
+
+    As ``build-db --local auto``: the default network's local layer ('' for another
+    network, or when the nodes never re-rank).
+    """
+    if (params.get('rerank', DEFAULT_RERANK_MODE) == 'never'
+            or (params.get('backbone') or DEFAULT_BACKBONE) != DEFAULT_BACKBONE):
+        return ''
+    return DEFAULT_LOCAL_LAYER
+
+
 def node_reranking(params: dict[str, Any], db: ReferenceDatabase) -> RerankSettings | None:
     """Return how a recognition node with ``params`` re-ranks with ``db`` (None: it does not)."""
     return node_rerank(str(params.get('rerank', DEFAULT_RERANK_MODE)), db,
@@ -257,8 +269,7 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
         db_path = build_or_load_db(
             reference_bag, out_dir, rec.get('backbone') or None, rec.get('layer') or None,
             rec.get('weights') or None, rec.get('crop') or (0, 0),
-            local_layer=('' if rec.get('rerank', DEFAULT_RERANK_MODE) == 'never'
-                         else DEFAULT_LOCAL_LAYER))
+            local_layer=reference_local_layer(rec))
     db = ReferenceDatabase.load(db_path)
     if not db.has_positions or db.positions is None:
         raise FmapVprError('the reference bag has no positions (/ground_truth/pose or GPS)')

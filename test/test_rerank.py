@@ -15,6 +15,7 @@ from fmap_vpr.rerank import (
     RerankSettings,
     local_scores,
     mutual_nn_count,
+    node_rerank,
     rerank_shortlists,
     rerank_similarities,
     resolve_rerank,
@@ -321,6 +322,12 @@ def test_auto_rerank_matches_without_on_an_approximate_index(small_map):
     assert settings is None and 'approximate index' in said
     with pytest.raises(DatabaseMismatchError, match='exact search'):
         resolve_rerank('always', db, approximate=True)
+    # what a node with parameters rerank and index does (calibrate, the experiment)
+    assert node_rerank('auto', db)[0] == RerankSettings('l2')  # index auto: a small map
+    settings, said = node_rerank('auto', db, 'ivf')
+    assert settings is None and 'approximate index' in said
+    with pytest.raises(DatabaseMismatchError, match='exact search'):
+        node_rerank('always', db, 'ivf')
 
 
 def test_build_db_local_auto_stores_them_where_a_node_reranks(monkeypatch):

@@ -407,3 +407,20 @@ def test_reranked_acceptance_chooses_the_sequence_threshold_on_plain_similaritie
     qualities = [matcher.match(q)[1] for q in queries]
     if got['single']['threshold'] > 0:  # one of the re-ranked qualities
         assert min(abs(q - got['single']['threshold']) for q in qualities) < 1e-9
+
+
+def test_evaluate_rerank_auto_is_off_where_the_nodes_match_plainly(small_map, capsys):
+    import argparse
+
+    from fmap_vpr.cli.evaluation import _evaluate_rerank
+
+    ref, _, _, _ = small_map
+    db = ReferenceDatabase(ref, {'backbone': 'b', 'layer': 'l'})
+    args = dict(rerank='auto', backbone='efficientnet_lite0', index='exact', rerank_k=10,
+                rerank_weight=0.5, rerank_score='spatial')
+    assert _evaluate_rerank(argparse.Namespace(**args), None, db) == RerankSettings('_blocks.9')
+    assert _evaluate_rerank(argparse.Namespace(**{**args, 'rerank': 'off'}), None, db) is None
+    for other, said in ((dict(backbone='mobilenet_v2'), 're-ranks efficientnet_lite0'),
+                        (dict(index='ivf'), 'approximate index')):
+        assert _evaluate_rerank(argparse.Namespace(**{**args, **other}), None, db) is None
+        assert said in capsys.readouterr().out

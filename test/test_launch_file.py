@@ -108,10 +108,13 @@ def test_launch_file_starts_installed_executables_with_real_parameters(descripti
     # every LaunchConfiguration it reads is declared
     used = {r.args[0] for r in Recorded.created if type(r).__name__ == 'LaunchConfiguration'}
     assert used <= set(arguments), used - set(arguments)
-    # the default config's parameters are all declared by a node
+    # the default config's parameters are all declared by a node that reads it (the
+    # mapping node, for a teach run, too)
+    from fmap_vpr.ros import mapping_node
     data = yaml.safe_load((REPO / 'config' / 'default.yaml').read_text())
     given = set(data['/**']['ros__parameters'])
-    assert given <= _declared(calibration_node) | _declared(recognition_node)
+    assert given <= (_declared(calibration_node) | _declared(recognition_node)
+                     | _declared(mapping_node))
 
 
 def _value(expression, values: dict) -> object:

@@ -9,6 +9,7 @@ safe side: docs/method.md, section 8.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -30,6 +31,20 @@ SIMILARITY_BLOCK_BYTES = 256 * 2**20
 #: Rules a threshold is chosen for.
 RULE_SINGLE = 'single'
 RULE_SEQUENCE = 'sequence'
+#: References a best may lie behind the newest accepted place and still be on its track
+#: (the robot stopped, or the reference frames are dense); see :func:`track_span`.
+TRACK_SLACK = 2
+
+
+def track_span(v_max: float, frames: float) -> tuple[int, int]:
+    """Return the offsets (behind, ahead) from the newest accepted place on its track.
+
+    ``frames``: frame periods since that place was accepted (at least 1); ``v_max``: the
+    sequence's highest velocity (references per frame). The span the relocalisation check
+    (:class:`fmap_vpr.decisions.PlaceTrack`) lets a best lie in, and the region whose
+    width the on-track threshold (:func:`choose_on_track`) is derived from.
+    """
+    return -TRACK_SLACK, math.ceil(v_max * max(1.0, frames)) + TRACK_SLACK
 
 
 @dataclass(frozen=True)
@@ -58,11 +73,43 @@ class ThresholdChoice:
 
 
 @dataclass(frozen=True)
+class OnTrackChoice:
+    """The sequence threshold for a best on the track of the accepted decisions.
+
+    ``thresholds[k - 1]``: for a frame ``k`` frame periods after the newest accepted place
+    (beyond the list: the ordinary sequence threshold); ``estimated_precision`` and
+    ``estimated_recall`` at each, conditional on the track being right; ``region``: the
+    track's width in references at each ``k`` (:func:`track_span`); ``wrong_on_track``:
+    wrong calibration sequences whose best still lay in that region; ``references``: the
+    database size the chance of landing there by accident is taken from.
+    """
+
+    thresholds: tuple[float, ...]
+    estimated_precision: tuple[float, ...]
+    estimated_recall: tuple[float, ...]
+    region: tuple[int, ...]
+    wrong_on_track: tuple[int, ...]
+    references: int
+    target_precision: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """Return the choice as a plain dict (lists for the tuples)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> OnTrackChoice:
+        """Read :meth:`as_dict`'s output."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+@dataclass(frozen=True)
 class Acceptance:
     """The thresholds the calibration chose (``params['acceptance']`` of a mask).
 
     ``window``: the quality window the qualities were computed with; ``sequence_params``:
-    the sequence settings of the ``sequence`` choice (None without one).
+    the sequence settings of the ``sequence`` choice (None without one); ``on_track``: the
+    looser sequence thresholds for a best on the track of the accepted decisions
+    (:func:`choose_on_track`; None without a sequence choice).
     """
 
     target_precision: float
@@ -71,6 +118,7 @@ class Acceptance:
     sequence: ThresholdChoice | None = None
     sequence_params: dict[str, Any] | None = None
     method: str = 'calibration pairs + impostors (references and queries, own window removed)'
+    on_track: OnTrackChoice | None = None
 
     def threshold(self, rule: str) -> float:
         """Return the threshold of ``rule`` (``single`` or ``sequence``)."""
@@ -85,7 +133,8 @@ class Acceptance:
         return {'target_precision': self.target_precision, 'window': self.window,
                 'method': self.method, 'single': self.single.as_dict(),
                 'sequence': None if self.sequence is None else self.sequence.as_dict(),
-                'sequence_params': self.sequence_params}
+                'sequence_params': self.sequence_params,
+                'on_track': None if self.on_track is None else self.on_track.as_dict()}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> Acceptance | None:
@@ -93,11 +142,12 @@ class Acceptance:
         if not data:
             return None
         try:
-            seq = data.get('sequence')
+            seq, track = data.get('sequence'), data.get('on_track')
             return cls(float(data['target_precision']), int(data['window']),
                        ThresholdChoice(**data['single']),
                        None if not seq else ThresholdChoice(**seq),
-                       data.get('sequence_params'), data.get('method', cls.method))
+                       data.get('sequence_params'), data.get('method', cls.method),
+                       None if not track else OnTrackChoice.from_dict(track))
         except (KeyError, TypeError, ValueError) as exc:
             raise FmapVprError(f'bad acceptance record in the mask: {exc}') from None
 
@@ -106,6 +156,11 @@ class Acceptance:
         parts = [f'{c.rule} <= {c.threshold:.4g} (est. precision {c.estimated_precision:.3f}, '
                  f'recall {c.estimated_recall:.2f})' for c in (self.single, self.sequence)
                  if c is not None]
+        if self.on_track is not None and self.on_track.thresholds:
+            t = self.on_track
+            parts.append(f'on the track <= {t.thresholds[0]:.4g} one frame after an accept '
+                         f'(est. precision {t.estimated_precision[0]:.3f} if the track is '
+                         f'right, recall {t.estimated_recall[0]:.2f})')
         return f'accept for precision {self.target_precision}: ' + ', '.join(parts)
 
 
@@ -127,12 +182,33 @@ def choose_threshold(genuine_quality: ArrayLike, genuine_right: ArrayLike,
     qualities (the estimate only rises at those). The fractions enter as Wilson bounds
     ``confidence_z`` standard errors to the safe side.
     """
-    target = _check_target(target_precision)
+    q, right = _genuine(genuine_quality, genuine_right)
+    wrong_q = np.concatenate([np.asarray(impostor_quality, float).ravel(), q[~right]])
+    return _loosest(q, right, wrong_q, np.ones(wrong_q.size), _check_target(target_precision),
+                    rule, confidence_z)
+
+
+def _genuine(genuine_quality: ArrayLike, genuine_right: ArrayLike
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Return the genuine qualities and right flags as arrays (refuse a mismatch)."""
     q = np.asarray(genuine_quality, dtype=np.float64).ravel()
     right = np.asarray(genuine_right, dtype=bool).ravel()
     if q.shape != right.shape or q.size == 0:
         raise FmapVprError('need one right/wrong flag per genuine quality (at least one)')
-    wrong_q = np.sort(np.concatenate([np.asarray(impostor_quality, float).ravel(), q[~right]]))
+    return q, right
+
+
+def _loosest(q: np.ndarray, right: np.ndarray, wrong_q: np.ndarray, wrong_weight: np.ndarray,
+             target: float, rule: str, confidence_z: float) -> ThresholdChoice:
+    """Return the largest right genuine quality whose estimated precision reaches ``target``.
+
+    ``wrong_q`` (W,): the wrong matches' qualities, each counted with ``wrong_weight`` (W,)
+    in [0, 1], the chance that it would be accepted at all at its quality (1: always; the
+    on-track rule, :func:`choose_on_track`, weighs the chance that it lands on the track).
+    """
+    order = np.argsort(wrong_q, kind='stable')
+    wrong_q = wrong_q[order]
+    wrong_cum = np.concatenate([[0.0], np.cumsum(wrong_weight[order])])
     right_q = np.sort(q[right])
     n, n_right = q.size, int(right.sum())
     c = (n_right + 1) / (n + 2)  # Laplace: 0 of 50 wrong is not "never wrong"
@@ -140,7 +216,7 @@ def choose_threshold(genuine_quality: ArrayLike, genuine_right: ArrayLike,
     highest = 0.0
     for t in right_q[::-1]:
         g = np.searchsorted(right_q, t, side='right') / right_q.size
-        i = np.searchsorted(wrong_q, t, side='right') / max(1, wrong_q.size)
+        i = wrong_cum[np.searchsorted(wrong_q, t, side='right')] / max(1, wrong_q.size)
         # one-sigma bounds: the genuine side low, the impostor side high (a few dozen
         # genuine and a few hundred impostor samples decide a 1% error rate)
         g_low = wilson_bound(g, right_q.size, -confidence_z)
@@ -152,6 +228,49 @@ def choose_threshold(genuine_quality: ArrayLike, genuine_right: ArrayLike,
         highest = max(highest, float(precision))
     # none reaches the target: accept nothing, and say how far the best one got
     return ThresholdChoice(rule, 0.0, target, highest, 0.0, n, n_right, wrong_q.size)
+
+
+def choose_on_track(genuine_quality: ArrayLike, genuine_right: ArrayLike,
+                    genuine_offset: ArrayLike, impostor_quality: ArrayLike, references: int,
+                    v_max: float, frames: int, strict: float,
+                    target_precision: float = TARGET_PRECISION, confidence_z: float = 1.0
+                    ) -> OnTrackChoice:
+    """Return the sequence thresholds for a best on the track of the accepted decisions.
+
+    A frame whose best lies on the track of a right accepted place (within
+    :func:`track_span` of it) is wrong only when a wrong best lands in that narrow region:
+    a wrong calibration sequence (``genuine_right`` False) whose best lies there relative
+    to its true row (``genuine_offset`` (G,): best - true row; the accepted place taken
+    ``k`` references behind the true row, a velocity-1 drive) counts in full; any other
+    wrong match, and every impostor (``impostor_quality``), counts with the chance that it
+    lands there, region width / ``references``. The precision is then estimated as in
+    :func:`choose_threshold` and the loosest threshold reaching ``target_precision`` taken
+    for each ``k`` = 1 .. ``frames`` frame periods after the accept, never stricter than
+    the ordinary sequence threshold ``strict``. The estimate assumes the track is right: a
+    wrong one is the relocalisation check's to catch (docs/method.md, section 8).
+    """
+    target = _check_target(target_precision)
+    q, right = _genuine(genuine_quality, genuine_right)
+    offset = np.asarray(genuine_offset, dtype=np.int64).ravel()
+    if offset.shape != q.shape:
+        raise FmapVprError('need one offset per genuine quality')
+    impostors = np.asarray(impostor_quality, float).ravel()
+    wrong_q = np.concatenate([impostors, q[~right]])
+    out: dict[str, list[Any]] = {'thresholds': [], 'estimated_precision': [],
+                                 'estimated_recall': [], 'region': [], 'wrong_on_track': []}
+    for k in range(1, int(frames) + 1):
+        lo, hi = track_span(v_max, k)
+        chance = min(1.0, (hi - lo + 1) / max(1, int(references)))
+        lands = (offset[~right] + k >= lo) & (offset[~right] + k <= hi)
+        weight = np.concatenate([np.full(impostors.size, chance), np.where(lands, 1.0, chance)])
+        choice = _loosest(q, right, wrong_q, weight, target, RULE_SEQUENCE, confidence_z)
+        out['thresholds'].append(max(choice.threshold, float(strict)))
+        out['estimated_precision'].append(choice.estimated_precision)
+        out['estimated_recall'].append(choice.estimated_recall)
+        out['region'].append(hi - lo + 1)
+        out['wrong_on_track'].append(int(lands.sum()))
+    return OnTrackChoice(**{k: tuple(v) for k, v in out.items()}, references=int(references),
+                         target_precision=target)
 
 
 def ground_truth_reach(truth: ArrayLike, true_rows: ArrayLike) -> int:
@@ -282,17 +401,18 @@ def composed_sequence_distances(distances: np.ndarray, rows: np.ndarray, end: in
 
 def sequence_genuine(distances: np.ndarray, rows: np.ndarray, window: int,
                      params: SequenceParams, tolerance: int, draws: int = 2, seed: int = 0
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Return the qualities and right flags of composed sequences ending at each pair.
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the qualities, right flags and offsets of composed sequences ending at each pair.
 
     Each calibration pair ends ``draws`` composed sequences whose earlier frames are drawn
     (seeded) from the other pairs; right = the best lies within ``tolerance`` of the pair's
-    true row. Pairs whose line would start before reference 0 are skipped.
+    true row; offset = best - true row. Pairs whose line would start before reference 0
+    are skipped.
     """
     rng = np.random.default_rng(seed)
     t = distances.shape[0]
     length = params.length
-    qualities, right = [], []
+    qualities, offsets = [], []
     for end in range(t):
         if rows[end] - length + 1 < 0 or t < 2:
             continue
@@ -303,8 +423,9 @@ def sequence_genuine(distances: np.ndarray, rows: np.ndarray, window: int,
             seq = composed_sequence_distances(distances, rows, end, order, length)
             quality, best = _sequence_quality(seq, window, params)
             qualities.append(quality)
-            right.append(abs(best - int(rows[end])) <= tolerance)
-    return np.asarray(qualities), np.asarray(right, dtype=bool)
+            offsets.append(best - int(rows[end]))
+    offset = np.asarray(offsets, dtype=np.int64)
+    return np.asarray(qualities), np.abs(offset) <= tolerance, offset
 
 
 def sequence_impostors(ref_matcher: Matcher, references: References, params: SequenceParams,
@@ -368,7 +489,7 @@ def choose_acceptance(matcher: Matcher, references: References, queries: np.ndar
     right = np.abs(best - true_rows) <= tolerance
     impostors = single_impostors(matcher, references, queries, true_rows, exclusion, limit)
     single = choose_threshold(quality, right, impostors, target, RULE_SINGLE)
-    seq_choice = None
+    seq_choice, on_track = None, None
     if sequence is not None:
         seq_matcher, seq_references = matcher, references
         if sequence_scores is not None:
@@ -378,10 +499,13 @@ def choose_acceptance(matcher: Matcher, references: References, queries: np.ndar
                                    'calibration queries')
             sims = seq_matcher.batch_similarities(np.asarray(seq_queries))[1]
         distances = 1.0 - sims.astype(np.float64)
-        g_q, g_right = sequence_genuine(distances, true_rows, seq_matcher.window, sequence,
-                                        int(tolerance), seed=seed)
+        g_q, g_right, g_offset = sequence_genuine(distances, true_rows, seq_matcher.window,
+                                                  sequence, int(tolerance), seed=seed)
         seq_imp = sequence_impostors(seq_matcher, seq_references, sequence, exclusion, limit)
         if g_q.size:
             seq_choice = choose_threshold(g_q, g_right, seq_imp, target, RULE_SEQUENCE)
+            on_track = choose_on_track(g_q, g_right, g_offset, seq_imp, len(seq_matcher),
+                                       sequence.v_max, sequence.length, seq_choice.threshold,
+                                       target)
     return Acceptance(target, matcher.window, single, seq_choice,
-                      None if sequence is None else sequence.as_dict())
+                      None if sequence is None else sequence.as_dict(), on_track=on_track)

@@ -411,13 +411,14 @@ def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.
         entries.append({'name': name, 'default': default, 'rule': settings.rule,
                         'threshold': settings.threshold,
                         'single_threshold': settings.single_threshold,
+                        'on_track_thresholds': list(settings.on_track),
                         'threshold_source': settings.source, **run.summary(right),
                         'per_query': {
                             'query_index': [int(i) for i in test_indices],
                             'best_reference': [int(db.indices[b]) for b in run.best],
                             'quality': [float(q) for q in run.quality],
                             'accepted': [bool(a) for a in run.accepted],
-                            'basis': run.basis}})
+                            'basis': run.basis, 'decided_by': run.decided_by}})
     return entries
 
 

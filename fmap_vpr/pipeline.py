@@ -19,7 +19,13 @@ from numpy.typing import ArrayLike
 from fmap_vpr.acceptance import RULE_SEQUENCE, Acceptance, choose_acceptance
 from fmap_vpr.calibration import calibrate
 from fmap_vpr.database import ReferenceDatabase
-from fmap_vpr.decisions import DecisionSettings, PlaceTrack
+from fmap_vpr.decisions import (
+    BY_ON_TRACK,
+    BY_SEQUENCE,
+    BY_SINGLE,
+    DecisionSettings,
+    PlaceTrack,
+)
 from fmap_vpr.errors import DatabaseMismatchError, FmapVprError
 from fmap_vpr.index import (
     APPROXIMATE,
@@ -244,12 +250,15 @@ class Recognition:
     ``candidates``: the top-K places, best first; ``sequence``: the sequence matcher's
     result for the frame (warm-up, frames used, reset), None for single-frame matching;
     ``basis``: what the candidates (and their ``accepted``) rest on, ``sequence`` or
-    ``single`` (a single frame, also the fallback while a sequence warms up).
+    ``single`` (a single frame, also the fallback while a sequence warms up);
+    ``decided_by``: which threshold the best was held to under a decision rule
+    (``single``, ``sequence`` or ``on_track``, :mod:`fmap_vpr.decisions`; '' without one).
     """
 
     candidates: list[PlaceMatch]
     sequence: SequenceResult | None = None
     basis: str = 'single'
+    decided_by: str = ''
 
 
 class PlaceRecognizer:
@@ -487,7 +496,8 @@ class PlaceRecognizer:
         rule = self.decision
         assert rule is not None  # recognise_frame decides only with decision settings
         if rule.rule != RULE_SEQUENCE:
-            return Recognition(self.recognise(pooled, rows, rule.single_threshold, local))
+            return Recognition(self.recognise(pooled, rows, rule.single_threshold, local),
+                               decided_by=BY_SINGLE)
         assert self._sequence is not None  # the sequence rule has sequence settings
         result = self._sequence.match(self.sequence_row(self.describe_query(pooled, local)),
                                       stamp, self.top_k, rule.sequence_threshold,
@@ -500,18 +510,26 @@ class PlaceRecognizer:
             single = self.recognise(pooled, rows, rule.single_threshold, local)
             if single[0].accepted:  # it passed the single-frame threshold: no claim to hold
                 track.accept(single[0].reference_index, stamp)
-            return Recognition(single, result, 'single')
+            return Recognition(single, result, 'single', BY_SINGLE)
         candidates = result.candidates
         best = result.best
-        accepted = candidates[0].accepted and self._continues(previous, best, stamp)
         assert self.sequence_params is not None  # the sequence rule has sequence settings
-        on_track = track.admits(best, stamp, self._sequence.frame_period,
-                                self.sequence_params.v_max)
+        period = self._sequence.frame_period
+        on_track = track.admits(best, stamp, period, self.sequence_params.v_max)
+        decided_by = BY_SEQUENCE
+        if on_track and track.place is not None and not result.warming_up:
+            # a full sequence on the track of an accepted place: its own calibrated threshold
+            loose = rule.on_track_threshold(track.frames_since(stamp, period))
+            if loose > rule.sequence_threshold:
+                decided_by = BY_ON_TRACK
+                top = candidates[0]
+                candidates = [replace(top, accepted=top.quality <= loose), *candidates[1:]]
+        accepted = candidates[0].accepted and self._continues(previous, best, stamp)
         decided = track.decide(accepted, best, stamp, on_track,
                                lambda: self._single_agrees(pooled, rows, best, local))
         if not decided:
             candidates = [replace(c, accepted=False) for c in candidates]
-        return Recognition(self.annotate(candidates), result, 'sequence')
+        return Recognition(self.annotate(candidates), result, 'sequence', decided_by)
 
     def _single_agrees(self, pooled: ArrayLike, rows: ArrayLike | None, best: int,
                        local: ArrayLike | None = None) -> bool:

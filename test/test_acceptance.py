@@ -16,6 +16,7 @@ from sensor_msgs.msg import PointCloud2
 from fmap_vpr.acceptance import (
     Acceptance,
     ThresholdChoice,
+    choose_on_track,
     choose_threshold,
     composed_sequence_distances,
     ground_truth_reach,
@@ -71,6 +72,59 @@ def test_threshold_is_the_largest_that_reaches_the_target():
     assert none.threshold == 0.0 and none.estimated_recall == 0.0
     with pytest.raises(FmapVprError):
         choose_threshold(genuine, right, impostors, 1.0)
+
+
+def _naive_on_track(genuine, right, offset, impostors, references, k, target):
+    """The on-track estimate written out: each wrong match counted with its chance to land.
+
+    The track ``k`` frames after the accepted place (taken ``k`` references behind the true
+    row) spans 2 references behind it to ceil(1.2 k) + 2 ahead; written out per k below.
+    """
+    ahead = {1: 4, 2: 5, 3: 6}[k]  # ceil(1.2), ceil(2.4), ceil(3.6) + 2
+    width = ahead + 2 + 1
+    genuine, right = np.asarray(genuine, float), np.asarray(right, bool)
+    wrong, weight = list(impostors), [width / references] * len(impostors)
+    for q, r, o in zip(genuine, right, offset, strict=True):
+        if not r:
+            wrong.append(q)
+            weight.append(1.0 if -2 <= o + k <= ahead else width / references)
+    c = (right.sum() + 1) / (right.size + 2)
+    best = 0.0
+    for t in sorted(genuine[right]):
+        g = np.mean(genuine[right] <= t)
+        i = sum(w for q, w in zip(wrong, weight, strict=True) if q <= t) / len(wrong)
+        gl, ih = wilson_bound(g, int(right.sum()), -1.0), wilson_bound(i, len(wrong), 1.0)
+        if c * gl / (c * gl + (1 - c) * ih) >= target:
+            best = t
+    return best
+
+
+def test_on_track_threshold_against_a_naive_estimate():
+    rng = np.random.default_rng(5)
+    genuine = np.concatenate([rng.uniform(0.001, 0.05, 80), rng.uniform(0.01, 0.3, 12)])
+    right = np.r_[np.ones(80, bool), np.zeros(12, bool)]
+    # wrong sequences: half land just beyond the tolerance (on the track), half far away
+    offset = np.r_[rng.integers(-2, 3, 80), [3, -3, 3, 3, -4, 3], [40, -60, 90, 25, -33, 70]]
+    impostors = rng.uniform(0.005, 0.9, 300)
+    strict = choose_threshold(genuine, right, impostors, 0.99).threshold
+    got = choose_on_track(genuine, right, offset, impostors, 500, 1.2, 3, strict, 0.99)
+    assert got.region == (7, 8, 9) and len(got.thresholds) == 3
+    for k in (1, 2, 3):
+        naive = _naive_on_track(genuine, right, offset, impostors, 500, k, 0.99)
+        assert got.thresholds[k - 1] == pytest.approx(max(naive, strict))
+        assert got.thresholds[k - 1] >= strict
+    assert got.wrong_on_track == (5, 6, 6)  # 3, -3, 3, 3, 3 land at k = 1; -4 from k = 2
+    # the wrong sequences on the track decide it: with them gone it is looser
+    off = offset.copy()
+    off[80:86] = 100
+    assert choose_on_track(genuine, right, off, impostors, 500, 1.2, 1, strict).thresholds[0] \
+        >= got.thresholds[0]
+    # a track as wide as the database checks nothing: the ordinary sequence threshold
+    whole = choose_on_track(genuine, right, offset, impostors, 7, 1.2, 1, 0.0, 0.99)
+    every = choose_threshold(genuine, right, impostors, 0.99)
+    assert whole.thresholds[0] == pytest.approx(every.threshold)
+    with pytest.raises(FmapVprError, match='offset'):
+        choose_on_track(genuine, right, offset[:-1], impostors, 500, 1.2, 1, strict)
 
 
 def test_wilson_bound_and_ground_truth_reach():

@@ -99,3 +99,66 @@ def test_stops_and_new_streams_need_no_confirmation():
     assert replay.best[30 + first_replay] == 100 + first_replay
     assert math.isfinite(replay.quality[30 + first_replay])
 
+
+
+def _run_on_track(route, strict, on_track=()):
+    """The route of :func:`_run` at sequence threshold ``strict``, with on-track thresholds."""
+    db, rng = _route_db()
+    queries = db.descriptors[np.asarray(route)] + rng.normal(
+        0, 0.01, (len(route), 24, 5)).astype(np.float32)
+    settings = DecisionSettings('sequence', 0.0, strict, 'fixed', tuple(on_track))
+    recognizer = PlaceRecognizer(db, 5, top_k=1, decision=settings,
+                                 sequence=SequenceParams(length=5, frame_period=1.0))
+    return run_decisions(recognizer, queries, np.arange(len(route), dtype=float))
+
+
+def test_on_track_threshold_accepts_what_continues_the_accepted_place():
+    route = list(range(10, 70))
+    loose = _run_on_track(route, 1.0)  # every full sequence passes: the qualities
+    full = np.asarray(loose.basis) == 'sequence'
+    strict = float(np.median(loose.quality[full]))  # about half pass on their own
+    plain = _run_on_track(route, strict)
+    track = _run_on_track(route, strict, [1.0] * 5)
+    # without on-track thresholds: exactly the frames at or below the sequence threshold
+    # (after the first, which has no previous best to continue)
+    first = np.flatnonzero(full)[0]
+    assert (plain.accepted[first + 1:] == (plain.quality[first + 1:] <= strict)).all()
+    # with them: once a place is accepted, every frame whose best continues it on the
+    # route is accepted, the ones above the sequence threshold by the on-track threshold
+    start = np.flatnonzero(track.accepted)[0]
+    assert track.accepted[start:].all() and (track.best[start:] == route[start:]).all()
+    by = np.asarray(track.decided_by)
+    above = np.flatnonzero(track.quality[start + 1:] > strict) + start + 1
+    assert above.size > 5 and (by[above] == 'on_track').all()
+    assert not plain.accepted[above].any()
+    # a fixed threshold resolves with no on-track thresholds: the plain rule
+    assert DecisionSettings.resolve('sequence', None, 0.2).on_track == ()
+    assert track.decided_by[:2] == ['single', 'single']  # warm-up: single frames
+
+
+def test_on_track_threshold_does_not_serve_a_wrong_track():
+    # kidnapped from reference 39 to 100: the track of the accepted places is now wrong,
+    # and the frames at the true place lie off it. Their qualities above the sequence
+    # threshold must not be accepted by the on-track threshold, however loose: the claim
+    # still holds RELOCALIZE_FRAMES frames at the sequence threshold.
+    route = list(range(10, 40)) + list(range(100, 130))
+    loose = _run_on_track(route, 1.0)
+    strict = float(np.quantile(loose.quality[np.asarray(loose.basis) == 'sequence'], 0.8))
+    plain = _run_on_track(route, strict)
+    track = _run_on_track(route, strict, [1.0] * 5)
+    far = track.best >= 100
+    first = np.flatnonzero(track.accepted & far)[0]
+    assert first == np.flatnonzero(plain.accepted & (plain.best >= 100))[0]
+    # no frame at the true place used the on-track threshold before the claim was accepted
+    by = np.asarray(track.decided_by)
+    assert (by[np.flatnonzero(far[:first])] == 'sequence').all()
+    # the claim's frames: RELOCALIZE_FRAMES consecutive ones passing the sequence threshold
+    # and continuing each other end at the first accept
+    run = [track.quality[k] <= strict and far[k - 1]
+           and track.best[k] - track.best[k - 1] in range(-2, 5)
+           for k in range(first - RELOCALIZE_FRAMES + 1, first + 1)]
+    assert all(run)
+    # what the wrong track does get: frames that still continue the old line (the
+    # sequence's lag behind the kidnap), accepted on it, never past the sequence length
+    wrong = np.flatnonzero(track.accepted[30:] & ~far[30:])
+    assert (wrong < 5).all() and (track.best[30 + wrong] < 100).all()

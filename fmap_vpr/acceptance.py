@@ -99,7 +99,11 @@ class OnTrackChoice:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> OnTrackChoice:
         """Read :meth:`as_dict`'s output."""
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+        return cls(tuple(map(float, data['thresholds'])),
+                   tuple(map(float, data['estimated_precision'])),
+                   tuple(map(float, data['estimated_recall'])), tuple(map(int, data['region'])),
+                   tuple(map(int, data['wrong_on_track'])), int(data['references']),
+                   float(data['target_precision']))
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,7 @@ from fmap_vpr.ros.place_messages import candidates_pose_array
 from fmap_vpr.ros.prior import PriorInput
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
 from fmap_vpr.ros.recognition_status import (
+    DecidedBy,
     RecognitionSnapshot,
     mask_label,
     recognition_status,
@@ -142,6 +143,7 @@ class RecognitionLogic(NodeLogic):
         self._camera_frame = ''
         self._last_stamp_age = float('nan')
         self._last_sequence: Any = None
+        self._decided = DecidedBy()
         self._prior = PriorInput(self, self.db, p.values)
         self._nav = NavOutputs(self, self.db, p)  # checks the geometry parameters
         self._masks = NewestItemWorker(self._prepare_mask, 'fmap_vpr_mask',
@@ -369,6 +371,7 @@ class RecognitionLogic(NodeLogic):
         self._match_image.publish(msg.header, rgb, recognizer, result)  # after the answer
         with self._lock:
             self._latency.add(time.monotonic() - received)
+            self._decided.add(result)
             if result.sequence is not None:
                 self._last_sequence = result.sequence
                 if result.sequence.reset:
@@ -456,7 +459,7 @@ class RecognitionLogic(NodeLogic):
                 preparing=preparing, size_values=self._sizes.values(),
                 prior_values=self._prior.status(), sequence=self._sequence_params,
                 last_sequence=self._last_sequence, resets=dict(self._resets),
-                ambiguity=self._ambiguity)
+                ambiguity=self._ambiguity, decided=self._decided.values())
         return recognition_status(snapshot)
 
     def _publish_diagnostics(self) -> None:

@@ -8,11 +8,14 @@ state, so the rules can be read and tested in one place.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
+from fmap_vpr.acceptance import RULE_SEQUENCE
 from fmap_vpr.ambiguity import Ambiguity
 from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.decisions import BY_ON_TRACK, BY_SEQUENCE, BY_SINGLE
+from fmap_vpr.pipeline import Recognition
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.recognizers import PreparedRecognizer
 from fmap_vpr.sequence import SequenceParams
@@ -45,6 +48,32 @@ class RecognitionSnapshot:
     resets: Mapping[str, int]
     #: The ambiguity of the last accepted frame (None before one).
     ambiguity: Ambiguity | None = None
+    #: Which threshold decided the frames (:meth:`DecidedBy.values`).
+    decided: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class DecidedBy:
+    """Which threshold decided the last frame, and how many accepts each gave.
+
+    ``last``: ``single``, ``sequence`` or ``on_track`` (:mod:`fmap_vpr.decisions`; '' before
+    a frame or without a decision rule); ``accepted``: accepted frames per threshold.
+    """
+
+    last: str = ''
+    accepted: dict[str, int] = field(
+        default_factory=lambda: dict.fromkeys((BY_SINGLE, BY_SEQUENCE, BY_ON_TRACK), 0))
+
+    def add(self, result: Recognition) -> None:
+        """Count one frame's decision."""
+        self.last = result.decided_by
+        if result.decided_by and result.candidates[0].accepted:
+            self.accepted[result.decided_by] += 1
+
+    def values(self) -> dict[str, Any]:
+        """Return the diagnostics' values (``decided_by``, ``accepted_by_<threshold>``)."""
+        return {'decided_by': self.last,
+                **{f'accepted_by_{k}': v for k, v in self.accepted.items()}}
 
 
 def mask_label(active: PreparedRecognizer | None) -> str:
@@ -99,7 +128,9 @@ def recognition_status(s: RecognitionSnapshot) -> tuple[int, str, dict[str, Any]
     decision = None if active is None else active.recognizer.decision
     if decision is not None:
         values.update(decision_rule=decision.rule, threshold=decision.threshold,
-                      threshold_source=decision.source)
+                      threshold_source=decision.source,
+                      on_track_threshold=decision.on_track_threshold(1.0)
+                      if decision.rule == RULE_SEQUENCE else float('nan'), **s.decided)
         if decision.source == 'none':
             level = max(level, diag.WARN)
             message += ('; nothing is accepted: no calibrated acceptance threshold (no '

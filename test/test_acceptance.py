@@ -269,6 +269,13 @@ def test_node_accepts_with_the_masks_threshold_as_offline(context, databases, ca
         _, _, values = node.diagnostic_status()
     assert values['threshold_source'] == 'calibrated'
     assert values['threshold'] == pytest.approx(acceptance.sequence.threshold)
+    # which threshold decided: the node's count per threshold is the offline run's
+    assert acceptance.on_track is not None
+    assert values['on_track_threshold'] == pytest.approx(acceptance.on_track.thresholds[0])
+    assert values['decided_by'] == want.decided_by[-1]
+    for by in ('single', 'sequence', 'on_track'):
+        assert values[f'accepted_by_{by}'] == sum(
+            a and d == by for a, d in zip(want.accepted, want.decided_by, strict=True))
 
 
 def _naive_distinct(scores, k, radius):

@@ -91,6 +91,9 @@ class OnTrackChoice:
     wrong_on_track: tuple[int, ...]
     references: int
     target_precision: float
+    method: str = ('a best on the track of a right accepted place: each wrong match counted '
+                   'with the chance that it lands in the region (region / references; wrong '
+                   'calibration sequences that land there in full)')
 
     def as_dict(self) -> dict[str, Any]:
         """Return the choice as a plain dict (lists for the tuples)."""
@@ -103,7 +106,7 @@ class OnTrackChoice:
                    tuple(map(float, data['estimated_precision'])),
                    tuple(map(float, data['estimated_recall'])), tuple(map(int, data['region'])),
                    tuple(map(int, data['wrong_on_track'])), int(data['references']),
-                   float(data['target_precision']))
+                   float(data['target_precision']), str(data.get('method', cls.method)))
 
 
 @dataclass(frozen=True)

@@ -392,6 +392,10 @@ def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.
     acceptance = mask_acceptance(mask)
     runs = [(name, DecisionSettings.resolve(rule, acceptance), default)
             for name, rule, default in DECISION_RULES]
+    if acceptance is not None and acceptance.on_track is not None:
+        # the default rule without its on-track thresholds: what they add
+        plain = replace(runs[0][1], on_track=())
+        runs.append((f'{runs[0][0]}, no on-track threshold', plain, False))
     # the fixed threshold the nodes used before the calibration chose one, and the user's
     fixed = [DEFAULT_THRESHOLD] + ([] if fixed_threshold is None else [fixed_threshold])
     for t in dict.fromkeys(fixed):

@@ -498,6 +498,11 @@ def _p(v: float | None) -> str:
     return 'none accepted' if v is None else f'{v:.3f}'
 
 
+#: The rows of the "Decisions" table: two befores, the default, the single-frame rule.
+DECISION_ROWS = ('single frame, fixed 0.1', 'sequence, calibrated, no on-track threshold',
+                 'sequence, calibrated', 'single frame, calibrated')
+
+
 def decisions_lines(dec: dict) -> list[str]:
     """The "Decisions" section: before (fixed 0.1, single frame) and after (defaults)."""
     lines = [DECISIONS_START, '',
@@ -538,16 +543,20 @@ def decisions_lines(dec: dict) -> list[str]:
     for name, d in dec.items():
         label = f'{name} *(untuned)*' if d['untuned'] else name
         for e in d['entries']:
-            if e['name'] not in ('single frame, fixed 0.1', 'sequence, calibrated',
-                                 'single frame, calibrated'):
+            if e['name'] not in DECISION_ROWS:
                 continue
             which = ('**default**: ' if e['default'] else
-                     'before: ' if e['name'] == 'single frame, fixed 0.1' else '') + e['name']
+                     'before: ' if e['name'] in DECISION_ROWS[:2] else '') + e['name']
             thr = (f'{e["threshold"]:.4g} / single {e["single_threshold"]:.4g}'
                    if e['rule'] == 'sequence' else f'{e["threshold"]:.4g}')
+            if e.get('on_track_thresholds'):
+                track = e['on_track_thresholds']
+                thr += f' / on track {track[0]:.4g} .. {track[-1]:.4g}'
+            on = e.get('accepted_on_track', 0.0)
             lines.append(f'| {label} | {which} | {thr} ({e["threshold_source"]}) | '
                          f'{"-" if e["precision"] is None else _f(e["precision"])} | '
-                         f'{e["accepted_fraction"]:.3f} | '
+                         f'{e["accepted_fraction"]:.3f}' + (f' ({on:.3f} on track)' if on
+                                                            else '') + ' | '
                          f'{e["false_accepts_per_1000"]:.1f} |')
     tuned = [d for d in dec.values() if not d['untuned']]
     defaults = [next(e for e in d['entries'] if e['default']) for d in tuned]

@@ -276,8 +276,9 @@ def choose_on_track(genuine_quality: ArrayLike, genuine_right: ArrayLike,
         out['estimated_recall'].append(choice.estimated_recall)
         out['region'].append(hi - lo + 1)
         out['wrong_on_track'].append(int(lands.sum()))
-    return OnTrackChoice(**{k: tuple(v) for k, v in out.items()}, references=int(references),
-                         target_precision=target)
+    return OnTrackChoice(tuple(out['thresholds']), tuple(out['estimated_precision']),
+                         tuple(out['estimated_recall']), tuple(out['region']),
+                         tuple(out['wrong_on_track']), int(references), target)
 
 
 def ground_truth_reach(truth: ArrayLike, true_rows: ArrayLike) -> int:

@@ -206,12 +206,15 @@ def _genuine(genuine_quality: ArrayLike, genuine_right: ArrayLike
 
 
 def _loosest(q: np.ndarray, right: np.ndarray, wrong_q: np.ndarray, wrong_weight: np.ndarray,
-             target: float, rule: str, confidence_z: float) -> ThresholdChoice:
+             target: float, rule: str, confidence_z: float, beyond: bool = False
+             ) -> ThresholdChoice:
     """Return the largest right genuine quality whose estimated precision reaches ``target``.
 
     ``wrong_q`` (W,): the wrong matches' qualities, each counted with ``wrong_weight`` (W,)
     in [0, 1], the chance that it would be accepted at all at its quality (1: always; the
     on-track rule, :func:`choose_on_track`, weighs the chance that it lands on the track).
+    ``beyond``: the wrong qualities are candidates too, so the threshold may lie beyond the
+    right genuine ones while the estimate holds there.
     """
     order = np.argsort(wrong_q, kind='stable')
     wrong_q = wrong_q[order]
@@ -221,7 +224,8 @@ def _loosest(q: np.ndarray, right: np.ndarray, wrong_q: np.ndarray, wrong_weight
     c = (n_right + 1) / (n + 2)  # Laplace: 0 of 50 wrong is not "never wrong"
     w = 1.0 - c
     highest = 0.0
-    for t in right_q[::-1]:
+    candidates = np.unique(np.concatenate([right_q, wrong_q])) if beyond else right_q
+    for t in candidates[::-1]:
         g = np.searchsorted(right_q, t, side='right') / right_q.size
         i = wrong_cum[np.searchsorted(wrong_q, t, side='right')] / max(1, wrong_q.size)
         # one-sigma bounds: the genuine side low, the impostor side high (a few dozen
@@ -253,8 +257,11 @@ def choose_on_track(genuine_quality: ArrayLike, genuine_right: ArrayLike,
     lands there, region width / ``references``. The precision is then estimated as in
     :func:`choose_threshold` and the loosest threshold reaching ``target_precision`` taken
     for each ``k`` = 1 .. ``frames`` frame periods after the accept, never stricter than
-    the ordinary sequence threshold ``strict``. The estimate assumes the track is right: a
-    wrong one is the relocalisation check's to catch (docs/method.md, section 8).
+    the ordinary sequence threshold ``strict``. Every quality seen (right or wrong) is a
+    candidate: with so few wrong matches able to land on the track, the estimate can hold
+    beyond the calibration's right sequences (composed ones, cleaner than a real drive's).
+    The estimate assumes the track is right: a wrong one is the relocalisation check's to
+    catch (docs/method.md, section 8).
     """
     target = _check_target(target_precision)
     q, right = _genuine(genuine_quality, genuine_right)
@@ -270,7 +277,8 @@ def choose_on_track(genuine_quality: ArrayLike, genuine_right: ArrayLike,
         chance = min(1.0, (hi - lo + 1) / max(1, int(references)))
         lands = (offset[~right] + k >= lo) & (offset[~right] + k <= hi)
         weight = np.concatenate([np.full(impostors.size, chance), np.where(lands, 1.0, chance)])
-        choice = _loosest(q, right, wrong_q, weight, target, RULE_SEQUENCE, confidence_z)
+        choice = _loosest(q, right, wrong_q, weight, target, RULE_SEQUENCE, confidence_z,
+                          beyond=True)
         out['thresholds'].append(max(choice.threshold, float(strict)))
         out['estimated_precision'].append(choice.estimated_precision)
         out['estimated_recall'].append(choice.estimated_recall)

@@ -90,7 +90,7 @@ def _naive_on_track(genuine, right, offset, impostors, references, k, target):
             weight.append(1.0 if -2 <= o + k <= ahead else width / references)
     c = (right.sum() + 1) / (right.size + 2)
     best = 0.0
-    for t in sorted(genuine[right]):
+    for t in sorted(set(genuine[right]) | set(wrong)):  # any quality seen is a candidate
         g = np.mean(genuine[right] <= t)
         i = sum(w for q, w in zip(wrong, weight, strict=True) if q <= t) / len(wrong)
         gl, ih = wilson_bound(g, int(right.sum()), -1.0), wilson_bound(i, len(wrong), 1.0)
@@ -106,23 +106,32 @@ def test_on_track_threshold_against_a_naive_estimate():
     # wrong sequences: half land just beyond the tolerance (on the track), half far away
     offset = np.r_[rng.integers(-2, 3, 80), [3, -3, 3, 3, -4, 3], [40, -60, 90, 25, -33, 70]]
     impostors = rng.uniform(0.005, 0.9, 300)
+    for target in (0.99, 0.995, 0.999):
+        strict = choose_threshold(genuine, right, impostors, target).threshold
+        got = choose_on_track(genuine, right, offset, impostors, 500, 1.2, 3, strict, target)
+        assert got.region == (7, 8, 9) and len(got.thresholds) == 3
+        for k in (1, 2, 3):
+            naive = _naive_on_track(genuine, right, offset, impostors, 500, k, target)
+            assert got.thresholds[k - 1] == pytest.approx(max(naive, strict))
+            assert got.thresholds[k - 1] >= strict
+    # at 0.999 the wrong sequences on the track bind, tighter as the track widens
+    assert got.thresholds[0] > got.thresholds[1] > got.thresholds[2] > strict
+    assert got.thresholds[0] < impostors.max()
     strict = choose_threshold(genuine, right, impostors, 0.99).threshold
     got = choose_on_track(genuine, right, offset, impostors, 500, 1.2, 3, strict, 0.99)
-    assert got.region == (7, 8, 9) and len(got.thresholds) == 3
-    for k in (1, 2, 3):
-        naive = _naive_on_track(genuine, right, offset, impostors, 500, k, 0.99)
-        assert got.thresholds[k - 1] == pytest.approx(max(naive, strict))
-        assert got.thresholds[k - 1] >= strict
     assert got.wrong_on_track == (5, 6, 6)  # 3, -3, 3, 3, 3 land at k = 1; -4 from k = 2
     # the wrong sequences on the track decide it: with them gone it is looser
     off = offset.copy()
     off[80:86] = 100
     assert choose_on_track(genuine, right, off, impostors, 500, 1.2, 1, strict).thresholds[0] \
         >= got.thresholds[0]
-    # a track as wide as the database checks nothing: the ordinary sequence threshold
+    # a track as wide as the database checks nothing: it accepts the right sequences the
+    # ordinary threshold accepts (it may reach up to just below the next right one)
     whole = choose_on_track(genuine, right, offset, impostors, 7, 1.2, 1, 0.0, 0.99)
-    every = choose_threshold(genuine, right, impostors, 0.99)
-    assert whole.thresholds[0] == pytest.approx(every.threshold)
+    every = choose_threshold(genuine, right, impostors, 0.99).threshold
+    right_q = np.sort(genuine[right])
+    assert whole.thresholds[0] >= every
+    assert np.sum(right_q <= whole.thresholds[0]) == np.sum(right_q <= every)
     with pytest.raises(FmapVprError, match='offset'):
         choose_on_track(genuine, right, offset[:-1], impostors, 500, 1.2, 1, strict)
 

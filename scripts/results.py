@@ -536,7 +536,16 @@ def decisions_lines(dec: dict) -> list[str]:
              'same sections), by running every variant with its thresholds scaled x1 to x5 '
              'to get false accepts to count: at the calibrated thresholds it changed no '
              'decision there; at x1.5 to x5 it removed 64 of 66 false accepts for 0 to 5.3 '
-             '(median 0.7) points fewer accepted frames (`scripts/decision_tuning.py`).',
+             '(median 0.7) points fewer accepted frames (`scripts/decision_tuning.py`). '
+             'The on-track threshold (a full sequence whose best lies on the track of the '
+             'newest accepted place, at most one sequence length after it, is held to a '
+             'looser threshold the calibration derives: such a best is wrong only when a '
+             'wrong match lands in that narrow region, so each wrong-by-construction quality '
+             'counts with region width / database size, a wrong calibration sequence that '
+             'lands there in full; `fmap_vpr.acceptance.choose_on_track`, docs/method.md '
+             'section 8) was designed and checked on the tuning protocols alone '
+             '(`scripts/decision_tuning.py --on-track`); "before: sequence, calibrated, no '
+             'on-track threshold" is last version\'s default, run here in the same run.',
              '',
              '| pairing | rule | threshold (source) | precision | accepted | FA/1000 |',
              '|---|---|---|---|---|---|']

@@ -39,18 +39,24 @@ from node_testing import Collector, executor_with, header, spin_until, wait_for
 def _naive_choice(genuine, right, impostors, target, z=1.0):
     """The estimate written out per candidate threshold (no sorting tricks)."""
     genuine, right = np.asarray(genuine, float), np.asarray(right, bool)
-    wrong = np.concatenate([np.asarray(impostors, float), genuine[~right]])
-    c = (right.sum() + 1) / (right.size + 2)
-    best = 0.0
-    for t in sorted(genuine[right]):
-        g = np.mean(genuine[right] <= t)
-        i = np.mean(wrong <= t) if wrong.size else 0.0
+    wrong = list(np.concatenate([np.asarray(impostors, float), genuine[~right]]))
+    return _naive_loosest(sorted(genuine[right]), genuine, right, wrong, [1.0] * len(wrong),
+                          target, z)
 
-        def wilson(p, n, zz):
-            centre = p + zz * zz / (2 * n)
-            half = abs(zz) * math.sqrt(p * (1 - p) / n + zz * zz / (4 * n * n))
-            return min(1.0, max(0.0, (centre + math.copysign(half, zz)) / (1 + zz * zz / n)))
-        gl, ih = wilson(g, right.sum(), -z), wilson(i, max(1, wrong.size), z)
+
+def _naive_loosest(candidates, genuine, right, wrong, weight, target, z=1.0):
+    """The largest candidate whose estimate (weighted wrong matches) reaches ``target``."""
+    c = (right.sum() + 1) / (right.size + 2)
+
+    def wilson(p, n, zz):
+        centre = p + zz * zz / (2 * n)
+        half = abs(zz) * math.sqrt(p * (1 - p) / n + zz * zz / (4 * n * n))
+        return min(1.0, max(0.0, (centre + math.copysign(half, zz)) / (1 + zz * zz / n)))
+    best = 0.0
+    for t in candidates:
+        g = np.mean(genuine[right] <= t)
+        i = sum(w for q, w in zip(wrong, weight, strict=True) if q <= t) / max(1, len(wrong))
+        gl, ih = wilson(g, right.sum(), -z), wilson(i, max(1, len(wrong)), z)
         if c * gl / (c * gl + (1 - c) * ih) >= target:
             best = t
     return best
@@ -88,15 +94,8 @@ def _naive_on_track(genuine, right, offset, impostors, references, k, target):
         if not r:
             wrong.append(q)
             weight.append(1.0 if -2 <= o + k <= ahead else width / references)
-    c = (right.sum() + 1) / (right.size + 2)
-    best = 0.0
-    for t in sorted(set(genuine[right]) | set(wrong)):  # any quality seen is a candidate
-        g = np.mean(genuine[right] <= t)
-        i = sum(w for q, w in zip(wrong, weight, strict=True) if q <= t) / len(wrong)
-        gl, ih = wilson_bound(g, int(right.sum()), -1.0), wilson_bound(i, len(wrong), 1.0)
-        if c * gl / (c * gl + (1 - c) * ih) >= target:
-            best = t
-    return best
+    candidates = sorted(set(genuine[right]) | set(wrong))  # any quality seen
+    return _naive_loosest(candidates, genuine, right, wrong, weight, target)
 
 
 def test_on_track_threshold_against_a_naive_estimate():

@@ -131,7 +131,8 @@ class DecisionSettings:
             return cls(rule, 0.0, 0.0, SOURCE_NONE)
         single = acceptance.single.threshold
         sequence = acceptance.sequence.threshold if acceptance.sequence else single
-        on_track = () if acceptance.on_track is None else acceptance.on_track.thresholds
+        on_track = (() if acceptance.on_track is None or rule != RULE_SEQUENCE
+                    else acceptance.on_track.thresholds)
         return cls(rule, single, sequence, SOURCE_CALIBRATED, tuple(on_track))
 
     def as_dict(self) -> dict[str, Any]:

@@ -19,8 +19,6 @@ best fraction any sequence threshold reaches at precision 0.99 (the oracle) besi
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import os
 import sys
 import time
 from pathlib import Path
@@ -54,7 +52,6 @@ TUNING = {
                                                  10),
 }
 HOLD_FRAMES = (1, 2, 3, 5, 10)
-EXPLORE = bool(os.environ.get('EXPLORE'))
 SCALES = (1.0, 1.5, 2.0, 3.0, 5.0)
 
 
@@ -111,10 +108,7 @@ def on_track_rows(name, p, res, acc, db, qry, gt, test, seconds) -> None:
           + f' ... (est. precision {track.estimated_precision[0]:.4f}, region '
           f'{track.region[0]} of {track.references} references, wrong sequences there '
           f'{track.wrong_on_track[0]})', flush=True)
-    variants = [('without', plain), ('with', calibrated)]
-    if EXPLORE:
-        variants.append(('any', dataclasses.replace(calibrated, on_track=(1e9,) * 10)))
-    for label, settings in variants:
+    for label, settings in (('without', plain), ('with', calibrated)):
         recognizer = PlaceRecognizer(db, p.window, mask=res.mask, top_k=1,
                                      sequence=SequenceParams(), decision=settings)
         run = decisions.run_decisions(recognizer, qry[test], test.astype(np.float64))

@@ -544,8 +544,16 @@ def decisions_lines(dec: dict) -> list[str]:
              'counts with region width / database size, a wrong calibration sequence that '
              'lands there in full; `fmap_vpr.acceptance.choose_on_track`, docs/method.md '
              'section 8) was designed and checked on the tuning protocols alone '
-             '(`scripts/decision_tuning.py --on-track`); "before: sequence, calibrated, no '
-             'on-track threshold" is last version\'s default, run here in the same run.',
+             '(`scripts/decision_tuning.py --on-track`): with the right calibration '
+             'sequences as the only candidate thresholds (as for the ordinary threshold) it '
+             'left Nordland unchanged (its composed calibration sequences all lie below the '
+             'ordinary threshold), so every quality seen became a candidate; then accepted '
+             '0.687 -> 0.867 and 0.680 -> 0.873 (GP day_left->day_right, day_right->'
+             'day_left), 0.755 -> 0.830 and 0.754 -> 0.832 (Nordland 400:1500 summer->winter, '
+             'winter->summer), 0 -> 0 on 2600:3500 (no sequence threshold reaches the target '
+             'there, so no track forms), with no false accept with or without it. "before: '
+             'sequence, calibrated, no on-track threshold" is the previous default, run here '
+             'in the same run.',
              '',
              '| pairing | rule | threshold (source) | precision | accepted | FA/1000 |',
              '|---|---|---|---|---|---|']
@@ -558,7 +566,7 @@ def decisions_lines(dec: dict) -> list[str]:
                      'before: ' if e['name'] in DECISION_ROWS[:2] else '') + e['name']
             thr = (f'{e["threshold"]:.4g} / single {e["single_threshold"]:.4g}'
                    if e['rule'] == 'sequence' else f'{e["threshold"]:.4g}')
-            if e.get('on_track_thresholds'):
+            if e['rule'] == 'sequence' and e.get('on_track_thresholds'):
                 track = e['on_track_thresholds']
                 thr += f' / on track {track[0]:.4g} .. {track[-1]:.4g}'
             on = e.get('accepted_on_track', 0.0)

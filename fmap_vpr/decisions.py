@@ -212,11 +212,16 @@ class DecisionRun:
     basis: list[str]
     decided_by: list[str] = field(default_factory=list)
 
+    def on_track_fraction(self) -> float:
+        """Return the fraction of the frames accepted at the on-track threshold."""
+        hits = sum(a and d == BY_ON_TRACK for a, d in zip(self.accepted, self.decided_by,
+                                                           strict=True))
+        return float(hits) / max(1, self.accepted.size)
+
     def summary(self, right: ArrayLike) -> dict[str, Any]:
         """Return precision, accepted fraction and false accepts given right flags (M,).
 
-        Precision is None when nothing was accepted (JSON has no NaN);
-        ``accepted_on_track``: the fraction of frames accepted at the on-track threshold.
+        Precision is None when nothing was accepted (JSON has no NaN).
         """
         right = np.asarray(right, dtype=bool)
         acc = self.accepted
@@ -225,9 +230,6 @@ class DecisionRun:
         return {'precision': (n_acc - false) / n_acc if n_acc else None,
                 'accepted_fraction': n_acc / max(1, acc.size), 'false_accepts': false,
                 'false_accepts_per_1000': 1000.0 * false / max(1, acc.size),
-                'accepted_on_track': (sum(a and d == BY_ON_TRACK for a, d in
-                                          zip(acc, self.decided_by, strict=True))
-                                      / max(1, acc.size) if self.decided_by else 0.0),
                 'frames': int(acc.size)}
 
 

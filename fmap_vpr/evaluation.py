@@ -417,6 +417,7 @@ def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.
                         'single_threshold': settings.single_threshold,
                         'on_track_thresholds': list(settings.on_track),
                         'threshold_source': settings.source, **run.summary(right),
+                        'accepted_on_track': run.on_track_fraction(),
                         'per_query': {
                             'query_index': [int(i) for i in test_indices],
                             'best_reference': [int(db.indices[b]) for b in run.best],

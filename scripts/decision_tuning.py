@@ -116,7 +116,7 @@ def on_track_rows(name, p, res, acc, db, qry, gt, test, seconds) -> None:
         if label == 'with':
             assert s['accepted_fraction'] == oracle['accepted_fraction']  # the same code
         print(f'  {label:7s} on-track: precision {s["precision"]}, accepted '
-              f'{s["accepted_fraction"]:.3f} (on track {s["accepted_on_track"]:.3f}), '
+              f'{s["accepted_fraction"]:.3f} (on track {run.on_track_fraction():.3f}), '
               f'false accepts {s["false_accepts"]}', flush=True)
     right = gt.matrix[test, run.best]
     print(f'  oracle (any one threshold on these qualities at precision 0.99): '

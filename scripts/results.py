@@ -502,6 +502,11 @@ def _p(v: float | None) -> str:
     return 'none accepted' if v is None else f'{v:.3f}'
 
 
+#: The rows of the "Decisions" table: two befores, the default, the single-frame rule.
+DECISION_ROWS = ('single frame, fixed 0.1', 'sequence, calibrated, no on-track threshold',
+                 'sequence, calibrated', 'single frame, calibrated')
+
+
 def decisions_lines(dec: dict) -> list[str]:
     """The "Decisions" section: before (fixed 0.1, single frame) and after (defaults)."""
     lines = [DECISIONS_START, '',
@@ -535,23 +540,44 @@ def decisions_lines(dec: dict) -> list[str]:
              'same sections), by running every variant with its thresholds scaled x1 to x5 '
              'to get false accepts to count: at the calibrated thresholds it changed no '
              'decision there; at x1.5 to x5 it removed 64 of 66 false accepts for 0 to 5.3 '
-             '(median 0.7) points fewer accepted frames (`scripts/decision_tuning.py`).',
+             '(median 0.7) points fewer accepted frames (`scripts/decision_tuning.py`). '
+             'The on-track threshold (a full sequence whose best lies on the track of the '
+             'newest accepted place, at most one sequence length after it, is held to a '
+             'looser threshold the calibration derives: such a best is wrong only when a '
+             'wrong match lands in that narrow region, so each wrong-by-construction quality '
+             'counts with region width / database size, a wrong calibration sequence that '
+             'lands there in full; `fmap_vpr.acceptance.choose_on_track`, docs/method.md '
+             'section 8) was designed and checked on the tuning protocols alone '
+             '(`scripts/decision_tuning.py --on-track`): with the right calibration '
+             'sequences as the only candidate thresholds (as for the ordinary threshold) it '
+             'left Nordland unchanged (its composed calibration sequences all lie below the '
+             'ordinary threshold), so every quality seen became a candidate; then accepted '
+             '0.687 -> 0.867 and 0.680 -> 0.873 (GP day_left->day_right, day_right->'
+             'day_left), 0.755 -> 0.830 and 0.754 -> 0.832 (Nordland 400:1500 summer->winter, '
+             'winter->summer), 0 -> 0 on 2600:3500 (no sequence threshold reaches the target '
+             'there, so no track forms), with no false accept with or without it. "before: '
+             'sequence, calibrated, no on-track threshold" is the previous default, run here '
+             'in the same run.',
              '',
              '| pairing | rule | threshold (source) | precision | accepted | FA/1000 |',
              '|---|---|---|---|---|---|']
     for name, d in dec.items():
         label = f'{name} *(untuned)*' if d['untuned'] else name
         for e in d['entries']:
-            if e['name'] not in ('single frame, fixed 0.1', 'sequence, calibrated',
-                                 'single frame, calibrated'):
+            if e['name'] not in DECISION_ROWS:
                 continue
             which = ('**default**: ' if e['default'] else
-                     'before: ' if e['name'] == 'single frame, fixed 0.1' else '') + e['name']
+                     'before: ' if e['name'] in DECISION_ROWS[:2] else '') + e['name']
             thr = (f'{e["threshold"]:.4g} / single {e["single_threshold"]:.4g}'
                    if e['rule'] == 'sequence' else f'{e["threshold"]:.4g}')
+            if e['rule'] == 'sequence' and e.get('on_track_thresholds'):
+                track = e['on_track_thresholds']
+                thr += f' / on track {track[0]:.4g} .. {track[-1]:.4g}'
+            on = e.get('accepted_on_track', 0.0)
             lines.append(f'| {label} | {which} | {thr} ({e["threshold_source"]}) | '
                          f'{"-" if e["precision"] is None else _f(e["precision"])} | '
-                         f'{e["accepted_fraction"]:.3f} | '
+                         f'{e["accepted_fraction"]:.3f}' + (f' ({on:.3f} on track)' if on
+                                                            else '') + ' | '
                          f'{e["false_accepts_per_1000"]:.1f} |')
     tuned = [d for d in dec.values() if not d['untuned']]
     defaults = [next(e for e in d['entries'] if e['default']) for d in tuned]

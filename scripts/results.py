@@ -19,6 +19,10 @@ Sections:
   (``evaluate --feml``), each single-frame and with sequence matching (``--sequence-length``),
   in both metric families; the recommendation is the best by the same protocol.
 
+``--only tables`` rewrites just the per-pairing sections and "Beyond the paper" (the rows of
+the layers they show, the default layer as the sweep chose it; the figures are kept): the
+full run describes every layer of both backbones on every folder, this one 5 + 4 layers.
+
 Descriptors are cached per backbone, dataset and layer under ``--cache`` (float32 .npy).
 ``--ray local|ADDRESS`` runs the sweep on Ray (docs/cluster.md): the images described on the
 workers, one task per (layer, pairing), the same rows; ``--only sweep`` runs it alone.
@@ -498,6 +502,11 @@ def _p(v: float | None) -> str:
     return 'none accepted' if v is None else f'{v:.3f}'
 
 
+#: The rows of the "Decisions" table: two befores, the default, the single-frame rule.
+DECISION_ROWS = ('single frame, fixed 0.1', 'sequence, calibrated, no on-track threshold',
+                 'sequence, calibrated', 'single frame, calibrated')
+
+
 def decisions_lines(dec: dict) -> list[str]:
     """The "Decisions" section: before (fixed 0.1, single frame) and after (defaults)."""
     lines = [DECISIONS_START, '',
@@ -531,23 +540,44 @@ def decisions_lines(dec: dict) -> list[str]:
              'same sections), by running every variant with its thresholds scaled x1 to x5 '
              'to get false accepts to count: at the calibrated thresholds it changed no '
              'decision there; at x1.5 to x5 it removed 64 of 66 false accepts for 0 to 5.3 '
-             '(median 0.7) points fewer accepted frames (`scripts/decision_tuning.py`).',
+             '(median 0.7) points fewer accepted frames (`scripts/decision_tuning.py`). '
+             'The on-track threshold (a full sequence whose best lies on the track of the '
+             'newest accepted place, at most one sequence length after it, is held to a '
+             'looser threshold the calibration derives: such a best is wrong only when a '
+             'wrong match lands in that narrow region, so each wrong-by-construction quality '
+             'counts with region width / database size, a wrong calibration sequence that '
+             'lands there in full; `fmap_vpr.acceptance.choose_on_track`, docs/method.md '
+             'section 8) was designed and checked on the tuning protocols alone '
+             '(`scripts/decision_tuning.py --on-track`): with the right calibration '
+             'sequences as the only candidate thresholds (as for the ordinary threshold) it '
+             'left Nordland unchanged (its composed calibration sequences all lie below the '
+             'ordinary threshold), so every quality seen became a candidate; then accepted '
+             '0.687 -> 0.867 and 0.680 -> 0.873 (GP day_left->day_right, day_right->'
+             'day_left), 0.755 -> 0.830 and 0.754 -> 0.832 (Nordland 400:1500 summer->winter, '
+             'winter->summer), 0 -> 0 on 2600:3500 (no sequence threshold reaches the target '
+             'there, so no track forms), with no false accept with or without it. "before: '
+             'sequence, calibrated, no on-track threshold" is the previous default, run here '
+             'in the same run.',
              '',
              '| pairing | rule | threshold (source) | precision | accepted | FA/1000 |',
              '|---|---|---|---|---|---|']
     for name, d in dec.items():
         label = f'{name} *(untuned)*' if d['untuned'] else name
         for e in d['entries']:
-            if e['name'] not in ('single frame, fixed 0.1', 'sequence, calibrated',
-                                 'single frame, calibrated'):
+            if e['name'] not in DECISION_ROWS:
                 continue
             which = ('**default**: ' if e['default'] else
-                     'before: ' if e['name'] == 'single frame, fixed 0.1' else '') + e['name']
+                     'before: ' if e['name'] in DECISION_ROWS[:2] else '') + e['name']
             thr = (f'{e["threshold"]:.4g} / single {e["single_threshold"]:.4g}'
                    if e['rule'] == 'sequence' else f'{e["threshold"]:.4g}')
+            if e['rule'] == 'sequence' and e.get('on_track_thresholds'):
+                track = e['on_track_thresholds']
+                thr += f' / on track {track[0]:.4g} .. {track[-1]:.4g}'
+            on = e.get('accepted_on_track', 0.0)
             lines.append(f'| {label} | {which} | {thr} ({e["threshold_source"]}) | '
                          f'{"-" if e["precision"] is None else _f(e["precision"])} | '
-                         f'{e["accepted_fraction"]:.3f} | '
+                         f'{e["accepted_fraction"]:.3f}' + (f' ({on:.3f} on track)' if on
+                                                            else '') + ' | '
                          f'{e["false_accepts_per_1000"]:.1f} |')
     tuned = [d for d in dec.values() if not d['untuned']]
     defaults = [next(e for e in d['entries'] if e['default']) for d in tuned]
@@ -810,7 +840,8 @@ def _intro_lines() -> list[str]:
     """Title, machine and the protocol of every row."""
     return ['# Results: Feature Map Filtering on the shared datasets', '',
             'Regenerate with `make results` (`scripts/results.py`: this file, the figures in '
-            '`docs/results/`; the raw figures go to `docs/results/results.json`, not tracked).',
+            '`docs/results/`; the raw figures go to `docs/results/results.json`, not tracked); '
+            'some sections alone with `scripts/results.py --only decisions|tables`.',
             f'Machine: {cpu_model()}, {os.cpu_count()} CPU cores, '
             f'{platform.python_implementation()} {platform.python_version()}, torch '
             f'{torch.__version__}; generated {time.strftime("%Y-%m-%d")}. Only networks '
@@ -957,14 +988,43 @@ def _pairing_lines(plt, name: str, p: Pairing, rows: list[dict], chosen: tuple[s
              'Layers: conv2..conv5 of each backbone and the default.', '']
     lines += figure_table(sel, chosen)
     slug = name.split()[0] + '_' + name.split()[1].replace('->', '_to_')
-    _pr_figure(plt, next(r for r in sel if (r['backbone'], r['layer']) == chosen), name,
-               fig_dir / f'{slug}_pr.png')
+    if plt is not None:
+        _pr_figure(plt, next(r for r in sel if (r['backbone'], r['layer']) == chosen), name,
+                   fig_dir / f'{slug}_pr.png')
     lines += ['', f'![PR curves of the default](results/{slug}_pr.png)']
     ex = next((r for r in sel if r['fixed'].get('rel')), None)
     if ex is not None:
-        _examples_figure(plt, ex, p, fig_dir / f'{slug}_examples.jpg')
+        if plt is not None:
+            _examples_figure(plt, ex, p, fig_dir / f'{slug}_examples.jpg')
         lines.append(f'![filtering fixes these matches](results/{slug}_examples.jpg)')
     return [*lines, '']
+
+
+def table_layers(default: tuple[str, str]) -> dict[str, list[str]]:
+    """The layers of the per-pairing tables: conv2..conv5 of each backbone and the default."""
+    out = {}
+    for backbone in BACKBONES:
+        spec = get_spec(backbone)
+        names = [spec.aliases[a] for a in ('conv2', 'conv3', 'conv4', 'conv5')]
+        if backbone == default[0]:
+            names.append(default[1])
+        out[backbone] = [n for n in spec.layers if n in names]  # the sweep's order
+    return out
+
+
+def rewrite_tables(cache: Path, out: Path, log=print) -> None:
+    """``--only tables``: the per-pairing and "Beyond the paper" sections of results.md.
+
+    The rows of only the layers those tables show, with the default of the products
+    (the sweep's choice, see "Every layer"); the figures in ``docs/results/`` are kept.
+    """
+    default = {'backbone': DEFAULT_BACKBONE, 'layer': get_spec(DEFAULT_BACKBONE).default_layer}
+    chosen = (default['backbone'], default['layer'])
+    rows = sweep(BACKBONES, cache, log=log, layers=table_layers(chosen))
+    path = out / 'results.md'
+    for name, p in PAIRINGS.items():
+        replace_section(path, _pairing_lines(None, name, p, rows, chosen, out / 'results'))
+    replace_section(path, beyond_lines(beyond_paper(default, cache, log=log)))
 
 
 def _selection_lines(path: Path) -> list[str]:
@@ -1033,10 +1093,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--out', default='docs')
     parser.add_argument('--cache', default='out/cache')
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: all)')
-    parser.add_argument('--only', choices=('decisions', 'sweep'), default=None,
-                        help='run one section: decisions (rewrites its block of results.md) '
-                             'or sweep (the layer sweep alone: prints its wall time, writes '
-                             '--json)')
+    parser.add_argument('--only', choices=('decisions', 'sweep', 'tables'), default=None,
+                        help='run one section: decisions (rewrites its block of results.md), '
+                             'sweep (the layer sweep alone: prints its wall time, writes '
+                             '--json) or tables (rewrites the per-pairing and "Beyond the '
+                             'paper" sections, with the default layer; keeps the figures)')
     parser.add_argument('--ray', default=None, metavar='local|ADDRESS',
                         help='run the layer sweep on Ray: a local cluster for the run, or '
                              'join the cluster at ADDRESS (docs/cluster.md)')
@@ -1074,6 +1135,11 @@ def main(argv: list[str] | None = None) -> int:
         replace_section(Path(args.out) / 'results.md', section)
         print(f'rewrote the decisions section of {args.out}/results.md in '
               f'{time.time() - t0:.0f} s')
+        return 0
+    if args.only == 'tables':
+        rewrite_tables(cache, Path(args.out))
+        print(f'rewrote the per-pairing and "Beyond the paper" sections of {args.out}/'
+              f'results.md in {time.time() - t0:.0f} s')
         return 0
     if args.only == 'sweep':
         pairings = {k: p for k, p in PAIRINGS.items()

@@ -27,6 +27,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.decisions import DecisionSettings
 from fmap_vpr.describe import database_from_images
 from fmap_vpr.extractor import FeatureExtractor
+from fmap_vpr.images import list_images, read_image
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pipeline import PlaceRecognizer
 from fmap_vpr.ros.images import rgb_to_image
@@ -289,12 +290,23 @@ def feml(gp, tmp_path_factory):
     return tmp_path / 'db.npz', db, mask, zeroed, feml_db
 
 
-def test_filter_early_match_late_mask_redescribes_the_references(context, feml, night):
+@pytest.mark.parametrize('stores_local', [False, True], ids=['plain-db', 'db-with-local'])
+def test_filter_early_match_late_mask_redescribes_the_references(context, feml, night,
+                                                                 tmp_path, stores_local):
+    """With a database that stores local descriptors the default rerank (auto) re-ranks
+    with all maps and leaves the Filter Early, Match Late mask to plain matching."""
     db_path, db, mask, zeroed, feml_db = feml
+    if stores_local:
+        frames = [read_image(p) for p in list_images(db_path.parent / 'references')]
+        local = FeatureExtractor('mobilenet_v2', LAYER,
+                                 local_layer=LAYER).describe_with_local(frames)[1]
+        db_path = tmp_path / 'local.npz'
+        db.with_local(local, LAYER).save(db_path)
     offline = PlaceRecognizer(ReferenceDatabase(feml_db.descriptors, feml_db.metadata), 5,
                               mask=None)
     node = RecognitionNode(context=context, parameter_overrides=_params(
         reference_db=str(db_path), window=5, **SINGLE))
+    assert (node.recognizer.rerank is not None) == stores_local  # all maps
     client, pub, mask_pub, matches = recognition_client(context)
     with executor_with(context, node, client) as ex:
         spin_until(ex, lambda: pub.get_subscription_count() > 0
@@ -304,6 +316,7 @@ def test_filter_early_match_late_mask_redescribes_the_references(context, feml, 
                    what='the references described with the zeroed network')
         msg = _publish_and_get(ex, pub, matches, night[9], 9.0)
         assert node.recognizer.zeroed == mask.zeroed_maps()
+        assert node.recognizer.rerank is None
     _same(decode_place_match(msg), offline.recognise(zeroed.describe_one(night[9])))
     cached = list(Path(os.environ['FMAP_VPR_CACHE_DIR']).glob('feml-*.npz'))
     assert any(db.fingerprint in p.name and mask.fingerprint in p.name for p in cached)

@@ -32,6 +32,7 @@ from fmap_vpr.index import index_directory
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance
 from fmap_vpr.positions import ROUTE_FRAME, metric_positions
+from fmap_vpr.rerank import RerankSettings
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
@@ -45,6 +46,7 @@ from fmap_vpr.ros.place_messages import candidates_pose_array
 from fmap_vpr.ros.prior import PriorInput
 from fmap_vpr.ros.qos import MASK_QOS, OUTPUT_QOS
 from fmap_vpr.ros.recognition_status import (
+    DecidedBy,
     RecognitionSnapshot,
     mask_label,
     recognition_status,
@@ -142,6 +144,7 @@ class RecognitionLogic(NodeLogic):
         self._camera_frame = ''
         self._last_stamp_age = float('nan')
         self._last_sequence: Any = None
+        self._decided = DecidedBy()
         self._prior = PriorInput(self, self.db, p.values)
         self._nav = NavOutputs(self, self.db, p)  # checks the geometry parameters
         self._masks = NewestItemWorker(self._prepare_mask, 'fmap_vpr_mask',
@@ -244,7 +247,7 @@ class RecognitionLogic(NodeLogic):
         self._preparing_since = time.monotonic()
         try:
             recognizer = self._build_recognizer(mask)
-            extractor = self._extractor_for(recognizer.db)
+            extractor = self._extractor_for(recognizer.db, recognizer.rerank)
         finally:
             self._preparing = ''
         return PreparedRecognizer(recognizer, extractor, request)
@@ -252,6 +255,12 @@ class RecognitionLogic(NodeLogic):
     def _build_recognizer(self, mask: FeatureMask | None) -> PlaceRecognizer:
         """Return a recognizer for ``mask``; for FEML, describe the references if needed."""
         p = self.params
+        rerank = self._rerank
+        if rerank is not None and mask is not None and mask.extraction_layer \
+                and p['rerank'] == 'auto':  # always: PlaceRecognizer refuses the mask
+            self.get_logger().info('re-ranking: off with Filter Early, Match Late masks '
+                                   '(rerank auto)', once=True)
+            rerank = None
         kwargs: dict[str, Any] = dict(mask=mask, top_k=p['top_k'], threshold=p['threshold'],
                                       distinct_m=p['distinct_m'],
                                       store=p['reference_store'],
@@ -259,7 +268,7 @@ class RecognitionLogic(NodeLogic):
                                       log=self.get_logger().info,
                                       index_dir=(p['index_dir']
                                                  or index_directory(p['reference_db'])),
-                                      decision=self._decision(mask), rerank=self._rerank)
+                                      decision=self._decision(mask), rerank=rerank)
         return self._feml.recognizer(mask, lambda db: PlaceRecognizer(db, p['window'], **kwargs))
 
     def _decision(self, mask: FeatureMask | None) -> DecisionSettings:
@@ -271,10 +280,11 @@ class RecognitionLogic(NodeLogic):
     def _describing(self, what: str) -> None:
         self._preparing = what  # shown on /diagnostics while the references are described
 
-    def _extractor_for(self, db: ReferenceDatabase) -> FeatureExtractor:
+    def _extractor_for(self, db: ReferenceDatabase, rerank: RerankSettings | None
+                       ) -> FeatureExtractor:
         """Return (building once) the extractor that describes queries as ``db`` does."""
         p = self.params
-        local = self._rerank.layer if self._rerank else ''
+        local = rerank.layer if rerank else ''
         return self._extractors.get(extractor_key(db, local), lambda: make_query_extractor(
             db, p['weights'], p['runtime'], self._threads, local_layer=local))
 
@@ -369,6 +379,7 @@ class RecognitionLogic(NodeLogic):
         self._match_image.publish(msg.header, rgb, recognizer, result)  # after the answer
         with self._lock:
             self._latency.add(time.monotonic() - received)
+            self._decided.add(result)
             if result.sequence is not None:
                 self._last_sequence = result.sequence
                 if result.sequence.reset:
@@ -456,7 +467,7 @@ class RecognitionLogic(NodeLogic):
                 preparing=preparing, size_values=self._sizes.values(),
                 prior_values=self._prior.status(), sequence=self._sequence_params,
                 last_sequence=self._last_sequence, resets=dict(self._resets),
-                ambiguity=self._ambiguity)
+                ambiguity=self._ambiguity, decided=self._decided.values())
         return recognition_status(snapshot)
 
     def _publish_diagnostics(self) -> None:

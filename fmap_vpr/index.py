@@ -1,7 +1,8 @@
 """Approximate search for large reference maps: a FAISS index over the masked references.
 
 Above :data:`AUTO_EXACT_MAX_VALUES` stored values, ``Matcher(index='auto')`` searches an
-uncentred-PCA projection of the references in a FAISS inverted file (8-bit codes) and
+uncentred-PCA projection of the references in a FAISS inverted file (``ivf``, 8-bit
+codes; ``hnsw``, chosen by name: a neighbour graph over the float32 projection) and
 re-ranks its shortlist exactly from the stored rows, in memory (:class:`ArrayRows`) or read
 with ``pread`` from a ``.npy`` file (:class:`FileRows`). :func:`save_index` /
 :func:`load_index` keep an index beside its database under the database's and the mask's
@@ -30,10 +31,12 @@ from numpy.typing import ArrayLike
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.fileio import fsync_path, replace_directory
 
-#: Index kinds a matcher accepts; ``auto`` picks ``exact`` or ``ivf`` by the map's size.
-KINDS = ('auto', 'exact', 'ivf')
+#: Index kinds a matcher accepts; ``auto`` picks ``exact`` or an approximate kind by size.
+KINDS = ('auto', 'exact', 'ivf', 'hnsw')
 #: The approximate kinds (FAISS factory strings in :func:`_factory`).
-APPROXIMATE = ('ivf',)
+APPROXIMATE = ('ivf', 'hnsw')
+#: The approximate kind ``auto`` uses above :data:`AUTO_EXACT_MAX_VALUES`.
+AUTO_APPROXIMATE = 'ivf'
 #: ``auto`` scans exactly up to this many stored values (N x D): 20,000 places of the default
 #: 3360-value descriptor, about 10 ms of a 33 ms camera frame here.
 AUTO_EXACT_MAX_VALUES = 20_000 * 3360
@@ -51,7 +54,7 @@ def resolve_kind(kind: str, num_references: int, dim: int) -> str:
         raise FmapVprError(f'index must be one of {", ".join(KINDS)}, got {kind!r}')
     if kind != 'auto':
         return kind
-    return 'exact' if num_references * dim <= AUTO_EXACT_MAX_VALUES else 'ivf'
+    return 'exact' if num_references * dim <= AUTO_EXACT_MAX_VALUES else AUTO_APPROXIMATE
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,10 @@ class IndexParams:
     search of the least similar references (their similarity only normalises the scores).
     ``shortlist`` is raised to ``2 window + 32`` by
     the matcher, so that a reference outside the best's window is always re-ranked.
+    ``hnsw_m`` / ``ef_construction``: the graph's links per node and its build's candidate
+    list (FAISS's defaults for a million points on two cores); ``ef_search`` the search's
+    candidate list (0: :meth:`ef_for`). ``parallel_mode`` 1 lets FAISS's threads split one
+    query's lists (``ivf``; the benchmarks and tests search on one thread).
     """
 
     projection_dim: int = 128
@@ -80,13 +87,18 @@ class IndexParams:
     far_probes: int = 8
     train_size: int = 40000
     seed: int = 0
+    hnsw_m: int = 16
+    ef_construction: int = 40
+    ef_search: int = 0
+    parallel_mode: int = 0
 
     def __post_init__(self) -> None:
         """Check the values."""
-        for name in ('projection_dim', 'shortlist', 'far', 'far_probes', 'train_size'):
+        for name in ('projection_dim', 'shortlist', 'far', 'far_probes', 'train_size',
+                     'hnsw_m', 'ef_construction'):
             if getattr(self, name) < 1:
                 raise FmapVprError(f'index {name} must be >= 1, got {getattr(self, name)}')
-        for name in ('lists', 'probes'):
+        for name in ('lists', 'probes', 'ef_search', 'parallel_mode'):
             if getattr(self, name) < 0:
                 raise FmapVprError(f'index {name} must be >= 0, got {getattr(self, name)}')
 
@@ -98,6 +110,10 @@ class IndexParams:
     def probes_for(self, lists: int) -> int:
         """Return the number of lists a query searches."""
         return int(max(1, min(lists, self.probes or max(math.ceil(lists / 3), 32))))
+
+    def ef_for(self, k: int) -> int:
+        """Return an HNSW search's candidate list for ``k`` results (0: 4 k, at least 256)."""
+        return int(max(k, self.ef_search or max(4 * k, 256)))
 
 
 # ------------------------------------------------------------------------------ rows
@@ -343,9 +359,11 @@ def set_threads(count: int) -> None:
     faiss.omp_set_num_threads(int(count) if count > 0 else os.cpu_count() or 1)
 
 
-def _factory(kind: str, lists: int) -> str:
+def _factory(kind: str, lists: int, params: IndexParams) -> str:
     if kind == 'ivf':
         return f'IVF{lists},SQ8'
+    if kind == 'hnsw':
+        return f'HNSW{params.hnsw_m}'
     raise FmapVprError(f'{kind!r} is not an approximate index kind ({", ".join(APPROXIMATE)})')
 
 
@@ -376,8 +394,17 @@ class ApproximateIndex:
         self.kind, self.params, self.projection, self.index = kind, params, projection, index
         self.num_references, self.dim = int(num_references), int(dim)
         self.build_seconds = float(build_seconds)
-        self.index.nprobe = params.probes_for(self.index.nlist)
-        self._far = _faiss().SearchParametersIVF(nprobe=min(params.far_probes, self.index.nlist))
+        faiss = _faiss()
+        if kind == 'hnsw':
+            self.index.hnsw.efSearch = params.ef_for(params.shortlist)
+            # the least similar references only normalise the scores: a short search
+            self._far = faiss.SearchParametersHNSW(efSearch=params.ef_for(params.far) // 4)
+        else:
+            self.index.nprobe = params.probes_for(self.index.nlist)
+            # 0: FAISS's threads split the queries; 1: they split one query's lists
+            self.index.parallel_mode = params.parallel_mode
+            self._far = faiss.SearchParametersIVF(nprobe=min(params.far_probes,
+                                                             self.index.nlist))
 
     @classmethod
     def build(cls, rows: ArrayRows | FileRows, kind: str = 'ivf',
@@ -396,15 +423,20 @@ class ApproximateIndex:
                       if params.projection_dim < d else None)
         pdim = d if projection is None else projection.shape[1]
         lists = params.lists_for(n)
-        index = faiss.index_factory(pdim, _factory(kind, lists),
+        index = faiss.index_factory(pdim, _factory(kind, lists, params),
                                     faiss.METRIC_INNER_PRODUCT)
-        index.cp.seed = params.seed
-        index.train(sample if projection is None else sample @ projection)
+        if kind == 'hnsw':
+            index.hnsw.efConstruction = params.ef_construction
+        else:
+            index.cp.seed = params.seed
+            index.train(sample if projection is None else sample @ projection)
         del sample
-        for start, block in rows.blocks():
+        # HNSW inserts in parallel within one add: larger blocks keep the threads busy
+        size = _BLOCK * (8 if kind == 'hnsw' else 1)
+        for start, block in rows.blocks(size):
             block = np.asarray(block, dtype=np.float32)
             index.add(block if projection is None else block @ projection)
-            if log is not None and (start // _BLOCK) % 16 == 15:
+            if log is not None and (start // size) % (16 * _BLOCK // size) == 0:
                 log(f'index {kind}: {start + block.shape[0]}/{n} references added')
         return cls(kind, params, projection, index, n, d, time.perf_counter() - t0)
 

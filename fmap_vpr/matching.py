@@ -210,9 +210,10 @@ class Matcher:
     never reaches into another run, whose rows are other drives, not neighbours.
 
     ``index`` is how a query finds its candidates: ``exact`` scans every reference,
-    ``ivf`` searches an approximate index (:mod:`fmap_vpr.index`, ``index_params``)
-    and re-ranks its shortlist exactly, ``auto`` (default) scans exactly while the map is
-    small enough for a camera frame (:data:`fmap_vpr.index.AUTO_EXACT_MAX_VALUES`). A built
+    ``ivf`` (an inverted file) and ``hnsw`` (a neighbour graph) search an approximate index
+    (:mod:`fmap_vpr.index`, ``index_params``) and re-rank its shortlist exactly, ``auto``
+    (default) scans exactly while the map is small enough for a camera frame
+    (:data:`fmap_vpr.index.AUTO_EXACT_MAX_VALUES`). A built
     :class:`~fmap_vpr.index.ApproximateIndex` may be given instead, and the references as
     the :class:`~fmap_vpr.index.FileRows` it was stored with (large maps stay on disk), or
     as :class:`StreamedRows` (an exact scan read block by block from a memory-mapped map).

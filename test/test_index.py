@@ -42,6 +42,10 @@ WINDOW = 10
 #: (the approximate scores rank them near the top), and the re-rank must give the exact result.
 ALL_LISTS = IndexParams(projection_dim=64, probes=10_000, far_probes=10_000, far=512,
                         shortlist=512)
+#: The graph's search with a candidate list as long as the map: it then reaches every
+#: reference, and the re-rank must give the exact result.
+WHOLE_GRAPH = IndexParams(projection_dim=64, ef_search=REFERENCES, far=REFERENCES // 4,
+                          shortlist=512)
 
 
 @pytest.fixture(scope='module')
@@ -63,12 +67,40 @@ def full_probe(nordland):
     return Matcher(refs, WINDOW, index='ivf', index_params=ALL_LISTS)
 
 
+def test_hnsw_searched_through_the_whole_graph_gives_the_exact_result(nordland, exact):
+    refs, queries = nordland
+    m = Matcher(refs, WINDOW, index='hnsw', index_params=WHOLE_GRAPH)
+    assert m.index_kind == 'hnsw' and m.index.index.hnsw.efSearch == REFERENCES
+    best_exact, quality_exact = exact.match_batch(queries)
+    best, quality = m.match_batch(queries)
+    np.testing.assert_array_equal(best, best_exact)
+    np.testing.assert_allclose(quality, quality_exact, rtol=0, atol=1e-9)
+
+
+def test_default_hnsw_agrees_with_exact_on_most_queries(nordland, exact):
+    refs, queries = nordland
+    m = Matcher(refs, WINDOW, index='hnsw')
+    best_exact, _ = exact.match_batch(queries)
+    best, quality = m.match_batch(queries)
+    assert (best == best_exact).mean() >= 0.95
+    for q, b, quality_b in zip(queries[:5], best, quality, strict=False):
+        assert m.match(q) == (b, pytest.approx(quality_b, abs=1e-9))
+
+
+def test_hnsw_settings_are_checked():
+    with pytest.raises(FmapVprError, match='hnsw_m'):
+        IndexParams(hnsw_m=0)
+    with pytest.raises(FmapVprError, match='ef_search'):
+        IndexParams(ef_search=-1)
+    assert IndexParams().ef_for(128) == 512 and IndexParams(ef_search=64).ef_for(128) == 128
+
+
 def test_auto_picks_exact_for_small_maps_and_ivf_above():
     assert resolve_kind('auto', 20_000, 3360) == 'exact'
     assert resolve_kind('auto', AUTO_EXACT_MAX_VALUES // 3360 + 1, 3360) == 'ivf'
-    assert resolve_kind('ivf', 10, 10) == 'ivf'
+    assert resolve_kind('ivf', 10, 10) == 'ivf' and resolve_kind('hnsw', 10, 10) == 'hnsw'
     with pytest.raises(FmapVprError, match='index must be one of'):
-        resolve_kind('hnsw', 10, 10)
+        resolve_kind('lsh', 10, 10)
 
 
 def test_small_map_auto_is_the_exact_scan(nordland):
@@ -196,29 +228,30 @@ def test_a_failed_build_leaves_nothing(tmp_path, nordland):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_recognizer_stores_the_index_once_per_mask(tmp_path, nordland, monkeypatch):
+@pytest.mark.parametrize('kind', ['ivf', 'hnsw'])
+def test_recognizer_stores_the_index_once_per_mask(tmp_path, nordland, monkeypatch, kind):
     refs, queries = nordland
     pooled = refs.astype(np.float32).reshape(len(refs), -1, 5)
     db = ReferenceDatabase(pooled, {'backbone': 'b', 'layer': 'l'})
     mask = FeatureMask('b', 'l', pooled.shape[1], np.arange(0, pooled.shape[1], 2))
     folder = tmp_path / 'db.npz.index'
-    first = PlaceRecognizer(db, WINDOW, index='ivf', index_dir=folder)
-    assert first.matcher.index_kind == 'ivf'
-    key = index_key(db.fingerprint, None, 'l', 'ivf', db.metadata)
+    first = PlaceRecognizer(db, WINDOW, index=kind, index_dir=folder)
+    assert first.matcher.index_kind == kind
+    key = index_key(db.fingerprint, None, 'l', kind, db.metadata)
     assert (folder / key / 'meta.json').is_file()
     built = []
     real_build = ApproximateIndex.build
     monkeypatch.setattr(ApproximateIndex, 'build', classmethod(
         lambda cls, *a, **k: built.append(1) or real_build(*a, **k)))
-    again = PlaceRecognizer(db, WINDOW, index='ivf', index_dir=folder)
+    again = PlaceRecognizer(db, WINDOW, index=kind, index_dir=folder)
     assert built == []  # loaded, not rebuilt
     q = queries[0].astype(np.float32).reshape(-1, 5)
     assert again.match(q) == first.match(q)
     again.set_mask(mask)  # a new mask: a new index, stored under its fingerprint
     assert built == [1]
-    assert (folder / index_key(db.fingerprint, mask.fingerprint, 'l', 'ivf', db.metadata)).is_dir()
+    assert (folder / index_key(db.fingerprint, mask.fingerprint, 'l', kind, db.metadata)).is_dir()
     assert (again.matcher.index_kind, len(again.matcher), again.matcher.dim) == (
-        'ivf', len(db), mask.kept.size * 5)
+        kind, len(db), mask.kept.size * 5)
     exact = build_matcher(db, mask.kept, WINDOW, index='exact')
     assert exact.index_kind == 'exact'
     best, _ = again.match(q)
@@ -258,3 +291,16 @@ def test_index_built_before_the_node_starts_is_loaded_not_rebuilt(tmp_path, nord
     best, _ = recognizer.match(q)
     exact = Matcher(refs, WINDOW, index='exact')
     assert best in [c.reference_index for c in exact.candidates(queries[0], 20)]
+
+
+def test_stored_hnsw_loads_memory_mapped_with_the_same_results(tmp_path, nordland):
+    refs, queries = nordland
+    built = ApproximateIndex.build(ArrayRows(refs), 'hnsw', WHOLE_GRAPH)
+    save_index(tmp_path, 'k', refs, built)
+    loaded = load_index(tmp_path, 'k')
+    assert loaded is not None and loaded[1].kind == 'hnsw'
+    assert loaded[1].params == WHOLE_GRAPH  # the search settings come back with it
+    m = Matcher(loaded[0], WINDOW, index=loaded[1])
+    same = Matcher(refs, WINDOW, store='float16', index=built)
+    for q in queries[:10]:
+        assert m.match(q) == pytest.approx(same.match(q), abs=1e-9)

@@ -98,9 +98,9 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p.add_argument('--test', default='50:', help='query slice A:B[:S]')
     p.add_argument('--window', type=int, default=10, help='quality window Rwindow')
     p.add_argument('--index', default='exact', choices=KINDS,
-                   help='search: exact (default), ivf (approximate index, shortlist '
-                        're-ranked exactly; sequences scored where the shortlists point) '
-                        'or auto (docs/large_maps.md)')
+                   help='search: exact (default), ivf or hnsw (approximate indexes, '
+                        'shortlist re-ranked exactly; sequences scored where the '
+                        'shortlists point) or auto (docs/large_maps.md)')
     add_sequence_args(p)
     add_acceptance_args(p)
     add_rerank_args(p)

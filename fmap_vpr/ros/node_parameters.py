@@ -140,8 +140,8 @@ RECOGNITION = (
     P('reference_store', 'float32', 'How the matcher keeps the references: float32, or '
       'float16 (half the memory)', choices=STORES),
     P('index', 'auto', 'How a frame finds its place: exact (scan every reference), ivf '
-      '(approximate index, its shortlist re-ranked exactly), auto (exact while the map '
-      'is small, ivf above)', choices=KINDS),
+      'or hnsw (approximate indexes, their shortlist re-ranked exactly), auto (exact '
+      'while the map is small, ivf above)', choices=KINDS),
     P('index_dir', '', 'Folder of the stored indexes (built once per mask, then loaded); '
       'empty = REFERENCE_DB.index beside the database'),
     P('threshold', 0.0, 'Accept a match when quality <= threshold; 0 = the threshold '

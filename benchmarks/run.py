@@ -88,6 +88,7 @@ from benchmarks.scale import (  # noqa: E402
 )
 from fmap_vpr.backbones import DEFAULT_BACKBONE  # noqa: E402
 from fmap_vpr.images import list_images  # noqa: E402
+from fmap_vpr.index import APPROXIMATE  # noqa: E402
 from fmap_vpr.runtime import CACHE_DIR_ENV, resolve_runtime  # noqa: E402
 
 SECTIONS = ('calibration', 'matching', 'extraction', 'ros', 'ros-two-nodes',
@@ -731,7 +732,8 @@ def run_scale(args: argparse.Namespace) -> dict:
 
     sizes = tuple(args.scale_sizes or (QUICK_SIZES if args.quick else SIZES))
     res = bench_scale(Path(args.scale_dir or tempfile.gettempdir()) / 'fmap_vpr_scale',
-                      sizes=sizes, probe_fractions=(0.1, 0.2))
+                      sizes=sizes, kinds=tuple(args.scale_kinds), probe_fractions=(0.1, 0.2),
+                      ef_values=(128, 256))
     rows = res['rows']
     header = ['N', 'search', 'ms median (min..max)', 'p95 ms', 'same best as exact',
               '|quality - exact| median / max', 'index MiB', 'rows on disk GiB', 'build s',
@@ -742,8 +744,7 @@ def run_scale(args: argparse.Namespace) -> dict:
             lines.append([r['references'], 'exact (float16 scan)', mmm(r['exact']), '',
                           '1.000', '0 / 0', '', f'{r["rows_file_bytes"] / 2**30:.2f} (in memory)',
                           '', '', f'{r["exact_correct"]:.2f}'])
-        lines.append([r['references'], f'{r["kind"]} {r["probes"]}/{r["lists"]} lists + exact '
-                      're-rank', mmm(r['approx']),
+        lines.append([r['references'], f'{r["search"]} + exact re-rank', mmm(r['approx']),
                       f2(r['p95_ms']), f'{r["agreement"]:.3f}',
                       f'{r["quality_abs_diff_median"]:.2g} / {r["quality_abs_diff_max"]:.2g}',
                       f'{r["index_bytes"] / 2**20:.0f}', f'{r["rows_file_bytes"] / 2**30:.2f}',
@@ -752,8 +753,7 @@ def run_scale(args: argparse.Namespace) -> dict:
     targets = []
     for r in rows:
         ok = r['approx']['median_ms'] <= TARGET_MS and r['agreement'] >= TARGET_AGREEMENT
-        targets.append(target(f'index at {r["references"]} references, {r["probes"]}/'
-                              f'{r["lists"]} lists',
+        targets.append(target(f'index at {r["references"]} references, {r["search"]}',
                               f'median <= {TARGET_MS:g} ms, same best as exact >= '
                               f'{100 * TARGET_AGREEMENT:g}%',
                               f'{r["approx"]["median_ms"]:.2f} ms, {100 * r["agreement"]:.0f}%',
@@ -764,8 +764,9 @@ def run_scale(args: argparse.Namespace) -> dict:
     text += (f'\n  references: the 3576 Nordland summer descriptors, then blends of two random '
              f'summer places with log-normal noise; window {res["window"]}; index: projection '
              f'to {p.get("projection_dim")} dims, IVF searched in the lists shown, 8-bit '
-             'codes; FAISS 1 thread, exact scan 1 torch thread; R@1: best within 10 frames '
-             'of the query\'s place')
+             'codes, or an HNSW graph (M links, candidate list ef) of float32 rows; index '
+             'built on all cores, searched on 1 FAISS thread; exact scan 1 torch thread; '
+             'R@1: best within 10 frames of the query\'s place')
     return {**res, 'targets': targets, 'table': text}
 
 
@@ -914,6 +915,9 @@ def main(argv: list[str] | None = None) -> int:
                              'or 44)')
     parser.add_argument('--scale-sizes', type=int, nargs='+',
                         help='reference counts of the scale section (default 100k 300k 1M)')
+    parser.add_argument('--scale-kinds', nargs='+', default=['ivf'], choices=APPROXIMATE,
+                        help='index kinds of the scale section (default ivf; hnsw builds '
+                             'take minutes at 1M)')
     parser.add_argument('--scale-dir', help='folder of the scale section\'s references '
                         '(default: the system\'s temporary folder)')
     parser.add_argument('--report', default=None,

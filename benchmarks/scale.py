@@ -147,14 +147,34 @@ def profile_match(matcher: Matcher, queries: np.ndarray) -> dict:
     return out
 
 
-def bench_scale(workdir: str | Path, sizes: Sequence[int] = SIZES, kind: str = 'ivf',
-                params: IndexParams | None = None, queries: int = QUERIES,
-                window: int = WINDOW, probe_fractions: Sequence[float] = (),
-                log: Callable = print) -> dict:
-    """Rows per size and probes: index build and size, ms per query, agreement with exact.
+def search_settings(index: ApproximateIndex, probe_fractions: Sequence[float],
+                    ef_values: Sequence[int]) -> list[tuple[str, IndexParams, bool]]:
+    """Return ``(label, params, is_default)`` of each search timed on ``index``.
 
-    One index per size, searched with its default probes and with ``probe_fractions`` of
-    its lists.
+    ``ivf``: its default probes and ``probe_fractions`` of its lists; ``hnsw``: its default
+    candidate list and ``ef_values``.
+    """
+    p = index.params
+    if index.kind == 'hnsw':
+        default = p.ef_for(p.shortlist)
+        return [(f'hnsw M{p.hnsw_m} ef {ef}', replace(p, ef_search=ef), ef == default)
+                for ef in sorted({default, *ef_values})]
+    lists = index.index.nlist
+    return [(f'{index.kind} {probes}/{lists} lists', replace(p, probes=probes),
+             probes == p.probes_for(lists))
+            for probes in sorted({p.probes_for(lists), *(
+                math.ceil(lists * f) for f in probe_fractions)})]
+
+
+def bench_scale(workdir: str | Path, sizes: Sequence[int] = SIZES,
+                kinds: Sequence[str] = ('ivf',), params: IndexParams | None = None,
+                queries: int = QUERIES, window: int = WINDOW,
+                probe_fractions: Sequence[float] = (), ef_values: Sequence[int] = (),
+                log: Callable = print) -> dict:
+    """Rows per size, index kind and search: build and size, ms per query, agreement.
+
+    One index per size and kind, searched with its default settings and with those of
+    :func:`search_settings`.
     """
     import torch
 
@@ -185,49 +205,52 @@ def bench_scale(workdir: str | Path, sizes: Sequence[int] = SIZES, kind: str = '
             exact_batch_s = time.perf_counter() - t0
             torch.set_num_threads(1)
             exact = time_exact_scan(path, n, units, repeats=5 if n > 300_000 else 10)
-            base = resident_mib()
-            index = ApproximateIndex.build(rows, kind, params)
-            build_s = index.build_seconds
-            lists = index.index.nlist
-            for probes in sorted({index.params.probes_for(lists), *(
-                    math.ceil(lists * f) for f in probe_fractions)}):
-                matcher = Matcher(rows, window, index=index,
-                                  index_params=replace(index.params, probes=probes))
-                set_threads(1)
-                for x in q[:5]:
-                    matcher.match(x)
-                times, best, quality = [], np.empty(len(q), np.int64), np.empty(len(q))
-                for i, x in enumerate(q):
-                    t1 = time.perf_counter()
-                    best[i], quality[i] = matcher.match(x)
-                    times.append((time.perf_counter() - t1) * 1e3)
-                same = best == exact_best
-                dq = np.abs(quality - exact_quality)[same]
-                row = {'references': n, 'dim': rows.dim, 'kind': kind,
-                       'params': asdict(matcher.index.params), 'probes': probes, 'lists': lists,
-                       'approx': summary(times), 'p95_ms': float(np.percentile(times, 95)),
-                       'agreement': float(same.mean()),
-                       'quality_abs_diff_median': float(np.median(dq)) if dq.size else None,
-                       'quality_abs_diff_max': float(dq.max()) if dq.size else None,
-                       'exact': exact, 'exact_batch_s': exact_batch_s,
-                       'exact_best_real': float((exact_best < summer.shape[0]).mean()),
-                       'exact_correct': float((np.abs(exact_best - picks) <= 10).mean()),
-                       'approx_correct': float((np.abs(best - picks) <= 10).mean()),
-                       'index_bytes': index.nbytes, 'rows_file_bytes': rows.file_bytes,
-                       'build_s': build_s, 'resident_mib': resident_mib(),
-                       'index_resident_mib': resident_mib() - base}
-                if probes == index.params.probes_for(lists):
-                    row['stages_ms'] = profile_match(matcher, q)
-                rows_out.append(row)
-                log(f'scale N={n}: {kind} {probes}/{lists} lists '
-                    f'{row["approx"]["median_ms"]:.2f} ms (p95 {row["p95_ms"]:.2f}), '
-                    f'agreement {row["agreement"]:.3f}, exact '
-                    f'{exact["median_ms"]:.1f} ms, build {build_s:.0f} s, index '
-                    f'{row["index_bytes"] / 2**20:.0f} MiB, RSS {row["resident_mib"]:.0f} MiB')
-                if 'stages_ms' in row:
-                    log(f'scale N={n}: ms per stage (median) ' + ', '.join(
-                        f'{k} {v:.2f}' for k, v in row['stages_ms'].items()))
-            del index, rows
+            for kind in kinds:
+                base = resident_mib()
+                set_threads(0)
+                index = ApproximateIndex.build(rows, kind, params)
+                build_s = index.build_seconds
+                lists = index.index.nlist if kind != 'hnsw' else 0
+                for label, search, is_default in search_settings(index, probe_fractions,
+                                                                 ef_values):
+                    matcher = Matcher(rows, window, index=index, index_params=search)
+                    set_threads(1)
+                    for x in q[:5]:
+                        matcher.match(x)
+                    times, best, quality = [], np.empty(len(q), np.int64), np.empty(len(q))
+                    for i, x in enumerate(q):
+                        t1 = time.perf_counter()
+                        best[i], quality[i] = matcher.match(x)
+                        times.append((time.perf_counter() - t1) * 1e3)
+                    same = best == exact_best
+                    dq = np.abs(quality - exact_quality)[same]
+                    row = {'references': n, 'dim': rows.dim, 'kind': kind, 'search': label,
+                           'params': asdict(matcher.index.params), 'probes': search.probes,
+                           'lists': lists, 'default': is_default,
+                           'approx': summary(times), 'p95_ms': float(np.percentile(times, 95)),
+                           'agreement': float(same.mean()),
+                           'quality_abs_diff_median': float(np.median(dq)) if dq.size else None,
+                           'quality_abs_diff_max': float(dq.max()) if dq.size else None,
+                           'exact': exact, 'exact_batch_s': exact_batch_s,
+                           'exact_best_real': float((exact_best < summer.shape[0]).mean()),
+                           'exact_correct': float((np.abs(exact_best - picks) <= 10).mean()),
+                           'approx_correct': float((np.abs(best - picks) <= 10).mean()),
+                           'index_bytes': index.nbytes, 'rows_file_bytes': rows.file_bytes,
+                           'build_s': build_s, 'resident_mib': resident_mib(),
+                           'index_resident_mib': resident_mib() - base}
+                    if is_default:
+                        row['stages_ms'] = profile_match(matcher, q)
+                    rows_out.append(row)
+                    log(f'scale N={n}: {label} {row["approx"]["median_ms"]:.2f} ms (p95 '
+                        f'{row["p95_ms"]:.2f}), agreement {row["agreement"]:.3f}, exact '
+                        f'{exact["median_ms"]:.1f} ms, build {build_s:.0f} s, index '
+                        f'{row["index_bytes"] / 2**20:.0f} MiB, RSS '
+                        f'{row["resident_mib"]:.0f} MiB')
+                    if 'stages_ms' in row:
+                        log(f'scale N={n}: ms per stage (median) ' + ', '.join(
+                            f'{k} {v:.2f}' for k, v in row['stages_ms'].items()))
+                del index
+            del rows
     finally:
         torch.set_num_threads(threads)
         path.unlink(missing_ok=True)

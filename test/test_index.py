@@ -77,16 +77,6 @@ def test_hnsw_searched_through_the_whole_graph_gives_the_exact_result(nordland, 
     np.testing.assert_allclose(quality, quality_exact, rtol=0, atol=1e-9)
 
 
-def test_default_hnsw_agrees_with_exact_on_most_queries(nordland, exact):
-    refs, queries = nordland
-    m = Matcher(refs, WINDOW, index='hnsw')
-    best_exact, _ = exact.match_batch(queries)
-    best, quality = m.match_batch(queries)
-    assert (best == best_exact).mean() >= 0.95
-    for q, b, quality_b in zip(queries[:5], best, quality, strict=False):
-        assert m.match(q) == (b, pytest.approx(quality_b, abs=1e-9))
-
-
 def test_hnsw_settings_are_checked():
     with pytest.raises(FmapVprError, match='hnsw_m'):
         IndexParams(hnsw_m=0)
@@ -143,9 +133,11 @@ def test_distinct_candidates_of_the_index_are_the_exact_ones(nordland, exact, fu
         assert [c.quality for c in b] == pytest.approx([c.quality for c in a], abs=1e-9)
 
 
-def test_default_index_agrees_with_exact_on_most_queries(nordland, exact):
+@pytest.mark.parametrize('kind', ['ivf', 'hnsw'])
+def test_default_index_agrees_with_exact_on_most_queries(nordland, exact, kind):
     refs, queries = nordland
-    m = Matcher(refs, WINDOW, index='ivf')
+    m = Matcher(refs, WINDOW, index=kind)
+    assert m.index_kind == kind
     best_exact, _ = exact.match_batch(queries)
     best, quality = m.match_batch(queries)
     assert (best == best_exact).mean() >= 0.95

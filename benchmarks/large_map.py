@@ -6,7 +6,8 @@ reference database with float16 descriptors (6.7 GB for a million places) under 
 folder, never the repository. The queries: Nordland winter frames in a bag (MCAP, cycled),
 played at ``rate`` by a :class:`~fmap_vpr.ros.player.BagPlayer` in this process;
 ``recognition_node`` runs as its own process with ``config/default.yaml``, the database
-(loaded memory-mapped), ``index:=ivf`` and the single-frame rule (``sequence_length:=0``).
+(loaded memory-mapped), ``index:=ivf`` (``--index hnsw``: the graph) and the single-frame
+rule (``sequence_length:=0``).
 
 The index is built once, before the node starts, by the code the node runs
 (:func:`fmap_vpr.pipeline.build_matcher`, in this process: its time is reported, and the
@@ -50,6 +51,7 @@ from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.describe import source_metadata
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.images import list_images, read_image
+from fmap_vpr.index import APPROXIMATE
 from fmap_vpr.pipeline import build_matcher
 from scripts.results import SHARED
 
@@ -108,13 +110,14 @@ def write_bag(work: Path, frames: int) -> Path:
     return bag
 
 
-def build_index(db_path: Path, index_dir: Path, log: Callable = print) -> dict:
+def build_index(db_path: Path, index_dir: Path, log: Callable = print, kind: str = 'ivf'
+                ) -> dict:
     """Build and store the node's index of all maps of ``db_path`` as the node would."""
     import resource
 
     t0 = time.perf_counter()
     db = ReferenceDatabase.load(db_path, mmap=True)
-    matcher = build_matcher(db, np.arange(db.num_maps), 1, index='ivf', index_dir=index_dir,
+    matcher = build_matcher(db, np.arange(db.num_maps), 1, index=kind, index_dir=index_dir,
                             log=log)
     out = {'build_s': time.perf_counter() - t0, 'kind': matcher.index_kind,
            'bench_peak_rss_mib': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
@@ -125,22 +128,22 @@ def build_index(db_path: Path, index_dir: Path, log: Callable = print) -> dict:
 def bench_large_map(work: str | Path, places: int = PLACES, rate: float = RATE_HZ,
                     seconds: float = SECONDS, domain_id: int = 65, keep: bool = False,
                     cache: str | Path | None = None, build_in_node: bool = False,
-                    log: Callable = print) -> dict:
+                    log: Callable = print, kind: str = 'ivf') -> dict:
     """Build the map and its index, start the node (loading the index), feed it at ``rate``."""
     work = Path(work).resolve()
     work.mkdir(parents=True, exist_ok=True)
     frames = int(round(rate * seconds))
-    result: dict = {'places': places, 'rate_hz': rate, 'seconds': seconds}
+    result: dict = {'places': places, 'rate_hz': rate, 'seconds': seconds, 'index': kind}
     try:
         db = write_database(work, places, None if cache is None else Path(cache), log)
         bag = write_bag(work, frames + 40)
         result['db_file_gib'] = db.stat().st_size / 2**30
-        params = ['index:=ivf', 'sequence_length:=0', f'index_dir:={work / "index"}']
+        params = [f'index:={kind}', 'sequence_length:=0', f'index_dir:={work / "index"}']
         client = Client(domain_id)
         client.watch_diagnostics()
         nodes = []
         if not build_in_node:
-            result['offline_build'] = build_index(db, work / 'index', log)
+            result['offline_build'] = build_index(db, work / 'index', log, kind)
         try:
             for start in (('build', 'load') if build_in_node else ('load',)):
                 t0 = time.monotonic()
@@ -229,10 +232,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--cache', help='folder of the described Nordland frames (reused)')
     parser.add_argument('--build-in-node', action='store_true',
                         help='let a first node start build the index (else built beforehand)')
+    parser.add_argument('--index', default='ivf', choices=APPROXIMATE,
+                        help="the node's index kind (default ivf)")
     parser.add_argument('--json', help='write the figures to this file')
     args = parser.parse_args(argv)
     res = bench_large_map(args.work, args.places, args.rate, args.seconds, args.domain_id,
-                          args.keep, args.cache, args.build_in_node)
+                          args.keep, args.cache, args.build_in_node, kind=args.index)
     for line in summary_lines(res):
         print(line)
     if args.json:

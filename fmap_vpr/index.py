@@ -74,7 +74,7 @@ class IndexParams:
     ``shortlist`` is raised to ``2 window + 32`` by
     the matcher, so that a reference outside the best's window is always re-ranked.
     ``hnsw_m`` / ``ef_construction``: the graph's links per node and its build's candidate
-    list (FAISS's defaults for a million points on two cores); ``ef_search`` the search's
+    list (kept small: the build inserts every row by a search); ``ef_search`` the search's
     candidate list (0: :meth:`ef_for`). ``parallel_mode`` 1 lets FAISS's threads split one
     query's lists (``ivf``; the benchmarks and tests search on one thread).
     """

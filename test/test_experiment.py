@@ -11,7 +11,13 @@ from fmap_vpr.bags import bag_info
 from fmap_vpr.cli import main
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.mask import FeatureMask
-from fmap_vpr.ros.experiment import ExperimentConfig, format_experiment, run_experiment
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, RerankSettings
+from fmap_vpr.ros.experiment import (
+    ExperimentConfig,
+    format_experiment,
+    reference_local_layer,
+    run_experiment,
+)
 from scripts.dataset_layouts import rosbag2_to_ros1
 
 # In-process ROS graphs, node processes or real data: not in the fast tier.
@@ -36,6 +42,14 @@ def test_config_sections_and_overrides():
     assert cfg.tolerance == 3.0
     assert cfg.calibration['num_pairs'] == 7 and cfg.recognition['window'] == 10
     assert cfg.calibration['delta_mode'] == 'relative'
+
+
+def test_the_experiments_database_stores_local_descriptors_as_build_db_auto():
+    assert reference_local_layer({}) == DEFAULT_LOCAL_LAYER  # the nodes' default re-ranks
+    assert reference_local_layer({'rerank': 'always'}) == DEFAULT_LOCAL_LAYER
+    assert reference_local_layer({'rerank': 'never'}) == ''
+    # another network: none (build-db --local auto), the nodes' auto then matches plainly
+    assert reference_local_layer({'backbone': 'mobilenet_v2'}) == ''
 
 
 def test_replay_keeps_the_configs_position_source_and_the_bags_topics():
@@ -64,6 +78,9 @@ def test_replay_experiment_agrees_with_offline(gp_bags, shared_datasets, tmp_pat
                             node_params={'num_pairs': 20}, log=lambda *a: None)
     assert report['num_test_queries'] == N - 20 and report['num_references'] == N
     assert report['mask_equals_offline']
+    # the defaults re-rank single frames (the database stores local descriptors): the
+    # nodes and the offline run alike
+    assert report['rerank'] == RerankSettings(DEFAULT_LOCAL_LAYER).as_dict()
     assert report['offline']['same_best_match_fraction'] == {'baseline': 1.0,
                                                              'filtered': 1.0}
     # the decision node's accept decisions (the node's default rule: the config names

@@ -31,7 +31,7 @@ from fmap_vpr.bags.describe import describe_bag
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.decisions import DecisionRun, DecisionSettings, run_decisions
 from fmap_vpr.errors import FmapVprError
-from fmap_vpr.evaluation import score_queries
+from fmap_vpr.evaluation import Reranking, score_queries
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
@@ -45,7 +45,7 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
     negative_candidates,
 )
-from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, DEFAULT_RERANK_MODE, resolve_rerank
+from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, DEFAULT_RERANK_MODE, RerankSettings, node_rerank
 from fmap_vpr.ros.replay import QueryBag, Replay
 from fmap_vpr.sequence import SequenceParams
 
@@ -193,6 +193,24 @@ def _figures_from_hypotheses(results: dict[int, Any], stamps: list[int],
     return summarise(quality, best, gt_rows, topk if k >= 10 else None)
 
 
+def reference_local_layer(params: dict[str, Any]) -> str:
+    """Return the local layer the experiment's database stores for nodes with ``params``.
+
+    As ``build-db --local auto``: the default network's local layer ('' for another
+    network, or when the nodes never re-rank).
+    """
+    if (params.get('rerank', DEFAULT_RERANK_MODE) == 'never'
+            or (params.get('backbone') or DEFAULT_BACKBONE) != DEFAULT_BACKBONE):
+        return ''
+    return DEFAULT_LOCAL_LAYER
+
+
+def node_reranking(params: dict[str, Any], db: ReferenceDatabase) -> RerankSettings | None:
+    """Return how a recognition node with ``params`` re-ranks with ``db`` (None: it does not)."""
+    return node_rerank(str(params.get('rerank', DEFAULT_RERANK_MODE)), db,
+                       str(params.get('index', 'auto')))[0]
+
+
 def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentConfig,
                      pooled: np.ndarray, stamps: np.ndarray, hypotheses: dict[int, Any],
                      test_stamps: list[int], gt_rows: np.ndarray, window: int,
@@ -207,7 +225,7 @@ def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentCo
     node's (its ``rerank`` parameter with ``db``); ``local``: the frames' local descriptors.
     """
     rec = cfg.recognition
-    rerank, _ = resolve_rerank(str(rec.get('rerank', DEFAULT_RERANK_MODE)), db)
+    rerank = node_reranking(rec, db)
     sequence = SequenceParams.from_parameters(rec)
     settings = DecisionSettings.resolve(RULE_SEQUENCE if sequence else RULE_SINGLE,
                                         mask_acceptance(mask),
@@ -251,8 +269,7 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
         db_path = build_or_load_db(
             reference_bag, out_dir, rec.get('backbone') or None, rec.get('layer') or None,
             rec.get('weights') or None, rec.get('crop') or (0, 0),
-            local_layer=('' if rec.get('rerank', DEFAULT_RERANK_MODE) == 'never'
-                         else DEFAULT_LOCAL_LAYER))
+            local_layer=reference_local_layer(rec))
     db = ReferenceDatabase.load(db_path)
     if not db.has_positions or db.positions is None:
         raise FmapVprError('the reference bag has no positions (/ground_truth/pose or GPS)')
@@ -294,10 +311,14 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     offline_mask = calibrate_paper(pairs, db, settings).mask
     window = int(rec.get('window', 20))
     sessions = db.session_ids()
+    # the single-frame nodes re-rank as their parameters say: so does the offline run
+    rerank = node_reranking(rec, db)
+    reranking = (None if rerank is None or db.local is None or query.local is None else
+                 Reranking(rerank, db.local, query.local[test_idx]))
     off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window,
-                             segments=sessions)
+                             segments=sessions, rerank=reranking)
     off_filt = score_queries(db.descriptors, q_pooled[test_idx], rows, offline_mask.kept,
-                             window, segments=sessions)
+                             window, segments=sessions, rerank=reranking)
     same_best = {
         'baseline': float(np.mean(off_base.best == [record.baseline[s][0].reference_index
                                                     for s in record.test_stamps])),
@@ -314,7 +335,8 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
         'backbone': db.backbone, 'layer': db.layer, 'maps_total': db.num_maps,
         'maps_kept': int(mask.kept.size), 'num_references': len(db),
         'num_test_queries': len(record.test_stamps), 'tolerance': cfg.tolerance,
-        'window': window, 'mask_equals_offline': bool(np.array_equal(mask.kept,
+        'window': window, 'rerank': None if rerank is None else rerank.as_dict(),
+        'mask_equals_offline': bool(np.array_equal(mask.kept,
                                                                       offline_mask.kept)),
         'baseline': ros['baseline'], 'filtered': ros['filtered'],
         'offline': {'baseline': off_base.figures, 'filtered': off_filt.figures,

@@ -57,6 +57,7 @@ from fmap_vpr.matching import Matcher
 from fmap_vpr.pipeline import build_matcher, exact_matcher
 from fmap_vpr.pooling import flatten_descriptors
 from fmap_vpr.sequence import SequenceMatcher, SequenceParams
+from fmap_vpr.threads import limit_threads
 from scripts.results import cached_descriptors
 
 WINDOW = 10
@@ -182,6 +183,7 @@ def agreement(cache: Path, log=_log) -> dict:
                     gardens_point('day_right'), gardens_point('night_right'), np.arange(200),
                     2)}
     out = {}
+    limit_threads(1)
     set_threads(1)
     for name, (refs, queries, truth, tolerance) in sections.items():
         params = SequenceParams()
@@ -222,9 +224,10 @@ def cost(workdir: Path, n: int = 100_000, frames: int = 200, train_size: int | N
     reused). Peak resident memory (``VmHWM``) is reset after the map is written (the pages
     of the file being written count in it) and read after the index build and at the end.
     """
-    import torch
-
-    torch.set_num_threads(1)
+    # One thread each for torch, numpy's BLAS and FAISS, as a node sets them
+    # (fmap_vpr.ros.startup): numpy's OpenBLAS otherwise splits every small product of
+    # the sparse matcher over both cores, which cost it 2.2x per frame here.
+    limit_threads(1)
     set_threads(1)
     summer, winter = nordland(workdir / 'descriptors')
     t0 = time.perf_counter()

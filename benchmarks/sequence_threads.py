@@ -1,0 +1,68 @@
+"""Indexed sequence matching: per-frame cost with numpy's BLAS on 1 thread (as a node) or 2.
+
+The map of ``benchmarks/sequence_index.py`` ``cost`` (real Nordland summer descriptors plus
+blends, float16, memory-mapped; its stored index), 100 consecutive real winter frames fed
+to two :class:`~fmap_vpr.sequence_index.IndexedSequenceMatcher` of the same matcher,
+alternated frame by frame (the BLAS pool set before each), so that both see the same load:
+
+    python -m benchmarks.sequence_threads --references 30000 --cache DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.large_map import write_database
+from benchmarks.scale import nordland
+from benchmarks.sequence_index import cost_sides
+from benchmarks.timing import summary
+from fmap_vpr.database import ReferenceDatabase
+from fmap_vpr.index import IndexParams, set_threads
+from fmap_vpr.sequence import SequenceMatcher, SequenceParams
+from fmap_vpr.threads import limit_threads
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the per-frame figures of both BLAS pool sizes and their agreement (JSON)."""
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--references', type=int, default=30_000)
+    parser.add_argument('--cache', required=True)
+    parser.add_argument('--start', type=int, default=1500)
+    args = parser.parse_args(argv)
+    work = Path(args.cache)
+    work.mkdir(parents=True, exist_ok=True)
+    set_threads(1)
+    _, winter = nordland(work / 'descriptors')
+    db = ReferenceDatabase.load(write_database(work, args.references, work / 'descriptors'),
+                                mmap=True)
+    _, matcher = cost_sides(db, work / f'index_{args.references}', IndexParams(train_size=4000))
+    sides = {b: SequenceMatcher.from_matcher(matcher, SequenceParams()) for b in (1, 2)}
+    ms: dict[int, list[float]] = {1: [], 2: []}
+    out: dict[int, list[tuple[int, float]]] = {1: [], 2: []}
+    for i, q in enumerate(winter[args.start:args.start + 100]):
+        for b in ((1, 2) if i % 2 else (2, 1)):
+            limit_threads(1, blas=b)
+            t0 = time.perf_counter()
+            r = sides[b].match(q, float(i), top_k=1)
+            ms[b].append((time.perf_counter() - t0) * 1e3)
+            out[b].append((r.best, r.quality))
+    one, two = np.array(out[1]), np.array(out[2])
+    full = slice(SequenceParams().length, None)  # full-sequence frames
+    json.dump({'references': args.references,
+               'blas_1': summary(np.array(ms[1][full])), 'blas_2': summary(np.array(ms[2][full])),
+               'same_best': float((one[:, 0] == two[:, 0]).mean()),
+               'quality_max_abs_diff': float(np.nanmax(np.abs(one[:, 1] - two[:, 1])))},
+              sys.stdout, indent=1)
+    print()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -157,6 +157,7 @@ class IndexedSequenceMatcher(SequenceMatcher):
         self._centres = np.zeros(length)
         self._mean_row: np.ndarray | None = None
         self._rng = np.random.default_rng(0)
+        self._rows_buffer = np.empty((0, matcher.dim), dtype=np.float32)
         self._samples = self._draw_samples(SAMPLE_BLOCKS)
         #: Ends scored and exact similarities computed in the last frame (diagnostics).
         self.last_ends = 0
@@ -344,7 +345,7 @@ class IndexedSequenceMatcher(SequenceMatcher):
             missing.append(need[~have])
         todo = np.unique(np.concatenate(missing)) if missing else _EMPTY_ROWS
         self.last_computed = int(sum(m.size for m in missing))
-        block = as_float32(self._source.rows.take(todo)) if todo.size else None
+        block = self._as_float32(self._source.rows.take(todo)) if todo.size else None
         for slot, need, new in zip(slots, needs, missing, strict=True):
             known, values = self._known[slot]
             keep = np.isin(known, need, assume_unique=True)
@@ -355,6 +356,22 @@ class IndexedSequenceMatcher(SequenceMatcher):
             merged = np.concatenate([known[keep], new])
             order = np.argsort(merged, kind='stable')
             self._known[slot] = (merged[order], np.concatenate([values[keep], fresh])[order])
+
+    def _as_float32(self, rows: np.ndarray) -> np.ndarray:
+        """Return ``rows`` as float32 in a buffer kept between frames.
+
+        A fresh float32 copy of a frame's rows (tens of MB) is mapped anew by the allocator
+        every frame, and its page faults cost several times the conversion itself.
+        """
+        if rows.dtype != np.float16:
+            return as_float32(rows)
+        import torch
+
+        if self._rows_buffer.shape[0] < len(rows) or self._rows_buffer.shape[1] != rows.shape[1]:
+            self._rows_buffer = np.empty((len(rows), rows.shape[1]), dtype=np.float32)
+        out = self._rows_buffer[:len(rows)]
+        torch.from_numpy(out).copy_(torch.from_numpy(np.ascontiguousarray(rows)))
+        return out
 
     def _contrast_at(self, slot: int, read: np.ndarray) -> np.ndarray:
         """Return the slot's contrast-normalised (or centred) distances at rows ``read``."""

@@ -1,11 +1,15 @@
-"""Indexed sequence matching: per-frame cost with numpy's BLAS on 1 thread (as a node) or 2.
+"""Indexed sequence matching: per-frame cost of two settings, alternated frame by frame.
+
+``--compare blas``: numpy's BLAS on 1 thread (as a node) or 2. ``--compare buffer`` (1
+thread): the float16 rows converted into a float32 buffer kept between frames (shipped)
+or into a fresh copy per frame (before).
 
 The map of ``benchmarks/sequence_index.py`` ``cost`` (real Nordland summer descriptors plus
 blends, float16, memory-mapped; its stored index), 100 consecutive real winter frames fed
 to two :class:`~fmap_vpr.sequence_index.IndexedSequenceMatcher` of the same matcher,
 alternated frame by frame (the BLAS pool set before each), so that both see the same load:
 
-    python -m benchmarks.sequence_threads --references 30000 --cache DIR
+    python -m benchmarks.sequence_threads --references 30000 --cache DIR --compare blas
 """
 
 from __future__ import annotations
@@ -24,8 +28,16 @@ from benchmarks.sequence_index import cost_sides
 from benchmarks.timing import summary
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.index import IndexParams, set_threads
-from fmap_vpr.sequence import SequenceMatcher, SequenceParams
+from fmap_vpr.sequence import SequenceParams
+from fmap_vpr.sequence_index import IndexedSequenceMatcher, as_float32
 from fmap_vpr.threads import limit_threads
+
+
+class FreshCopy(IndexedSequenceMatcher):
+    """The conversion before the kept buffer: a fresh float32 copy per frame."""
+
+    def _as_float32(self, rows: np.ndarray) -> np.ndarray:
+        return as_float32(rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--references', type=int, default=30_000)
     parser.add_argument('--cache', required=True)
     parser.add_argument('--start', type=int, default=1500)
+    parser.add_argument('--compare', choices=('blas', 'buffer'), default='blas')
     args = parser.parse_args(argv)
     work = Path(args.cache)
     work.mkdir(parents=True, exist_ok=True)
@@ -43,20 +56,24 @@ def main(argv: list[str] | None = None) -> int:
     db = ReferenceDatabase.load(write_database(work, args.references, work / 'descriptors'),
                                 mmap=True)
     _, matcher = cost_sides(db, work / f'index_{args.references}', IndexParams(train_size=4000))
-    sides = {b: SequenceMatcher.from_matcher(matcher, SequenceParams()) for b in (1, 2)}
+    blas = args.compare == 'blas'
+    # Side 1: as a node runs it; side 2: the other setting.
+    sides = {1: IndexedSequenceMatcher(matcher, SequenceParams()),
+             2: (IndexedSequenceMatcher if blas else FreshCopy)(matcher, SequenceParams())}
     ms: dict[int, list[float]] = {1: [], 2: []}
     out: dict[int, list[tuple[int, float]]] = {1: [], 2: []}
     for i, q in enumerate(winter[args.start:args.start + 100]):
         for b in ((1, 2) if i % 2 else (2, 1)):
-            limit_threads(1, blas=b)
+            limit_threads(1, blas=b if blas else 1)
             t0 = time.perf_counter()
             r = sides[b].match(q, float(i), top_k=1)
             ms[b].append((time.perf_counter() - t0) * 1e3)
             out[b].append((r.best, r.quality))
     one, two = np.array(out[1]), np.array(out[2])
     full = slice(SequenceParams().length, None)  # full-sequence frames
+    names = ('blas_1', 'blas_2') if blas else ('kept_buffer', 'fresh_copy')
     json.dump({'references': args.references,
-               'blas_1': summary(np.array(ms[1][full])), 'blas_2': summary(np.array(ms[2][full])),
+               names[0]: summary(np.array(ms[1][full])), names[1]: summary(np.array(ms[2][full])),
                'same_best': float((one[:, 0] == two[:, 0]).mean()),
                'quality_max_abs_diff': float(np.nanmax(np.abs(one[:, 1] - two[:, 1])))},
               sys.stdout, indent=1)

@@ -392,6 +392,10 @@ def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.
     acceptance = mask_acceptance(mask)
     runs = [(name, DecisionSettings.resolve(rule, acceptance), default)
             for name, rule, default in DECISION_RULES]
+    if acceptance is not None and acceptance.on_track is not None:
+        # the default rule without its on-track thresholds: what they add
+        plain = replace(runs[0][1], on_track=())
+        runs.append((f'{runs[0][0]}, no on-track threshold', plain, False))
     # the fixed threshold the nodes used before the calibration chose one, and the user's
     fixed = [DEFAULT_THRESHOLD] + ([] if fixed_threshold is None else [fixed_threshold])
     for t in dict.fromkeys(fixed):
@@ -411,13 +415,15 @@ def decision_entries(db: ReferenceDatabase, mask: FeatureMask, query_pooled: np.
         entries.append({'name': name, 'default': default, 'rule': settings.rule,
                         'threshold': settings.threshold,
                         'single_threshold': settings.single_threshold,
+                        'on_track_thresholds': list(settings.on_track),
                         'threshold_source': settings.source, **run.summary(right),
+                        'accepted_on_track': run.on_track_fraction(),
                         'per_query': {
                             'query_index': [int(i) for i in test_indices],
                             'best_reference': [int(db.indices[b]) for b in run.best],
                             'quality': [float(q) for q in run.quality],
                             'accepted': [bool(a) for a in run.accepted],
-                            'basis': run.basis}})
+                            'basis': run.basis, 'decided_by': run.decided_by}})
     return entries
 
 

@@ -15,6 +15,7 @@ from fmap_vpr.rerank import (
     RerankSettings,
     local_scores,
     mutual_nn_count,
+    node_rerank,
     rerank_shortlists,
     rerank_similarities,
     resolve_rerank,
@@ -321,6 +322,12 @@ def test_auto_rerank_matches_without_on_an_approximate_index(small_map):
     assert settings is None and 'approximate index' in said
     with pytest.raises(DatabaseMismatchError, match='exact search'):
         resolve_rerank('always', db, approximate=True)
+    # what a node with parameters rerank and index does (calibrate, the experiment)
+    assert node_rerank('auto', db)[0] == RerankSettings('l2')  # index auto: a small map
+    settings, said = node_rerank('auto', db, 'ivf')
+    assert settings is None and 'approximate index' in said
+    with pytest.raises(DatabaseMismatchError, match='exact search'):
+        node_rerank('always', db, 'ivf')
 
 
 def test_build_db_local_auto_stores_them_where_a_node_reranks(monkeypatch):
@@ -400,3 +407,20 @@ def test_reranked_acceptance_chooses_the_sequence_threshold_on_plain_similaritie
     qualities = [matcher.match(q)[1] for q in queries]
     if got['single']['threshold'] > 0:  # one of the re-ranked qualities
         assert min(abs(q - got['single']['threshold']) for q in qualities) < 1e-9
+
+
+def test_evaluate_rerank_auto_is_off_where_the_nodes_match_plainly(small_map, capsys):
+    import argparse
+
+    from fmap_vpr.cli.evaluation import _evaluate_rerank
+
+    ref, _, _, _ = small_map
+    db = ReferenceDatabase(ref, {'backbone': 'b', 'layer': 'l'})
+    args = dict(rerank='auto', backbone='efficientnet_lite0', index='exact', rerank_k=10,
+                rerank_weight=0.5, rerank_score='spatial')
+    assert _evaluate_rerank(argparse.Namespace(**args), None, db) == RerankSettings('_blocks.9')
+    assert _evaluate_rerank(argparse.Namespace(**{**args, 'rerank': 'off'}), None, db) is None
+    for other, said in ((dict(backbone='mobilenet_v2'), 're-ranks efficientnet_lite0'),
+                        (dict(index='ivf'), 'approximate index')):
+        assert _evaluate_rerank(argparse.Namespace(**{**args, **other}), None, db) is None
+        assert said in capsys.readouterr().out

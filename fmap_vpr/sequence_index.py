@@ -360,8 +360,9 @@ class IndexedSequenceMatcher(SequenceMatcher):
     def _as_float32(self, rows: np.ndarray) -> np.ndarray:
         """Return ``rows`` as float32 in a buffer kept between frames.
 
-        A fresh float32 copy of a frame's rows (tens of MB) is mapped anew by the allocator
-        every frame, and its page faults cost several times the conversion itself.
+        A fresh float32 copy of a frame's rows (tens of MB) may be mapped anew by the
+        allocator every frame and page-faulted in; the kept buffer is not (measured gain
+        small: docs/large_maps.md). The values are those of :func:`as_float32`.
         """
         if rows.dtype != np.float16:
             return as_float32(rows)

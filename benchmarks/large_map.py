@@ -128,17 +128,25 @@ def build_index(db_path: Path, index_dir: Path, log: Callable = print, kind: str
 def bench_large_map(work: str | Path, places: int = PLACES, rate: float = RATE_HZ,
                     seconds: float = SECONDS, domain_id: int = 65, keep: bool = False,
                     cache: str | Path | None = None, build_in_node: bool = False,
-                    log: Callable = print, kind: str = 'ivf') -> dict:
-    """Build the map and its index, start the node (loading the index), feed it at ``rate``."""
+                    log: Callable = print, kind: str = 'ivf',
+                    sequence_length: int | None = None) -> dict:
+    """Build the map and its index, start the node (loading the index), feed it at ``rate``.
+
+    ``sequence_length``: None keeps config/default.yaml's decision rule (the sequence rule);
+    0 is the single-frame rule.
+    """
     work = Path(work).resolve()
     work.mkdir(parents=True, exist_ok=True)
     frames = int(round(rate * seconds))
-    result: dict = {'places': places, 'rate_hz': rate, 'seconds': seconds, 'index': kind}
+    result: dict = {'places': places, 'rate_hz': rate, 'seconds': seconds, 'index': kind,
+                    'sequence_length': sequence_length}
     try:
         db = write_database(work, places, None if cache is None else Path(cache), log)
         bag = write_bag(work, frames + 40)
         result['db_file_gib'] = db.stat().st_size / 2**30
-        params = [f'index:={kind}', 'sequence_length:=0', f'index_dir:={work / "index"}']
+        params = [f'index:={kind}', f'index_dir:={work / "index"}']
+        if sequence_length is not None:
+            params.append(f'sequence_length:={sequence_length}')
         client = Client(domain_id)
         client.watch_diagnostics()
         nodes = []
@@ -188,6 +196,12 @@ def bench_large_map(work: str | Path, places: int = PLACES, rate: float = RATE_H
     return result
 
 
+def _rule(sequence_length: int | None) -> str:
+    if sequence_length is None:
+        return "config/default.yaml's (sequence rule)"
+    return 'single-frame rule' if sequence_length == 0 else f'sequences of {sequence_length}'
+
+
 def summary_lines(res: dict) -> list[str]:
     """Return the printed figures."""
     run, meta = res['run'], res['index_meta']
@@ -202,6 +216,7 @@ def summary_lines(res: dict) -> list[str]:
                  f'of the benchmark process, writing the map included: '
                  f'{off["bench_peak_rss_mib"]:.0f} MiB); start-up: ')
     return [
+        f'decision rule: {_rule(res.get("sequence_length"))}',
         f'map: {res["places"]} places, database {res["db_file_gib"]:.1f} GiB (float16), index '
         f'{meta["kind"]} {meta["params"]}, built in {meta["build_seconds"]:.0f} s, files '
         + ', '.join(f'{k} {v:.0f} MiB' for k, v in res['index_files_mib'].items()),
@@ -234,10 +249,14 @@ def main(argv: list[str] | None = None) -> int:
                         help='let a first node start build the index (else built beforehand)')
     parser.add_argument('--index', default='ivf', choices=APPROXIMATE,
                         help="the node's index kind (default ivf)")
+    parser.add_argument('--sequence-length', type=int, default=None,
+                        help="the node's sequence_length (default: config/default.yaml's "
+                             'decision rule; 0 = the single-frame rule)')
     parser.add_argument('--json', help='write the figures to this file')
     args = parser.parse_args(argv)
     res = bench_large_map(args.work, args.places, args.rate, args.seconds, args.domain_id,
-                          args.keep, args.cache, args.build_in_node, kind=args.index)
+                          args.keep, args.cache, args.build_in_node, kind=args.index,
+                          sequence_length=args.sequence_length)
     for line in summary_lines(res):
         print(line)
     if args.json:

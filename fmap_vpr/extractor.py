@@ -28,7 +28,6 @@ from fmap_vpr.runtime import (
     OpenVINORuntime,
     compiled_model_key,
     make_runtime,
-    release_heap,
     resolve_runtime,
 )
 from fmap_vpr.threads import available_cores
@@ -43,9 +42,6 @@ if TYPE_CHECKING:
     from fmap_vpr.runtime import Runtime
 
 __all__ = ['DEFAULT_BACKBONE', 'FeatureExtractor', 'layers_table']
-
-#: Seconds a child process may take to convert a network for the OpenVINO cache.
-CONVERT_TIMEOUT_S = 600.0
 
 
 def _as_image_list(images: np.ndarray | Iterable[np.ndarray]) -> list[np.ndarray]:
@@ -128,7 +124,7 @@ class FeatureExtractor:
                  runtime: str = 'auto', num_threads: int | None = None,
                  zeroed: tuple[str, Sequence[int]] | None = None,
                  pooling: str | Pooling | None = None,
-                 local_layer: str | None = None, convert_apart: bool = False) -> None:
+                 local_layer: str | None = None) -> None:
         """Load ``backbone`` with its weights (or use ``model``, e.g. random weights).
 
         ``crop`` is (top_px, bottom_px); ``overlap`` selects the reference's overlapping
@@ -138,10 +134,8 @@ class FeatureExtractor:
         ``zeroed = (filter_layer, maps)`` zeroes those maps of an earlier layer inside the
         network (Filter Early, Match Late). ``local_layer`` (name or alias) makes the graph
         give that layer's local descriptors as a second output of the same pass
-        (:meth:`describe_with_local`, for re-ranking). ``convert_apart``: an OpenVINO graph
-        not in the cache yet is converted in a child process (:meth:`_convert_in_child`;
-        here if that fails), for long-lived processes such as the nodes. Raises
-        FmapVprError / WeightsError on unusable settings.
+        (:meth:`describe_with_local`, for re-ranking). Raises FmapVprError / WeightsError on
+        unusable settings.
         """
         self.spec = get_spec(backbone)
         self.backbone = backbone
@@ -180,10 +174,6 @@ class FeatureExtractor:
         if model is None and zeroed is None and self.spec.family != 'caffe':
             # (a Caffe model's mean is in its file: only loading it tells the graph)
             chosen = self._cached_runtime(runtime, num_threads)
-            if (chosen is None and convert_apart
-                    and resolve_runtime(runtime, self.device) == 'openvino'
-                    and self._convert_in_child()):
-                chosen = self._cached_runtime(runtime, num_threads)
         if chosen is None:
             if model is not None:
                 self._model = model.eval().to(self.device)
@@ -193,40 +183,7 @@ class FeatureExtractor:
             self.weights_path = self.model.weights_path
             chosen = make_runtime(runtime, self.net, self.device, self.input_size,
                                   _threads(num_threads))
-            if model is None and zeroed is None and chosen.name == 'openvino':
-                # The state of a start on a warm cache: the converted graph runs, the torch
-                # network (reloaded from its file if asked for) no longer stays resident.
-                self._net = self._model = None
-                release_heap()
         self.runtime: Runtime = chosen
-
-    def _convert_in_child(self) -> bool:
-        """Convert this graph into the OpenVINO cache in a child process; True if done.
-
-        The child runs this class on the same settings (the same code: this package first
-        on its path) and exits, so the caller then starts from the cache like a warm start
-        and never holds torch's conversion memory (about 100 MiB for the default network).
-        """
-        import json
-        import subprocess
-        from pathlib import Path
-
-        settings = {'backbone': self.backbone, 'layer': self.layer,
-                    'weights': None if self._weights is None else str(self._weights),
-                    'overlap': self.overlap, 'pooling': self.pooling.name,
-                    'local_layer': self.local_layer or None, 'runtime': 'openvino',
-                    'num_threads': 1}
-        root = str(Path(__file__).resolve().parents[1])
-        path = os.pathsep.join(p for p in (root, os.environ.get('PYTHONPATH')) if p)
-        code = ('import json, sys\nfrom fmap_vpr.extractor import FeatureExtractor\n'
-                'FeatureExtractor(**json.loads(sys.argv[1]))')
-        try:
-            done = subprocess.run([sys.executable, '-c', code, json.dumps(settings)],
-                                  env={**os.environ, 'PYTHONPATH': path}, capture_output=True,
-                                  timeout=CONVERT_TIMEOUT_S, check=False)
-        except (OSError, subprocess.SubprocessError):
-            return False  # converted here instead, as without the child
-        return done.returncode == 0
 
     def _cached_runtime(self, runtime: str, num_threads: int | None) -> OpenVINORuntime | None:
         """Return OpenVINO on the cached compiled model of these settings, else None."""

@@ -14,9 +14,6 @@ at all (:meth:`OpenVINORuntime.from_cache`).
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import ctypes.util
-import gc
 import hashlib
 import importlib.metadata
 import importlib.util
@@ -46,20 +43,6 @@ if TYPE_CHECKING:
 RUNTIMES = ('auto', 'openvino', 'torch')
 #: Where compiled models are cached (default ``~/.cache/fmap_vpr``).
 CACHE_DIR_ENV = 'FMAP_VPR_CACHE_DIR'
-
-
-def release_heap() -> None:
-    """Collect garbage and hand the C heap's free pages back to the system (glibc).
-
-    After a network is converted its temporaries are freed, but glibc keeps the pages: a
-    node that converted the graph on a cold cache stayed that much larger for its life.
-    Elsewhere (another C library) only the collection runs.
-    """
-    gc.collect()
-    name = ctypes.util.find_library('c')
-    trim = getattr(ctypes.CDLL(name), 'malloc_trim', None) if name else None
-    if trim is not None:
-        trim(0)
 
 
 def openvino_available() -> bool:

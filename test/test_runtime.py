@@ -81,31 +81,6 @@ def test_converted_models_are_cached_and_a_damaged_entry_is_replaced(tmp_path, m
     assert Path(models[0]).read_text().startswith('<?xml')
 
 
-def test_a_graph_converted_apart_is_the_one_converted_here(tmp_path, monkeypatch, frames):
-    import fmap_vpr.extractor as extractor_module
-
-    monkeypatch.setenv('FMAP_VPR_CACHE_DIR', str(tmp_path / 'here'))
-    here = FeatureExtractor('mobilenet_v2', 'conv1', runtime='openvino', num_threads=1)
-    assert here._net is None and here._model is None  # as after a warm start
-    monkeypatch.setenv('FMAP_VPR_CACHE_DIR', str(tmp_path / 'apart'))
-
-    def no_conversion_here(*args, **kwargs):
-        raise AssertionError('converted in this process')
-
-    monkeypatch.setattr(extractor_module, 'make_runtime', no_conversion_here)
-    apart = FeatureExtractor('mobilenet_v2', 'conv1', runtime='openvino', num_threads=1,
-                             convert_apart=True)
-    assert sorted(p.name for p in (tmp_path / 'apart' / 'openvino' / 'models').glob('*.xml')) \
-        == sorted(p.name for p in (tmp_path / 'here' / 'openvino' / 'models').glob('*.xml'))
-    np.testing.assert_array_equal(apart.describe(frames[:2]), here.describe(frames[:2]))
-    # a child that cannot convert: converted here, as without it
-    monkeypatch.setattr(extractor_module, 'CONVERT_TIMEOUT_S', 1e-3)
-    monkeypatch.setenv('FMAP_VPR_CACHE_DIR', str(tmp_path / 'fallback'))
-    with pytest.raises(AssertionError, match='converted in this process'):
-        FeatureExtractor('mobilenet_v2', 'conv1', runtime='openvino', num_threads=1,
-                         convert_apart=True)
-
-
 def test_runtime_choices():
     cpu = torch.device('cpu')
     assert resolve_runtime('auto', cpu) == 'openvino'  # installed from requirements-nodeps

@@ -89,7 +89,7 @@ def make_query_extractor(db: ReferenceDatabase, weights: str = '', runtime: str 
                                  num_threads=num_threads, pooling=db.pooling,
                                  zeroed=None if not zeroed else (zeroed['layer'],
                                                                  list(zeroed['maps'])),
-                                 local_layer=local_layer or None, convert_apart=True)
+                                 local_layer=local_layer or None)
     if not check:
         return extractor
     db.check_extractor(extractor.metadata())

@@ -233,10 +233,11 @@ class FileRows:
         out = np.empty((ids.size, self.dim), dtype=self.dtype)
         if ids.size == 0:
             return out
-        order = np.argsort(ids, kind='stable')
-        sorted_ids = ids[order]
+        in_order = bool((np.diff(ids) > 0).all())  # sorted requests are read in place
+        order = None if in_order else np.argsort(ids, kind='stable')
+        sorted_ids = ids if order is None else ids[order]
         breaks = np.flatnonzero(np.diff(sorted_ids) != 1) + 1
-        buf = np.empty((ids.size, self.dim), dtype=self.dtype)
+        buf = out if order is None else np.empty((ids.size, self.dim), dtype=self.dtype)
         view = buf.reshape(-1).view(np.uint8).data
         for lo, hi in zip(np.r_[0, breaks], np.r_[breaks, ids.size], strict=True):
             first = int(sorted_ids[lo])
@@ -245,7 +246,8 @@ class FileRows:
                             self.offset + first * self.row_bytes)
             if got != want:
                 raise FmapVprError(f'{self.path}: short read at row {first}')
-        out[order] = buf
+        if order is not None:
+            out[order] = buf
         return out
 
     def blocks(self, size: int = _BLOCK) -> Iterator[tuple[int, np.ndarray]]:

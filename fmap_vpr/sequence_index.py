@@ -87,6 +87,37 @@ def as_float32(rows: np.ndarray) -> np.ndarray:
     return torch.from_numpy(np.ascontiguousarray(rows)).float().numpy()
 
 
+def spread_rows(rows: np.ndarray, offsets: np.ndarray, n: int) -> np.ndarray:
+    """Return the sorted unique ``rows[i] + offsets[j]`` within ``[0, n)``.
+
+    ``rows`` sorted unique. Offsets forming a run of consecutive integers (the velocity
+    patterns' advances of one frame, a contrast window) make a union of intervals, merged
+    without sorting; other offsets go through :func:`numpy.unique`.
+    """
+    offsets = np.unique(np.asarray(offsets, dtype=np.int64))
+    if rows.size == 0 or offsets.size == 0:
+        return _EMPTY_ROWS
+    lo_off, hi_off = int(offsets[0]), int(offsets[-1])
+    if hi_off - lo_off + 1 != offsets.size:
+        out = np.unique((rows[:, None] + offsets[None, :]).ravel())
+        return out[(out >= 0) & (out < n)]
+    lo = np.maximum(rows + lo_off, 0)
+    hi = np.minimum(rows + hi_off, n - 1)
+    inside = lo <= hi
+    lo, hi = lo[inside], hi[inside]
+    if lo.size == 0:
+        return _EMPTY_ROWS
+    # rows sorted: lo and hi never decrease, so an interval starting past the end of the
+    # one before it begins a new run, and a run ends at its last interval's end
+    first = np.flatnonzero(np.r_[True, lo[1:] > hi[:-1] + 1])
+    starts, stops = lo[first], hi[np.r_[first[1:] - 1, lo.size - 1]]
+    lengths = stops - starts + 1
+    steps = np.ones(int(lengths.sum()), dtype=np.int64)
+    steps[0] = starts[0]
+    steps[np.cumsum(lengths)[:-1]] = starts[1:] - stops[:-1]
+    return np.cumsum(steps)
+
+
 def sparse_candidates(ends: np.ndarray, scores: np.ndarray, similarities: np.ndarray,
                       window: int, obs_threshold: float, top_k: int = 5,
                       threshold: float | None = None, distinct: int | Distinct | None = None,
@@ -312,15 +343,10 @@ class IndexedSequenceMatcher(SequenceMatcher):
         half = self.params.contrast_window // 2
         reads, needs = [], []
         for i in range(len(slots)):
-            read = np.unique((ends[:, None] - patterns[:, i][None, :]).ravel())
-            read = read[(read >= 0) & (read < n)]
+            read = spread_rows(ends, -patterns[:, i], n)
             reads.append(read)
-            if self.params.contrast_window:
-                need = np.unique((read[:, None] + np.arange(-half, half + 1)).ravel())
-                need = need[(need >= 0) & (need < n)]
-            else:
-                need = read
-            needs.append(need)
+            needs.append(spread_rows(read, np.arange(-half, half + 1), n)
+                         if self.params.contrast_window else read)
         self._fill(slots, needs)
         z = [self._contrast_at(slot, read) for slot, read in zip(slots, reads, strict=True)]
         best = np.full(ends.size, np.inf)
@@ -336,55 +362,77 @@ class IndexedSequenceMatcher(SequenceMatcher):
         return best / self.params.length
 
     def _fill(self, slots: np.ndarray, needs: list[np.ndarray]) -> None:
-        """Compute the exact distances each slot's lines need; drop those no longer needed."""
-        missing = []
+        """Keep exactly the distances each slot's lines need, computing those not yet known.
+
+        A slot's rows become its sorted ``need``: known values are looked up, missing ones
+        computed from one float32 block of every row any slot misses, read once. The newest
+        frame's rows (most of them: nothing is known for it yet) lead the block, so its
+        product runs over a slice; the older frames' few rows are gathered from the block.
+        """
+        looked_up = []
         for slot, need in zip(slots, needs, strict=True):
             known = self._known[slot][0]
-            pos = np.minimum(np.searchsorted(known, need), max(known.size - 1, 0))
-            have = (known[pos] == need) if known.size else np.zeros(need.size, dtype=bool)
-            missing.append(need[~have])
-        todo = np.unique(np.concatenate(missing)) if missing else _EMPTY_ROWS
+            if known.size:
+                pos = np.minimum(np.searchsorted(known, need), known.size - 1)
+                looked_up.append((pos, known[pos] == need))
+            else:
+                looked_up.append((np.zeros(need.size, dtype=np.int64),
+                                  np.zeros(need.size, dtype=bool)))
+        missing = [need[~have] for need, (_, have) in zip(needs, looked_up, strict=True)]
         self.last_computed = int(sum(m.size for m in missing))
-        block = self._as_float32(self._source.rows.take(todo)) if todo.size else None
-        for slot, need, new in zip(slots, needs, missing, strict=True):
-            known, values = self._known[slot]
-            keep = np.isin(known, need, assume_unique=True)
-            fresh = _EMPTY_VALUES
-            if new.size and block is not None:  # the newest frame needs most rows: no copy
-                part = block if new.size == todo.size else block[np.searchsorted(todo, new)]
-                fresh = 1.0 - (part @ self._queries[slot]).astype(np.float64)
-            merged = np.concatenate([known[keep], new])
-            order = np.argsort(merged, kind='stable')
-            self._known[slot] = (merged[order], np.concatenate([values[keep], fresh])[order])
+        lead = missing[-1]
+        rest = [m[~np.isin(m, lead, assume_unique=True)] for m in missing[:-1] if m.size]
+        extra = np.unique(np.concatenate(rest)) if rest else _EMPTY_ROWS
+        parts = [self._source.rows.take(ids) for ids in (lead, extra) if ids.size]
+        block = self._as_float32(parts) if parts else None
+        todo = np.concatenate([lead, extra])  # the block's rows: two sorted runs
+        order = np.argsort(todo, kind='stable')
+        for i, (slot, need, new, (pos, have)) in enumerate(
+                zip(slots, needs, missing, looked_up, strict=True)):
+            values = np.empty(need.size)
+            values[have] = self._known[slot][1][pos[have]]
+            if new.size and block is not None:
+                part = (block[:new.size] if i == len(slots) - 1
+                        else block[order[np.searchsorted(todo[order], new)]])
+                values[~have] = 1.0 - (part @ self._queries[slot]).astype(np.float64)
+            self._known[slot] = (need, values)
 
-    def _as_float32(self, rows: np.ndarray) -> np.ndarray:
-        """Return ``rows`` as float32 in a buffer kept between frames.
+    def _as_float32(self, parts: list[np.ndarray]) -> np.ndarray:
+        """Return the rows of ``parts``, one after another, as float32.
 
-        A fresh float32 copy of a frame's rows (tens of MB) may be mapped anew by the
-        allocator every frame and page-faulted in; the kept buffer is not (measured gain
-        small: docs/large_maps.md). The values are those of :func:`as_float32`.
+        Float16 rows are converted through torch (numpy's conversion is 10x slower) into a
+        buffer kept between frames: a fresh float32 copy of a frame's rows (tens of MB) may
+        be mapped anew by the allocator every frame and page-faulted in. The values are
+        those of :func:`as_float32`.
         """
-        if rows.dtype != np.float16:
-            return as_float32(rows)
+        if any(p.dtype != np.float16 for p in parts):
+            return as_float32(np.concatenate(parts))
         import torch
 
-        if self._rows_buffer.shape[0] < len(rows) or self._rows_buffer.shape[1] != rows.shape[1]:
-            self._rows_buffer = np.empty((len(rows), rows.shape[1]), dtype=np.float32)
-        out = self._rows_buffer[:len(rows)]
-        torch.from_numpy(out).copy_(torch.from_numpy(np.ascontiguousarray(rows)))
-        return out
+        total, dim = sum(len(p) for p in parts), parts[0].shape[1]
+        if self._rows_buffer.shape[0] < total or self._rows_buffer.shape[1] != dim:
+            self._rows_buffer = np.empty((total, dim), dtype=np.float32)
+        start = 0
+        for p in parts:
+            torch.from_numpy(self._rows_buffer[start:start + len(p)]).copy_(
+                torch.from_numpy(np.ascontiguousarray(p)))
+            start += len(p)
+        return self._rows_buffer[:total]
 
     def _contrast_at(self, slot: int, read: np.ndarray) -> np.ndarray:
         """Return the slot's contrast-normalised (or centred) distances at rows ``read``."""
         known, values = self._known[slot]
-        d = values[np.searchsorted(known, read)]
+        at = np.searchsorted(known, read)
+        d = values[at]
         if not self.params.contrast_window:
             centred: np.ndarray = d - self._centres[slot]
             return centred
         half, n = self.params.contrast_window // 2, self.num_references
-        rows = read[:, None] + np.arange(-half, half + 1)
-        inside = (rows >= 0) & (rows < n)
-        window = np.where(inside, values[np.searchsorted(known, np.clip(rows, 0, n - 1))], 0.0)
+        steps = np.arange(-half, half + 1)
+        inside = (read[:, None] + steps >= 0) & (read[:, None] + steps < n)
+        # every row of a read's window in the map is known (_fill), so the window is a
+        # run of consecutive positions in the sorted known rows
+        window = np.where(inside, values[np.clip(at[:, None] + steps, 0, known.size - 1)], 0.0)
         count = inside.sum(axis=1)
         mean = window.sum(axis=1) / count
         dev = np.where(inside, window - mean[:, None], 0.0)

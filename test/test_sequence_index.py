@@ -19,7 +19,7 @@ from fmap_vpr.sequence import (
     match_sequence,
     match_sequence_descriptors,
 )
-from fmap_vpr.sequence_index import GATE_EXACT, IndexedSequenceMatcher
+from fmap_vpr.sequence_index import GATE_EXACT, IndexedSequenceMatcher, spread_rows
 
 from node_testing import nordland_map
 
@@ -182,3 +182,19 @@ def test_the_kept_float32_buffer_decides_as_a_fresh_copy(nordland):
         assert blocked.candidates[0].accepted == naive.candidates[0].accepted
         assert blocked.quality == naive.quality
     assert len(out) == 60 and any(n.candidates[0].accepted for n, _ in out)
+
+
+def test_spread_rows_is_the_unique_of_every_offset_row():
+    """Runs of offsets (merged intervals) and scattered ones (unique) against np.unique."""
+    rng = np.random.default_rng(3)
+    for _ in range(2000):
+        n = int(rng.integers(1, 300))
+        rows = np.unique(rng.integers(0, n, int(rng.integers(0, 40))))
+        if rng.random() < 0.5:
+            first = int(rng.integers(-20, 5))
+            offsets = np.arange(first, first + int(rng.integers(1, 12)))
+        else:
+            offsets = rng.integers(-15, 15, int(rng.integers(1, 6)))
+        want = np.unique((rows[:, None] + offsets[None, :]).ravel())
+        want = want[(want >= 0) & (want < n)]
+        assert np.array_equal(spread_rows(rows, offsets, n), want)

@@ -36,8 +36,8 @@ from fmap_vpr.threads import limit_threads
 class FreshCopy(IndexedSequenceMatcher):
     """The conversion before the kept buffer: a fresh float32 copy per frame."""
 
-    def _as_float32(self, parts: list[np.ndarray]) -> np.ndarray:
-        return as_float32(np.concatenate(parts))
+    def _as_float32(self, rows: np.ndarray) -> np.ndarray:
+        return as_float32(rows)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -74,6 +74,8 @@ SAMPLE_BLOCKS, SAMPLE_SPAN = 24, 16
 #: Rounding error of a float32 similarity: a window whose distances spread less is flat
 #: (identical references, e.g. a vehicle standing still, differ only by it).
 _NOISE = 1e-6
+#: Rows converted to float32 at a time for a product (about 3 MB: stays in the cache).
+PRODUCT_CHUNK = 256
 _EMPTY_ROWS = np.empty(0, dtype=np.int64)
 _EMPTY_VALUES = np.empty(0, dtype=np.float64)
 
@@ -189,6 +191,7 @@ class IndexedSequenceMatcher(SequenceMatcher):
         self._mean_row: np.ndarray | None = None
         self._rng = np.random.default_rng(0)
         self._rows_buffer = np.empty((0, matcher.dim), dtype=np.float32)
+        self._chunk = np.empty((PRODUCT_CHUNK, matcher.dim), dtype=np.float32)
         self._samples = self._draw_samples(SAMPLE_BLOCKS)
         #: Ends scored and exact similarities computed in the last frame (diagnostics).
         self.last_ends = 0
@@ -365,9 +368,9 @@ class IndexedSequenceMatcher(SequenceMatcher):
         """Keep exactly the distances each slot's lines need, computing those not yet known.
 
         A slot's rows become its sorted ``need``: known values are looked up, missing ones
-        computed from one float32 block of every row any slot misses, read once. The newest
-        frame's rows (most of them: nothing is known for it yet) lead the block, so its
-        product runs over a slice; the older frames' few rows are gathered from the block.
+        computed. The newest frame misses all of its rows (a few thousand): they are
+        converted and multiplied in chunks that stay in the cache (:meth:`_products`); the
+        older frames' few missing rows are read once into one block and gathered from it.
         """
         looked_up = []
         for slot, need in zip(slots, needs, strict=True):
@@ -380,44 +383,58 @@ class IndexedSequenceMatcher(SequenceMatcher):
                                   np.zeros(need.size, dtype=bool)))
         missing = [need[~have] for need, (_, have) in zip(needs, looked_up, strict=True)]
         self.last_computed = int(sum(m.size for m in missing))
-        lead = missing[-1]
-        rest = [m[~np.isin(m, lead, assume_unique=True)] for m in missing[:-1] if m.size]
-        extra = np.unique(np.concatenate(rest)) if rest else _EMPTY_ROWS
-        parts = [self._source.rows.take(ids) for ids in (lead, extra) if ids.size]
-        block = self._as_float32(parts) if parts else None
-        todo = np.concatenate([lead, extra])  # the block's rows: two sorted runs
-        order = np.argsort(todo, kind='stable')
+        older = [m for m in missing[:-1] if m.size]
+        todo = np.unique(np.concatenate(older)) if older else _EMPTY_ROWS
+        block = self._as_float32(self._source.rows.take(todo)) if todo.size else None
         for i, (slot, need, new, (pos, have)) in enumerate(
                 zip(slots, needs, missing, looked_up, strict=True)):
             values = np.empty(need.size)
             values[have] = self._known[slot][1][pos[have]]
-            if new.size and block is not None:
-                part = (block[:new.size] if i == len(slots) - 1
-                        else block[order[np.searchsorted(todo[order], new)]])
+            if i == len(slots) - 1:
+                if new.size:
+                    values[~have] = 1.0 - self._products(
+                        self._source.rows.take(new), self._queries[slot]).astype(np.float64)
+            elif new.size and block is not None:
+                part = block if new.size == todo.size else block[np.searchsorted(todo, new)]
                 values[~have] = 1.0 - (part @ self._queries[slot]).astype(np.float64)
             self._known[slot] = (need, values)
 
-    def _as_float32(self, parts: list[np.ndarray]) -> np.ndarray:
-        """Return the rows of ``parts``, one after another, as float32.
+    def _products(self, rows: np.ndarray, query: np.ndarray) -> np.ndarray:
+        """Return ``rows @ query`` in float32, float16 rows converted chunk by chunk.
 
-        Float16 rows are converted through torch (numpy's conversion is 10x slower) into a
-        buffer kept between frames: a fresh float32 copy of a frame's rows (tens of MB) may
-        be mapped anew by the allocator every frame and page-faulted in. The values are
-        those of :func:`as_float32`.
+        A chunk's float32 copy stays in the cache for its product: converting all of a
+        frame's rows first would write and read back tens of MB (measured: 1.2 against
+        2.0 ms for 2000 rows of 3360 values).
         """
-        if any(p.dtype != np.float16 for p in parts):
-            return as_float32(np.concatenate(parts))
+        if rows.dtype != np.float16:
+            return np.asarray(rows, dtype=np.float32) @ query
         import torch
 
-        total, dim = sum(len(p) for p in parts), parts[0].shape[1]
-        if self._rows_buffer.shape[0] < total or self._rows_buffer.shape[1] != dim:
-            self._rows_buffer = np.empty((total, dim), dtype=np.float32)
-        start = 0
-        for p in parts:
-            torch.from_numpy(self._rows_buffer[start:start + len(p)]).copy_(
-                torch.from_numpy(np.ascontiguousarray(p)))
-            start += len(p)
-        return self._rows_buffer[:total]
+        out = np.empty(len(rows), dtype=np.float32)
+        chunk = self._chunk
+        source, into = torch.from_numpy(np.ascontiguousarray(rows)), torch.from_numpy(chunk)
+        for start in range(0, len(rows), len(chunk)):
+            stop = min(start + len(chunk), len(rows))
+            into[:stop - start].copy_(source[start:stop])
+            np.matmul(chunk[:stop - start], query, out=out[start:stop])
+        return out
+
+    def _as_float32(self, rows: np.ndarray) -> np.ndarray:
+        """Return ``rows`` as float32 in a buffer kept between frames.
+
+        A fresh float32 copy of a frame's rows (MB) may be mapped anew by the allocator
+        every frame and page-faulted in; the kept buffer is not. The values are those of
+        :func:`as_float32`.
+        """
+        if rows.dtype != np.float16:
+            return as_float32(rows)
+        import torch
+
+        if self._rows_buffer.shape[0] < len(rows) or self._rows_buffer.shape[1] != rows.shape[1]:
+            self._rows_buffer = np.empty((len(rows), rows.shape[1]), dtype=np.float32)
+        out = self._rows_buffer[:len(rows)]
+        torch.from_numpy(out).copy_(torch.from_numpy(np.ascontiguousarray(rows)))
+        return out
 
     def _contrast_at(self, slot: int, read: np.ndarray) -> np.ndarray:
         """Return the slot's contrast-normalised (or centred) distances at rows ``read``."""

@@ -10,7 +10,8 @@ difference matrix:
    references, :meth:`fmap_vpr.index.ApproximateIndex.search`);
 2. the **ends** scored are the references whose line passes anchors of two buffered
    frames (``a + round(v f_k)`` for anchor ``a`` of the frame ``f_k`` frames back and each
-   velocity pattern), or an anchor of the newest frame, at most :data:`MAX_ENDS`; and
+   velocity pattern), or one of the newest frame's :data:`NEWEST_ENDS` most similar
+   anchors (every anchor while it is the only frame), at most :data:`MAX_ENDS`; and
    :data:`SAMPLE_BLOCKS` blocks of :data:`SAMPLE_SPAN` consecutive ends spread over the map
    (moved one reference per frame, so that their older frames' rows stay computed);
 3. for each buffered frame only the rows those lines read, and their contrast windows
@@ -68,6 +69,9 @@ from fmap_vpr.sequence import (
 GATE_EXACT = 4096
 #: Ends scored per frame from the shortlists, at most (those whose lines pass most anchors).
 MAX_ENDS = 1024
+#: The newest frame's most similar anchors that are ends even when no other frame's anchor
+#: lies on their lines (the place the frame alone points to).
+NEWEST_ENDS = 8
 #: Sample blocks of consecutive ends, moved one reference per frame (so that their older
 #: frames' rows stay computed), whose line sums estimate the extremes of the unscored ends.
 SAMPLE_BLOCKS, SAMPLE_SPAN = 24, 16
@@ -190,9 +194,9 @@ class IndexedSequenceMatcher(SequenceMatcher):
         self._centres = np.zeros(length)
         self._mean_row: np.ndarray | None = None
         self._rng = np.random.default_rng(0)
-        self._rows_buffer = np.empty((0, matcher.dim), dtype=np.float32)
         self._chunk = np.empty((PRODUCT_CHUNK, matcher.dim), dtype=np.float32)
         self._samples = self._draw_samples(SAMPLE_BLOCKS)
+        self._leading = _EMPTY_ROWS  # the newest frame's NEWEST_ENDS best anchors
         #: Ends scored and exact similarities computed in the last frame (diagnostics).
         self.last_ends = 0
         self.last_computed = 0
@@ -305,7 +309,9 @@ class IndexedSequenceMatcher(SequenceMatcher):
         slot = self._head
         self._queries[slot] = q64
         ids = self._index.search(q64[None], self.anchors)[0]
-        self._anchors[slot] = np.unique(ids[ids >= 0])
+        ids = ids[ids >= 0]  # most similar first
+        self._anchors[slot] = np.unique(ids)
+        self._leading = np.unique(ids[:NEWEST_ENDS])
         self._known[slot] = (_EMPTY_ROWS, _EMPTY_VALUES)
         if not self.params.contrast_window:  # the mean distance over all N: 1 - q . mean row
             self._centres[slot] = 1.0 - float(q64 @ self._mean_reference())
@@ -325,14 +331,18 @@ class IndexedSequenceMatcher(SequenceMatcher):
     def _ends(self, slots: np.ndarray, patterns: np.ndarray) -> np.ndarray:
         """Return the sorted ends whose line passes anchors of two buffered frames.
 
-        And the newest frame's anchors (a line through only an older frame's anchor is
-        scattered noise of the shortlists: kept, every frame would need the rows around
-        each such end). At most :data:`MAX_ENDS`, those whose lines pass most anchors.
+        And the newest frame's :data:`NEWEST_ENDS` most similar anchors (all of them while
+        it is the only frame). A line through one frame's anchor alone is mostly scattered
+        noise of the shortlists, and each such end makes every buffered frame compute the
+        rows of its line (a million references: 9,300 instead of 2,800 rows a frame with
+        all 128 newest anchors). At most :data:`MAX_ENDS`, those whose lines pass most
+        anchors.
         """
         parts = [np.unique((self._anchors[slot][:, None] + patterns[:, i][None, :]).ravel())
                  for i, slot in enumerate(slots)]
         ends, votes = np.unique(np.concatenate(parts), return_counts=True)
-        keep = (votes >= 2) | np.isin(ends, self._anchors[slots[-1]])
+        newest = self._anchors[slots[-1]] if len(slots) == 1 else self._leading
+        keep = (votes >= 2) | np.isin(ends, newest)
         keep &= (ends >= patterns[:, 0].min()) & (ends < self.num_references)
         ends, votes = ends[keep], votes[keep]
         if ends.size > MAX_ENDS:
@@ -368,9 +378,10 @@ class IndexedSequenceMatcher(SequenceMatcher):
         """Keep exactly the distances each slot's lines need, computing those not yet known.
 
         A slot's rows become its sorted ``need``: known values are looked up, missing ones
-        computed. The newest frame misses all of its rows (a few thousand): they are
-        converted and multiplied in chunks that stay in the cache (:meth:`_products`); the
-        older frames' few missing rows are read once into one block and gathered from it.
+        computed: each frame's missing rows are read (in the stored dtype, sorted: read in
+        place) and multiplied with its query in chunks that stay in the cache
+        (:meth:`_products`). Reading a row shared by two frames twice costs less than
+        gathering float32 copies from one block (a million references: 7,500 rows a frame).
         """
         looked_up = []
         for slot, need in zip(slots, needs, strict=True):
@@ -383,20 +394,12 @@ class IndexedSequenceMatcher(SequenceMatcher):
                                   np.zeros(need.size, dtype=bool)))
         missing = [need[~have] for need, (_, have) in zip(needs, looked_up, strict=True)]
         self.last_computed = int(sum(m.size for m in missing))
-        older = [m for m in missing[:-1] if m.size]
-        todo = np.unique(np.concatenate(older)) if older else _EMPTY_ROWS
-        block = self._as_float32(self._source.rows.take(todo)) if todo.size else None
-        for i, (slot, need, new, (pos, have)) in enumerate(
-                zip(slots, needs, missing, looked_up, strict=True)):
+        for slot, need, new, (pos, have) in zip(slots, needs, missing, looked_up, strict=True):
             values = np.empty(need.size)
             values[have] = self._known[slot][1][pos[have]]
-            if i == len(slots) - 1:
-                if new.size:
-                    values[~have] = 1.0 - self._products(
-                        self._source.rows.take(new), self._queries[slot]).astype(np.float64)
-            elif new.size and block is not None:
-                part = block if new.size == todo.size else block[np.searchsorted(todo, new)]
-                values[~have] = 1.0 - (part @ self._queries[slot]).astype(np.float64)
+            if new.size:
+                values[~have] = 1.0 - self._products(
+                    self._source.rows.take(new), self._queries[slot]).astype(np.float64)
             self._known[slot] = (need, values)
 
     def _products(self, rows: np.ndarray, query: np.ndarray) -> np.ndarray:
@@ -417,23 +420,6 @@ class IndexedSequenceMatcher(SequenceMatcher):
             stop = min(start + len(chunk), len(rows))
             into[:stop - start].copy_(source[start:stop])
             np.matmul(chunk[:stop - start], query, out=out[start:stop])
-        return out
-
-    def _as_float32(self, rows: np.ndarray) -> np.ndarray:
-        """Return ``rows`` as float32 in a buffer kept between frames.
-
-        A fresh float32 copy of a frame's rows (MB) may be mapped anew by the allocator
-        every frame and page-faulted in; the kept buffer is not. The values are those of
-        :func:`as_float32`.
-        """
-        if rows.dtype != np.float16:
-            return as_float32(rows)
-        import torch
-
-        if self._rows_buffer.shape[0] < len(rows) or self._rows_buffer.shape[1] != rows.shape[1]:
-            self._rows_buffer = np.empty((len(rows), rows.shape[1]), dtype=np.float32)
-        out = self._rows_buffer[:len(rows)]
-        torch.from_numpy(out).copy_(torch.from_numpy(np.ascontiguousarray(rows)))
         return out
 
     def _contrast_at(self, slot: int, read: np.ndarray) -> np.ndarray:

@@ -1,8 +1,10 @@
 """Indexed sequence matching: per-frame cost of two settings, alternated frame by frame.
 
-``--compare blas``: numpy's BLAS on 1 thread (as a node) or 2. ``--compare buffer`` (1
-thread): the float16 rows converted into a float32 buffer kept between frames (shipped)
-or into a fresh copy per frame (before).
+``--compare blas``: numpy's BLAS on 1 thread (as a node) or 2. ``--compare naive`` (1
+thread): the shipped exact similarities (:meth:`IndexedSequenceMatcher._fill`: rows read
+per frame, products in cache-sized chunks, known rows looked up in place) or the naive
+form :class:`NaiveFill` (one fresh float32 copy of every missing row, a gathered copy and a
+product per frame, known and new rows merged and sorted).
 
 The map of ``benchmarks/sequence_index.py`` ``cost`` (real Nordland summer descriptors plus
 blends, float16, memory-mapped; its stored index), 100 consecutive real winter frames fed
@@ -33,11 +35,24 @@ from fmap_vpr.sequence_index import IndexedSequenceMatcher, as_float32
 from fmap_vpr.threads import limit_threads
 
 
-class FreshCopy(IndexedSequenceMatcher):
-    """The conversion before the kept buffer: a fresh float32 copy per frame."""
+class NaiveFill(IndexedSequenceMatcher):
+    """The exact similarities in their naive form (the same values, computed plainly)."""
 
-    def _as_float32(self, rows: np.ndarray) -> np.ndarray:
-        return as_float32(rows)
+    def _fill(self, slots: np.ndarray, needs: list[np.ndarray]) -> None:
+        missing = [need[~np.isin(need, self._known[slot][0])]
+                   for slot, need in zip(slots, needs, strict=True)]
+        todo = np.unique(np.concatenate(missing))
+        block = as_float32(self._source.rows.take(todo)) if todo.size else None
+        for slot, need, new in zip(slots, needs, missing, strict=True):
+            known, values = self._known[slot]
+            keep = np.isin(known, need, assume_unique=True)
+            fresh = np.empty(0)
+            if new.size and block is not None:
+                fresh = 1.0 - (block[np.searchsorted(todo, new)]
+                               @ self._queries[slot]).astype(np.float64)
+            merged = np.concatenate([known[keep], new])
+            order = np.argsort(merged, kind='stable')
+            self._known[slot] = (merged[order], np.concatenate([values[keep], fresh])[order])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--references', type=int, default=30_000)
     parser.add_argument('--cache', required=True)
     parser.add_argument('--start', type=int, default=1500)
-    parser.add_argument('--compare', choices=('blas', 'buffer'), default='blas')
+    parser.add_argument('--compare', choices=('blas', 'naive'), default='blas')
     args = parser.parse_args(argv)
     work = Path(args.cache)
     work.mkdir(parents=True, exist_ok=True)
@@ -59,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     blas = args.compare == 'blas'
     # Side 1: as a node runs it; side 2: the other setting.
     sides = {1: IndexedSequenceMatcher(matcher, SequenceParams()),
-             2: (IndexedSequenceMatcher if blas else FreshCopy)(matcher, SequenceParams())}
+             2: (IndexedSequenceMatcher if blas else NaiveFill)(matcher, SequenceParams())}
     ms: dict[int, list[float]] = {1: [], 2: []}
     out: dict[int, list[tuple[int, float]]] = {1: [], 2: []}
     for i, q in enumerate(winter[args.start:args.start + 100]):
@@ -71,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             out[b].append((r.best, r.quality))
     one, two = np.array(out[1]), np.array(out[2])
     full = slice(SequenceParams().length, None)  # full-sequence frames
-    names = ('blas_1', 'blas_2') if blas else ('kept_buffer', 'fresh_copy')
+    names = ('blas_1', 'blas_2') if blas else ('shipped', 'naive')
     json.dump({'references': args.references,
                names[0]: summary(np.array(ms[1][full])), names[1]: summary(np.array(ms[2][full])),
                'same_best': float((one[:, 0] == two[:, 0]).mean()),

@@ -147,35 +147,15 @@ def test_evaluation_with_the_index_scores_the_sequence_through_it(nordland):
     assert (indexed.best == exact.best).mean() >= 0.9
 
 
-class OneBlockFill(IndexedSequenceMatcher):
-    """The exact similarities computed from a fresh float32 copy of all the rows a frame
-    needs, a product per buffered frame (the naive form)."""
+def test_the_exact_similarities_are_those_of_the_naive_form(nordland):
+    """The shipped exact similarities (rows read per frame, chunked products, rows looked up
+    in place) give every frame the same best, accepted decision and quality as the naive
+    form (one float32 block, a gathered copy per frame, merged and sorted)."""
+    from benchmarks.sequence_threads import NaiveFill
 
-    def _fill(self, slots, needs):
-        from fmap_vpr.sequence_index import as_float32
-        missing = []
-        for slot, need in zip(slots, needs, strict=True):
-            missing.append(need[~np.isin(need, self._known[slot][0])])
-        todo = np.unique(np.concatenate(missing))
-        block = as_float32(self._source.rows.take(todo)) if todo.size else None
-        for slot, need, new in zip(slots, needs, missing, strict=True):
-            known, values = self._known[slot]
-            keep = np.isin(known, need, assume_unique=True)
-            fresh = np.empty(0)
-            if new.size:
-                fresh = 1.0 - (block[np.searchsorted(todo, new)]
-                               @ self._queries[slot]).astype(np.float64)
-            merged = np.concatenate([known[keep], new])
-            order = np.argsort(merged, kind='stable')
-            self._known[slot] = (merged[order], np.concatenate([values[keep], fresh])[order])
-
-
-def test_the_kept_float32_buffer_decides_as_a_fresh_copy(nordland):
-    """Rows converted into a buffer kept between frames give every frame the same best,
-    accepted decision and quality as a fresh float32 copy per frame."""
     refs, queries = nordland
     matcher = Matcher(refs, WINDOW, index='ivf')
-    out = feed(OneBlockFill(matcher, SequenceParams()),
+    out = feed(NaiveFill(matcher, SequenceParams()),
                IndexedSequenceMatcher(matcher, SequenceParams()), queries[:60])
     for naive, blocked in out:
         assert blocked.best == naive.best

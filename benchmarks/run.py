@@ -773,8 +773,8 @@ def run_scale(args: argparse.Namespace) -> dict:
 
     sizes = tuple(args.scale_sizes or (QUICK_SIZES if args.quick else SIZES))
     res = bench_scale(Path(args.scale_dir or tempfile.gettempdir()) / 'fmap_vpr_scale',
-                      sizes=sizes, kinds=tuple(args.scale_kinds), probe_fractions=(0.1, 0.2),
-                      ef_values=(128, 256))
+                      sizes=sizes, kinds=tuple(args.scale_kinds),
+                      probe_fractions=(0.1, 0.2, 1 / 3), ef_values=(128, 256))
     rows = res['rows']
     header = ['N', 'search', 'ms median (min..max)', 'p95 ms', 'same best as exact',
               '|quality - exact| median / max', 'index MiB', 'rows on disk GiB', 'build s',

@@ -128,7 +128,8 @@ def profile_match(matcher: Matcher, queries: np.ndarray) -> dict:
         'match': lambda i: matcher.match(queries[i]),
         'unit_query': lambda i: matcher.unit_query(queries[i]),
         'projection': lambda i: index._project(units[i:i + 1]),
-        'near_search': lambda i: index.index.search(projected[i:i + 1], p.shortlist),
+        'near_search': lambda i: index.index.search(projected[i:i + 1], p.shortlist,
+                                                    params=index._near),
         'far_search': lambda i: index.index.search(-projected[i:i + 1], p.far,
                                                    params=index._far),
         'read_rows': lambda i: rows.take(lists[i]),
@@ -161,8 +162,8 @@ def search_settings(index: ApproximateIndex, probe_fractions: Sequence[float],
                 for ef in sorted({default, *ef_values})]
     lists = index.index.nlist
     return [(f'{index.kind} {probes}/{lists} lists', replace(p, probes=probes),
-             probes == p.probes_for(lists))
-            for probes in sorted({p.probes_for(lists), *(
+             probes == p.probes_for(lists, index.num_references))
+            for probes in sorted({p.probes_for(lists, index.num_references), *(
                 math.ceil(lists * f) for f in probe_fractions)})]
 
 

@@ -45,7 +45,13 @@ _BLOCK = 16384
 _EPS = 1e-12
 #: Format of a stored index (``meta.json``).
 INDEX_FORMAT = 1
-
+#: References the lists a query searches hold (``IndexParams.probes`` 0): the codes it scans.
+SCAN_REFERENCES = 200_000
+#: The least share of the lists a query searches (``IndexParams.probes`` 0): a fifth where
+#: there are at least 1.5 sqrt(N) lists (the default 2 sqrt(N)), a third with fewer, coarser
+#: lists (as many as ``sqrt(N)``: the earlier default, and what stored indexes built with it
+#: are still searched in).
+MIN_PROBE_SHARE = (1 / 5, 1 / 3)
 
 
 def resolve_kind(kind: str, num_references: int, dim: int) -> str:
@@ -59,14 +65,28 @@ def resolve_kind(kind: str, num_references: int, dim: int) -> str:
 
 @dataclass(frozen=True)
 class IndexParams:
-    """Settings of an approximate index (defaults measured in ``make bench``, section scale).
+    """Settings of an approximate index (defaults chosen on a selection set, docs/large_maps.md).
 
-    ``lists`` 0 means about ``sqrt(N)`` lists, at most one per 39 training rows (FAISS's
-    minimum for a stable k-means); ``probes`` 0 means a third of the lists (at least 32).
+    The defaults depend on the number of references ``N``:
+
+    - ``lists`` 0: about ``2 sqrt(N)`` lists (2000 at a million references), at most one per
+      39 training rows (FAISS's minimum for a stable k-means);
+    - ``train_size`` 0: k-means trains on 39 rows per list, at least 40,000 (78,000 at a
+      million); a set value also caps the lists at ``train_size // 39``;
+    - ``probes`` 0: a query searches the lists holding about :data:`SCAN_REFERENCES`
+      references: every list of a smaller map, and of a larger one at least a fifth of
+      the default lists (a third of fewer, coarser lists: :data:`MIN_PROBE_SHARE`), and at
+      least 32 lists. With the default lists: all of them up to 200,000 references, two
+      thirds at 300,000, a fifth from a million on.
+
     Queries of another season lie far from their references' lists (Nordland winter against
     summer plus blends, 100k references: the exact best is in the 8 nearest of 256 lists for
     59% of the queries, in the 64 nearest for 99%), so a large share of the lists is
-    searched: the projected 8-bit codes are small enough for that. The misses of the
+    searched: the projected 8-bit codes are small enough for that. The time of a query is
+    that of the codes it scans, not of the number of lists: at a million references twice
+    as many lists searched in the same share of the codes cost the same and hold the exact
+    best more often (a fifth of 2000 lists: the exact best for all selection queries, an
+    eighth for 99%; a fifth of 1000 lists for 99%). The misses of the
     projection are what ``shortlist`` covers (300k references: the exact best is in the
     top 64 of the projected search for 98% of the queries, in the top 128 for all).
     ``far_probes`` is the
@@ -85,7 +105,7 @@ class IndexParams:
     shortlist: int = 128
     far: int = 16
     far_probes: int = 8
-    train_size: int = 40000
+    train_size: int = 0
     seed: int = 0
     hnsw_m: int = 16
     ef_construction: int = 40
@@ -94,22 +114,31 @@ class IndexParams:
 
     def __post_init__(self) -> None:
         """Check the values."""
-        for name in ('projection_dim', 'shortlist', 'far', 'far_probes', 'train_size',
-                     'hnsw_m', 'ef_construction'):
+        for name in ('projection_dim', 'shortlist', 'far', 'far_probes', 'hnsw_m',
+                     'ef_construction'):
             if getattr(self, name) < 1:
                 raise FmapVprError(f'index {name} must be >= 1, got {getattr(self, name)}')
-        for name in ('lists', 'probes', 'ef_search', 'parallel_mode'):
+        for name in ('lists', 'probes', 'train_size', 'ef_search', 'parallel_mode'):
             if getattr(self, name) < 0:
                 raise FmapVprError(f'index {name} must be >= 0, got {getattr(self, name)}')
 
     def lists_for(self, n: int) -> int:
         """Return the number of IVF lists for ``n`` references."""
-        most = max(1, min(n, self.train_size) // 39)
-        return int(max(1, min(self.lists or round(math.sqrt(n)), most)))
+        most = max(1, min(n, self.train_size or n) // 39)
+        return int(max(1, min(self.lists or round(2 * math.sqrt(n)), most)))
 
-    def probes_for(self, lists: int) -> int:
-        """Return the number of lists a query searches."""
-        return int(max(1, min(lists, self.probes or max(math.ceil(lists / 3), 32))))
+    def training_rows(self, n: int) -> int:
+        """Return the number of rows the index of ``n`` references trains on."""
+        return int(min(n, self.train_size or max(40000, 39 * self.lists_for(n))))
+
+    def probes_for(self, lists: int, n: int) -> int:
+        """Return the number of lists a query searches (``lists`` over ``n`` references)."""
+        if self.probes:
+            return int(max(1, min(lists, self.probes)))
+        fine = lists >= 1.5 * math.sqrt(max(1, n))
+        least = MIN_PROBE_SHARE[0] if fine else MIN_PROBE_SHARE[1]
+        share = max(least, min(1.0, SCAN_REFERENCES / max(1, n)))
+        return int(max(1, min(lists, max(math.ceil(lists * share), 32))))
 
     def ef_for(self, k: int) -> int:
         """Return an HNSW search's candidate list for ``k`` results (0: 4 k, at least 256)."""
@@ -395,12 +424,16 @@ class ApproximateIndex:
         self.num_references, self.dim = int(num_references), int(dim)
         self.build_seconds = float(build_seconds)
         faiss = _faiss()
+        # Every search passes this wrapper's own settings: the FAISS index is shared by
+        # the wrappers of :meth:`with_params` (its nprobe / efSearch are the last one's).
         if kind == 'hnsw':
             self.index.hnsw.efSearch = params.ef_for(params.shortlist)
+            self._near = faiss.SearchParametersHNSW(efSearch=self.index.hnsw.efSearch)
             # the least similar references only normalise the scores: a short search
             self._far = faiss.SearchParametersHNSW(efSearch=params.ef_for(params.far) // 4)
         else:
-            self.index.nprobe = params.probes_for(self.index.nlist)
+            self.index.nprobe = params.probes_for(self.index.nlist, self.num_references)
+            self._near = faiss.SearchParametersIVF(nprobe=self.index.nprobe)
             # 0: FAISS's threads split the queries; 1: they split one query's lists
             self.index.parallel_mode = params.parallel_mode
             self._far = faiss.SearchParametersIVF(nprobe=min(params.far_probes,
@@ -416,7 +449,7 @@ class ApproximateIndex:
         t0 = time.perf_counter()
         n, d = len(rows), rows.dim
         rng = np.random.default_rng(params.seed)
-        take = min(n, params.train_size)
+        take = params.training_rows(n)
         sample_ids = np.sort(rng.choice(n, take, replace=False)) if take < n else np.arange(n)
         sample = np.asarray(rows.take(sample_ids), dtype=np.float32)
         projection = (leading_directions(sample[:20000], params.projection_dim, params.seed)
@@ -463,14 +496,14 @@ class ApproximateIndex:
     def search(self, units: np.ndarray, k: int) -> np.ndarray:
         """Return (M, k) reference ids most similar to unit queries (M, D); -1 = none."""
         k = max(1, min(int(k), self.num_references))
-        ids: np.ndarray = self.index.search(self._project(units), k)[1]
+        ids: np.ndarray = self.index.search(self._project(units), k, params=self._near)[1]
         return ids
 
     def shortlists(self, units: np.ndarray, near: int, far: int) -> list[np.ndarray]:
         """Per query: sorted unique ids of the ``near`` most and ``far`` least similar."""
         projected = self._project(units)
         k = max(1, min(int(near), self.num_references))
-        ids = self.index.search(projected, k)[1]
+        ids = self.index.search(projected, k, params=self._near)[1]
         lows = self.index.search(-projected, max(1, min(int(far), self.num_references)),
                                  params=self._far)[1]
         out = []

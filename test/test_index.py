@@ -7,6 +7,8 @@ references.
 """
 
 import json
+import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -109,6 +111,19 @@ def test_all_lists_searched_gives_the_exact_result(nordland, exact, full_probe):
         assert q_index == pytest.approx(q_exact, abs=1e-9)
 
 
+def test_matchers_sharing_an_index_keep_their_own_search(nordland, exact, full_probe):
+    # A second matcher over the same FAISS index, searching a single list, must not change
+    # what the first one searches (FAISS keeps one nprobe per index).
+    refs, queries = nordland
+    narrow = Matcher(refs, WINDOW, index=full_probe.index,
+                     index_params=replace(ALL_LISTS, probes=1, far_probes=1))
+    assert full_probe.index is not narrow.index
+    best_exact, _ = exact.match_batch(queries)
+    assert (full_probe.match_batch(queries)[0] == best_exact).all()
+    assert (narrow.match_batch(queries)[0] != best_exact).any()
+    assert (full_probe.match_batch(queries)[0] == best_exact).all()
+
+
 def test_candidates_are_the_exact_top_k(nordland, exact, full_probe):
     _, queries = nordland
     for q in queries[:10]:
@@ -191,6 +206,44 @@ def test_file_rows_read_the_rows_in_any_order(tmp_path, nordland):
     (tmp_path / 'bad.npy').write_bytes(b'not an array')
     with pytest.raises(FmapVprError, match='not a reference rows file'):
         FileRows(tmp_path / 'bad.npy')
+
+
+def test_default_lists_probes_and_training_rows_follow_the_map_size():
+    p = IndexParams()
+    # about 2 sqrt(N) lists, k-means on 39 rows per list (at least 40,000)
+    assert [p.lists_for(n) for n in (100_000, 300_000, 1_000_000)] == [632, 1095, 2000]
+    assert [p.training_rows(n) for n in (4000, 100_000, 1_000_000)] == [4000, 40000, 78000]
+    assert p.lists_for(4000) == 4000 // 39
+    # a set training size still caps the lists (FAISS's 39 rows per list)
+    assert IndexParams(train_size=4000).lists_for(1_000_000) == 4000 // 39
+    assert IndexParams(train_size=4000).training_rows(1_000_000) == 4000
+    # every list up to 200,000 references, two thirds at 300,000, a fifth from a million
+    assert p.probes_for(632, 100_000) == 632
+    assert p.probes_for(1095, 300_000) == math.ceil(1095 * 2 / 3)
+    assert p.probes_for(2000, 1_000_000) == 400 and p.probes_for(6000, 9_000_000) == 1200
+    assert p.probes_for(40, 10_000_000) == 32  # at least 32 lists
+    assert IndexParams(probes=50).probes_for(2000, 1_000_000) == 50
+    assert IndexParams(probes=50).probes_for(20, 1_000_000) == 20
+    # coarser lists (about sqrt(N), the earlier default) keep a third from 600,000 on
+    assert p.probes_for(1000, 1_000_000) == 334 and p.probes_for(548, 300_000) == 366
+
+
+def test_an_index_stored_with_the_earlier_defaults_loads_with_its_search(tmp_path, nordland):
+    """Built before the defaults changed (about sqrt(N) lists, 40,000 training rows)."""
+    refs, queries = nordland
+    earlier = IndexParams(lists=round(math.sqrt(len(refs))), train_size=40000)
+    built = Matcher(refs, WINDOW, index='ivf', index_params=earlier).index
+    save_index(tmp_path, 'k', refs, built)
+    meta_path = tmp_path / 'k' / 'meta.json'
+    meta = json.loads(meta_path.read_text())
+    meta['params'].update(lists=0, train_size=40000)  # what such a folder records
+    meta_path.write_text(json.dumps(meta))
+    rows, old = load_index(tmp_path, 'k')
+    assert old.index.nlist == 63 and old._near.nprobe == 63  # a small map: every list
+    m = Matcher(rows, WINDOW, index=old)
+    best, _ = m.match_batch(queries)
+    np.testing.assert_array_equal(best, Matcher(refs, WINDOW, index='exact').match_batch(
+        queries)[0])
 
 
 def test_stored_index_loads_with_the_same_results(tmp_path, nordland, full_probe):

@@ -410,7 +410,8 @@ class IndexedSequenceMatcher(SequenceMatcher):
         2.0 ms for 2000 rows of 3360 values).
         """
         if rows.dtype != np.float16:
-            return np.asarray(rows, dtype=np.float32) @ query
+            product: np.ndarray = np.asarray(rows, dtype=np.float32) @ query
+            return product
         import torch
 
         out = np.empty(len(rows), dtype=np.float32)

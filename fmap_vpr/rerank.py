@@ -467,16 +467,41 @@ def resolve_rerank(mode: str, db: ReferenceDatabase, approximate: bool = False
                       f'{settings.mode})')
 
 
-def node_rerank(mode: str, db: ReferenceDatabase, index: str = 'auto'
+#: The line a node with ``rerank: auto`` logs when it matches a Filter Early, Match Late
+#: mask plainly (:func:`mask_rerank`).
+FEML_PLAIN = 're-ranking: off with Filter Early, Match Late masks (rerank auto)'
+
+
+def mask_rerank(mode: str, settings: RerankSettings | None, feml: bool
+                ) -> tuple[RerankSettings | None, str]:
+    """Return the re-ranking a node with ``rerank`` = ``mode`` matches a mask with.
+
+    ``settings``: what the node re-ranks with for plain masks (:func:`node_rerank`);
+    ``feml``: the mask is a Filter Early, Match Late one (``mask.extraction_layer``; a
+    calibration node with ``method: feml`` makes only those). Such a mask matches the
+    references described again with its maps zeroed, which no stored local descriptors
+    fit, so ``auto`` matches it plainly; ``always`` keeps ``settings`` (the recogniser then
+    refuses the mask, saying why). The line is :data:`FEML_PLAIN` when re-ranking was
+    turned off here, else ''.
+    """
+    if feml and settings is not None and mode == 'auto':
+        return None, FEML_PLAIN
+    return settings, ''
+
+
+def node_rerank(mode: str, db: ReferenceDatabase, index: str = 'auto', feml: bool = False
                 ) -> tuple[RerankSettings | None, str]:
     """Return what a node with parameters ``rerank`` = ``mode`` and ``index`` does with ``db``.
 
     :func:`resolve_rerank` with the search the node's ``index`` gives for ``db``
     (:func:`fmap_vpr.index.resolve_kind`: a large map is searched approximately, and then
-    ``auto`` does not re-rank). Every tool that decides as a node does (``fmap-vpr
-    calibrate``, the replay experiment) asks here.
+    ``auto`` does not re-rank), then :func:`mask_rerank` for masks of the kind ``feml``
+    says. Every tool that decides as a node does (both nodes, ``fmap-vpr calibrate``, the
+    replay experiment) asks here.
     """
     from fmap_vpr.index import APPROXIMATE, resolve_kind
 
     kind = resolve_kind(index, len(db), db.num_maps * db.values)
-    return resolve_rerank(mode, db, approximate=kind in APPROXIMATE)
+    settings, said = resolve_rerank(mode, db, approximate=kind in APPROXIMATE)
+    settings, off = mask_rerank(mode, settings, feml)
+    return settings, off or said

@@ -14,6 +14,7 @@ from fmap_vpr.rerank import (
     RerankingMatcher,
     RerankSettings,
     local_scores,
+    mask_rerank,
     mutual_nn_count,
     node_rerank,
     rerank_shortlists,
@@ -328,6 +329,31 @@ def test_auto_rerank_matches_without_on_an_approximate_index(small_map):
     assert settings is None and 'approximate index' in said
     with pytest.raises(DatabaseMismatchError, match='exact search'):
         node_rerank('always', db, 'ivf')
+
+
+def test_auto_rerank_matches_filter_early_match_late_masks_plainly(small_map):
+    """The one rule both nodes, the experiment and calibrate ask: a Filter Early, Match
+    Late mask matches plainly under auto, whatever the database stores; always keeps the
+    settings (the recogniser refuses such a mask) and never stays off."""
+    ref, ref_local, _, _ = small_map
+    plain = ReferenceDatabase(ref, {'backbone': 'b', 'layer': 'l'})
+    db = plain.with_local(ref_local, 'l2')
+    settings, said = node_rerank('auto', db, feml=True)
+    assert settings is None
+    assert said == 're-ranking: off with Filter Early, Match Late masks (rerank auto)'
+    assert node_rerank('auto', db, feml=False) == node_rerank('auto', db)
+    assert node_rerank('auto', db)[0] == RerankSettings('l2')
+    assert node_rerank('always', db, feml=True)[0] == RerankSettings('l2')
+    assert node_rerank('never', db, feml=True) == node_rerank('never', db)
+    # nothing to turn off: the database's own line stays
+    assert node_rerank('auto', plain, feml=True) == node_rerank('auto', plain)
+    assert node_rerank('auto', db, 'ivf', feml=True) == node_rerank('auto', db, 'ivf')
+    # per mask, over what the node chose at start-up (the recognition node)
+    on = RerankSettings('l2')
+    assert mask_rerank('auto', on, True) == (None, said)
+    assert mask_rerank('auto', on, False) == (on, '')
+    assert mask_rerank('always', on, True) == (on, '')
+    assert mask_rerank('auto', None, True) == (None, '')
 
 
 def test_build_db_local_auto_stores_them_where_a_node_reranks(monkeypatch):

@@ -15,6 +15,7 @@ from std_srvs.srv import Trigger
 from fmap_vpr.autotune import choose_calibration
 from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.errors import StartupError
+from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.feml import calibrate_early
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.methods import calibrate
@@ -114,6 +115,28 @@ def test_filter_early_match_late_in_the_node(context, two_layers, night, extract
                                            'features.7.conv.0 features.14.conv.0'):
         CalibrationNode('bad_node', context=context, parameter_overrides=_params(
             reference_db=str(two_layers), method='feml', feml_layers=['conv3', 'conv4']))
+
+
+def test_method_feml_with_a_database_of_local_descriptors_calibrates_plainly(
+        context, two_layers, tmp_path, night):
+    """rerank auto (the default) leaves Filter Early, Match Late to plain matching: the
+    node neither re-ranks nor makes the network's local output; method paper re-ranks."""
+    db = ReferenceDatabase.load(two_layers)
+    local = FeatureExtractor('mobilenet_v2', db.layer, local_layer=CONV2)
+    path = tmp_path / 'local.npz'  # any frames: only what the nodes make of them counts
+    db.with_local(local.describe_with_local([night[i % 30] for i in range(len(db))])[1],
+                  local.local_layer).save(path)
+    feml = CalibrationNode('feml_node', context=context, parameter_overrides=_params(
+        reference_db=str(path), method='feml', feml_layers=['conv1', 'conv2']))
+    paper = CalibrationNode('paper_node', context=context, parameter_overrides=_params(
+        reference_db=str(path)))
+    try:
+        assert feml._rerank is None and not feml.extractor.local_layer
+        assert paper._rerank is not None and paper._rerank.layer == local.local_layer
+        assert paper.extractor.local_layer == local.local_layer
+    finally:
+        feml.destroy_node()
+        paper.destroy_node()
 
 
 @pytest.mark.parametrize('method, settings, first, second', [

@@ -45,6 +45,7 @@ from fmap_vpr.pipeline import DEFAULT_THRESHOLD
 from fmap_vpr.positions import load_positions_csv, load_positions_with_frame
 from fmap_vpr.rerank import (
     DEFAULT_LOCAL_LAYER,
+    FEML_PLAIN,
     LOCAL_MODES,
     RERANK_K,
     RERANK_WEIGHT,
@@ -310,7 +311,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
             raise FmapVprError('--rerank works with plain masks, not Filter Early, Match Late '
                                'ones (--feml): leave it at auto or off')
         if args.rerank == 'auto':
-            print('re-ranking: off with Filter Early, Match Late (as the nodes)')
+            print(FEML_PLAIN)  # as the nodes
         return _run_feml(args, extractor, layers, ref, query, proto, calib_idx, test_idx,
                          sequence)
     if args.auto:

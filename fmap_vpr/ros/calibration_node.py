@@ -84,13 +84,10 @@ class CalibrationLogic(NodeLogic):
         # start itself is not urgent here: the node waits for 50 pairs).
         import torch  # noqa: F401
         self._depth = BitDepth(p['bit_depth'])
-        rerank = p['rerank']
-        if p['method'] == 'feml' and rerank == 'auto':  # its masks match plainly
-            self.get_logger().info('re-ranking: off with method feml (rerank auto)')
-            rerank = 'never'
         loaded = load_database_and_extractor(
             self, p['reference_db'], p['backbone'], p['layer'], p['weights'], p['crop'],
-            p['num_threads'], p['runtime'], p['pooling'], rerank)
+            p['num_threads'], p['runtime'], p['pooling'], p['rerank'],
+            feml=p['method'] == 'feml')
         self.db, self.extractor, self._rerank = loaded.db, loaded.extractor, loaded.rerank
         self.settings = self._method_settings()
         try:

@@ -205,10 +205,11 @@ def reference_local_layer(params: dict[str, Any]) -> str:
     return DEFAULT_LOCAL_LAYER
 
 
-def node_reranking(params: dict[str, Any], db: ReferenceDatabase) -> RerankSettings | None:
-    """Return how a recognition node with ``params`` re-ranks with ``db`` (None: it does not)."""
+def node_reranking(params: dict[str, Any], db: ReferenceDatabase, mask: FeatureMask
+                   ) -> RerankSettings | None:
+    """Return how a recognition node with ``params`` matches ``mask`` (None: plainly)."""
     return node_rerank(str(params.get('rerank', DEFAULT_RERANK_MODE)), db,
-                       str(params.get('index', 'auto')))[0]
+                       str(params.get('index', 'auto')), bool(mask.extraction_layer))[0]
 
 
 def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentConfig,
@@ -225,7 +226,7 @@ def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentCo
     node's (its ``rerank`` parameter with ``db``); ``local``: the frames' local descriptors.
     """
     rec = cfg.recognition
-    rerank = node_reranking(rec, db)
+    rerank = node_reranking(rec, db, mask)
     sequence = SequenceParams.from_parameters(rec)
     settings = DecisionSettings.resolve(RULE_SEQUENCE if sequence else RULE_SINGLE,
                                         mask_acceptance(mask),
@@ -312,7 +313,7 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     window = int(rec.get('window', 20))
     sessions = db.session_ids()
     # the single-frame nodes re-rank as their parameters say: so does the offline run
-    rerank = node_reranking(rec, db)
+    rerank = node_reranking(rec, db, mask)
     reranking = (None if rerank is None or db.local is None or query.local is None else
                  Reranking(rerank, db.local, query.local[test_idx]))
     off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window,

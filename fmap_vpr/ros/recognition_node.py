@@ -32,7 +32,7 @@ from fmap_vpr.index import index_directory
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pipeline import PlaceRecognizer, Recognition, mask_acceptance
 from fmap_vpr.positions import ROUTE_FRAME, metric_positions
-from fmap_vpr.rerank import RerankSettings
+from fmap_vpr.rerank import RerankSettings, mask_rerank
 from fmap_vpr.ros import diagnostics as diag
 from fmap_vpr.ros.images import subscribe_images
 from fmap_vpr.ros.lifecycle import ManagedNode, NodeLogic, PlainNode
@@ -255,12 +255,10 @@ class RecognitionLogic(NodeLogic):
     def _build_recognizer(self, mask: FeatureMask | None) -> PlaceRecognizer:
         """Return a recognizer for ``mask``; for FEML, describe the references if needed."""
         p = self.params
-        rerank = self._rerank
-        if rerank is not None and mask is not None and mask.extraction_layer \
-                and p['rerank'] == 'auto':  # always: PlaceRecognizer refuses the mask
-            self.get_logger().info('re-ranking: off with Filter Early, Match Late masks '
-                                   '(rerank auto)', once=True)
-            rerank = None
+        rerank, off = mask_rerank(p['rerank'], self._rerank,
+                                  mask is not None and bool(mask.extraction_layer))
+        if off:
+            self.get_logger().info(off, once=True)
         kwargs: dict[str, Any] = dict(mask=mask, top_k=p['top_k'], threshold=p['threshold'],
                                       distinct_m=p['distinct_m'],
                                       store=p['reference_store'],

@@ -117,8 +117,8 @@ class LoadedDatabase:
 def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str,
                                 weights: str, crop: Sequence[int] | None,
                                 num_threads: int = 0, runtime: str = 'auto', pooling: str = '',
-                                rerank: str = 'never', index: str = 'auto'
-                                ) -> LoadedDatabase:
+                                rerank: str = 'never', index: str = 'auto',
+                                feml: bool = False) -> LoadedDatabase:
     """Load the reference DB and the extractor it was built with; raise StartupError.
 
     See :func:`load_reference_database` and :func:`make_query_extractor`; limits torch and
@@ -126,12 +126,13 @@ def load_database_and_extractor(node: Node, path: str, backbone: str, layer: str
     :func:`fmap_vpr.threads.limit_threads`: the BLAS at 1) and logs what was loaded.
     ``rerank`` is the node's parameter (:func:`fmap_vpr.rerank.node_rerank`), ``index``
     its search (an approximate one does not re-rank; the calibration node, which has no
-    such parameter, decides as a recognition node with the default ``auto`` does).
+    such parameter, decides as a recognition node with the default ``auto`` does), ``feml``
+    whether the node's masks are all Filter Early, Match Late ones.
     """
     db = load_reference_database(path, backbone, layer, crop, pooling)
     threads = limit_threads(thread_budget(num_threads))
     try:
-        settings, said = node_rerank(rerank, db, index)
+        settings, said = node_rerank(rerank, db, index, feml)
     except FmapVprError as exc:
         raise StartupError(f'parameter rerank {rerank}: {exc}') from None
     try:

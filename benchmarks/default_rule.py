@@ -9,11 +9,13 @@ a node that converts the network itself on its first start keeps torch's convers
 memory and runs slower for its life, which is the start-up's cost, not the rule's; the
 ``cold model cache`` variant (run once, first) shows that cost.
 
-Variants (:func:`variants`): the default rule (sequences of 10 frames), the single-frame
-rule (``sequence_length:=0``), both with re-ranking (a DB built with ``--local
-_blocks.9``, ``-p rerank:=auto``), the default rule with one network thread
-(``num_threads:=1``: the 2-core budget shared by the network and the executor), and the
-default rule on a cold model cache.
+Variants (:func:`variants`): the default rule (sequences of 10 frames) and the
+single-frame rule (``sequence_length:=0``), both with every default (the ros section's DB
+as ``build-db`` writes it by default, with the local descriptors of ``_blocks.9``: the
+nodes re-rank), both again on a plain DB of the same images (``build-db --local none``:
+no re-ranking), the default rule with one network thread (``num_threads:=1``: the 2-core
+budget shared by the network and the executor), and the default rule on a cold model
+cache.
 """
 
 from __future__ import annotations
@@ -40,11 +42,14 @@ from benchmarks.ros_e2e import (
     wait_ready,
 )
 from fmap_vpr import cli
+from fmap_vpr.database import ReferenceDatabase
 from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER
 
 #: Names of the variants whose ratios are the section's figures.
 DEFAULT, SINGLE = 'default rule', 'single-frame rule'
-RERANK, RERANK_SINGLE = 'default rule, re-ranking', 'single-frame rule, re-ranking'
+#: ... on a DB built with ``--local none`` (plain matching).
+PLAIN = 'default rule, plain (--local none)'
+PLAIN_SINGLE = 'single-frame rule, plain (--local none)'
 ONE_THREAD, COLD = 'default rule, num_threads 1', 'default rule, cold model cache'
 
 
@@ -52,24 +57,25 @@ ONE_THREAD, COLD = 'default rule, num_threads 1', 'default rule, cold model cach
 class Variant:
     """One node configuration: ``params`` (``name:=value``) over config/default.yaml.
 
-    ``local``: on the DB with local descriptors; ``cold``: a fresh model cache every start
-    (the node converts the network itself); ``once``: measured in the first round only.
+    ``plain``: on the DB built with ``--local none`` (no local descriptors: no re-ranking),
+    else on the default one; ``cold``: a fresh model cache every start (the node converts
+    the network itself); ``once``: measured in the first round only.
     """
 
     name: str
     params: tuple[str, ...] = ()
-    local: bool = False
+    plain: bool = False
     cold: bool = False
     once: bool = False
     rows: list[dict] = field(default_factory=list, compare=False)
 
 
-def variants(rerank: bool = True, threads: bool = True, cold: bool = True) -> list[Variant]:
+def variants(plain: bool = True, threads: bool = True, cold: bool = True) -> list[Variant]:
     """Return the section's variants (see the module docstring)."""
     out = [Variant(DEFAULT), Variant(SINGLE, ('sequence_length:=0',))]
-    if rerank:
-        out += [Variant(RERANK, ('rerank:=auto',), local=True),
-                Variant(RERANK_SINGLE, ('rerank:=auto', 'sequence_length:=0'), local=True)]
+    if plain:
+        out += [Variant(PLAIN, plain=True),
+                Variant(PLAIN_SINGLE, ('sequence_length:=0',), plain=True)]
     if threads:
         out.append(Variant(ONE_THREAD, ('num_threads:=1',)))
     if cold:
@@ -77,17 +83,27 @@ def variants(rerank: bool = True, threads: bool = True, cold: bool = True) -> li
     return out
 
 
-def local_db(out_dir: Path, inputs: dict, log: Callable = print) -> Path:
-    """Build (once) the ros section's reference DB with local descriptors of ``_blocks.9``."""
-    db = out_dir / f'{Path(inputs["db"]).stem}_local.npz'
+def default_db(inputs: dict) -> Path:
+    """Return the ros section's DB, checked to be what ``build-db`` writes by default."""
+    db = Path(inputs['db'])
+    local = ReferenceDatabase.load(db, mmap=True).local_layer
+    if local != DEFAULT_LOCAL_LAYER:
+        raise RuntimeError(f'{db} stores local descriptors of {local or "no layer"}, '
+                           f'build-db\'s default stores {DEFAULT_LOCAL_LAYER}: remove it '
+                           '(built by an older build-db) and run again')
+    return db
+
+
+def plain_db(out_dir: Path, inputs: dict, log: Callable = print) -> Path:
+    """Build (once) the ros section's reference DB without local descriptors (no re-ranking)."""
+    db = out_dir / f'{Path(inputs["db"]).stem}_plain.npz'
     if not db.is_file():
         t0 = time.perf_counter()
         rc = cli.main(['build-db', '--images', inputs['reference'], '--out', str(db),
-                       '--quiet', '--threads', '2', '--local', DEFAULT_LOCAL_LAYER])
+                       '--quiet', '--threads', '2', '--local', 'none'])
         if rc != 0:
-            raise RuntimeError(f'fmap-vpr build-db --local failed ({rc})')
-        log(f'wrote {db} (local descriptors {DEFAULT_LOCAL_LAYER}) in '
-            f'{time.perf_counter() - t0:.1f} s')
+            raise RuntimeError(f'fmap-vpr build-db --local none failed ({rc})')
+        log(f'wrote {db} (no local descriptors) in {time.perf_counter() - t0:.1f} s')
     return db
 
 
@@ -117,9 +133,9 @@ def bench_default_rule(out_dir: str | Path, inputs: dict, chosen: Sequence[Varia
     """
     out_dir = Path(out_dir).resolve()
     bag, frames = Path(inputs['bag']), _frames(rate, seconds, 30, int(inputs['bag_frames']))
-    dbs = {False: Path(inputs['db'])}
-    if any(v.local for v in chosen):
-        dbs[True] = local_db(out_dir, inputs, log)
+    dbs = {False: default_db(inputs)}
+    if any(v.plain for v in chosen):
+        dbs[True] = plain_db(out_dir, inputs, log)
     cache = out_dir / 'node_model_cache'
     cold_cache = out_dir / 'node_model_cache_cold'
     client = Client(domain_id)
@@ -127,12 +143,11 @@ def bench_default_rule(out_dir: str | Path, inputs: dict, chosen: Sequence[Varia
     stream: Stream | None = None
     exit_codes: list[int | None] = []
     try:
-        # Fill the shared cache for both graphs (with and without the local output).
-        for local in sorted({v.local for v in chosen if not v.cold}):
-            extra = ['rerank:=auto'] if local else []
+        # Fill the shared cache for both graphs (with the local output and without).
+        for plain in sorted({v.plain for v in chosen if not v.cold}):
             t0 = time.monotonic()
-            node = start_recognition_node(out_dir, dbs[local], domain_id, cache_dir=cache,
-                                          name='recognition_cache_fill', params=extra)
+            node = start_recognition_node(out_dir, dbs[plain], domain_id, cache_dir=cache,
+                                          name='recognition_cache_fill')
             try:
                 wait_ready(node, t0)
             finally:
@@ -147,7 +162,7 @@ def bench_default_rule(out_dir: str | Path, inputs: dict, chosen: Sequence[Varia
                 name = '_'.join(['recognition', *''.join(c if c.isalnum() else ' '
                                                          for c in v.name).split()])
                 t0 = time.monotonic()
-                node = start_recognition_node(out_dir, dbs[v.local], domain_id,
+                node = start_recognition_node(out_dir, dbs[v.plain], domain_id,
                                               params=list(v.params), name=name,
                                               cache_dir=cold_cache if v.cold else cache)
                 try:
@@ -172,8 +187,8 @@ def bench_default_rule(out_dir: str | Path, inputs: dict, chosen: Sequence[Varia
         client.close()
         shutil.rmtree(cold_cache, ignore_errors=True)
     return {'rate_hz': float(rate), 'seconds_per_run': float(seconds), 'rounds': int(rounds),
-            'frames_per_run': frames, 'local_db': str(dbs.get(True, '')),
-            'node_exit_codes': exit_codes,
-            'variants': {v.name: {'params': list(v.params), 'local_db': v.local,
+            'frames_per_run': frames, 'default_db': str(dbs[False]),
+            'plain_db': str(dbs.get(True, '')), 'node_exit_codes': exit_codes,
+            'variants': {v.name: {'params': list(v.params), 'plain_db': v.plain,
                                   'cold_cache': v.cold, 'rows': v.rows,
                                   'median': median_row(v.rows)} for v in chosen}}

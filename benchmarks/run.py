@@ -619,20 +619,20 @@ def run_default_rule(args: argparse.Namespace) -> dict:
         COLD,
         DEFAULT,
         ONE_THREAD,
-        RERANK,
-        RERANK_SINGLE,
+        PLAIN,
+        PLAIN_SINGLE,
         SINGLE,
         bench_default_rule,
         variants,
     )
-    chosen = variants(rerank=True, threads=not args.quick, cold=not args.quick)
+    chosen = variants(plain=True, threads=not args.quick, cold=not args.quick)
     res = bench_default_rule(Path(args.out) / 'ros', _inputs(args), chosen, rate=TARGET_HZ,
                              seconds=3.0 if args.quick else 10.0,
                              rounds=1 if args.quick else args.default_rule_rounds,
                              domain_id=args.domain_id)
     got = {name: v['median'] for name, v in res['variants'].items()}
     targets = []
-    for name in (DEFAULT, RERANK):
+    for name in (DEFAULT, PLAIN):
         m = got.get(name)
         if m is None:
             continue
@@ -650,7 +650,7 @@ def run_default_rule(args: argparse.Namespace) -> dict:
             targets.append(target(f'{a} / {b}: {key}', 'report',
                                   f'x{got[a][key] / got[b][key]:.2f} ({got[a][key]:.1f} / '
                                   f'{got[b][key]:.1f} {unit})', 'info'))
-    for a, b in ((DEFAULT, SINGLE), (RERANK, RERANK_SINGLE), (RERANK, DEFAULT),
+    for a, b in ((DEFAULT, SINGLE), (PLAIN, PLAIN_SINGLE), (DEFAULT, PLAIN),
                  (ONE_THREAD, DEFAULT), (COLD, DEFAULT)):
         for key, unit in (('p95_ms', 'ms'), ('cpu_ms_per_frame', 'ms'), ('rss_mib', 'MiB')):
             ratio(a, b, key, unit)
@@ -665,13 +665,14 @@ def run_default_rule(args: argparse.Namespace) -> dict:
     note = (f'recognition_node processes with config/default.yaml (decision rule: sequences '
             f'of {SEQUENCE_LENGTH} frames) and the overrides of each variant ('
             + '; '.join(f'{n}: {" ".join(v["params"]) or "none"}'
-                        + (', DB with --local' if v['local_db'] else '')
+                        + (', DB built with --local none' if v['plain_db'] else '')
                         + (', empty model cache' if v['cold_cache'] else '')
                         for n, v in res['variants'].items())
             + f'), one after the other, {res["rounds"]} rounds in turn, '
-            f'{res["seconds_per_run"]:g} s each, the ros section\'s bag and DB (and the same '
-            'DB built with --local _blocks.9); every node but the cold one on a warm model '
-            'cache; no mask; CPU ms per answered frame')
+            f'{res["seconds_per_run"]:g} s each, the ros section\'s bag and DB (build-db\'s '
+            'defaults: local descriptors of _blocks.9, the nodes re-rank; and the same images '
+            'built with --local none); every node but the cold one on a warm model cache; no '
+            'mask; CPU ms per answered frame')
     return {**res, 'targets': targets,
             'table': table(f'The default decision rule at {TARGET_HZ:g} Hz', header, lines,
                            targets) + '\n' + '\n'.join(medians) + f'\n  {note}'}

@@ -387,15 +387,41 @@ def test_the_blend_sources_replay_the_written_references(tmp_path):
     assert closer.mean() > 0.8  # the heavier component is what a blend mostly shows
 
 
-def test_default_rule_variants_and_their_medians():
-    from benchmarks.default_rule import COLD, DEFAULT, RERANK, SINGLE, median_row, variants
+def test_default_rule_variants_and_their_medians(tmp_path):
+    from benchmarks.default_rule import (
+        COLD,
+        DEFAULT,
+        PLAIN,
+        PLAIN_SINGLE,
+        SINGLE,
+        median_row,
+        variants,
+    )
 
     chosen = {v.name: v for v in variants()}
+    assert len(chosen) == len(variants())  # each row names one configuration
     assert chosen[SINGLE].params == ('sequence_length:=0',) and not chosen[DEFAULT].params
-    assert chosen[RERANK].local and 'rerank:=auto' in chosen[RERANK].params
+    # every default (the DB build-db writes by default) beside a DB built with --local none
+    assert not chosen[DEFAULT].plain and not chosen[SINGLE].plain
+    assert chosen[PLAIN].plain and not chosen[PLAIN].params
+    assert chosen[PLAIN_SINGLE].plain and chosen[PLAIN_SINGLE].params == chosen[SINGLE].params
+    configs = [(v.params, v.plain, v.cold) for v in chosen.values()]
+    assert len(set(configs)) == len(configs)
     assert chosen[COLD].cold and chosen[COLD].once
-    assert [v.name for v in variants(rerank=False, threads=False, cold=False)] == \
+    assert [v.name for v in variants(plain=False, threads=False, cold=False)] == \
         [DEFAULT, SINGLE]
+    # the default rows run on the DB build-db writes by default: one without is refused
+    from benchmarks.default_rule import default_db
+    from fmap_vpr.database import ReferenceDatabase
+    from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER
+
+    plain = ReferenceDatabase(np.zeros((3, 4, 5), np.float32), {'backbone': 'b', 'layer': 'l'})
+    plain.save(tmp_path / 'plain.npz')
+    plain.with_local(np.zeros((3, 2, 2, 3), np.float16), DEFAULT_LOCAL_LAYER).save(
+        tmp_path / 'default.npz')
+    assert default_db({'db': str(tmp_path / 'default.npz')}) == tmp_path / 'default.npz'
+    with pytest.raises(RuntimeError, match='stores local descriptors of no layer'):
+        default_db({'db': str(tmp_path / 'plain.npz')})
     rows = [{'answered_percent': a, 'latency': {'p50_ms': p, 'p95_ms': 2 * p},
              'cpu_ms_per_frame': c, 'node_rss_mib': 400.0}
             for a, p, c in ((100.0, 10.0, 15.0), (98.0, 14.0, 19.0), (99.0, 12.0, 17.0))]

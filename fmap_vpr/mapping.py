@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -174,39 +174,66 @@ class MapFrameRule:
                 else PositionFrame.metric(frame_id))
 
 
-def map_local_layer(requested: str, backbone: str,
-                    existing: ReferenceDatabase | None = None) -> str:
-    """Return the local layer a teach run stores ('' = none), as ``build-db --local``.
+def map_local_layer(requested: str | None, backbone: str,
+                    existing: ReferenceDatabase | None = None, without: str = '',
+                    size: Callable[[], tuple[int, int]] | None = None) -> tuple[str, str]:
+    """Return the local layer a new map stores ('' = none) and why ``auto`` chose none.
+
+    The one rule of ``build-db --local`` and mapping_node's ``local`` parameter, each giving
+    the inputs it has.
 
     Parameters
     ----------
-    requested : str
-        ``LAYER`` (name or alias of ``backbone``), ``auto`` or ``none`` (or '').
+    requested : str or None
+        ``LAYER`` (name or alias of ``backbone``), ``auto`` or ``none`` (or '', None).
     backbone : str
-        The backbone describing the run.
+        The backbone describing the map.
     existing : ReferenceDatabase, optional
         The map continued or appended to.
+    without : str, optional
+        What makes the new database one that nodes do not re-rank with (build-db's
+        ``--layers``, ``--feml-mask``, ``--ray``), said in the reason.
+    size : callable, optional
+        Returns the number of places to describe and the values of each descriptor, when
+        known beforehand (build-db): a map the nodes search with the approximate index
+        (:func:`fmap_vpr.index.resolve_kind` with ``auto``) is not re-ranked.
 
     Returns
     -------
-    str
+    layer : str
         ``auto``: the existing map's own local layer (every session stores what the first
-        did), else for a new map the default network's local layer
-        (:data:`fmap_vpr.rerank.DEFAULT_LOCAL_LAYER`) when ``backbone`` is the default one,
-        else none. A layer given is resolved to its name; one the existing map does not
-        store raises :class:`DatabaseMismatchError` (as :func:`append_session`).
+        did); for a new map the default network's local layer
+        (:data:`fmap_vpr.rerank.DEFAULT_LOCAL_LAYER`) unless ``without``, another
+        ``backbone`` or ``size`` say the nodes would not re-rank with it. A layer given is
+        resolved to its name; one the existing map does not store raises
+        :class:`DatabaseMismatchError` (as :func:`append_session`).
+    why : str
+        A sentence when ``auto`` stores none for a new map, else ''.
     """
-    if requested in ('', 'none'):
+    why = ''
+    if requested in (None, '', 'none'):
         layer = ''
     elif requested == 'auto':
         if existing is not None:
-            return existing.local_layer
-        layer = DEFAULT_LOCAL_LAYER if backbone == DEFAULT_BACKBONE else ''
+            return existing.local_layer, ''
+        layer = ''
+        if backbone != DEFAULT_BACKBONE:
+            without = without or f'{backbone} (auto stores those of {DEFAULT_BACKBONE})'
+        if without:
+            why = f'no local descriptors stored with {without}'
+        elif size is not None:
+            from fmap_vpr.index import resolve_kind
+
+            places, values = size()
+            if resolve_kind('auto', places, values) != 'exact':
+                why = (f'{places} images are a map for the approximate index, where nodes do '
+                       'not re-rank: no local descriptors stored')
+        layer = '' if why else DEFAULT_LOCAL_LAYER
     else:
         layer = get_spec(backbone).resolve_layer(requested)
     if existing is not None:
         check_local_layers(existing.local_layer, layer)
-    return layer
+    return layer, why
 
 
 def path_length(positions: np.ndarray | None) -> float:

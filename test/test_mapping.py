@@ -144,11 +144,14 @@ def test_builder_keeps_each_keyframes_local_descriptors_across_sessions(tmp_path
     with pytest.raises(DatabaseMismatchError, match='of x, the new session of no layer'):
         MapBuilder(meta, frame, 'rain', db)
     # auto: the map's own layer, else the default network's; a layer named is checked
-    assert map_local_layer('auto', 'efficientnet_lite0') == DEFAULT_LOCAL_LAYER
-    assert map_local_layer('auto', 'mobilenet_v2') == ''
-    assert map_local_layer('auto', 'efficientnet_lite0', db) == 'x'
-    assert map_local_layer('none', 'efficientnet_lite0') == ''
-    assert map_local_layer('conv2', 'mobilenet_v2') == 'features.11.conv.0'
+    assert map_local_layer('auto', 'efficientnet_lite0') == (DEFAULT_LOCAL_LAYER, '')
+    assert map_local_layer('auto', 'mobilenet_v2') == (
+        '', 'no local descriptors stored with mobilenet_v2 (auto stores those of '
+        'efficientnet_lite0)')
+    assert map_local_layer('auto', 'efficientnet_lite0', db) == ('x', '')
+    assert map_local_layer('auto', 'mobilenet_v2', db) == ('x', '')  # whatever the network
+    assert map_local_layer('none', 'efficientnet_lite0') == ('', '')
+    assert map_local_layer('conv2', 'mobilenet_v2') == ('features.11.conv.0', '')
     with pytest.raises(DatabaseMismatchError, match='of x, the new session of _blocks.9'):
         map_local_layer(DEFAULT_LOCAL_LAYER, 'efficientnet_lite0', db)
 

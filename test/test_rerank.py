@@ -356,7 +356,7 @@ def test_auto_rerank_matches_filter_early_match_late_masks_plainly(small_map):
     assert mask_rerank('auto', None, True) == (None, '')
 
 
-def test_build_db_local_auto_stores_them_where_a_node_reranks(monkeypatch):
+def test_build_db_local_auto_stores_them_where_a_node_reranks(monkeypatch, capsys):
     import argparse
 
     from fmap_vpr.cli import database as cli_db
@@ -369,9 +369,32 @@ def test_build_db_local_auto_stores_them_where_a_node_reranks(monkeypatch):
     for count, want in ((12, '_blocks.9'), (exact_max, '_blocks.9'), (exact_max + 1, None)):
         monkeypatch.setattr(cli_db, 'list_images', lambda _folder, n=count: [0] * n)
         assert cli_db._local_layer(argparse.Namespace(**args)) == want, count
-    for other in (dict(backbone='mobilenet_v2'), dict(layers=['conv2']), dict(local='none')):
+    out = capsys.readouterr().out.splitlines()
+    assert out == [f'--local auto: {exact_max + 1} images are a map for the approximate index, '
+                   'where nodes do not re-rank: no local descriptors stored']
+    for other, why in ((dict(backbone='mobilenet_v2'),
+                        'mobilenet_v2 (auto stores those of efficientnet_lite0)'),
+                       (dict(layers=['conv2']), '--layers'), (dict(ray='local'), '--ray'),
+                       (dict(feml_mask='m.yaml'),
+                        '--feml-mask (re-ranking works with plain masks)'),
+                       (dict(local='none'), None)):
         assert cli_db._local_layer(argparse.Namespace(**{**args, **other})) is None
-    assert cli_db._local_layer(argparse.Namespace(**{**args, 'local': 'conv3'})) == 'conv3'
+        said = capsys.readouterr().out.splitlines()
+        assert said == ([] if why is None else
+                        [f'--local auto: no local descriptors stored with {why}']), other
+    assert cli_db._local_layer(argparse.Namespace(**{**args, 'local': 'conv3'})) == \
+        '_blocks.11._act0'  # resolved, as a teach run's
+    # --append: the map's own choice (as mapping_node continuing a map), a layer checked
+    db = ReferenceDatabase(np.zeros((2, 4, 5), np.float32), {'backbone': 'efficientnet_lite0',
+                                                             'layer': '_blocks.15'})
+    stored = db.with_local(np.zeros((2, 1, 1, 3), np.float16), '_blocks.4')
+    for existing, want in ((db, None), (stored, '_blocks.4')):
+        assert cli_db._local_layer(argparse.Namespace(**args), existing) == want
+        assert cli_db._local_layer(argparse.Namespace(**{**args, 'layers': ['x']}),
+                                   existing) == want
+    with pytest.raises(DatabaseMismatchError, match='of _blocks.4, the new session of no'):
+        cli_db._local_layer(argparse.Namespace(**{**args, 'local': 'none'}), stored)
+    assert capsys.readouterr().out == ''
 
 
 def test_a_recogniser_that_reranks_single_frames_matches_sequences_on_plain_similarities(

@@ -25,7 +25,7 @@ from fmap_vpr.database import (
 from fmap_vpr.describe import database_from_images
 from fmap_vpr.errors import FmapVprError
 from fmap_vpr.images import list_images
-from fmap_vpr.index import resolve_kind
+from fmap_vpr.mapping import map_local_layer
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.pooling import Pooling
 from fmap_vpr.positions import MAX_POSITION_GAP_S
@@ -113,38 +113,32 @@ def cluster_extractor(args: argparse.Namespace, zeroed: tuple[str, list[int]] | 
 BUILD_DB_LOCAL = 'auto'
 
 
-def _local_layer(args: argparse.Namespace) -> str | None:
+def _local_layer(args: argparse.Namespace, existing: ReferenceDatabase | None = None
+                 ) -> str | None:
     """Return the local layer ``--local`` asks for (None: none), ``auto`` resolved.
 
-    ``auto``: the default network's local layer when the images to describe are few enough
-    for the exact search of a node (:func:`fmap_vpr.index.resolve_kind` with ``auto``) and
-    the database is one plain layer described here; else none.
+    :func:`fmap_vpr.mapping.map_local_layer` with what build-db knows: the map appended to
+    (``existing``), the options that make a database nodes do not re-rank with, and the
+    number of images to describe (a map of the approximate index is not re-ranked). A
+    line says why ``auto`` stores none.
     """
-    if args.local in (None, '', 'none'):
-        return None
-    if args.local != 'auto':
-        return str(args.local)
-    if args.append:
-        return None  # the database's own (run_build_db)
-    off = ('--feml-mask (re-ranking works with plain masks)' if args.feml_mask else
-           '--layers' if args.layers else '--ray' if getattr(args, 'ray', None) else
-           f'{args.backbone} (auto stores those of {DEFAULT_BACKBONE})'
-           if args.backbone != DEFAULT_BACKBONE else '')
-    if off:
-        print(f'--local auto: no local descriptors stored with {off}')
-        return None
-    if args.images is not None:
-        count = len(list_images(args.images))
-    else:
-        topics = bag_info(args.bag)['topics'].values()
-        count = max([t['count'] for t in topics if t['type'] in IMAGE_TYPES], default=0)
-    spec = get_spec(args.backbone)
-    dim = spec.layers[spec.resolve_layer(args.layer)] * Pooling.parse(args.pooling).values
-    if resolve_kind('auto', count, dim) != 'exact':
-        print(f'--local auto: {count} images are a map for the approximate index, where '
-              'nodes do not re-rank: no local descriptors stored')
-        return None
-    return DEFAULT_LOCAL_LAYER
+    without = ('--feml-mask (re-ranking works with plain masks)' if args.feml_mask else
+               '--layers' if args.layers else '--ray' if getattr(args, 'ray', None) else '')
+
+    def size() -> tuple[int, int]:
+        if args.images is not None:
+            count = len(list_images(args.images))
+        else:
+            topics = bag_info(args.bag)['topics'].values()
+            count = max([t['count'] for t in topics if t['type'] in IMAGE_TYPES], default=0)
+        spec = get_spec(args.backbone)
+        return count, spec.layers[spec.resolve_layer(args.layer)] * Pooling.parse(
+            args.pooling).values
+
+    layer, why = map_local_layer(args.local, args.backbone, existing, without, size)
+    if why:
+        print(f'--local auto: {why}')
+    return layer or None
 
 
 def run_build_db(args: argparse.Namespace) -> int:
@@ -164,10 +158,6 @@ def run_build_db(args: argparse.Namespace) -> int:
         args.layer = args.layers[0]
         spec = get_spec(args.backbone)
         layers = list(dict.fromkeys(spec.resolve_layer(layer) for layer in args.layers))
-    args.local = _local_layer(args)
-    if args.local and (args.layers or args.feml_mask or getattr(args, 'ray', None)):
-        raise FmapVprError('--local is for a database of one plain layer, described here '
-                           '(not with --layers, --feml-mask or --ray)')
     existing = None
     if args.append:
         if args.bag is None or layers or zeroed:
@@ -178,7 +168,10 @@ def run_build_db(args: argparse.Namespace) -> int:
             args.descriptor_dtype = stored_descriptor_dtype(args.out)
         args.backbone, args.layer = existing.backbone, existing.layer
         args.crop = tuple(existing.metadata.get('crop', (0, 0)))
-        args.local = existing.local_layer or None  # every session stores what the first does
+    args.local = _local_layer(args, existing)  # appended: what the first session stores
+    if args.local and (args.layers or args.feml_mask or getattr(args, 'ray', None)):
+        raise FmapVprError('--local is for a database of one plain layer, described here '
+                           '(not with --layers, --feml-mask or --ray)')
     with cluster_extractor(args, zeroed) as extractor:
         t0 = time.perf_counter()
         if args.images is not None:

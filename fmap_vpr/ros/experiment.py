@@ -35,6 +35,7 @@ from fmap_vpr.evaluation import Reranking, score_queries
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
+from fmap_vpr.mapping import map_local_layer
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.match_view import ReferenceImages
 from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
@@ -45,7 +46,7 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
     negative_candidates,
 )
-from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, DEFAULT_RERANK_MODE, RerankSettings, node_rerank
+from fmap_vpr.rerank import DEFAULT_RERANK_MODE, RerankSettings, node_rerank
 from fmap_vpr.ros.replay import QueryBag, Replay
 from fmap_vpr.sequence import SequenceParams
 
@@ -199,10 +200,9 @@ def reference_local_layer(params: dict[str, Any]) -> str:
     As ``build-db --local auto``: the default network's local layer ('' for another
     network, or when the nodes never re-rank).
     """
-    if (params.get('rerank', DEFAULT_RERANK_MODE) == 'never'
-            or (params.get('backbone') or DEFAULT_BACKBONE) != DEFAULT_BACKBONE):
-        return ''
-    return DEFAULT_LOCAL_LAYER
+    never = params.get('rerank', DEFAULT_RERANK_MODE) == 'never'
+    return map_local_layer('none' if never else 'auto',
+                           params.get('backbone') or DEFAULT_BACKBONE)[0]
 
 
 def node_reranking(params: dict[str, Any], db: ReferenceDatabase, mask: FeatureMask

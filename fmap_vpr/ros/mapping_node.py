@@ -178,7 +178,7 @@ class MappingLogic(NodeLogic):
         backbone = p['backbone'] or meta.get('backbone') or DEFAULT_BACKBONE
         try:
             # one pass gives both outputs: the pooled descriptor and the local ones
-            local = map_local_layer(p['local'], backbone, existing)
+            local = map_local_layer(p['local'], backbone, existing)[0]
             extractor = FeatureExtractor(
                 backbone, p['layer'] or meta.get('layer') or None, weights=p['weights'] or None,
                 crop=(int(crop[0]), int(crop[1])),

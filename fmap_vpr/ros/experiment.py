@@ -35,6 +35,7 @@ from fmap_vpr.evaluation import Reranking, score_queries
 from fmap_vpr.extractor import FeatureExtractor
 from fmap_vpr.fileio import write_text_atomic
 from fmap_vpr.groundtruth import GroundTruth
+from fmap_vpr.mapping import map_local_layer
 from fmap_vpr.mask import FeatureMask
 from fmap_vpr.match_view import ReferenceImages
 from fmap_vpr.methods import CalibrationPairs, MethodSettings, calibrate_paper
@@ -45,7 +46,7 @@ from fmap_vpr.pipeline import (
     mask_acceptance,
     negative_candidates,
 )
-from fmap_vpr.rerank import DEFAULT_LOCAL_LAYER, DEFAULT_RERANK_MODE, RerankSettings, node_rerank
+from fmap_vpr.rerank import DEFAULT_RERANK_MODE, RerankSettings, node_rerank
 from fmap_vpr.ros.replay import QueryBag, Replay
 from fmap_vpr.sequence import SequenceParams
 
@@ -199,16 +200,16 @@ def reference_local_layer(params: dict[str, Any]) -> str:
     As ``build-db --local auto``: the default network's local layer ('' for another
     network, or when the nodes never re-rank).
     """
-    if (params.get('rerank', DEFAULT_RERANK_MODE) == 'never'
-            or (params.get('backbone') or DEFAULT_BACKBONE) != DEFAULT_BACKBONE):
-        return ''
-    return DEFAULT_LOCAL_LAYER
+    never = params.get('rerank', DEFAULT_RERANK_MODE) == 'never'
+    return map_local_layer('none' if never else 'auto',
+                           params.get('backbone') or DEFAULT_BACKBONE)[0]
 
 
-def node_reranking(params: dict[str, Any], db: ReferenceDatabase) -> RerankSettings | None:
-    """Return how a recognition node with ``params`` re-ranks with ``db`` (None: it does not)."""
+def node_reranking(params: dict[str, Any], db: ReferenceDatabase, mask: FeatureMask
+                   ) -> RerankSettings | None:
+    """Return how a recognition node with ``params`` matches ``mask`` (None: plainly)."""
     return node_rerank(str(params.get('rerank', DEFAULT_RERANK_MODE)), db,
-                       str(params.get('index', 'auto')))[0]
+                       str(params.get('index', 'auto')), bool(mask.extraction_layer))[0]
 
 
 def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentConfig,
@@ -225,7 +226,7 @@ def replay_decisions(db: ReferenceDatabase, mask: FeatureMask, cfg: ExperimentCo
     node's (its ``rerank`` parameter with ``db``); ``local``: the frames' local descriptors.
     """
     rec = cfg.recognition
-    rerank = node_reranking(rec, db)
+    rerank = node_reranking(rec, db, mask)
     sequence = SequenceParams.from_parameters(rec)
     settings = DecisionSettings.resolve(RULE_SEQUENCE if sequence else RULE_SINGLE,
                                         mask_acceptance(mask),
@@ -312,7 +313,7 @@ def run_experiment(reference_bag: str | Path | None, query_bag: str | Path,
     window = int(rec.get('window', 20))
     sessions = db.session_ids()
     # the single-frame nodes re-rank as their parameters say: so does the offline run
-    rerank = node_reranking(rec, db)
+    rerank = node_reranking(rec, db, mask)
     reranking = (None if rerank is None or db.local is None or query.local is None else
                  Reranking(rerank, db.local, query.local[test_idx]))
     off_base = score_queries(db.descriptors, q_pooled[test_idx], rows, None, window,

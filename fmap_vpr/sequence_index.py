@@ -410,7 +410,7 @@ class IndexedSequenceMatcher(SequenceMatcher):
         2.0 ms for 2000 rows of 3360 values).
         """
         if rows.dtype != np.float16:
-            product: np.ndarray = np.asarray(rows, dtype=np.float32) @ query
+            product: np.ndarray = as_float32(rows) @ query
             return product
         import torch
 
